@@ -9,12 +9,14 @@
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
+//! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
 pub mod cli;
 pub mod config;
 pub mod csvio;
 pub mod estimators;
+pub mod ingest;
 pub mod kalman;
 pub mod model;
 pub mod sim;

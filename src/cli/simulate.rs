@@ -1,0 +1,10 @@
+//! Placeholder until the subcommand lands.
+
+/// Arguments.
+#[derive(Debug, clap::Args)]
+pub struct Args {}
+
+/// Runs the subcommand.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("`simulate` is not built yet")
+}

@@ -1,0 +1,123 @@
+//! Ingestion events: what a MAVLink message means for the estimator, in SI units and the
+//! vehicle's own time base, with no MAVLink types left in it.
+//!
+//! Times are microseconds since the vehicle booted, taken from the messages' own `time_usec` /
+//! `time_boot_ms` fields, never from the wall clock.
+
+/// Which message an IMU sample came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum ImuSource {
+    /// HIGHRES_IMU (m/s²).
+    HighresImu,
+    /// RAW_IMU (milli-g on ArduPilot; raw counts elsewhere, which need a configured scale).
+    RawImu,
+    /// SCALED_IMU (milli-g).
+    ScaledImu,
+    /// SCALED_IMU2 (milli-g).
+    ScaledImu2,
+    /// SCALED_IMU3 (milli-g).
+    ScaledImu3,
+}
+
+/// Which message a feedback sample came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum FeedbackSource {
+    /// GPS_RAW_INT: the receiver's own solution.
+    GpsRawInt,
+    /// ODOMETRY.
+    Odometry,
+    /// ATT_POS_MOCAP.
+    AttPosMocap,
+    /// VISION_POSITION_ESTIMATE (position only).
+    VisionPositionEstimate,
+    /// LOCAL_POSITION_NED: the autopilot's own filter output, already fused with this IMU.
+    LocalPositionNed,
+    /// GLOBAL_POSITION_INT: the autopilot's own filter output, already fused with this IMU.
+    GlobalPositionInt,
+}
+
+impl FeedbackSource {
+    /// True for the autopilot's own filter output, which is already fused with the IMU being
+    /// calibrated (using it is allowed, but biases the estimate low).
+    pub fn is_autopilot_filter_output(self) -> bool {
+        matches!(self, FeedbackSource::LocalPositionNed | FeedbackSource::GlobalPositionInt)
+    }
+}
+
+/// One accelerometer sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImuSample {
+    /// Sample time (µs since boot).
+    pub time_us: u64,
+    /// Which message it came from.
+    pub source: ImuSource,
+    /// Specific force in the body frame (FRD), m/s².
+    pub specific_force_body_mps2: [f64; 3],
+}
+
+/// One attitude sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSample {
+    /// Sample time (µs since boot).
+    pub time_us: u64,
+    /// Unit quaternion (w, x, y, z) rotating body-frame (FRD) vectors into NED.
+    pub q_body_to_ned: [f64; 4],
+}
+
+/// Where a feedback position is expressed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Position {
+    /// Local north, east, down (m) in the source's own local frame.
+    Ned([f64; 3]),
+    /// WGS-84 latitude and longitude (degrees) and altitude above the ellipsoid or MSL (m);
+    /// ingestion converts it to a local tangent plane around the first fix.
+    Geodetic {
+        /// Latitude (deg).
+        lat_deg: f64,
+        /// Longitude (deg).
+        lon_deg: f64,
+        /// Altitude (m, up).
+        alt_m: f64,
+    },
+}
+
+/// One feedback sample: position and/or velocity with the noise the source reports, if any.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackSample {
+    /// Measurement time (µs since boot).
+    pub time_us: u64,
+    /// Which message it came from.
+    pub source: FeedbackSource,
+    /// The position, if the message has one.
+    pub position: Option<Position>,
+    /// Velocity north, east, down (m/s); `None` for a component the message does not carry.
+    pub vel_ned_mps: [Option<f64>; 3],
+    /// The source's own position standard deviation (north, east, down; m), if it reports one.
+    pub pos_std_m: Option<[f64; 3]>,
+    /// The source's own velocity standard deviation (m/s, same for every component), if any.
+    pub vel_std_mps: Option<f64>,
+}
+
+/// Everything ingestion consumes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Event {
+    /// An accelerometer sample.
+    Imu(ImuSample),
+    /// An attitude sample.
+    Attitude(AttitudeSample),
+    /// A position/velocity feedback sample.
+    Feedback(FeedbackSample),
+}
+
+impl Event {
+    /// The event's time (µs since boot).
+    pub fn time_us(&self) -> u64 {
+        match self {
+            Event::Imu(s) => s.time_us,
+            Event::Attitude(s) => s.time_us,
+            Event::Feedback(s) => s.time_us,
+        }
+    }
+}
