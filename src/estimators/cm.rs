@@ -68,13 +68,10 @@ struct WindowMaps {
 /// Everything about the noise of 𝒵_k that depends on the models only; recomputed when they change.
 #[derive(Debug, Clone)]
 struct ZModel<const N: usize, const A: usize> {
-    /// Maps of the older window (epochs s−1 … k−1) and the newer one (s … k).
-    older: WindowMaps,
+    /// Maps of the newer window (epochs s … k).
     newer: WindowMaps,
     /// M_a = ∂Cov(𝒵)/∂S_v,a.
     m: [SMatrix<f64, N, N>; A],
-    /// D = Cov(𝒲) + Cov(ℰ), the part of Cov(𝒵) that does not depend on S_v.
-    d: SMatrix<f64, N, N>,
     /// ⟨M_a, D⟩_F.
     m_dot_d: [f64; A],
     /// ⟨M_a, M_b⟩_F.
@@ -518,5 +515,93 @@ fn build_z_model<const N: usize, const A: usize>(stack: &[StackedEpoch<N, A>]) -
     }
     let m_dot_d = std::array::from_fn(|a| m[a].dot(&d));
     let gram = SMatrix::<f64, A, A>::from_fn(|a, b| m[a].dot(&m[b]));
-    Some(ZModel { older, newer, m, d, m_dot_d, gram })
+    Some(ZModel { newer, m, m_dot_d, gram })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{BiasModel, STATES_PER_AXIS};
+    use nalgebra::{Matrix3, SMatrix};
+
+    const T: f64 = 0.1;
+    const R_POS: f64 = 1e-8;
+    const R_VEL: f64 = 1e-6;
+
+    fn bias() -> BiasModel {
+        BiasModel::from_step_variance(3600.0, 5.55e-11, T)
+    }
+
+    fn epoch(first: bool, pos_only: bool) -> StackedEpoch<3, 1> {
+        let pos = [Some((0.0, R_POS))];
+        let vel = [(!pos_only).then_some((0.0, R_VEL))];
+        StackedEpoch {
+            interval: (!first).then(|| Interval::<3, 1>::published(T, &[0.0], &[bias()])),
+            obs: Observation::pos_vel(&pos, &vel),
+        }
+    }
+
+    #[test]
+    fn position_and_velocity_need_two_epochs_position_alone_three() {
+        let iv = Interval::<3, 1>::published(T, &[0.0], &[bias()]);
+        let pv = epoch(false, false).obs;
+        let p = epoch(false, true).obs;
+        assert_eq!(CovarianceMatching::<3, 1>::find_stack_depth(&iv, &pv).unwrap(), 2);
+        assert_eq!(CovarianceMatching::<3, 1>::find_stack_depth(&iv, &p).unwrap(), 3);
+        // Velocity alone never determines position.
+        let v = Observation { rows: vec![crate::model::ScalarObs::of_state(1, 0.0, R_VEL)] };
+        let err = CovarianceMatching::<3, 1>::find_stack_depth(&iv, &v).unwrap_err();
+        assert!(matches!(err, EstimateError::NotObservable { states: 3, rank: 2, .. }), "{err}");
+    }
+
+    #[test]
+    fn stacked_observability_is_hf_over_h() {
+        // M_o = [HF; H] for the published H = [[1,0,0],[0,1,0]].
+        let window = [epoch(true, false), epoch(false, false)];
+        let (m_o, _) = stacked_observability(&window);
+        let F = crate::model::axis_transition(T, 3600.0);
+        let expected = [F.row(0), F.row(1)];
+        for (r, row) in expected.iter().enumerate() {
+            for c in 0..3 {
+                assert!((m_o[(r, c)] - row[c]).abs() < 1e-15);
+            }
+        }
+        assert_eq!(m_o.fixed_view::<2, 3>(2, 0), nalgebra::Matrix2x3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0));
+        assert_eq!(m_o.rank(1e-12), STATES_PER_AXIS);
+    }
+
+    /// The paper's closed forms for p = 2, computed independently of the per-source construction:
+    /// A₁ = −M_o⁺ M_v, A₂ = F M_o⁺ M_v − I, Cov(𝒲) = Λ Q_b Λᵀ (M_w = 0 as H does not see the
+    /// bias), and ℰ_k = M_o⁺ E_k − F M_o⁺ E_{k−1} with E_k, E_{k−1} sharing η_{k−1}.
+    #[test]
+    fn noise_model_matches_the_published_closed_forms() {
+        let stack = [epoch(true, false), epoch(false, false), epoch(false, false)];
+        let zm = build_z_model(&stack).unwrap();
+
+        let F = crate::model::axis_transition(T, 3600.0);
+        let H = nalgebra::Matrix2x3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+        let mut m_o = SMatrix::<f64, 4, 3>::zeros();
+        m_o.fixed_view_mut::<2, 3>(0, 0).copy_from(&(H * F));
+        m_o.fixed_view_mut::<2, 3>(2, 0).copy_from(&H);
+        let pinv = (m_o.transpose() * m_o).try_inverse().unwrap() * m_o.transpose();
+        let mut m_v = SMatrix::<f64, 4, 3>::zeros();
+        m_v.fixed_view_mut::<2, 3>(0, 0).copy_from(&H);
+        let A1 = -pinv * m_v;
+        let A2 = F * pinv * m_v - Matrix3::identity();
+        let q = crate::model::axis_accel_noise_shape(T);
+        let m_expected = A1 * q * A1.transpose() + A2 * q * A2.transpose();
+        assert!((zm.m[0] - m_expected).norm() <= 1e-9 * m_expected.norm(), "{} vs {}", zm.m[0], m_expected);
+
+        let R = nalgebra::Matrix2::new(R_POS, 0.0, 0.0, R_VEL);
+        let top = pinv.fixed_view::<3, 2>(0, 0).into_owned();
+        let bottom = pinv.fixed_view::<3, 2>(0, 2).into_owned();
+        let (c0, c1, c2) = (top, bottom - F * top, -F * bottom);
+        let cov_e = c0 * R * c0.transpose() + c1 * R * c1.transpose() + c2 * R * c2.transpose();
+        let mut cov_w = Matrix3::zeros();
+        cov_w[(2, 2)] = bias().step_variance_m2s4(T);
+        let d_expected = cov_e + cov_w;
+        let d_dot = zm.m[0].dot(&d_expected);
+        assert!((zm.m_dot_d[0] - d_dot).abs() <= 1e-9 * d_dot.abs());
+        assert!((zm.gram[(0, 0)] - m_expected.norm_squared()).abs() <= 1e-9 * m_expected.norm_squared());
+    }
 }
