@@ -218,7 +218,8 @@ mod tests {
             qpp += (T - s) * (T - s) * ds;
             qpv += (T - s) * ds;
         }
-        assert!((q[(0, 0)] - qpp).abs() < 1e-12 * T.powi(3));
+        // The midpoint rule is exact to O(1/n²) relative.
+        assert!((q[(0, 0)] - qpp).abs() < 1e-9 * T.powi(3));
         assert!((q[(0, 1)] - qpv).abs() < 1e-12);
         assert_eq!(q[(1, 1)], T);
         assert_eq!(q.column(2).norm() + q.row(2).norm(), 0.0);
