@@ -77,9 +77,10 @@ impl<const N: usize> KalmanState<N> {
         }
         let k = ph / s;
         self.x += k * e;
-        // Joseph form for a scalar row: (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ.
-        let ikh = SMatrix::<f64, N, N>::identity() - k * obs.h.transpose();
-        self.p = ikh * self.p * ikh.transpose() + k * k.transpose() * obs.r;
+        // Joseph form for a scalar row, (I − k hᵀ) P (I − k hᵀ)ᵀ + r k kᵀ, expanded to
+        // P − k (P h)ᵀ − (P h) kᵀ + s k kᵀ: the same matrix for any gain k, in O(N²).
+        let kph = k * ph.transpose();
+        self.p += k * k.transpose() * s - kph - kph.transpose();
         self.symmetrize();
         Ok(Innovation { e, s })
     }

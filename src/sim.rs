@@ -43,13 +43,22 @@ impl<const A: usize> Dataset<A> {
 
     /// The estimator input of every epoch: the interval from the previous epoch (the published
     /// model with the actual spacing of the times) and the feedback the scenario declares.
+    ///
+    /// A spacing within one part in 10⁶ of the scenario's `dt_s` is taken as exactly `dt_s`, so
+    /// times written as decimal text still give one constant model (and the estimators' cached
+    /// work stays valid).
     pub fn epochs<'a, const N: usize>(
         &'a self,
         cfg: &'a Checked<A>,
     ) -> impl Iterator<Item = (Option<Interval<N, A>>, Observation<N>)> + 'a {
         (0..self.len()).map(move |k| {
             let interval = (k > 0).then(|| {
-                Interval::<N, A>::published(self.t_s[k] - self.t_s[k - 1], &self.dv_mps[k - 1], &cfg.bias)
+                let spacing_s = self.t_s[k] - self.t_s[k - 1];
+                let dt_s = match cfg.dt_s {
+                    Some(nominal) if (spacing_s - nominal).abs() <= 1e-6 * nominal => nominal,
+                    _ => spacing_s,
+                };
+                Interval::<N, A>::published(dt_s, &self.dv_mps[k - 1], &cfg.bias)
             });
             let pos: [Option<(f64, f64)>; A] = std::array::from_fn(|j| cfg.pos_var_m2.map(|r| (self.pos_m[k][j], r[j])));
             let vel: [Option<(f64, f64)>; A] =

@@ -234,7 +234,7 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
             if rows < N {
                 continue;
             }
-            let (m_o, _) = stacked_observability(&epochs);
+            let m_o = stacked_observability(&epochs);
             rank = m_o.rank(RANK_RTOL * m_o.norm());
             if rank == N {
                 return Ok(p);
@@ -246,24 +246,21 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
     /// Makes sure the cached model-only part matches the current `p + 1` epochs; false when the
     /// stack is not observable.
     fn refresh_z_model(&mut self) -> bool {
-        let key: Vec<_> = self
-            .stack
-            .iter()
-            .map(|e| (e.interval.as_ref().map(Interval::without_input), e.obs.clone()))
-            .collect();
-        let same = self.z_model.as_ref().is_some_and(|(k, _)| {
-            k.len() == key.len() && k.iter().zip(&key).all(|((ia, oa), (ib, ob))| ia == ib && oa.same_geometry(ob))
+        let same = self.z_model.as_ref().is_some_and(|(key, _)| {
+            key.len() == self.stack.len()
+                && key.iter().zip(&self.stack).all(|((iv, ob), e)| {
+                    same_model(iv.as_ref(), e.interval.as_ref()) && ob.same_geometry(&e.obs)
+                })
         });
-        if !same {
-            match build_z_model(self.stack.make_contiguous()) {
-                Some(built) => self.z_model = Some((key, built)),
-                None => {
-                    self.z_model = None;
-                    return false;
-                }
-            }
+        if same {
+            return true;
         }
-        true
+        let stack = self.stack.make_contiguous();
+        self.z_model = build_z_model(stack).map(|built| {
+            let key = stack.iter().map(|e| (e.interval.as_ref().map(Interval::without_input), e.obs.clone())).collect();
+            (key, built)
+        });
+        self.z_model.is_some()
     }
 
     /// Forms 𝒵_k once the stack holds `p + 1` epochs and learns from it.
@@ -272,23 +269,27 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
         if self.stack.len() < p {
             return;
         }
-        let newer: Vec<_> = self.stack.range(self.stack.len() - p..).cloned().collect();
-        let (m_o, known) = stacked_observability(&newer);
-        let y = stacked_values(&newer) - known;
-        let pinv = if self.stack.len() == p + 1 && self.refresh_z_model() {
-            self.z_model.as_ref().map(|(_, zm)| zm.newer.m_pinv.clone())
-        } else {
-            { let tol = RANK_RTOL * m_o.norm(); m_o.pseudo_inverse(tol) }.ok()
+        let full = self.stack.len() == p + 1;
+        let cached = full && self.refresh_z_model();
+        let stack = self.stack.make_contiguous();
+        let newer = &stack[stack.len() - p..];
+        let y = stacked_values(newer) - stacked_known_input(newer);
+        // M_o⁺ Y_k: the stacked estimate of the state at the window's first epoch.
+        let x = match (&self.z_model, cached) {
+            (Some((_, zm)), true) => Some(&zm.newer.m_pinv * &y),
+            _ => {
+                let m_o = stacked_observability(newer);
+                let tol = RANK_RTOL * m_o.norm();
+                m_o.pseudo_inverse(tol).ok().map(|pinv| pinv * &y)
+            }
         };
-        let Some(pinv) = pinv else {
+        let Some(x) = x else {
             self.prev_window_state = None;
             return;
         };
-        // M_o⁺ Y_k: the stacked estimate of the state at the window's first epoch.
-        let x = &pinv * y;
         let newer_state = SVector::<f64, N>::from_iterator(x.iter().copied());
-        if let (Some(older_state), true) = (self.prev_window_state, self.stack.len() == p + 1) {
-            let first = self.stack[1].interval.as_ref().expect("every epoch after the first has an interval");
+        if let (Some(older_state), true) = (self.prev_window_state, full) {
+            let first = stack[1].interval.as_ref().expect("every epoch after the first has an interval");
             // 𝒵_k = M_o⁺ Y_k − F M_o⁺ Y_{k−1} − G Δṽ
             let z = newer_state - first.f * older_state - first.u;
             self.absorb(z);
@@ -390,28 +391,52 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for CovarianceMatching<N
     }
 }
 
-/// Stacks `window` (oldest first) into `M_o` (rows newest first, columns the state at the
-/// window's first epoch) and the known part `M_a Δṽ` of the stacked measurements.
-fn stacked_observability<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) -> (DMatrix<f64>, DVector<f64>) {
+/// Stacks `window` (oldest first) into `M_o`: rows newest first, columns the state at the
+/// window's first epoch.
+fn stacked_observability<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) -> DMatrix<f64> {
     let rows: usize = window.iter().map(|e| e.obs.rows.len()).sum();
     let mut m_o = DMatrix::<f64>::zeros(rows, N);
-    let mut known = DVector::<f64>::zeros(rows);
     let mut phi = SMatrix::<f64, N, N>::identity();
+    let mut row = rows;
+    for (i, e) in window.iter().enumerate() {
+        if i > 0 {
+            phi = e.interval.as_ref().expect("every epoch after a window's first has an interval").f * phi;
+        }
+        row -= e.obs.rows.len();
+        for (r, ob) in e.obs.rows.iter().enumerate() {
+            m_o.row_mut(row + r).copy_from(&(ob.h.transpose() * phi));
+        }
+    }
+    m_o
+}
+
+/// The known part `M_a Δṽ` of the stacked measurements of `window`, stacked like
+/// [`stacked_observability`].
+fn stacked_known_input<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) -> DVector<f64> {
+    let rows: usize = window.iter().map(|e| e.obs.rows.len()).sum();
+    let mut known = DVector::<f64>::zeros(rows);
     let mut d = SVector::<f64, N>::zeros();
     let mut row = rows;
     for (i, e) in window.iter().enumerate() {
         if i > 0 {
             let iv = e.interval.as_ref().expect("every epoch after a window's first has an interval");
-            phi = iv.f * phi;
             d = iv.f * d + iv.u;
         }
         row -= e.obs.rows.len();
         for (r, ob) in e.obs.rows.iter().enumerate() {
-            m_o.row_mut(row + r).copy_from(&(ob.h.transpose() * phi));
             known[row + r] = ob.h.dot(&d);
         }
     }
-    (m_o, known)
+    known
+}
+
+/// True when two intervals have the same model, whatever their inputs.
+fn same_model<const N: usize, const A: usize>(a: Option<&Interval<N, A>>, b: Option<&Interval<N, A>>) -> bool {
+    match (a, b) {
+        (None, None) => true,
+        (Some(a), Some(b)) => a.f == b.f && a.q_a_shape == b.q_a_shape && a.q_b == b.q_b,
+        _ => false,
+    }
 }
 
 /// The measured values of `window`, stacked newest first like [`stacked_observability`].
@@ -432,7 +457,7 @@ fn row_offsets<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) ->
 }
 
 fn window_maps<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) -> Option<WindowMaps> {
-    let (m_o, _) = stacked_observability(window);
+    let m_o = stacked_observability(window);
     if m_o.rank(RANK_RTOL * m_o.norm()) < N {
         return None;
     }
@@ -558,7 +583,7 @@ mod tests {
     fn stacked_observability_is_hf_over_h() {
         // M_o = [HF; H] for the published H = [[1,0,0],[0,1,0]].
         let window = [epoch(true, false), epoch(false, false)];
-        let (m_o, _) = stacked_observability(&window);
+        let m_o = stacked_observability(&window);
         let F = crate::model::axis_transition(T, 3600.0);
         let expected = [F.row(0), F.row(1)];
         for (r, row) in expected.iter().enumerate() {
