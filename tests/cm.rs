@@ -1,0 +1,134 @@
+//! Statistical behaviour of the covariance-matching filter on seeded simulations of the model it
+//! assumes. Tolerances come from the number of runs: a mean is checked against four standard
+//! errors, a spread against the 99.9 % chi-square interval for that many runs.
+
+use std::path::Path;
+
+use vrwcal::config::{Checked, Scenario};
+use vrwcal::estimators::VrwEstimator;
+use vrwcal::estimators::cm::CovarianceMatching;
+use vrwcal::sim::{SimSpec, run_seed, simulate};
+
+fn scenario(edit: impl Fn(String) -> String) -> Checked<2> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/seed.toml");
+    let text = edit(std::fs::read_to_string(&path).unwrap());
+    Scenario::parse(&text, &path).unwrap().check::<2>(&path).unwrap()
+}
+
+/// Final relative errors and reported relative standard errors of `runs` seeded runs.
+fn monte_carlo(cfg: &Checked<2>, truth: [f64; 2], steps: usize, runs: usize) -> Vec<([f64; 2], [f64; 2])> {
+    (0..runs)
+        .map(|run| {
+            let spec = SimSpec { dt_s: 0.1, steps, s_v_m2s3: truth, seed: run_seed(99, run) };
+            let sim = simulate::<6, 2>(cfg, &spec);
+            let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+            sim.data.feed(cfg, &mut cm, |_, _| {}).unwrap();
+            let raw = cm.raw_estimate().unwrap();
+            let s = cm.s_v();
+            (std::array::from_fn(|j| raw[j] / truth[j] - 1.0), std::array::from_fn(|j| s[j].std_m2s3 / truth[j]))
+        })
+        .collect()
+}
+
+/// 99.9 % interval of sample std / true std for n samples, from the chi-square distribution
+/// with n − 1 degrees of freedom (Wilson–Hilferty approximation).
+fn std_ratio_interval(n: usize) -> (f64, f64) {
+    let k = (n - 1) as f64;
+    let z = 3.29;
+    let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3);
+    ((q(-z) / k).sqrt(), (q(z) / k).sqrt())
+}
+
+#[test]
+fn recovers_s_v_and_reports_its_own_spread() {
+    // A truth well above the measurement noise, where covariance matching is precise enough for a
+    // short test: per-step velocity noise S_v·T = 5e-6 m²/s² against R = 1e-6 m²/s².
+    let truth = [5e-5, 2e-5];
+    let cfg = scenario(|t| t);
+    let (runs, steps) = (24, 6000);
+    let results = monte_carlo(&cfg, truth, steps, runs);
+    let (lo, hi) = std_ratio_interval(runs);
+    for j in 0..2 {
+        let rel: Vec<f64> = results.iter().map(|r| r.0[j]).collect();
+        let mean = rel.iter().sum::<f64>() / runs as f64;
+        let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
+        let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
+        assert!(mean.abs() < 4.0 * reported / (runs as f64).sqrt(), "axis {j}: mean rel error {mean}, reported {reported}");
+        let ratio = std / reported;
+        assert!((lo..hi).contains(&ratio), "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})");
+    }
+}
+
+#[test]
+fn position_only_feedback_stacks_three_epochs_and_still_recovers() {
+    let truth = [5e-5, 5e-5];
+    let cfg = scenario(|t| t.replace("vel_var_m2s2 = [1e-6, 1e-6]", ""));
+    assert!(cfg.vel_var_m2s2.is_none());
+    let spec = SimSpec { dt_s: 0.1, steps: 8000, s_v_m2s3: truth, seed: 5 };
+    let sim = simulate::<6, 2>(&cfg, &spec);
+    let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+    sim.data.feed(&cfg, &mut cm, |_, _| {}).unwrap();
+    assert_eq!(cm.stack_depth(), Some(3));
+    let raw = cm.raw_estimate().unwrap();
+    for (j, e) in cm.s_v().iter().enumerate() {
+        assert!(e.std_m2s3.is_finite() && e.std_m2s3 > 0.0);
+        assert!((raw[j] - truth[j]).abs() < 4.0 * e.std_m2s3, "axis {j}: {} vs {} ± {}", raw[j], truth[j], e.std_m2s3);
+    }
+}
+
+#[test]
+fn filter_errors_stay_inside_three_sigma() {
+    // With a well-estimated S_v the filter is consistent: after the first 10 % of the run each
+    // state's error is inside its ±3σ on nearly every step (99.7 % for a consistent Gaussian).
+    let truth = [5e-5, 5e-5];
+    let cfg = scenario(|t| t);
+    let steps = 8000;
+    let mut inside = [0usize; 6];
+    let mut counted = 0;
+    for run in 0..3 {
+        let spec = SimSpec { dt_s: 0.1, steps, s_v_m2s3: truth, seed: run_seed(7, run) };
+        let sim = simulate::<6, 2>(&cfg, &spec);
+        let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+        sim.data
+            .feed(&cfg, &mut cm, |k, e| {
+                if k >= steps / 10 {
+                    let st = e.state();
+                    let err = sim.truth[k] - st.x;
+                    counted += 1;
+                    for (i, n) in inside.iter_mut().enumerate() {
+                        *n += usize::from(err[i].abs() <= 3.0 * st.std(i));
+                    }
+                }
+            })
+            .unwrap();
+    }
+    for (i, n) in inside.iter().enumerate() {
+        let frac = *n as f64 / counted as f64;
+        assert!(frac >= 0.97, "state {i}: {frac} of steps inside ±3σ");
+    }
+}
+
+#[test]
+fn restart_keeps_what_was_learned() {
+    let truth = [5e-5, 5e-5];
+    let cfg = scenario(|t| t);
+    let spec = SimSpec { dt_s: 0.1, steps: 3000, s_v_m2s3: truth, seed: 3 };
+    let sim = simulate::<6, 2>(&cfg, &spec);
+    let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+    let epochs: Vec<_> = sim.data.epochs::<6>(&cfg).collect();
+    for (iv, obs) in &epochs[..1500] {
+        cm.step(iv.as_ref(), obs).unwrap();
+    }
+    let (_, before) = cm.sample_covariance();
+    let learned = cm.s_v();
+    cm.restart();
+    assert_eq!(cm.s_v()[0].s_v_m2s3, learned[0].s_v_m2s3);
+    // The first epoch after the restart starts a new stack: the first 𝒵 needs p + 1 = 3 epochs.
+    cm.step(None, &epochs[1500].1).unwrap();
+    cm.step(epochs[1501].0.as_ref(), &epochs[1501].1).unwrap();
+    assert_eq!(cm.sample_covariance().1, before);
+    for (iv, obs) in &epochs[1502..] {
+        cm.step(iv.as_ref(), obs).unwrap();
+    }
+    assert_eq!(cm.sample_covariance().1, before + (3000 - 1502) as u64);
+}
