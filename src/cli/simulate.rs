@@ -262,9 +262,12 @@ fn draw_figures<const A: usize>(
         let path = out.join(file);
         crate::plot::draw_png(&path, &panels, 1000, 320).with_context(|| format!("cannot draw {}", path.display()))?;
     }
+    // The first estimates are off by orders of magnitude; clipping keeps the converged part
+    // readable, as in the published figure.
+    let clip = |e: f64, j: usize| e.clamp(-4.0 * truth[j], 4.0 * truth[j]);
     let panels: Vec<Panel> = (0..A)
         .map(|j| Panel {
-            title: format!("S_v,{} estimation error, {} Monte Carlo runs", axes[j], results.len()),
+            title: format!("S_v,{} estimation error, {} Monte Carlo runs (clipped at ±4 S_v)", axes[j], results.len()),
             x_label: "time (s)".into(),
             y_label: "Ŝ_v − S_v (m²/s³)".into(),
             log_x: false,
@@ -274,7 +277,7 @@ fn draw_figures<const A: usize>(
                 .enumerate()
                 .map(|(run, r)| Series {
                     label: format!("run {run}"),
-                    points: r.s_v.iter().map(|(k, s, _)| (t(*k), s[j] - truth[j])).collect(),
+                    points: r.s_v.iter().map(|(k, s, _)| (t(*k), clip(s[j] - truth[j], j))).collect(),
                     style: LineStyle::Thin(run),
                 })
                 .collect(),
