@@ -2,11 +2,13 @@
 //! process noise online.
 //!
 //! - [`cm`]: the published covariance-matching filter (Moghe, Zanetti, Akella 2018).
+//! - [`ml`]: recursive maximum likelihood on the innovations (prediction error, Gauss–Newton).
 //!
 //! Every estimator is pure: epochs go in through [`VrwEstimator::step`], estimates come out; no
 //! I/O, no clocks, no MAVLink types.
 
 pub mod cm;
+pub mod ml;
 
 use nalgebra::SVector;
 
@@ -19,6 +21,8 @@ use crate::model::{Interval, Observation};
 pub enum Method {
     /// Covariance matching, as published.
     Cm,
+    /// Recursive maximum likelihood (prediction error with the filter's sensitivities).
+    Ml,
 }
 
 impl Method {
@@ -26,11 +30,12 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Cm => "cm",
+            Method::Ml => "ml",
         }
     }
 
     /// Every method, in the order reports list them.
-    pub const ALL: [Method; 1] = [Method::Cm];
+    pub const ALL: [Method; 2] = [Method::Cm, Method::Ml];
 }
 
 impl std::fmt::Display for Method {
@@ -102,5 +107,6 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
 pub fn build<const N: usize, const A: usize>(method: Method, setup: &Setup<N, A>) -> Box<dyn VrwEstimator<N, A> + Send> {
     match method {
         Method::Cm => Box::new(cm::CovarianceMatching::new(setup)),
+        Method::Ml => Box::new(ml::MaximumLikelihood::new(setup)),
     }
 }
