@@ -6,7 +6,7 @@ use std::hint::black_box;
 use std::path::Path;
 
 use vrwcal::config::Scenario;
-use vrwcal::estimators::{Method, VrwEstimator, build};
+use vrwcal::estimators::{Method, build};
 use vrwcal::model::{Interval, Observation};
 use vrwcal::sim::{SimSpec, simulate};
 

@@ -55,6 +55,11 @@ pub struct Scenario {
     /// How `simulate` moves the vehicle.
     #[serde(default)]
     pub trajectory: TrajectoryConfig,
+    /// How `replay` turns MAVLink data into epochs (sources, gaps, latency, fallback noise).
+    #[serde(default)]
+    pub ingest: crate::ingest::config::IngestConfig,
+    /// The autopilot EKF the estimate is converted for (`replay`'s `params`); absent: none.
+    pub ekf: Option<crate::params::EkfConfig>,
 }
 
 /// The estimator's model: axes, feedback period, bias model, initial guess.
@@ -183,10 +188,10 @@ impl Scenario {
             return Err(invalid("model.axes", format!("names {} axes; this command needs {A}", m.axes.len())));
         }
         let axes: [String; A] = m.axes.clone().try_into().expect("length checked");
-        if let Some(dt) = m.dt_s {
-            if !(dt.is_finite() && dt > 0.0) {
-                return Err(invalid("model.dt_s", format!("is {dt}; the feedback period must be positive")));
-            }
+        if let Some(dt) = m.dt_s
+            && !(dt.is_finite() && dt > 0.0)
+        {
+            return Err(invalid("model.dt_s", format!("is {dt}; the feedback period must be positive")));
         }
         let tau = per_axis("model.bias_tau_s", &m.bias_tau_s)?;
         let bias = match (&m.bias_q_m2s4, &m.bias_sigma_ss_mps2) {

@@ -113,10 +113,10 @@ pub fn read<const A: usize>(path: &Path, axes: &[String; A]) -> Result<Dataset<A
             }
             values.push(v);
         }
-        if let Some(&prev) = data.t_s.last() {
-            if values[0] <= prev {
-                return Err(row_err(format!("time {} does not increase (previous row {prev})", values[0])));
-            }
+        if let Some(&prev) = data.t_s.last()
+            && values[0] <= prev
+        {
+            return Err(row_err(format!("time {} does not increase (previous row {prev})", values[0])));
         }
         data.t_s.push(values[0]);
         data.dv_mps.push(std::array::from_fn(|j| values[1 + j]));

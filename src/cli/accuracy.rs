@@ -83,6 +83,9 @@ fn checkpoints(steps: usize) -> Vec<usize> {
 /// Per method: at each checkpoint, every run's relative error; at the end, reported relative std.
 type Samples<const A: usize> = Vec<(Vec<Vec<[f64; A]>>, Vec<[f64; A]>)>;
 
+/// One run's result for one method: relative error at each checkpoint, final reported relative std.
+type MethodRun<const A: usize> = (Vec<[f64; A]>, [f64; A]);
+
 fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) -> anyhow::Result<()> {
     let cfg: Checked<A> = scenario.check(&args.config)?;
     let dt_s = cfg.require_dt_s(&args.config)?;
@@ -111,7 +114,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         .context("cannot compute the Cramér–Rao bound for this scenario")?;
 
     let bar = super::progress_bar(args.runs as u64, "runs");
-    let one_run = |run: usize| -> anyhow::Result<Vec<(Vec<[f64; A]>, [f64; A])>> {
+    let one_run = |run: usize| -> anyhow::Result<Vec<MethodRun<A>>> {
         let spec = SimSpec { dt_s, steps: args.steps, s_v_m2s3: truth, seed: run_seed(args.seed, run) };
         let sim = simulate::<N, A>(&cfg, &spec);
         let per_method = methods

@@ -55,6 +55,10 @@ struct StackedEpoch<const N: usize, const A: usize> {
     obs: Observation<N>,
 }
 
+/// What the model-only part of 𝒵 depends on for one epoch: its interval without the input, and
+/// its measurement rows.
+type EpochGeometry<const N: usize, const A: usize> = (Option<Interval<N, A>>, Observation<N>);
+
 /// The linear maps of one p-epoch window, depending only on the models (not the values).
 #[derive(Debug, Clone)]
 struct WindowMaps {
@@ -154,7 +158,7 @@ pub struct CovarianceMatching<const N: usize, const A: usize> {
     /// The last p + 1 epochs of the current stack.
     stack: VecDeque<StackedEpoch<N, A>>,
     /// Cache of the model-only part of 𝒵's covariance and the models it was built from.
-    z_model: Option<(Vec<(Option<Interval<N, A>>, Observation<N>)>, ZModel<N, A>)>,
+    z_model: Option<(Vec<EpochGeometry<N, A>>, ZModel<N, A>)>,
     /// M_o⁺ Y of the previous epoch's window: the stacked estimate of x at its first epoch.
     prev_window_state: Option<SVector<f64, N>>,
     /// Recursive sample covariance (1/k) Σ 𝒵_i 𝒵_iᵀ and its count k.
@@ -500,7 +504,7 @@ fn build_z_model<const N: usize, const A: usize>(stack: &[StackedEpoch<N, A>]) -
     let mut m = [SMatrix::<f64, N, N>::zeros(); A];
     let mut d = SMatrix::<f64, N, N>::zeros();
     // Process noise of the interval into stack epoch j = 1..p.
-    for j in 1..=p {
+    for (j, epoch) in stack.iter().enumerate().skip(1) {
         let mut c = DMatrix::<f64>::zeros(N, N);
         if j == 1 {
             c += DMatrix::<f64>::identity(N, N);
@@ -514,9 +518,9 @@ fn build_z_model<const N: usize, const A: usize>(stack: &[StackedEpoch<N, A>]) -
             c -= &older_pinv * &older.l_process[j - 1];
         }
         let c = to_static::<N>(&c);
-        let iv = stack[j].interval.as_ref()?;
-        for a in 0..A {
-            m[a] += c * iv.q_a_shape[a] * c.transpose();
+        let iv = epoch.interval.as_ref()?;
+        for (m_a, shape) in m.iter_mut().zip(&iv.q_a_shape) {
+            *m_a += c * shape * c.transpose();
         }
         d += c * iv.q_b * c.transpose();
     }
