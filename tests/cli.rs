@@ -100,3 +100,31 @@ fn config_errors_name_the_file_and_the_key() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/seed.toml"));
 }
+
+#[test]
+fn accuracy_compares_every_method_with_the_bound() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = seed_config();
+    let out = json(&vrwcal(&[
+        "accuracy", "--config", config.to_str().unwrap(), "--steps", "800", "--runs", "6", "--json", "--out",
+        dir.path().to_str().unwrap(),
+    ]));
+    assert_eq!(out["runs"], 6);
+    for axis in ["x", "y"] {
+        let bound = out["crlb_rel_std"][axis].as_f64().unwrap();
+        assert!(bound > 0.0 && bound < 1.0, "{axis}: bound {bound}");
+        for method in ["cm", "ml"] {
+            let m = &out["methods"][method];
+            for key in ["rel_error_mean", "rel_error_std", "reported_rel_std"] {
+                assert!(m[key][axis].as_f64().unwrap().is_finite(), "{method}.{key}.{axis}");
+            }
+        }
+        // No unbiased estimator beats the bound by more than the spread of a 6-run estimate of
+        // a standard deviation allows, and the published method is far above it.
+        let ml = out["methods"]["ml"]["rel_error_std"][axis].as_f64().unwrap();
+        let cm = out["methods"]["cm"]["rel_error_std"][axis].as_f64().unwrap();
+        assert!(ml > 0.3 * bound, "{axis}: ml {ml} vs bound {bound}");
+        assert!(cm > 3.0 * bound, "{axis}: cm {cm} vs bound {bound}");
+    }
+    assert!(std::fs::metadata(dir.path().join("accuracy.png")).unwrap().len() > 1000);
+}
