@@ -1,0 +1,60 @@
+// Shared by `fuzz/fuzz_targets/tlog_decode.rs` (cargo-fuzz) and `tests/tlog.rs` (stable CI), via
+// `include!`, so both exercise exactly the same checks.
+
+/// The fuzz body for the .tlog reader and the decoder: any bytes, read whole and in 1-7 byte
+/// chunks, must give the same items, account for every byte, decode without panicking, and never
+/// panic anywhere.
+pub fn tlog_fuzz_body(data: &[u8]) {
+    use std::io::Read;
+
+    use vrwcal::ingest::decode::{DecodeOptions, decode};
+    use vrwcal::tlog::{TlogItem, TlogReader};
+
+    /// A `Read` that returns 1-7 bytes per call, sizes drawn from the input itself.
+    struct Chunks<'a> {
+        data: &'a [u8],
+        state: u32,
+    }
+    impl Read for Chunks<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            self.state = self.state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            let n = (1 + (self.state >> 16) as usize % 7)
+                .min(buf.len())
+                .min(self.data.len());
+            buf[..n].copy_from_slice(&self.data[..n]);
+            self.data = &self.data[n..];
+            Ok(n)
+        }
+    }
+
+    let options = [
+        DecodeOptions::default(),
+        DecodeOptions {
+            raw_imu_scale_mps2_per_lsb: Some(1.0 / 2048.0),
+            raw_imu_is_milli_g: false,
+            accel_limit_mps2: 78.45,
+        },
+    ];
+    // Debug strings compare NaN payloads as equal, which `PartialEq` on f32 fields does not.
+    let mut whole = Vec::new();
+    let mut reader = TlogReader::new(data);
+    for item in reader.by_ref() {
+        let item = item.expect("reading a slice cannot fail");
+        if let TlogItem::Record(record) = &item {
+            for opts in &options {
+                let _ = decode(&record.message, opts);
+            }
+        }
+        whole.push(format!("{item:?}"));
+    }
+    assert_eq!(reader.bytes_consumed(), data.len() as u64);
+
+    let seed = data
+        .iter()
+        .take(4)
+        .fold(7u32, |s, &b| s.wrapping_mul(31) ^ u32::from(b));
+    let chunked: Vec<String> = TlogReader::new(Chunks { data, state: seed })
+        .map(|item| format!("{:?}", item.expect("reading a slice cannot fail")))
+        .collect();
+    assert_eq!(whole, chunked);
+}
