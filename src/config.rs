@@ -125,7 +125,10 @@ pub struct TrajectoryConfig {
 
 impl Default for TrajectoryConfig {
     fn default() -> Self {
-        Self { accel_amplitude_mps2: 0.2, periods_s: vec![60.0, 17.0, 7.0] }
+        Self {
+            accel_amplitude_mps2: 0.2,
+            periods_s: vec![60.0, 17.0, 7.0],
+        }
     }
 }
 
@@ -157,13 +160,19 @@ pub struct Checked<const A: usize> {
 impl Scenario {
     /// Reads and parses `path`.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.into(),
+            source,
+        })?;
         Self::parse(&text, path)
     }
 
     /// Parses `text`; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ConfigError> {
-        toml::from_str(text).map_err(|e| ConfigError::Parse { path: path.into(), message: e.to_string() })
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.into(),
+            message: e.to_string(),
+        })
     }
 
     /// Number of axes the file describes.
@@ -173,38 +182,63 @@ impl Scenario {
 
     /// Checks the values and fixes the axis count at `A`.
     pub fn check<const A: usize>(&self, path: &Path) -> Result<Checked<A>, ConfigError> {
-        let invalid = |key: &str, problem: String| ConfigError::Invalid { path: path.into(), key: key.into(), problem };
+        let invalid = |key: &str, problem: String| ConfigError::Invalid {
+            path: path.into(),
+            key: key.into(),
+            problem,
+        };
         let per_axis = |key: &str, v: &[f64]| -> Result<[f64; A], ConfigError> {
             let arr: [f64; A] = v.try_into().map_err(|_| {
-                invalid(key, format!("has {} values but `model.axes` names {A} axes; give one per axis", v.len()))
+                invalid(
+                    key,
+                    format!(
+                        "has {} values but `model.axes` names {A} axes; give one per axis",
+                        v.len()
+                    ),
+                )
             })?;
             if let Some(bad) = arr.iter().find(|x| !x.is_finite() || **x <= 0.0) {
-                return Err(invalid(key, format!("holds {bad}, but every value must be positive and finite")));
+                return Err(invalid(
+                    key,
+                    format!("holds {bad}, but every value must be positive and finite"),
+                ));
             }
             Ok(arr)
         };
         let m = &self.model;
         if m.axes.len() != A {
-            return Err(invalid("model.axes", format!("names {} axes; this command needs {A}", m.axes.len())));
+            return Err(invalid(
+                "model.axes",
+                format!("names {} axes; this command needs {A}", m.axes.len()),
+            ));
         }
         let axes: [String; A] = m.axes.clone().try_into().expect("length checked");
         if let Some(dt) = m.dt_s
             && !(dt.is_finite() && dt > 0.0)
         {
-            return Err(invalid("model.dt_s", format!("is {dt}; the feedback period must be positive")));
+            return Err(invalid(
+                "model.dt_s",
+                format!("is {dt}; the feedback period must be positive"),
+            ));
         }
         let tau = per_axis("model.bias_tau_s", &m.bias_tau_s)?;
         let bias = match (&m.bias_q_m2s4, &m.bias_sigma_ss_mps2) {
             (Some(q), None) => {
                 let q = per_axis("model.bias_q_m2s4", q)?;
                 let dt = m.dt_s.ok_or_else(|| {
-                    invalid("model.bias_q_m2s4", "is a per-step variance, so `model.dt_s` must be given too".into())
+                    invalid(
+                        "model.bias_q_m2s4",
+                        "is a per-step variance, so `model.dt_s` must be given too".into(),
+                    )
                 })?;
                 std::array::from_fn(|j| BiasModel::from_step_variance(tau[j], q[j], dt))
             }
             (None, Some(s)) => {
                 let s = per_axis("model.bias_sigma_ss_mps2", s)?;
-                std::array::from_fn(|j| BiasModel { tau_s: tau[j], sigma_ss_mps2: s[j] })
+                std::array::from_fn(|j| BiasModel {
+                    tau_s: tau[j],
+                    sigma_ss_mps2: s[j],
+                })
             }
             _ => {
                 return Err(invalid(
@@ -214,14 +248,31 @@ impl Scenario {
             }
         };
         let initial = per_axis("model.initial_s_v_m2s3", &m.initial_s_v_m2s3)?;
-        for (key, v) in [("model.prior_pos_std_m", m.prior_pos_std_m), ("model.prior_vel_std_mps", m.prior_vel_std_mps)] {
+        for (key, v) in [
+            ("model.prior_pos_std_m", m.prior_pos_std_m),
+            ("model.prior_vel_std_mps", m.prior_vel_std_mps),
+        ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(key, format!("is {v}; it must be positive")));
             }
         }
-        let pos = self.feedback.pos_var_m2.as_deref().map(|v| per_axis("feedback.pos_var_m2", v)).transpose()?;
-        let vel = self.feedback.vel_var_m2s2.as_deref().map(|v| per_axis("feedback.vel_var_m2s2", v)).transpose()?;
-        let truth = self.truth.as_ref().map(|t| per_axis("truth.s_v_m2s3", &t.s_v_m2s3)).transpose()?;
+        let pos = self
+            .feedback
+            .pos_var_m2
+            .as_deref()
+            .map(|v| per_axis("feedback.pos_var_m2", v))
+            .transpose()?;
+        let vel = self
+            .feedback
+            .vel_var_m2s2
+            .as_deref()
+            .map(|v| per_axis("feedback.vel_var_m2s2", v))
+            .transpose()?;
+        let truth = self
+            .truth
+            .as_ref()
+            .map(|t| per_axis("truth.s_v_m2s3", &t.s_v_m2s3))
+            .transpose()?;
         Ok(Checked {
             axes,
             dt_s: m.dt_s,
@@ -266,7 +317,10 @@ impl<const A: usize> Checked<A> {
             prior_std[o + VEL] = self.prior_vel_std_mps;
             prior_std[o + BIAS] = self.bias[j].sigma_ss_mps2;
         }
-        crate::estimators::Setup { initial_s_v_m2s3: self.initial_s_v_m2s3, prior_std }
+        crate::estimators::Setup {
+            initial_s_v_m2s3: self.initial_s_v_m2s3,
+            prior_std,
+        }
     }
 }
 
@@ -300,14 +354,26 @@ mod tests {
     #[test]
     fn wrong_axis_count_names_the_key() {
         let text = SEED.replace("initial_s_v_m2s3 = [2e-6, 2e-6]", "initial_s_v_m2s3 = [2e-6]");
-        let err = Scenario::parse(&text, Path::new("x.toml")).unwrap().check::<2>(Path::new("x.toml")).unwrap_err();
-        assert!(matches!(&err, ConfigError::Invalid { key, .. } if key == "model.initial_s_v_m2s3"), "{err}");
+        let err = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap()
+            .check::<2>(Path::new("x.toml"))
+            .unwrap_err();
+        assert!(
+            matches!(&err, ConfigError::Invalid { key, .. } if key == "model.initial_s_v_m2s3"),
+            "{err}"
+        );
     }
 
     #[test]
     fn negative_variance_is_refused() {
         let text = SEED.replace("pos_var_m2 = [1e-8, 1e-8]", "pos_var_m2 = [1e-8, -1e-8]");
-        let err = Scenario::parse(&text, Path::new("x.toml")).unwrap().check::<2>(Path::new("x.toml")).unwrap_err();
-        assert!(matches!(&err, ConfigError::Invalid { key, .. } if key == "feedback.pos_var_m2"), "{err}");
+        let err = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap()
+            .check::<2>(Path::new("x.toml"))
+            .unwrap_err();
+        assert!(
+            matches!(&err, ConfigError::Invalid { key, .. } if key == "feedback.pos_var_m2"),
+            "{err}"
+        );
     }
 }

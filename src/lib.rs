@@ -6,17 +6,25 @@
 //!   linear in the unknown PSDs S_v.
 //! - [`kalman`]: the Kalman filter every estimator runs (Joseph form, scalar updates).
 //! - [`estimators`]: the S_v estimators (`cm`: the published covariance matching).
+//! - [`crlb`]: the Cramér–Rao bound on S_v from the filter's sensitivity equations.
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
+//! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
+//! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
+//! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
 pub mod cli;
 pub mod config;
+pub mod crlb;
 pub mod csvio;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;
 pub mod model;
+pub mod params;
+pub mod plot;
 pub mod sim;
+pub mod tlog;

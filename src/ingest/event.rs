@@ -42,7 +42,10 @@ impl FeedbackSource {
     /// True for the autopilot's own filter output, which is already fused with the IMU being
     /// calibrated (using it is allowed, but biases the estimate low).
     pub fn is_autopilot_filter_output(self) -> bool {
-        matches!(self, FeedbackSource::LocalPositionNed | FeedbackSource::GlobalPositionInt)
+        matches!(
+            self,
+            FeedbackSource::LocalPositionNed | FeedbackSource::GlobalPositionInt
+        )
     }
 }
 

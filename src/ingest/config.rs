@@ -1,0 +1,174 @@
+//! The `[ingest]` section of a scenario file: how recorded or live MAVLink data become epochs.
+//!
+//! Every key has a default, so the section may be left out. Unknown keys are refused.
+//!
+//! ```toml
+//! [ingest]
+//! imu_source = "HIGHRES_IMU"        # optional; otherwise chosen from the stream
+//! feedback_source = "GPS_RAW_INT"   # optional; otherwise chosen from the stream
+//! selection_window_s = 2.0          # look-ahead before choosing sources
+//! reorder_window_s = 0.5            # events are put in time order within this window
+//! max_gap_s = 1.0                   # longer feedback gaps restart the measurement stack
+//! imu_gap_periods = 3.0             # an IMU gap longer than this many periods breaks an interval
+//! attitude_max_age_s = 0.2          # attitude further away than this is stale
+//! reboot_max_boot_time_s = 60.0     # a clock jumping back to below this is a reboot
+//! feedback_delay_s = 0.0            # feedback at message time t describes the state at t − delay
+//! gravity_mps2 = 9.80665
+//! default_pos_std_m = [2.0, 2.0, 4.0]   # N, E, D; when the source reports no accuracy
+//! default_vel_std_mps = [0.3, 0.3, 0.5] # N, E, D; when the source reports no accuracy
+//! ```
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::config::ConfigError;
+use crate::ingest::event::{FeedbackSource, ImuSource};
+
+/// How events are turned into epochs: source choice, timing limits, latency, fallback noise.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// The IMU message to use; `None` chooses the best one present (HIGHRES_IMU, RAW_IMU,
+    /// SCALED_IMU, SCALED_IMU2, SCALED_IMU3).
+    pub imu_source: Option<ImuSource>,
+    /// The feedback message to use; `None` chooses the best one present (raw sensors before the
+    /// autopilot's own filter output).
+    pub feedback_source: Option<FeedbackSource>,
+    /// Stream time (s) of events buffered before the sources are chosen.
+    pub selection_window_s: f64,
+    /// Events are put back in time order within this window (s); an event older than that when it
+    /// arrives is dropped as late.
+    pub reorder_window_s: f64,
+    /// A feedback gap longer than this (s) restarts the measurement stack.
+    pub max_gap_s: f64,
+    /// An IMU gap longer than this many nominal sample periods makes the interval unusable.
+    pub imu_gap_periods: f64,
+    /// Attitude further than this (s) from the time it is needed at is stale.
+    pub attitude_max_age_s: f64,
+    /// A clock that jumps back to below this boot time (s) means the vehicle rebooted; a jump back
+    /// to a later time is "time going backwards".
+    pub reboot_max_boot_time_s: f64,
+    /// Feedback latency (s): a measurement stamped t describes the vehicle at t − delay.
+    pub feedback_delay_s: f64,
+    /// Magnitude of gravity (m/s²), down in NED.
+    pub gravity_mps2: f64,
+    /// Position noise standard deviation north, east, down (m) for sources that report none.
+    pub default_pos_std_m: [f64; 3],
+    /// Velocity noise standard deviation north, east, down (m/s) for sources that report none.
+    pub default_vel_std_mps: [f64; 3],
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        Self {
+            imu_source: None,
+            feedback_source: None,
+            selection_window_s: 2.0,
+            reorder_window_s: 0.5,
+            max_gap_s: 1.0,
+            imu_gap_periods: 3.0,
+            attitude_max_age_s: 0.2,
+            reboot_max_boot_time_s: 60.0,
+            feedback_delay_s: 0.0,
+            gravity_mps2: crate::ingest::strapdown::STANDARD_GRAVITY_MPS2,
+            default_pos_std_m: [2.0, 2.0, 4.0],
+            default_vel_std_mps: [0.3, 0.3, 0.5],
+        }
+    }
+}
+
+impl IngestConfig {
+    /// Checks every value; the error names the key (prefixed `ingest.`) and the file `path`.
+    pub fn check(&self, path: &Path) -> Result<(), ConfigError> {
+        let invalid = |key: &str, problem: String| ConfigError::Invalid {
+            path: path.into(),
+            key: format!("ingest.{key}"),
+            problem,
+        };
+        let positive = [
+            ("selection_window_s", self.selection_window_s),
+            ("reorder_window_s", self.reorder_window_s),
+            ("max_gap_s", self.max_gap_s),
+            ("imu_gap_periods", self.imu_gap_periods),
+            ("attitude_max_age_s", self.attitude_max_age_s),
+            ("reboot_max_boot_time_s", self.reboot_max_boot_time_s),
+            ("gravity_mps2", self.gravity_mps2),
+        ];
+        for (key, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(invalid(key, format!("is {v}; it must be positive and finite")));
+            }
+        }
+        if !(self.feedback_delay_s.is_finite() && (0.0..=5.0).contains(&self.feedback_delay_s)) {
+            return Err(invalid(
+                "feedback_delay_s",
+                format!("is {}; give a latency between 0 and 5 s", self.feedback_delay_s),
+            ));
+        }
+        if self.imu_gap_periods < 1.5 {
+            return Err(invalid(
+                "imu_gap_periods",
+                format!(
+                    "is {}; below 1.5 periods ordinary timing jitter counts as a gap",
+                    self.imu_gap_periods
+                ),
+            ));
+        }
+        for (key, v) in [
+            ("default_pos_std_m", self.default_pos_std_m),
+            ("default_vel_std_mps", self.default_vel_std_mps),
+        ] {
+            if let Some(bad) = v.iter().find(|x| !(x.is_finite() && **x > 0.0)) {
+                return Err(invalid(
+                    key,
+                    format!("holds {bad}; every standard deviation must be positive"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The delay applied to feedback timestamps (µs).
+    pub fn feedback_delay_us(&self) -> u64 {
+        (self.feedback_delay_s * 1e6).round() as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Deserialize)]
+    struct Wrap {
+        ingest: IngestConfig,
+    }
+
+    #[test]
+    fn defaults_fill_missing_keys_and_sources_parse_by_message_name() {
+        let w: Wrap =
+            toml::from_str("[ingest]\nimu_source = \"SCALED_IMU2\"\nfeedback_source = \"GPS_RAW_INT\"").unwrap();
+        assert_eq!(w.ingest.imu_source, Some(ImuSource::ScaledImu2));
+        assert_eq!(w.ingest.feedback_source, Some(FeedbackSource::GpsRawInt));
+        assert_eq!(w.ingest.max_gap_s, 1.0);
+        assert!(w.ingest.check(Path::new("x.toml")).is_ok());
+    }
+
+    #[test]
+    fn unknown_key_is_refused() {
+        assert!(toml::from_str::<Wrap>("[ingest]\nmax_gap = 2.0").is_err());
+    }
+
+    #[test]
+    fn bad_value_names_the_key() {
+        let c = IngestConfig {
+            feedback_delay_s: -0.1,
+            ..Default::default()
+        };
+        let err = c.check(Path::new("x.toml")).unwrap_err();
+        assert!(
+            matches!(&err, ConfigError::Invalid { key, .. } if key == "ingest.feedback_delay_s"),
+            "{err}"
+        );
+    }
+}

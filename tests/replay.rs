@@ -1,0 +1,343 @@
+//! `vrwcal replay` end to end on tlogs from the independent Python vehicle `sitl/make_tlog.py`
+//! (pymavlink + numpy), whose truth is known: per-axis recovery within the estimator's own
+//! reported uncertainty, robustness to corruption and outages, the EKF parameter, and errors.
+//!
+//! The data are GPS-grade (S_v ≈ 1.5e-3 m²/s³, σ_pos 0.5 m, σ_vel 0.1 m/s at 5 Hz), where only the
+//! maximum-likelihood method is near the Cramér–Rao bound, so the accuracy checks use `ml`
+//! (the default method when it is built in). Durations are 10 min so that the file runs in about
+//! a minute in a debug build; the tolerances come from the reported σ, so they scale with it.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+use vrwcal::config::{Checked, Scenario};
+use vrwcal::ingest::assemble::{Action, Assembler, NoiseOverride};
+use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
+use vrwcal::ingest::strapdown::{Interval3, STATES};
+use vrwcal::model::Observation;
+use vrwcal::tlog::{TlogItem, TlogReader};
+
+/// True S_v per body axis (m²/s³) of every simulated log here.
+const TRUTH: [f64; 3] = [1.5e-3, 1.5e-3, 3.0e-3];
+const AXES: [&str; 3] = ["x", "y", "z"];
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Fails (never skips) when the simulator's Python dependencies are missing.
+fn require_python() {
+    let ok = Command::new("python3")
+        .args(["-c", "import pymavlink, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    assert!(
+        ok,
+        "python3 with pymavlink and numpy is required by these tests: run `pip install -r sitl/requirements.txt`"
+    );
+}
+
+/// Writes a simulated tlog with `extra` arguments into `dir`; returns its path.
+fn simulate(dir: &Path, name: &str, extra: &[&str]) -> PathBuf {
+    require_python();
+    let tlog = dir.join(format!("{name}.tlog"));
+    let truth = dir.join(format!("{name}.json"));
+    let s_v: Vec<String> = TRUTH.iter().map(|s| s.to_string()).collect();
+    let out = Command::new("python3")
+        .arg(root().join("sitl/make_tlog.py"))
+        .arg("--out")
+        .arg(&tlog)
+        .arg("--truth-out")
+        .arg(&truth)
+        .args(["--duration-s", "600", "--imu-rate-hz", "100", "--s-v"])
+        .args(&s_v)
+        .args(extra)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "make_tlog.py failed (run `pip install -r sitl/requirements.txt`?):\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    tlog
+}
+
+/// Runs `vrwcal replay FILE --config CONFIG --json ARGS`; returns the exit status, stdout, stderr.
+fn run_replay(file: &Path, config: &Path, args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(file)
+        .arg("--config")
+        .arg(config)
+        .arg("--json")
+        .args(args)
+        .output()
+        .expect("vrwcal runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn replay_json(file: &Path, args: &[&str]) -> Value {
+    let (ok, stdout, stderr) = run_replay(file, &root().join("config/ardupilot.toml"), args);
+    assert!(ok, "replay failed:\n{stderr}");
+    serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("not JSON ({e}):\n{stdout}"))
+}
+
+fn method_args() -> Vec<&'static str> {
+    vec!["--method", vrwcal::cli::replay::default_method().name()]
+}
+
+/// Every axis's estimate lies within 3 reported σ of the truth, and σ is positive and finite.
+///
+/// The ML method estimates θ = ln S_v and reports σ(Ŝ) = Ŝ·σ(θ̂) (delta method), so the check is
+/// made in θ: |ln(Ŝ/S)| ≤ 3 σ(Ŝ)/Ŝ. (In S itself a low estimate comes with a proportionally
+/// small σ, which makes the plain check lopsided.)
+fn assert_recovers_truth(summary: &Value, what: &str) {
+    for (j, axis) in AXES.iter().enumerate() {
+        let s = summary["s_v"][axis].as_f64().unwrap_or(f64::NAN);
+        let sd = summary["s_v_std"][axis].as_f64().unwrap_or(f64::NAN);
+        let (dev, rel_sd) = ((s / TRUTH[j]).ln(), sd / s);
+        eprintln!(
+            "{what}: axis {axis}: truth {:.3e}, estimate {s:.3e} ± {sd:.2e} ({:+.2} σ in ln S)",
+            TRUTH[j],
+            dev / rel_sd
+        );
+        assert!(sd.is_finite() && sd > 0.0, "{what}: axis {axis}: σ = {sd}");
+        assert!(
+            dev.abs() <= 3.0 * rel_sd,
+            "{what}: axis {axis}: {s:.3e} ± {sd:.2e} vs truth {:.3e}",
+            TRUTH[j]
+        );
+    }
+}
+
+/// The epochs `replay` would feed the estimator, rebuilt in-process from the library.
+fn epochs_of(tlog: &Path) -> Vec<(Option<Interval3>, Observation<STATES>)> {
+    let cfg_path = root().join("config/ardupilot.toml");
+    let scenario = Scenario::load(&cfg_path).unwrap();
+    let cfg: Checked<3> = scenario.check(&cfg_path).unwrap();
+    let mut asm = Assembler::new(&scenario.ingest, cfg.bias, NoiseOverride::default());
+    let mut actions = Vec::new();
+    let mut epochs = Vec::new();
+    for item in TlogReader::new(std::fs::File::open(tlog).unwrap()) {
+        let Ok(TlogItem::Record(r)) = item else { continue };
+        if let Decoded::Event(e) = decode(&r.message, &DecodeOptions::default()) {
+            asm.push(e, &mut actions);
+        }
+        epochs.extend(actions.drain(..).filter_map(|a| match a {
+            Action::Epoch(ep) => Some((ep.interval, ep.obs)),
+            Action::Restart { .. } => None,
+        }));
+    }
+    epochs
+}
+
+/// The reported σ is sane: no wider than twice the Cramér–Rao bound of these very epochs, at the
+/// truth (and not absurdly narrower than it either).
+fn assert_sigma_near_the_bound(summary: &Value, tlog: &Path, what: &str) {
+    let cfg_path = root().join("config/ardupilot.toml");
+    let scenario = Scenario::load(&cfg_path).unwrap();
+    let cfg: Checked<3> = scenario.check(&cfg_path).unwrap();
+    let epochs = epochs_of(tlog);
+    let info = vrwcal::crlb::fisher_information(
+        epochs.iter().map(|(iv, obs)| (iv.as_ref(), obs)),
+        &TRUTH,
+        &cfg.setup::<STATES>().prior_std,
+    )
+    .unwrap();
+    let bound = vrwcal::crlb::relative_std_bound(&info).unwrap();
+    for (j, axis) in AXES.iter().enumerate() {
+        let s = summary["s_v"][axis].as_f64().unwrap();
+        let rel_sd = summary["s_v_std"][axis].as_f64().unwrap() / s;
+        eprintln!(
+            "{what}: axis {axis}: reported σ/Ŝ {rel_sd:.3}, Cramér–Rao bound σ/S {:.3}",
+            bound[j]
+        );
+        assert!(
+            rel_sd <= 2.0 * bound[j],
+            "{what}: axis {axis}: σ/Ŝ {rel_sd:.3} > 2 × bound {:.3}",
+            bound[j]
+        );
+        assert!(
+            rel_sd >= 0.5 * bound[j],
+            "{what}: axis {axis}: σ/Ŝ {rel_sd:.3} < bound {:.3} / 2",
+            bound[j]
+        );
+    }
+}
+
+/// `params` is √(max S_v / dt) at ArduPilot's 12 ms, clamped to [0.01, 1].
+fn assert_params_follow(summary: &Value) {
+    let s_max = AXES
+        .iter()
+        .map(|a| summary["s_v"][a].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    let p = &summary["params"];
+    let unclamped = (s_max / 0.012).sqrt();
+    assert_eq!(p["name"], "EK3_ACC_P_NSE");
+    assert!(
+        (p["unclamped"].as_f64().unwrap() - unclamped).abs() < 1e-12 * unclamped.max(1.0),
+        "{p}"
+    );
+    assert!(
+        (p["value"].as_f64().unwrap() - unclamped.clamp(0.01, 1.0)).abs() < 1e-12,
+        "{p}"
+    );
+    assert_eq!(p["clamped"].as_bool().unwrap(), !(0.01..=1.0).contains(&unclamped));
+}
+
+#[test]
+fn level_fixed_heading_recovers_per_axis_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(
+        dir.path(),
+        "level",
+        &[
+            "--mavlink2",
+            "--seed",
+            "11",
+            "--tilt-deg",
+            "0",
+            "--heading-rate-dps",
+            "0",
+        ],
+    );
+    let s = replay_json(&tlog, &method_args());
+    assert_eq!(s["sources"]["imu"], "RAW_IMU");
+    assert_eq!(s["sources"]["feedback"], "GPS_RAW_INT");
+    assert_eq!(s["imu_samples"], 60_000);
+    assert_eq!(s["feedback_samples"], 3000);
+    assert!(s["restarts"].as_object().unwrap().is_empty(), "{}", s["restarts"]);
+    assert!(s["skipped"].as_object().unwrap().is_empty(), "{}", s["skipped"]);
+    assert_recovers_truth(&s, "level");
+    assert_sigma_near_the_bound(&s, &tlog, "level");
+    assert_params_follow(&s);
+    for a in AXES {
+        let vrw = s["vrw"][a].as_f64().unwrap();
+        assert!((vrw - s["s_v"][a].as_f64().unwrap().sqrt() * 60.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn heading_changes_and_tilt_still_recover_per_axis_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(
+        dir.path(),
+        "turning",
+        &[
+            "--mavlink2",
+            "--seed",
+            "12",
+            "--tilt-deg",
+            "10",
+            "--heading-rate-dps",
+            "3",
+        ],
+    );
+    let s = replay_json(&tlog, &method_args());
+    assert_recovers_truth(&s, "turning");
+    assert_sigma_near_the_bound(&s, &tlog, "turning");
+    assert_params_follow(&s);
+}
+
+#[test]
+fn corruption_and_outage_are_survived_counted_and_still_accurate() {
+    // 5 % of frames damaged and a 20 s feedback outage, MAVLink 1 (no accuracy fields: the
+    // noise comes from the flags, which override everything).
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(
+        dir.path(),
+        "damaged",
+        &["--seed", "13", "--corrupt-fraction", "0.05", "--outage", "200", "20"],
+    );
+    let mut args = method_args();
+    args.extend(["--pos-std", "0.5", "--vel-std", "0.1"]);
+    let s = replay_json(&tlog, &args);
+    let skipped = s["skipped"].as_object().unwrap();
+    let corrupt: u64 = skipped
+        .iter()
+        .filter(|(k, _)| k.starts_with("corrupt_"))
+        .map(|(_, v)| v.as_u64().unwrap())
+        .sum();
+    assert!(corrupt > 1000, "corrupt frames counted: {skipped:?}");
+    assert!(
+        skipped
+            .get("feedback_gap")
+            .and_then(Value::as_u64)
+            .is_some_and(|n| n > 1000),
+        "{skipped:?}"
+    );
+    let restarts = s["restarts"].as_object().unwrap();
+    assert!(
+        restarts
+            .get("feedback_gap")
+            .and_then(Value::as_u64)
+            .is_some_and(|n| n >= 1),
+        "{restarts:?}"
+    );
+    // Lost IMU samples break intervals too; each is counted as a restart or a skip.
+    assert!(s["imu_samples"].as_u64().unwrap() < 60_000);
+    assert_recovers_truth(&s, "damaged");
+    assert_params_follow(&s);
+}
+
+#[test]
+fn a_log_without_feedback_says_so_and_lists_what_it_saw() {
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(dir.path(), "nofb", &["--duration-s", "5", "--outage", "-1", "100"]);
+    let (ok, _, stderr) = run_replay(&tlog, &root().join("config/ardupilot.toml"), &[]);
+    assert!(!ok);
+    assert!(stderr.contains("no usable feedback"), "{stderr}");
+    assert!(
+        stderr.contains("RAW_IMU 500") && stderr.contains("HEARTBEAT"),
+        "{stderr}"
+    );
+    assert!(stderr.contains(&tlog.display().to_string()), "{stderr}");
+}
+
+#[test]
+fn a_log_without_imu_says_so() {
+    // A tlog of heartbeats only, written by hand: (timestamp, MAVLink 1 HEARTBEAT frame).
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("hb.tlog");
+    let mut w = vrwcal::tlog::TlogWriter::new(Vec::new());
+    for i in 0..10u8 {
+        let header = mavlink::MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: i,
+        };
+        let msg = mavlink::dialects::ardupilotmega::MavMessage::HEARTBEAT(Default::default());
+        w.write(
+            1_700_000_000_000_000 + u64::from(i) * 1_000_000,
+            &header,
+            &msg,
+            mavlink::MavlinkVersion::V1,
+        )
+        .unwrap();
+    }
+    std::fs::write(&path, w.into_inner()).unwrap();
+    let (ok, _, stderr) = run_replay(&path, &root().join("config/ardupilot.toml"), &[]);
+    assert!(!ok);
+    assert!(
+        stderr.contains("no usable IMU") && stderr.contains("HEARTBEAT 10"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn bad_arguments_are_refused_before_reading_the_log() {
+    // The log does not exist: the argument error must come first.
+    let missing = Path::new("/nonexistent/never.tlog");
+    let (ok, _, stderr) = run_replay(missing, &root().join("config/ardupilot.toml"), &["--pos-std=-1"]);
+    assert!(!ok && stderr.contains("--pos-std"), "{stderr}");
+    let (ok, _, stderr) = run_replay(missing, &root().join("config/seed.toml"), &[]);
+    assert!(!ok && stderr.contains("model.axes"), "{stderr}");
+    let (ok, _, stderr) = run_replay(missing, &root().join("config/ardupilot.toml"), &[]);
+    assert!(!ok && stderr.contains("never.tlog"), "{stderr}");
+}
