@@ -23,12 +23,8 @@ fn record(epochs: usize) -> Vec<(Interval<9, 3>, Observation<9>)> {
         .map(|k| {
             let dv = [0.01 * (k as f64 * 0.1).sin(), 0.0, -0.005];
             let iv = Interval::published(0.2, &dv, &bias);
-            let pos: Vec<_> = (0..3)
-                .map(|_| Some((0.5 * noise.sample(&mut rng), 0.25)))
-                .collect();
-            let vel: Vec<_> = (0..3)
-                .map(|_| Some((0.1 * noise.sample(&mut rng), 0.01)))
-                .collect();
+            let pos: Vec<_> = (0..3).map(|_| Some((0.5 * noise.sample(&mut rng), 0.25))).collect();
+            let vel: Vec<_> = (0..3).map(|_| Some((0.1 * noise.sample(&mut rng), 0.01))).collect();
             (iv, Observation::pos_vel(&pos, &vel))
         })
         .collect()
@@ -56,8 +52,7 @@ fn ml_step(c: &mut Criterion) {
         b.iter(|| {
             let (iv, obs) = &data[k % data.len()];
             k += 1;
-            est.step(Some(black_box(iv)), black_box(obs))
-                .expect("epoch");
+            est.step(Some(black_box(iv)), black_box(obs)).expect("epoch");
         })
     });
 }
@@ -68,10 +63,7 @@ fn crlb_long_record(c: &mut Criterion) {
     let obs = Observation::pos_vel(&[Some((0.0, 1e-8)); 2], &[Some((0.0, 1e-6)); 2]);
     let prior = SVector::<f64, 6>::from_column_slice(&[100.0, 10.0, 1e-3, 100.0, 10.0, 1e-3]);
     c.bench_function("crlb_published_50000_epochs", |b| {
-        b.iter(|| {
-            crlb::fisher_information_constant(&iv, &obs, black_box(50_000), &[1e-6; 2], &prior)
-                .expect("bound")
-        })
+        b.iter(|| crlb::fisher_information_constant(&iv, &obs, black_box(50_000), &[1e-6; 2], &prior).expect("bound"))
     });
 }
 

@@ -10,10 +10,18 @@ use vrwcal::estimators::{Method, build};
 use vrwcal::model::{Interval, Observation};
 use vrwcal::sim::{SimSpec, simulate};
 
-fn published_epochs() -> (vrwcal::config::Checked<2>, Vec<(Option<Interval<6, 2>>, Observation<6>)>) {
+fn published_epochs() -> (
+    vrwcal::config::Checked<2>,
+    Vec<(Option<Interval<6, 2>>, Observation<6>)>,
+) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/seed.toml");
     let cfg = Scenario::load(&path).unwrap().check::<2>(&path).unwrap();
-    let spec = SimSpec { dt_s: 0.1, steps: 4000, s_v_m2s3: [1e-6, 1e-6], seed: 7 };
+    let spec = SimSpec {
+        dt_s: 0.1,
+        steps: 4000,
+        s_v_m2s3: [1e-6, 1e-6],
+        seed: 7,
+    };
     let run = simulate::<6, 2>(&cfg, &spec);
     let epochs = run.data.epochs::<6>(&cfg).collect();
     (cfg, epochs)

@@ -61,9 +61,7 @@ pub enum BoundError {
     #[error(transparent)]
     Filter(#[from] FilterError),
     /// The information matrix is singular: the feedback does not determine every axis's S_v.
-    #[error(
-        "the Fisher information is not positive definite: the feedback does not determine S_v on every axis"
-    )]
+    #[error("the Fisher information is not positive definite: the feedback does not determine S_v on every axis")]
     NotPositiveDefinite,
 }
 
@@ -101,11 +99,7 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
     }
 
     /// One scalar row; returns its expected information.
-    fn update(
-        &mut self,
-        obs: &ScalarObs<N>,
-        row: usize,
-    ) -> Result<SMatrix<f64, A, A>, FilterError> {
+    fn update(&mut self, obs: &ScalarObs<N>, row: usize) -> Result<SMatrix<f64, A, A>, FilterError> {
         let h = &obs.h;
         let ph = self.p * h;
         let s = h.dot(&ph) + obs.r;
@@ -127,22 +121,19 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
             dK[a] = (w[a] - K * ds[a]) / s;
         }
         // ½ s'_a s'_b / s² + h Σ_ab hᵀ / s.
-        let increment = SMatrix::<f64, A, A>::from_fn(|a, b| {
-            0.5 * ds[a] * ds[b] / (s * s) + h.dot(&(self.sigma[a][b] * h)) / s
-        });
+        let increment =
+            SMatrix::<f64, A, A>::from_fn(|a, b| 0.5 * ds[a] * ds[b] / (s * s) + h.dot(&(self.sigma[a][b] * h)) / s);
         // Joseph form for a scalar row, expanded: (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ.
         let KKt = K * K.transpose();
         self.p = symmetric(self.p - K * ph.transpose() - ph * K.transpose() + KKt * s);
         for a in 0..A {
-            self.dp[a] =
-                symmetric(self.dp[a] - K * w[a].transpose() - w[a] * K.transpose() + KKt * ds[a]);
+            self.dp[a] = symmetric(self.dp[a] - K * w[a].transpose() - w[a] * K.transpose() + KKt * ds[a]);
             for b in a..A {
                 let m = &self.sigma[a][b];
                 let (u, v) = (m * h, m.transpose() * h);
                 let hmh = h.dot(&u);
-                self.sigma[a][b] = m - K * v.transpose() - u * K.transpose()
-                    + KKt * hmh
-                    + dK[a] * dK[b].transpose() * s;
+                self.sigma[a][b] =
+                    m - K * v.transpose() - u * K.transpose() + KKt * hmh + dK[a] * dK[b].transpose() * s;
             }
         }
         self.mirror();
@@ -175,9 +166,8 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
 
     /// True when no matrix changed by more than the tolerance relative to its own size.
     fn same_as(&self, other: &Self) -> bool {
-        let close = |x: &SMatrix<f64, N, N>, y: &SMatrix<f64, N, N>| {
-            (x - y).amax() <= CONVERGED_RTOL * x.amax().max(y.amax())
-        };
+        let close =
+            |x: &SMatrix<f64, N, N>, y: &SMatrix<f64, N, N>| (x - y).amax() <= CONVERGED_RTOL * x.amax().max(y.amax());
         close(&self.p, &other.p)
             && (0..A).all(|a| close(&self.dp[a], &other.dp[a]))
             && (0..A).all(|a| (0..A).all(|b| close(&self.sigma[a][b], &other.sigma[a][b])))
@@ -224,9 +214,7 @@ pub fn fisher_information<'a, const N: usize, const A: usize>(
         let same = last
             .as_ref()
             .is_some_and(|(liv, lobs, _)| same_model(liv, iv) && lobs.same_geometry(obs));
-        if let (true, true, Some((_, _, increment))) =
-            (same, steady >= CONVERGED_EPOCHS, last.as_ref())
-        {
+        if let (true, true, Some((_, _, increment))) = (same, steady >= CONVERGED_EPOCHS, last.as_ref()) {
             // Converged on a constant model: this epoch adds the same information again.
             info += increment;
             continue;
@@ -234,11 +222,8 @@ pub fn fisher_information<'a, const N: usize, const A: usize>(
         let before = st.clone();
         let increment = st.epoch(iv, obs, s_v_true_m2s3)?;
         info += increment;
-        let converged = same
-            && last
-                .as_ref()
-                .is_some_and(|l| increments_close(&l.2, &increment))
-            && st.same_as(&before);
+        let converged =
+            same && last.as_ref().is_some_and(|l| increments_close(&l.2, &increment)) && st.same_as(&before);
         steady = if converged { steady + 1 } else { 0 };
         last = Some((iv, obs, increment));
     }
@@ -282,12 +267,8 @@ pub fn fisher_information_constant<const N: usize, const A: usize>(
 
 /// The Cramér–Rao lower bound on the relative standard deviation std(Ŝ_v,a)/S_v,a of any unbiased
 /// estimator, from the information in θ = ln S_v: √(I⁻¹)_aa.
-pub fn relative_std_bound<const A: usize>(
-    information: &SMatrix<f64, A, A>,
-) -> Result<[f64; A], BoundError> {
-    let chol = information
-        .cholesky()
-        .ok_or(BoundError::NotPositiveDefinite)?;
+pub fn relative_std_bound<const A: usize>(information: &SMatrix<f64, A, A>) -> Result<[f64; A], BoundError> {
+    let chol = information.cholesky().ok_or(BoundError::NotPositiveDefinite)?;
     let inv = chol.inverse();
     Ok(std::array::from_fn(|a| inv[(a, a)].max(0.0).sqrt()))
 }
@@ -312,10 +293,7 @@ mod tests {
         let epochs: Vec<_> = (0..n).map(|k| ((k > 0).then_some(&iv), &obs)).collect();
         let full = fisher_information(epochs.iter().copied(), &[1e-4], &prior).unwrap();
         let fast = fisher_information_constant(&iv, &obs, n, &[1e-4], &prior).unwrap();
-        assert!(
-            ((full - fast)[(0, 0)] / full[(0, 0)]).abs() < 1e-9,
-            "{full} vs {fast}"
-        );
+        assert!(((full - fast)[(0, 0)] / full[(0, 0)]).abs() < 1e-9, "{full} vs {fast}");
     }
 
     #[test]

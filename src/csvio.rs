@@ -66,7 +66,10 @@ pub fn header<S: AsRef<str>>(axes: &[S]) -> String {
 
 /// Writes `data` to `path`.
 pub fn write<const A: usize>(path: &Path, axes: &[String; A], data: &Dataset<A>) -> Result<(), CsvError> {
-    let io = |source| CsvError::Io { path: path.into(), source };
+    let io = |source| CsvError::Io {
+        path: path.into(),
+        source,
+    };
     let mut w = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
     writeln!(w, "{}", header(axes)).map_err(io)?;
     for k in 0..data.len() {
@@ -84,20 +87,31 @@ pub fn write<const A: usize>(path: &Path, axes: &[String; A], data: &Dataset<A>)
 
 /// Reads `path`, whose header must match `axes`.
 pub fn read<const A: usize>(path: &Path, axes: &[String; A]) -> Result<Dataset<A>, CsvError> {
-    let io = |source| CsvError::Io { path: path.into(), source };
+    let io = |source| CsvError::Io {
+        path: path.into(),
+        source,
+    };
     let reader = BufReader::new(std::fs::File::open(path).map_err(io)?);
     let mut lines = reader.lines();
     let expected = header(axes);
     let found = lines.next().transpose().map_err(io)?.unwrap_or_default();
     if found.trim() != expected {
-        return Err(CsvError::Header { path: path.into(), found: found.trim().into(), expected });
+        return Err(CsvError::Header {
+            path: path.into(),
+            found: found.trim().into(),
+            expected,
+        });
     }
     let columns = 1 + 3 * A;
     let mut data = Dataset::<A>::default();
     for (i, line) in lines.enumerate() {
         let line_no = i + 2;
         let line = line.map_err(io)?;
-        let row_err = |problem: String| CsvError::Row { path: path.into(), line: line_no, problem };
+        let row_err = |problem: String| CsvError::Row {
+            path: path.into(),
+            line: line_no,
+            problem,
+        };
         if line.trim().is_empty() {
             return Err(row_err("empty line".into()));
         }
@@ -107,7 +121,9 @@ pub fn read<const A: usize>(path: &Path, axes: &[String; A]) -> Result<Dataset<A
         }
         let mut values = Vec::with_capacity(columns);
         for (c, cell) in cells.iter().enumerate() {
-            let v: f64 = cell.parse().map_err(|_| row_err(format!("column {} (`{cell}`) is not a number", c + 1)))?;
+            let v: f64 = cell
+                .parse()
+                .map_err(|_| row_err(format!("column {} (`{cell}`) is not a number", c + 1)))?;
             if !v.is_finite() {
                 return Err(row_err(format!("column {} is {v}; values must be finite", c + 1)));
             }
@@ -116,7 +132,10 @@ pub fn read<const A: usize>(path: &Path, axes: &[String; A]) -> Result<Dataset<A
         if let Some(&prev) = data.t_s.last()
             && values[0] <= prev
         {
-            return Err(row_err(format!("time {} does not increase (previous row {prev})", values[0])));
+            return Err(row_err(format!(
+                "time {} does not increase (previous row {prev})",
+                values[0]
+            )));
         }
         data.t_s.push(values[0]);
         data.dv_mps.push(std::array::from_fn(|j| values[1 + j]));

@@ -122,7 +122,10 @@ mod tests {
     #[test]
     fn scalar_updates_match_the_batch_update() {
         // Two independent rows processed one at a time equal the textbook batch update.
-        let mut st = KalmanState::<2> { x: Vector2::new(1.0, -1.0), p: Matrix2::new(2.0, 0.5, 0.5, 1.0) };
+        let mut st = KalmanState::<2> {
+            x: Vector2::new(1.0, -1.0),
+            p: Matrix2::new(2.0, 0.5, 0.5, 1.0),
+        };
         let (z, r) = (Vector2::new(1.5, -0.2), Vector2::new(0.3, 0.1));
         let H = Matrix2::identity();
         let S = H * st.p * H.transpose() + Matrix2::from_diagonal(&r);
@@ -138,7 +141,10 @@ mod tests {
 
     #[test]
     fn nonpositive_innovation_is_an_error_and_changes_nothing() {
-        let mut st = KalmanState::<2> { x: Vector2::zeros(), p: Matrix2::zeros() };
+        let mut st = KalmanState::<2> {
+            x: Vector2::zeros(),
+            p: Matrix2::zeros(),
+        };
         let before = st.clone();
         let err = st.update_scalar(&ScalarObs::of_state(0, 1.0, 0.0), 3).unwrap_err();
         assert!(matches!(err, FilterError::NotPositiveDefinite { row: 3, .. }));

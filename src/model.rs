@@ -36,9 +36,15 @@ pub const BIAS: usize = 2;
 pub fn axis_transition(dt_s: f64, tau_s: f64) -> Matrix3<f64> {
     let T = dt_s;
     Matrix3::new(
-        1.0, T, -T * T / 2.0, //
-        0.0, 1.0, -T, //
-        0.0, 0.0, (-T / tau_s).exp(),
+        1.0,
+        T,
+        -T * T / 2.0, //
+        0.0,
+        1.0,
+        -T, //
+        0.0,
+        0.0,
+        (-T / tau_s).exp(),
     )
 }
 
@@ -51,9 +57,15 @@ pub fn axis_input_gain(dt_s: f64) -> Vector3<f64> {
 pub fn axis_accel_noise_shape(dt_s: f64) -> Matrix3<f64> {
     let T = dt_s;
     Matrix3::new(
-        T * T * T / 3.0, T * T / 2.0, 0.0, //
-        T * T / 2.0, T, 0.0, //
-        0.0, 0.0, 0.0,
+        T * T * T / 3.0,
+        T * T / 2.0,
+        0.0, //
+        T * T / 2.0,
+        T,
+        0.0, //
+        0.0,
+        0.0,
+        0.0,
     )
 }
 
@@ -71,7 +83,10 @@ impl BiasModel {
     /// states its parameters in: σ_ss² = Q_b / (1 − e^(−2T/τ)).
     pub fn from_step_variance(tau_s: f64, q_b_m2s4: f64, dt_s: f64) -> Self {
         let sigma_ss2 = q_b_m2s4 / (-(-2.0 * dt_s / tau_s).exp_m1());
-        Self { tau_s, sigma_ss_mps2: sigma_ss2.sqrt() }
+        Self {
+            tau_s,
+            sigma_ss_mps2: sigma_ss2.sqrt(),
+        }
     }
 
     /// Variance of the bias driving noise over `dt_s`: Q_b = (1 − e^(−2T/τ)) σ_ss² (m²/s⁴).
@@ -107,12 +122,19 @@ impl<const N: usize, const A: usize> Interval<N, A> {
         let shape = axis_accel_noise_shape(dt_s);
         for j in 0..A {
             let o = STATES_PER_AXIS * j;
-            f.fixed_view_mut::<3, 3>(o, o).copy_from(&axis_transition(dt_s, bias[j].tau_s));
+            f.fixed_view_mut::<3, 3>(o, o)
+                .copy_from(&axis_transition(dt_s, bias[j].tau_s));
             u.fixed_rows_mut::<3>(o).copy_from(&(G * dv_mps[j]));
             q_a_shape[j].fixed_view_mut::<3, 3>(o, o).copy_from(&shape);
             q_b[(o + BIAS, o + BIAS)] = bias[j].step_variance_m2s4(dt_s);
         }
-        Self { dt_s, f, u, q_a_shape, q_b }
+        Self {
+            dt_s,
+            f,
+            u,
+            q_a_shape,
+            q_b,
+        }
     }
 
     /// The process-noise covariance for the PSDs `s_v_m2s3`: Q = Σ_j S_v,j · ∂Q/∂S_v,j + Λ Q_b Λᵀ.
@@ -126,7 +148,10 @@ impl<const N: usize, const A: usize> Interval<N, A> {
 
     /// The same model with the known input removed; what the covariance computations depend on.
     pub fn without_input(&self) -> Self {
-        Self { u: SVector::zeros(), ..self.clone() }
+        Self {
+            u: SVector::zeros(),
+            ..self.clone()
+        }
     }
 }
 
@@ -175,8 +200,7 @@ impl<const N: usize> Observation<N> {
 
     /// True when two observations have the same rows and noise, whatever their values.
     pub fn same_geometry(&self, other: &Self) -> bool {
-        self.rows.len() == other.rows.len()
-            && self.rows.iter().zip(&other.rows).all(|(a, b)| a.h == b.h && a.r == b.r)
+        self.rows.len() == other.rows.len() && self.rows.iter().zip(&other.rows).all(|(a, b)| a.h == b.h && a.r == b.r)
     }
 }
 
@@ -235,7 +259,10 @@ mod tests {
 
     #[test]
     fn published_interval_is_block_diagonal() {
-        let bias = [BiasModel { tau_s: 3600.0, sigma_ss_mps2: 1e-3 }; 2];
+        let bias = [BiasModel {
+            tau_s: 3600.0,
+            sigma_ss_mps2: 1e-3,
+        }; 2];
         let iv = Interval::<6, 2>::published(0.1, &[0.3, -0.2], &bias);
         assert_eq!(iv.f.fixed_view::<3, 3>(0, 3).norm(), 0.0);
         assert_eq!(iv.f.fixed_view::<3, 3>(3, 0).norm(), 0.0);

@@ -148,12 +148,7 @@ pub enum PlotError {
 /// leaves no file behind; the PNG is written to a temporary file beside `path` and renamed
 /// onto it, so `path` is never left half-written. Any file name works (the extension need not
 /// be `.png`); the folder must exist.
-pub fn draw_png(
-    path: &Path,
-    panels: &[Panel],
-    width_px: u32,
-    panel_height_px: u32,
-) -> Result<(), PlotError> {
+pub fn draw_png(path: &Path, panels: &[Panel], width_px: u32, panel_height_px: u32) -> Result<(), PlotError> {
     let draw_error = |message: String| PlotError::Draw {
         path: path.to_path_buf(),
         message,
@@ -201,9 +196,8 @@ pub fn draw_png(
 /// Registers the embedded font under [`FONT_FAMILY`], once per process.
 fn register_embedded_font() -> Result<(), ()> {
     static REGISTERED: OnceLock<bool> = OnceLock::new();
-    let ok = *REGISTERED.get_or_init(|| {
-        plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT_BYTES).is_ok()
-    });
+    let ok =
+        *REGISTERED.get_or_init(|| plotters::style::register_font(FONT_FAMILY, FontStyle::Normal, FONT_BYTES).is_ok());
     if ok { Ok(()) } else { Err(()) }
 }
 
@@ -211,12 +205,9 @@ fn register_embedded_font() -> Result<(), ()> {
 /// backend picks the encoder from the extension).
 fn temporary_path(path: &Path) -> std::io::Result<PathBuf> {
     static COUNTER: AtomicUsize = AtomicUsize::new(0);
-    let name = path.file_name().ok_or_else(|| {
-        std::io::Error::new(
-            std::io::ErrorKind::InvalidInput,
-            "the path has no file name",
-        )
-    })?;
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, "the path has no file name"))?;
     let name: String = name.to_string_lossy().chars().take(100).collect();
     let unique = format!(
         ".{name}.{}-{}.tmp.png",
@@ -294,9 +285,7 @@ fn prepare(panel: &Panel, sizes: &Sizes) -> Result<Prepared, PlotError> {
                 .filter(|&(x, y)| {
                     let finite = plottable(x) && plottable(y);
                     any_finite |= finite;
-                    finite
-                        && (!panel.log_x || log_plottable(x))
-                        && (!panel.log_y || log_plottable(y))
+                    finite && (!panel.log_x || log_plottable(x)) && (!panel.log_y || log_plottable(y))
                 })
                 .collect()
         })
@@ -318,11 +307,7 @@ fn prepare(panel: &Panel, sizes: &Sizes) -> Result<Prepared, PlotError> {
         .rev()
         .map(|target| Axis::new(x_range, panel.log_x, target))
         .find(|axis| {
-            let chars: usize = axis
-                .bold
-                .iter()
-                .map(|v| axis.label(*v).chars().count())
-                .sum();
+            let chars: usize = axis.bold.iter().map(|v| axis.label(*v).chars().count()).sum();
             (chars as f64 * 0.62 + axis.bold.len() as f64 * 2.0) * sizes.tick <= room
         })
         .unwrap_or_else(|| Axis::new(x_range, panel.log_x, 2));
@@ -542,11 +527,7 @@ fn linear_ticks(lo: f64, hi: f64, target: usize) -> (Vec<f64>, Vec<f64>, LabelFo
         })
         .collect();
     let largest = bold.iter().fold(0f64, |m, v| m.max(v.abs()));
-    let largest = if largest > 0.0 {
-        largest
-    } else {
-        lo.abs().max(hi.abs())
-    };
+    let largest = if largest > 0.0 { largest } else { lo.abs().max(hi.abs()) };
     let sci = !(1e-3..=1e4).contains(&largest);
     let digits = if sci {
         (largest.log10().floor() - step.log10().floor()).clamp(3.0, 12.0) as usize
@@ -686,13 +667,7 @@ fn decimate(points: &[(f64, f64)], max_points: usize, log_x: bool) -> Vec<(f64, 
 }
 
 /// Draws every panel into a PNG at `tmp` (whose name ends in `.png`).
-fn render(
-    tmp: &Path,
-    panels: &[Panel],
-    prepared: &[Prepared],
-    sizes: &Sizes,
-    size: (u32, u32),
-) -> Result<(), String> {
+fn render(tmp: &Path, panels: &[Panel], prepared: &[Prepared], sizes: &Sizes, size: (u32, u32)) -> Result<(), String> {
     let root = BitMapBackend::new(tmp, size).into_drawing_area();
     root.fill(&WHITE).map_err(|e| e.to_string())?;
     let areas = root.split_evenly((panels.len(), 1));
@@ -723,14 +698,7 @@ const AXIS_COLOR: RGBColor = RGBColor(90, 90, 90);
 /// Plotters draws only the grid; the frame, tick marks, text and lines are drawn here in pixel
 /// coordinates (text: see [`draw_text`]; thick lines: see [`stroke`], since plotters joins the
 /// segments of a thick polyline with mitres that spike at the sharp turns of noisy data).
-fn draw_chart<X, Y>(
-    area: &Area<'_>,
-    panel: &Panel,
-    prep: &Prepared,
-    sizes: &Sizes,
-    x: X,
-    y: Y,
-) -> Result<(), DrawError>
+fn draw_chart<X, Y>(area: &Area<'_>, panel: &Panel, prep: &Prepared, sizes: &Sizes, x: X, y: Y) -> Result<(), DrawError>
 where
     X: Ranged<ValueType = f64> + ValueFormatter<f64>,
     Y: Ranged<ValueType = f64> + ValueFormatter<f64>,
@@ -760,11 +728,7 @@ where
     let x_area = tick_len + gap + tick_h + x_desc_h + gap;
     let y_area = tick_len + gap + widest + y_desc_h + gap;
     let title_cap = cap_px(sizes.title).round() as i32;
-    let title_h = if panel.title.is_empty() {
-        0
-    } else {
-        2 * title_cap
-    };
+    let title_h = if panel.title.is_empty() { 0 } else { 2 * title_cap };
 
     let mut chart = ChartBuilder::on(area)
         .margin(m as u32)
@@ -815,62 +779,19 @@ where
     for v in &prep.x.bold {
         let px = to_px((*v, prep.y.lo)).0;
         let at = (px, tick_y);
-        draw_text(
-            area,
-            &prep.x.label(*v),
-            at,
-            sizes.tick,
-            Align::Middle,
-            false,
-            black,
-        )?;
+        draw_text(area, &prep.x.label(*v), at, sizes.tick, Align::Middle, false, black)?;
     }
     for v in &prep.y.bold {
         let py = to_px((prep.x.lo, *v)).1;
         let at = (left - tick_len - gap, py);
-        draw_text(
-            area,
-            &prep.y.label(*v),
-            at,
-            sizes.tick,
-            Align::End,
-            false,
-            black,
-        )?;
+        draw_text(area, &prep.y.label(*v), at, sizes.tick, Align::End, false, black)?;
     }
-    let at = (
-        (left + right) / 2,
-        tick_y + (tick_h + 1) / 2 + 2 * gap + desc_h / 2,
-    );
-    draw_text(
-        area,
-        &panel.x_label,
-        at,
-        sizes.desc,
-        Align::Middle,
-        false,
-        black,
-    )?;
+    let at = ((left + right) / 2, tick_y + (tick_h + 1) / 2 + 2 * gap + desc_h / 2);
+    draw_text(area, &panel.x_label, at, sizes.desc, Align::Middle, false, black)?;
     let at = (m, (top + bottom) / 2);
-    draw_text(
-        area,
-        &panel.y_label,
-        at,
-        sizes.desc,
-        Align::Middle,
-        true,
-        black,
-    )?;
+    draw_text(area, &panel.y_label, at, sizes.desc, Align::Middle, true, black)?;
     let at = ((left + right) / 2, m + title_cap / 2);
-    draw_text(
-        area,
-        &panel.title,
-        at,
-        sizes.title,
-        Align::Middle,
-        false,
-        black,
-    )?;
+    draw_text(area, &panel.title, at, sizes.title, Align::Middle, false, black)?;
 
     if panel.legend {
         draw_legend(area, panel, (right, top), sizes)?;
@@ -879,12 +800,7 @@ where
 }
 
 /// Draws the legend box of a panel in the top-right corner `corner` of its plot area.
-fn draw_legend(
-    area: &Area<'_>,
-    panel: &Panel,
-    corner: (i32, i32),
-    sizes: &Sizes,
-) -> Result<(), DrawError> {
+fn draw_legend(area: &Area<'_>, panel: &Panel, corner: (i32, i32), sizes: &Sizes) -> Result<(), DrawError> {
     let mut seen = HashSet::new();
     let entries: Vec<&Series> = panel
         .series
@@ -907,10 +823,7 @@ fn draw_legend(
     let x0 = x1 - (pad + marker + pad + widest + pad);
     let y0 = corner.1 + inset;
     let y1 = y0 + 2 * pad + row * entries.len() as i32 - (row - cap_px(fs).round() as i32) / 2;
-    area.draw(&Rectangle::new(
-        [(x0, y0), (x1, y1)],
-        WHITE.mix(0.9).filled(),
-    ))?;
+    area.draw(&Rectangle::new([(x0, y0), (x1, y1)], WHITE.mix(0.9).filled()))?;
     area.draw(&Rectangle::new(
         [(x0, y0), (x1, y1)],
         RGBColor(175, 175, 175).stroke_width(1),
@@ -935,26 +848,13 @@ fn draw_legend(
         };
         draw_line(area, &line, style, &legend_sizes)?;
         let at = (x0 + pad + marker + pad, cy);
-        draw_text(
-            area,
-            &s.label,
-            at,
-            fs,
-            Align::Start,
-            false,
-            RGBColor(20, 20, 20),
-        )?;
+        draw_text(area, &s.label, at, fs, Align::Start, false, RGBColor(20, 20, 20))?;
     }
     Ok(())
 }
 
 /// Draws a polyline in pixel coordinates in the given style.
-fn draw_line(
-    area: &Area<'_>,
-    pixels: &[(i32, i32)],
-    style: LineStyle,
-    sizes: &Sizes,
-) -> Result<(), DrawError> {
+fn draw_line(area: &Area<'_>, pixels: &[(i32, i32)], style: LineStyle, sizes: &Sizes) -> Result<(), DrawError> {
     let color = style.color();
     if let [point] = pixels {
         // A single point would draw nothing as a line: a dot instead.
@@ -978,12 +878,7 @@ fn draw_line(
 
 /// Strokes an opaque polyline `width` pixels wide, as copies of a 1 px polyline shifted over a
 /// round brush (fast, and with no mitre spikes at the sharp turns of noisy data).
-fn stroke(
-    area: &Area<'_>,
-    pixels: &[(i32, i32)],
-    color: RGBColor,
-    width: u32,
-) -> Result<(), DrawError> {
+fn stroke(area: &Area<'_>, pixels: &[(i32, i32)], color: RGBColor, width: u32) -> Result<(), DrawError> {
     for (dx, dy) in brush(width) {
         let shifted: Vec<(i32, i32)> = pixels.iter().map(|&(x, y)| (x + dx, y + dy)).collect();
         area.draw(&PathElement::new(shifted, color.stroke_width(1)))?;
@@ -1120,12 +1015,7 @@ fn draw_text(
         style
     };
     // The baseline, across the text from `at`.
-    let baseline = if rotated {
-        cap_px(size)
-    } else {
-        cap_px(size) / 2.0
-    }
-    .round() as i32;
+    let baseline = if rotated { cap_px(size) } else { cap_px(size) / 2.0 }.round() as i32;
     let Some(metrics) = font_metrics() else {
         // The whole text through plotters (uneven spacing, but readable).
         let h = match align {
@@ -1163,11 +1053,7 @@ fn draw_text(
             (at.0 + along, at.1 + across)
         };
         let mut buf = [0u8; 4];
-        area.draw(&Text::new(
-            c.encode_utf8(&mut buf).to_string(),
-            pos,
-            style.clone(),
-        ))?;
+        area.draw(&Text::new(c.encode_utf8(&mut buf).to_string(), pos, style.clone()))?;
     }
     Ok(())
 }
@@ -1176,9 +1062,7 @@ fn draw_text(
 /// then drawn by plotters alone).
 fn font_metrics() -> Option<&'static FontMetrics> {
     static METRICS: OnceLock<Option<FontMetrics>> = OnceLock::new();
-    METRICS
-        .get_or_init(|| FontMetrics::parse(FONT_BYTES))
-        .as_ref()
+    METRICS.get_or_init(|| FontMetrics::parse(FONT_BYTES)).as_ref()
 }
 
 /// What [`draw_text`] needs of a TrueType font, read straight from the font file: the
@@ -1258,10 +1142,7 @@ impl FontMetrics {
     }
 
     fn u16_at(&self, o: usize) -> Option<u16> {
-        Some(u16::from_be_bytes([
-            *self.data.get(o)?,
-            *self.data.get(o + 1)?,
-        ]))
+        Some(u16::from_be_bytes([*self.data.get(o)?, *self.data.get(o + 1)?]))
     }
 
     fn i16_at(&self, o: usize) -> Option<i16> {
@@ -1385,9 +1266,7 @@ mod tests {
     #[test]
     fn decimation_keeps_spikes_and_bounds_length() {
         let n = 100_000;
-        let mut points: Vec<(f64, f64)> = (0..n)
-            .map(|i| (i as f64 * 0.01, (i as f64 * 0.001).sin()))
-            .collect();
+        let mut points: Vec<(f64, f64)> = (0..n).map(|i| (i as f64 * 0.01, (i as f64 * 0.001).sin())).collect();
         points[54_321].1 = 1e3;
         points[77_777].1 = -5.0;
         let out = decimate(&points, 4000, false);
@@ -1397,10 +1276,7 @@ mod tests {
         assert!(out.contains(&points[77_777]), "the dip was lost");
         assert_eq!(out.first(), points.first());
         assert_eq!(out.last(), points.last());
-        assert!(
-            out.windows(2).all(|w| w[0].0 < w[1].0),
-            "order was not kept"
-        );
+        assert!(out.windows(2).all(|w| w[0].0 < w[1].0), "order was not kept");
         let max = out.iter().map(|p| p.1).fold(f64::MIN, f64::max);
         let min = out.iter().map(|p| p.1).fold(f64::MAX, f64::min);
         assert_eq!((min, max), (-5.0, 1e3));
@@ -1409,9 +1285,7 @@ mod tests {
     #[test]
     fn decimation_of_unsorted_and_log_series() {
         // Unsorted x: buckets by index.
-        let mut points: Vec<(f64, f64)> = (0..50_000)
-            .map(|i| (((i * 7919) % 50_000) as f64, 0.0))
-            .collect();
+        let mut points: Vec<(f64, f64)> = (0..50_000).map(|i| (((i * 7919) % 50_000) as f64, 0.0)).collect();
         points[123].1 = 9.0;
         let out = decimate(&points, 1000, false);
         assert!(out.len() <= 1000 && out.contains(&points[123]));
@@ -1482,11 +1356,7 @@ mod tests {
         let (bold, light, format) = log_ticks(0.8e-6, 1.2e2, 8);
         assert_eq!(format, LabelFormat::PerValue);
         assert_eq!(bold.len(), 9);
-        assert!(
-            bold.iter()
-                .zip([1e-6, 1e-5])
-                .all(|(a, b)| (a / b - 1.0).abs() < 1e-12)
-        );
+        assert!(bold.iter().zip([1e-6, 1e-5]).all(|(a, b)| (a / b - 1.0).abs() < 1e-12));
         assert!(light.iter().any(|v| (v / 2e-6 - 1.0).abs() < 1e-12));
         // Too many decades: every other decade labelled.
         let (bold, _, _) = log_ticks(1e-12, 1e12, 8);
@@ -1551,19 +1421,13 @@ mod tests {
         assert_eq!(brush(2).len(), 3);
         let b4 = brush(4);
         assert_eq!(b4.len(), 12, "{b4:?}");
-        assert!(
-            b4.iter()
-                .all(|&(x, y)| (-2..=1).contains(&x) && (-2..=1).contains(&y))
-        );
+        assert!(b4.iter().all(|&(x, y)| (-2..=1).contains(&x) && (-2..=1).contains(&y)));
     }
 
     #[test]
     fn ranges_ignore_nan_widen_degenerate_and_skip_non_positive_on_log() {
-        let (lo, hi) = axis_range(
-            [1.0, f64::NAN, 3.0, f64::INFINITY, f64::NEG_INFINITY],
-            false,
-        )
-        .expect("finite values exist");
+        let (lo, hi) =
+            axis_range([1.0, f64::NAN, 3.0, f64::INFINITY, f64::NEG_INFINITY], false).expect("finite values exist");
         assert!(lo < 1.0 && lo > 0.9, "{lo}");
         assert!(hi > 3.0 && hi < 3.1, "{hi}");
         assert_eq!(axis_range([f64::NAN], false), Err(RangeIssue::NoFinite));

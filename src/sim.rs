@@ -60,7 +60,8 @@ impl<const A: usize> Dataset<A> {
                 };
                 Interval::<N, A>::published(dt_s, &self.dv_mps[k - 1], &cfg.bias)
             });
-            let pos: [Option<(f64, f64)>; A] = std::array::from_fn(|j| cfg.pos_var_m2.map(|r| (self.pos_m[k][j], r[j])));
+            let pos: [Option<(f64, f64)>; A] =
+                std::array::from_fn(|j| cfg.pos_var_m2.map(|r| (self.pos_m[k][j], r[j])));
             let vel: [Option<(f64, f64)>; A] =
                 std::array::from_fn(|j| cfg.vel_var_m2s2.map(|r| (self.vel_mps[k][j], r[j])));
             (interval, Observation::pos_vel(&pos, &vel))
@@ -103,10 +104,17 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
     let T = spec.dt_s;
     let shape = axis_accel_noise_shape(T).fixed_view::<2, 2>(0, 0).into_owned();
     let chol: [Matrix2<f64>; A] = std::array::from_fn(|j| {
-        (shape * spec.s_v_m2s3[j]).cholesky().expect("noise shape is positive definite").l()
+        (shape * spec.s_v_m2s3[j])
+            .cholesky()
+            .expect("noise shape is positive definite")
+            .l()
     });
-    let phases: Vec<[f64; A]> =
-        cfg.trajectory.periods_s.iter().map(|_| std::array::from_fn(|_| rng.gen_range(0.0..std::f64::consts::TAU))).collect();
+    let phases: Vec<[f64; A]> = cfg
+        .trajectory
+        .periods_s
+        .iter()
+        .map(|_| std::array::from_fn(|_| rng.gen_range(0.0..std::f64::consts::TAU)))
+        .collect();
     let accel = |t: f64, j: usize| -> f64 {
         let n = cfg.trajectory.periods_s.len().max(1) as f64;
         cfg.trajectory

@@ -4,7 +4,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn vrwcal(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vrwcal")).args(args).output().expect("the binary runs")
+    Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
 }
 
 fn seed_config() -> PathBuf {
@@ -23,8 +26,20 @@ fn simulate_writes_figures_and_a_deterministic_summary() {
     let csv = dir.path().join("run0.csv");
     let config = seed_config();
     let args = [
-        "simulate", "--config", config.to_str().unwrap(), "--runs", "3", "--steps", "400", "--seed", "4",
-        "--json", "--out", out.to_str().unwrap(), "--export-csv", csv.to_str().unwrap(),
+        "simulate",
+        "--config",
+        config.to_str().unwrap(),
+        "--runs",
+        "3",
+        "--steps",
+        "400",
+        "--seed",
+        "4",
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+        "--export-csv",
+        csv.to_str().unwrap(),
     ];
     let first = json(&vrwcal(&args));
     let second = json(&vrwcal(&args));
@@ -36,7 +51,13 @@ fn simulate_writes_figures_and_a_deterministic_summary() {
     for key in ["rel_error_mean", "rel_error_std", "inside_3sigma"] {
         assert!(first[key]["x"].is_f64() && first[key]["y"].is_f64(), "{key}");
     }
-    for file in ["position_error.png", "velocity_error.png", "bias_error.png", "s_v_error.png", "s_v_runs.csv"] {
+    for file in [
+        "position_error.png",
+        "velocity_error.png",
+        "bias_error.png",
+        "s_v_error.png",
+        "s_v_runs.csv",
+    ] {
         let meta = std::fs::metadata(out.join(file)).unwrap_or_else(|_| panic!("{file} written"));
         assert!(meta.len() > 1000, "{file} is not empty");
     }
@@ -46,7 +67,12 @@ fn simulate_writes_figures_and_a_deterministic_summary() {
 
     // The exported run, estimated from its CSV, gives the first run's final estimate.
     let est = json(&vrwcal(&[
-        "estimate", "--input", csv.to_str().unwrap(), "--config", seed_config().to_str().unwrap(), "--json",
+        "estimate",
+        "--input",
+        csv.to_str().unwrap(),
+        "--config",
+        seed_config().to_str().unwrap(),
+        "--json",
     ]));
     assert_eq!(est["samples"], 400);
     for axis in ["x", "y"] {
@@ -61,7 +87,13 @@ fn estimate_error(csv_text: &str) -> String {
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("bad.csv");
     std::fs::write(&csv, csv_text).unwrap();
-    let out = vrwcal(&["estimate", "--input", csv.to_str().unwrap(), "--config", seed_config().to_str().unwrap()]);
+    let out = vrwcal(&[
+        "estimate",
+        "--input",
+        csv.to_str().unwrap(),
+        "--config",
+        seed_config().to_str().unwrap(),
+    ]);
     assert!(!out.status.success(), "a bad file must fail");
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
@@ -72,7 +104,10 @@ const ROW0: &str = "0,0,0,0,0,0,0\n";
 #[test]
 fn bad_csv_rows_are_errors_naming_the_line() {
     let msg = estimate_error(&format!("{HEADER}{ROW0}0.1,0,0,0,0,0\n"));
-    assert!(msg.contains("bad.csv:3") && msg.contains("6 columns, expected 7"), "{msg}");
+    assert!(
+        msg.contains("bad.csv:3") && msg.contains("6 columns, expected 7"),
+        "{msg}"
+    );
     let msg = estimate_error(&format!("{HEADER}{ROW0}0.1,0,zero,0,0,0,0\n"));
     assert!(msg.contains("bad.csv:3") && msg.contains("not a number"), "{msg}");
     let msg = estimate_error(&format!("{HEADER}{ROW0}0.1,0,0,NaN,0,0,0\n"));
@@ -80,7 +115,10 @@ fn bad_csv_rows_are_errors_naming_the_line() {
     let msg = estimate_error(&format!("{HEADER}{ROW0}0.1,0,0,0,0,0,0\n0.1,0,0,0,0,0,0\n"));
     assert!(msg.contains("bad.csv:4") && msg.contains("does not increase"), "{msg}");
     let msg = estimate_error("t,dv_x,z_px\n0,0,0\n");
-    assert!(msg.contains("bad.csv:1") && msg.contains("expected `t,dv_x,dv_y"), "{msg}");
+    assert!(
+        msg.contains("bad.csv:1") && msg.contains("expected `t,dv_x,dv_y"),
+        "{msg}"
+    );
     let msg = estimate_error(&format!("{HEADER}{ROW0}"));
     assert!(msg.contains("at least 4"), "{msg}");
 }
@@ -89,9 +127,19 @@ fn bad_csv_rows_are_errors_naming_the_line() {
 fn config_errors_name_the_file_and_the_key() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("typo.toml");
-    let text = std::fs::read_to_string(seed_config()).unwrap().replace("[truth]", "[truth]\ns_v = 1");
+    let text = std::fs::read_to_string(seed_config())
+        .unwrap()
+        .replace("[truth]", "[truth]\ns_v = 1");
     std::fs::write(&cfg, text).unwrap();
-    let out = vrwcal(&["simulate", "--config", cfg.to_str().unwrap(), "--steps", "100", "--runs", "1"]);
+    let out = vrwcal(&[
+        "simulate",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--steps",
+        "100",
+        "--runs",
+        "1",
+    ]);
     assert!(!out.status.success());
     let msg = String::from_utf8_lossy(&out.stderr);
     assert!(msg.contains("typo.toml") && msg.contains("s_v"), "{msg}");
@@ -106,7 +154,15 @@ fn accuracy_compares_every_method_with_the_bound() {
     let dir = tempfile::tempdir().unwrap();
     let config = seed_config();
     let out = json(&vrwcal(&[
-        "accuracy", "--config", config.to_str().unwrap(), "--steps", "800", "--runs", "6", "--json", "--out",
+        "accuracy",
+        "--config",
+        config.to_str().unwrap(),
+        "--steps",
+        "800",
+        "--runs",
+        "6",
+        "--json",
+        "--out",
         dir.path().to_str().unwrap(),
     ]));
     assert_eq!(out["runs"], 6);

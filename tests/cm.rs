@@ -19,13 +19,21 @@ fn scenario(edit: impl Fn(String) -> String) -> Checked<2> {
 fn monte_carlo(cfg: &Checked<2>, truth: [f64; 2], steps: usize, runs: usize) -> Vec<([f64; 2], [f64; 2])> {
     (0..runs)
         .map(|run| {
-            let spec = SimSpec { dt_s: 0.1, steps, s_v_m2s3: truth, seed: run_seed(99, run) };
+            let spec = SimSpec {
+                dt_s: 0.1,
+                steps,
+                s_v_m2s3: truth,
+                seed: run_seed(99, run),
+            };
             let sim = simulate::<6, 2>(cfg, &spec);
             let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
             sim.data.feed(cfg, &mut cm, |_, _| {}).unwrap();
             let raw = cm.raw_estimate().unwrap();
             let s = cm.s_v();
-            (std::array::from_fn(|j| raw[j] / truth[j] - 1.0), std::array::from_fn(|j| s[j].std_m2s3 / truth[j]))
+            (
+                std::array::from_fn(|j| raw[j] / truth[j] - 1.0),
+                std::array::from_fn(|j| s[j].std_m2s3 / truth[j]),
+            )
         })
         .collect()
 }
@@ -53,9 +61,15 @@ fn recovers_s_v_and_reports_its_own_spread() {
         let mean = rel.iter().sum::<f64>() / runs as f64;
         let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
         let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
-        assert!(mean.abs() < 4.0 * reported / (runs as f64).sqrt(), "axis {j}: mean rel error {mean}, reported {reported}");
+        assert!(
+            mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
+            "axis {j}: mean rel error {mean}, reported {reported}"
+        );
         let ratio = std / reported;
-        assert!((lo..hi).contains(&ratio), "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})");
+        assert!(
+            (lo..hi).contains(&ratio),
+            "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})"
+        );
     }
 }
 
@@ -64,7 +78,12 @@ fn position_only_feedback_stacks_three_epochs_and_still_recovers() {
     let truth = [5e-5, 5e-5];
     let cfg = scenario(|t| t.replace("vel_var_m2s2 = [1e-6, 1e-6]", ""));
     assert!(cfg.vel_var_m2s2.is_none());
-    let spec = SimSpec { dt_s: 0.1, steps: 8000, s_v_m2s3: truth, seed: 5 };
+    let spec = SimSpec {
+        dt_s: 0.1,
+        steps: 8000,
+        s_v_m2s3: truth,
+        seed: 5,
+    };
     let sim = simulate::<6, 2>(&cfg, &spec);
     let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
     sim.data.feed(&cfg, &mut cm, |_, _| {}).unwrap();
@@ -72,7 +91,13 @@ fn position_only_feedback_stacks_three_epochs_and_still_recovers() {
     let raw = cm.raw_estimate().unwrap();
     for (j, e) in cm.s_v().iter().enumerate() {
         assert!(e.std_m2s3.is_finite() && e.std_m2s3 > 0.0);
-        assert!((raw[j] - truth[j]).abs() < 4.0 * e.std_m2s3, "axis {j}: {} vs {} ± {}", raw[j], truth[j], e.std_m2s3);
+        assert!(
+            (raw[j] - truth[j]).abs() < 4.0 * e.std_m2s3,
+            "axis {j}: {} vs {} ± {}",
+            raw[j],
+            truth[j],
+            e.std_m2s3
+        );
     }
 }
 
@@ -86,7 +111,12 @@ fn filter_errors_stay_inside_three_sigma() {
     let mut inside = [0usize; 6];
     let mut counted = 0;
     for run in 0..3 {
-        let spec = SimSpec { dt_s: 0.1, steps, s_v_m2s3: truth, seed: run_seed(7, run) };
+        let spec = SimSpec {
+            dt_s: 0.1,
+            steps,
+            s_v_m2s3: truth,
+            seed: run_seed(7, run),
+        };
         let sim = simulate::<6, 2>(&cfg, &spec);
         let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
         sim.data
@@ -112,7 +142,12 @@ fn filter_errors_stay_inside_three_sigma() {
 fn restart_keeps_what_was_learned() {
     let truth = [5e-5, 5e-5];
     let cfg = scenario(|t| t);
-    let spec = SimSpec { dt_s: 0.1, steps: 3000, s_v_m2s3: truth, seed: 3 };
+    let spec = SimSpec {
+        dt_s: 0.1,
+        steps: 3000,
+        s_v_m2s3: truth,
+        seed: 3,
+    };
     let sim = simulate::<6, 2>(&cfg, &spec);
     let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
     let epochs: Vec<_> = sim.data.epochs::<6>(&cfg).collect();

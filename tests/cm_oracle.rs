@@ -8,7 +8,9 @@ use vrwcal::estimators::VrwEstimator;
 use vrwcal::estimators::cm::CovarianceMatching;
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cm_oracle").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/cm_oracle")
+        .join(name)
 }
 
 fn expected(name: &str) -> serde_json::Value {
@@ -29,7 +31,11 @@ fn check(csv: &str, json: &str) {
     for (j, axis) in ["x", "y"].iter().enumerate() {
         let want = exp["s_v_raw"][axis].as_f64().unwrap();
         let rel = (raw[j] / want - 1.0).abs();
-        assert!(rel < 1e-6, "{csv} axis {axis}: rust {:e} vs numpy {want:e} (rel {rel:e})", raw[j]);
+        assert!(
+            rel < 1e-6,
+            "{csv} axis {axis}: rust {:e} vs numpy {want:e} (rel {rel:e})",
+            raw[j]
+        );
         // Positive raw estimates are what the filter uses and what `estimate` reports.
         assert_eq!(cm.s_v()[j].s_v_m2s3, raw[j]);
     }

@@ -12,8 +12,8 @@ use vrwcal::crlb;
 use vrwcal::estimators::ml::{self, MaximumLikelihood, MlOptions};
 use vrwcal::estimators::{Method, Setup, VrwEstimator, build};
 use vrwcal::model::{
-    BIAS, BiasModel, Interval, Observation, POS, STATES_PER_AXIS, ScalarObs, VEL,
-    axis_accel_noise_shape, axis_input_gain, axis_transition,
+    BIAS, BiasModel, Interval, Observation, POS, STATES_PER_AXIS, ScalarObs, VEL, axis_accel_noise_shape,
+    axis_input_gain, axis_transition,
 };
 
 /// Standard normal quantile at 0.9995 (two-sided 0.999).
@@ -96,14 +96,9 @@ impl<const A: usize> Scenario<A> {
     /// The CRLB on the relative std of Ŝ_v after `epochs` feedback epochs (regular model).
     fn bound<const N: usize>(&self, epochs: usize) -> [f64; A] {
         let iv = Interval::<N, A>::published(self.dt_s, &[0.0; A], &self.bias);
-        let info = crlb::fisher_information_constant(
-            &iv,
-            &self.observation(),
-            epochs,
-            &self.s_v_true,
-            &self.prior_std(),
-        )
-        .unwrap();
+        let info =
+            crlb::fisher_information_constant(&iv, &self.observation(), epochs, &self.s_v_true, &self.prior_std())
+                .unwrap();
         crlb::relative_std_bound(&info).unwrap()
     }
 }
@@ -170,8 +165,7 @@ impl<const N: usize, const A: usize> Sim<N, A> {
             let o = STATES_PER_AXIS * j;
             f.fixed_view_mut::<3, 3>(o, o)
                 .copy_from(&axis_transition(dt_s, self.sc.bias[j].tau_s));
-            u.fixed_rows_mut::<3>(o)
-                .copy_from(&(axis_input_gain(dt_s) * dv[j]));
+            u.fixed_rows_mut::<3>(o).copy_from(&(axis_input_gain(dt_s) * dv[j]));
             q_b[(o + BIAS, o + BIAS)] = self.sc.bias[j].step_variance_m2s4(dt_s);
             // Axis a's noise reaches navigation axes i and j with weight c_a[i] c_a[j].
             for (a, qa) in q_a_shape.iter_mut().enumerate() {
@@ -220,8 +214,7 @@ impl<const N: usize, const A: usize> Sim<N, A> {
             }
             let mut w = SVector::<f64, N>::zeros();
             for j in 0..A {
-                w[STATES_PER_AXIS * j + BIAS] =
-                    self.sc.bias[j].step_variance_m2s4(t).sqrt() * self.normal();
+                w[STATES_PER_AXIS * j + BIAS] = self.sc.bias[j].step_variance_m2s4(t).sqrt() * self.normal();
             }
             self.x = model.f * self.x + model.u - nu + w;
             iv = Some(model);
@@ -248,11 +241,7 @@ impl<const N: usize, const A: usize> Sim<N, A> {
         (iv, Observation { rows })
     }
 
-    fn record(
-        sc: &Scenario<A>,
-        seed: u64,
-        epochs: usize,
-    ) -> Vec<(Option<Interval<N, A>>, Observation<N>)> {
+    fn record(sc: &Scenario<A>, seed: u64, epochs: usize) -> Vec<(Option<Interval<N, A>>, Observation<N>)> {
         let mut sim = Self::new(sc, seed);
         (0..epochs).map(|_| sim.next()).collect()
     }
@@ -356,9 +345,7 @@ fn bound_follows_a_record_whose_model_changes() {
         ..gps::<2>()
     };
     let (runs, epochs) = (32, 400);
-    let records: Vec<_> = (0..runs)
-        .map(|r| Sim::<6, 2>::record(&sc, 1000 + r, epochs))
-        .collect();
+    let records: Vec<_> = (0..runs).map(|r| Sim::<6, 2>::record(&sc, 1000 + r, epochs)).collect();
     let bound = crlb::fisher_information(
         records[0].iter().map(|(i, o)| (i.as_ref(), o)),
         &sc.s_v_true,
@@ -370,12 +357,9 @@ fn bound_follows_a_record_whose_model_changes() {
     for rec in &records {
         // The schedule of intervals is the same for every seed; only the noise differs.
         assert_eq!(rec[5].0, records[0][5].0);
-        let totals = ml::log_likelihood_and_score(
-            rec.iter().map(|(i, o)| (i.as_ref(), o)),
-            &sc.s_v_true,
-            &sc.prior_std(),
-        )
-        .unwrap();
+        let totals =
+            ml::log_likelihood_and_score(rec.iter().map(|(i, o)| (i.as_ref(), o)), &sc.s_v_true, &sc.prior_std())
+                .unwrap();
         observed.push(totals.information);
         scores.push(totals.score);
     }
@@ -447,9 +431,7 @@ fn score_matches_finite_differences_of_the_likelihood() {
         frozen.step(iv.as_ref(), obs).unwrap();
     }
     assert_eq!(frozen.theta(), theta);
-    assert!(
-        (frozen.totals().log_likelihood - at.log_likelihood).abs() < 1e-9 * at.log_likelihood.abs()
-    );
+    assert!((frozen.totals().log_likelihood - at.log_likelihood).abs() < 1e-9 * at.log_likelihood.abs());
     assert!((frozen.totals().score - at.score).norm() < 1e-9 * at.score.norm());
 }
 
@@ -470,11 +452,7 @@ fn plain_filter_log_likelihood<const N: usize, const A: usize>(
                     ll -= 0.5 * ((2.0 * std::f64::consts::PI * inn.s).ln() + inn.e * inn.e / inn.s);
                 }
             }
-            _ => {
-                kf = Some(vrwcal::kalman::KalmanState::from_first_observation(
-                    obs, prior_std,
-                ))
-            }
+            _ => kf = Some(vrwcal::kalman::KalmanState::from_first_observation(obs, prior_std)),
         }
     }
     ll
@@ -524,9 +502,7 @@ fn ml_handles_two_coupled_axes_with_irregular_timing() {
         ..published::<2>()
     };
     let (runs, epochs) = (4, 2500);
-    let results: Vec<Vec<(f64, f64)>> = (0..runs)
-        .map(|r| run_ml::<6, 2>(&sc, 300 + r, epochs, 2.0))
-        .collect();
+    let results: Vec<Vec<(f64, f64)>> = (0..runs).map(|r| run_ml::<6, 2>(&sc, 300 + r, epochs, 2.0)).collect();
     for a in 0..2 {
         let errors: Vec<f64> = results.iter().map(|r| r[a].0).collect();
         let reported = results.iter().map(|r| r[a].1).sum::<f64>() / runs as f64;
@@ -535,10 +511,7 @@ fn ml_handles_two_coupled_axes_with_irregular_timing() {
             mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
             "axis {a}: mean {mean:.4}, reported {reported:.4}"
         );
-        assert!(
-            reported < 0.1,
-            "axis {a}: reported relative std {reported:.4}"
-        );
+        assert!(reported < 0.1, "axis {a}: reported relative std {reported:.4}");
     }
 }
 
@@ -621,8 +594,5 @@ fn refused_epoch_leaves_the_estimator_unchanged() {
     let (iv, mut obs) = sim.next();
     obs.rows[0].z = f64::NAN;
     assert!(est.step(iv.as_ref(), &obs).is_err());
-    assert_eq!(
-        (est.theta(), est.information(), est.state().clone()),
-        before
-    );
+    assert_eq!((est.theta(), est.information(), est.state().clone()), before);
 }

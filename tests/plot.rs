@@ -78,8 +78,8 @@ fn published_figures() -> Vec<Panel> {
                 .map(|k| {
                     let t = (k + 1) as f64 * dt;
                     let gain = 1.0 / (1.0 + t);
-                    estimate += gain * (s_true - estimate) * dt * 5.0
-                        + s_true * 0.02 * noise.normal() / (1.0 + t).sqrt();
+                    estimate +=
+                        gain * (s_true - estimate) * dt * 5.0 + s_true * 0.02 * noise.normal() / (1.0 + t).sqrt();
                     (t, estimate - s_true)
                 })
                 .collect();
@@ -104,9 +104,7 @@ fn published_figures() -> Vec<Panel> {
         ..Panel::default()
     };
 
-    let n: Vec<f64> = (0..=8)
-        .map(|i| 10f64 * 10f64.powf(i as f64 * 0.5))
-        .collect();
+    let n: Vec<f64> = (0..=8).map(|i| 10f64 * 10f64.powf(i as f64 * 0.5)).collect();
     let method = |label: &str, c: f64, style| Series {
         label: label.into(),
         points: n.iter().map(|&n| (n, c / n.sqrt())).collect(),
@@ -130,11 +128,7 @@ fn published_figures() -> Vec<Panel> {
 
 /// The (width, height) in the IHDR chunk of a PNG file, after checking the PNG signature.
 fn png_size(bytes: &[u8]) -> (u32, u32) {
-    assert!(
-        bytes.len() > 24,
-        "file too short for a PNG: {} bytes",
-        bytes.len()
-    );
+    assert!(bytes.len() > 24, "file too short for a PNG: {} bytes", bytes.len());
     assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "not a PNG signature");
     assert_eq!(&bytes[8..12], &[0, 0, 0, 13], "IHDR length");
     assert_eq!(&bytes[12..16], b"IHDR", "first chunk is not IHDR");

@@ -66,7 +66,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         1 => run_axes::<3, 1>(&args, &scenario),
         2 => run_axes::<6, 2>(&args, &scenario),
         3 => run_axes::<9, 3>(&args, &scenario),
-        n => anyhow::bail!("{}: `model.axes` names {n} axes; 1 to 3 are supported", args.config.display()),
+        n => anyhow::bail!(
+            "{}: `model.axes` names {n} axes; 1 to 3 are supported",
+            args.config.display()
+        ),
     }
 }
 
@@ -115,7 +118,12 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
 
     let bar = super::progress_bar(args.runs as u64, "runs");
     let one_run = |run: usize| -> anyhow::Result<Vec<MethodRun<A>>> {
-        let spec = SimSpec { dt_s, steps: args.steps, s_v_m2s3: truth, seed: run_seed(args.seed, run) };
+        let spec = SimSpec {
+            dt_s,
+            steps: args.steps,
+            s_v_m2s3: truth,
+            seed: run_seed(args.seed, run),
+        };
         let sim = simulate::<N, A>(&cfg, &spec);
         let per_method = methods
             .iter()
@@ -142,14 +150,20 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         let workers: Vec<_> = (0..2)
             .map(|w| scope.spawn(move || (w..args.runs).step_by(2).map(|r| (r, one_run(r))).collect::<Vec<_>>()))
             .collect();
-        workers.into_iter().flat_map(|h| h.join().expect("simulation thread panicked")).collect()
+        workers
+            .into_iter()
+            .flat_map(|h| h.join().expect("simulation thread panicked"))
+            .collect()
     });
     bar.finish_and_clear();
     runs.sort_by_key(|(r, _)| *r);
     let runs: Vec<_> = runs.into_iter().map(|(_, r)| r).collect::<anyhow::Result<_>>()?;
 
     // Regroup by method: samples[m].0[c][run], samples[m].1[run].
-    let mut samples: Samples<A> = methods.iter().map(|_| (vec![Vec::new(); checkpoints.len()], Vec::new())).collect();
+    let mut samples: Samples<A> = methods
+        .iter()
+        .map(|_| (vec![Vec::new(); checkpoints.len()], Vec::new()))
+        .collect();
     for run in &runs {
         for (m, (at, reported)) in run.iter().enumerate() {
             for (c, rel) in at.iter().enumerate() {
@@ -185,13 +199,21 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
                 .enumerate()
                 .map(|(m, method)| Series {
                     label: method.name().into(),
-                    points: checkpoints.iter().enumerate().map(|(c, &k)| (k as f64, mean_std(&samples[m].0[c]).1[j])).collect(),
+                    points: checkpoints
+                        .iter()
+                        .enumerate()
+                        .map(|(c, &k)| (k as f64, mean_std(&samples[m].0[c]).1[j]))
+                        .collect(),
                     style: LineStyle::Solid(m),
                 })
                 .collect();
             series.push(Series {
                 label: "Cramér–Rao bound".into(),
-                points: checkpoints.iter().zip(&bounds).map(|(&k, b)| (k as f64, b[j])).collect(),
+                points: checkpoints
+                    .iter()
+                    .zip(&bounds)
+                    .map(|(&k, b)| (k as f64, b[j]))
+                    .collect(),
                 style: LineStyle::Dashed(7),
             });
             Panel {
@@ -220,7 +242,13 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         println!("{}", serde_json::to_string_pretty(&summary)?);
         return Ok(());
     }
-    println!("{}: {} runs × {} steps, seed {}", args.config.display(), args.runs, args.steps, args.seed);
+    println!(
+        "{}: {} runs × {} steps, seed {}",
+        args.config.display(),
+        args.runs,
+        args.steps,
+        args.seed
+    );
     println!(
         "| method | axis | steps | mean rel. error | std of rel. error | bound | std / bound | mean reported std |"
     );

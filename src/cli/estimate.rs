@@ -42,7 +42,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         1 => run_axes::<3, 1>(&args, &scenario),
         2 => run_axes::<6, 2>(&args, &scenario),
         3 => run_axes::<9, 3>(&args, &scenario),
-        n => anyhow::bail!("{}: `model.axes` names {n} axes; 1 to 3 are supported", args.config.display()),
+        n => anyhow::bail!(
+            "{}: `model.axes` names {n} axes; 1 to 3 are supported",
+            args.config.display()
+        ),
     }
 }
 
@@ -55,7 +58,12 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     );
     let data = crate::csvio::read::<A>(&args.input, &cfg.axes)?;
     if data.len() < 4 {
-        return Err(crate::csvio::CsvError::TooShort { path: args.input.clone(), rows: data.len(), needed: 4 }.into());
+        return Err(crate::csvio::CsvError::TooShort {
+            path: args.input.clone(),
+            rows: data.len(),
+            needed: 4,
+        }
+        .into());
     }
     let mut est = build::<N, A>(args.method, &cfg.setup());
     let bar = super::progress_bar(data.len() as u64, "epochs");
@@ -76,8 +84,16 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        println!("{} epochs from {}, method {}", data.len(), args.input.display(), args.method);
-        println!("{:<6} {:>14} {:>14} {:>16}", "axis", "S_v (m²/s³)", "std (m²/s³)", "VRW (m/s/√h)");
+        println!(
+            "{} epochs from {}, method {}",
+            data.len(),
+            args.input.display(),
+            args.method
+        );
+        println!(
+            "{:<6} {:>14} {:>14} {:>16}",
+            "axis", "S_v (m²/s³)", "std (m²/s³)", "VRW (m/s/√h)"
+        );
         for (j, e) in s.iter().enumerate() {
             println!(
                 "{:<6} {:>14.4e} {:>14.4e} {:>16.4e}",

@@ -45,13 +45,19 @@ pub struct Args {
 /// Runs `vrwcal simulate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs >= 1, "--runs must be at least 1");
-    anyhow::ensure!(args.steps >= 10, "--steps must be at least 10 (the estimators need several epochs)");
+    anyhow::ensure!(
+        args.steps >= 10,
+        "--steps must be at least 10 (the estimators need several epochs)"
+    );
     let scenario = Scenario::load(&args.config)?;
     match scenario.axis_count() {
         1 => run_axes::<3, 1>(&args, &scenario),
         2 => run_axes::<6, 2>(&args, &scenario),
         3 => run_axes::<9, 3>(&args, &scenario),
-        n => anyhow::bail!("{}: `model.axes` names {n} axes; 1 to 3 are supported", args.config.display()),
+        n => anyhow::bail!(
+            "{}: `model.axes` names {n} axes; 1 to 3 are supported",
+            args.config.display()
+        ),
     }
 }
 
@@ -91,7 +97,12 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     let stride = args.steps.div_ceil(5000).max(1);
     let burn_in = args.steps / 10;
 
-    let spec = |run: usize| SimSpec { dt_s, steps: args.steps, s_v_m2s3: truth, seed: run_seed(args.seed, run) };
+    let spec = |run: usize| SimSpec {
+        dt_s,
+        steps: args.steps,
+        s_v_m2s3: truth,
+        seed: run_seed(args.seed, run),
+    };
     if let Some(path) = &args.export_csv {
         let data: Dataset<A> = simulate::<N, A>(&cfg, &spec(0)).data;
         crate::csvio::write(path, &cfg.axes, &data)?;
@@ -101,7 +112,11 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     let one_run = |run: usize| -> anyhow::Result<RunResult<A>> {
         let sim = simulate::<N, A>(&cfg, &spec(run));
         let mut est = build::<N, A>(args.method, &cfg.setup());
-        let mut res = RunResult { s_v: Vec::new(), inside: vec![(0, 0); N], errors: (run == 0).then(Vec::new) };
+        let mut res = RunResult {
+            s_v: Vec::new(),
+            inside: vec![(0, 0); N],
+            errors: (run == 0).then(Vec::new),
+        };
         sim.data
             .feed(&cfg, est.as_mut(), |k, e| {
                 let st = e.state();
@@ -129,7 +144,10 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         let workers: Vec<_> = (0..2)
             .map(|w| scope.spawn(move || (w..args.runs).step_by(2).map(|r| (r, one_run(r))).collect::<Vec<_>>()))
             .collect();
-        let mut all: Vec<_> = workers.into_iter().flat_map(|h| h.join().expect("simulation thread panicked")).collect();
+        let mut all: Vec<_> = workers
+            .into_iter()
+            .flat_map(|h| h.join().expect("simulation thread panicked"))
+            .collect();
         all.sort_by_key(|(r, _)| *r);
         all.into_iter().map(|(_, r)| r).collect::<anyhow::Result<Vec<_>>>()
     })?;
@@ -137,20 +155,34 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
 
     let axes = &cfg.axes;
     let per_axis = |v: [f64; A]| -> BTreeMap<String, f64> { axes.iter().cloned().zip(v).collect() };
-    let finals: Vec<[f64; A]> = results.iter().map(|r| r.s_v.last().expect("at least one step").1).collect();
-    let final_std: Vec<[f64; A]> = results.iter().map(|r| r.s_v.last().expect("at least one step").2).collect();
-    let rel: Vec<[f64; A]> = finals.iter().map(|f| std::array::from_fn(|j| f[j] / truth[j] - 1.0)).collect();
+    let finals: Vec<[f64; A]> = results
+        .iter()
+        .map(|r| r.s_v.last().expect("at least one step").1)
+        .collect();
+    let final_std: Vec<[f64; A]> = results
+        .iter()
+        .map(|r| r.s_v.last().expect("at least one step").2)
+        .collect();
+    let rel: Vec<[f64; A]> = finals
+        .iter()
+        .map(|f| std::array::from_fn(|j| f[j] / truth[j] - 1.0))
+        .collect();
     let (mean, std) = mean_std(&rel);
-    let state_names: Vec<String> =
-        (0..N).map(|i| format!("{}{}", ["p", "v", "b"][i % STATES_PER_AXIS], axes[i / STATES_PER_AXIS])).collect();
+    let state_names: Vec<String> = (0..N)
+        .map(|i| format!("{}{}", ["p", "v", "b"][i % STATES_PER_AXIS], axes[i / STATES_PER_AXIS]))
+        .collect();
     let inside_by_state: Vec<f64> = (0..N)
         .map(|i| {
-            let (n, k) = results.iter().fold((0, 0), |(n, k), r| (n + r.inside[i].0, k + r.inside[i].1));
+            let (n, k) = results
+                .iter()
+                .fold((0, 0), |(n, k), r| (n + r.inside[i].0, k + r.inside[i].1));
             k as f64 / n.max(1) as f64
         })
         .collect();
     let inside_axis: [f64; A] = std::array::from_fn(|j| {
-        (0..STATES_PER_AXIS).map(|s| inside_by_state[STATES_PER_AXIS * j + s]).fold(f64::INFINITY, f64::min)
+        (0..STATES_PER_AXIS)
+            .map(|s| inside_by_state[STATES_PER_AXIS * j + s])
+            .fold(f64::INFINITY, f64::min)
     });
 
     write_trajectories(&args.out, axes, &results)?;
@@ -167,14 +199,24 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         rel_error_mean: per_axis(mean),
         rel_error_std: per_axis(std),
         inside_3sigma: per_axis(inside_axis),
-        inside_3sigma_by_state: state_names.iter().cloned().zip(inside_by_state.iter().copied()).collect(),
+        inside_3sigma_by_state: state_names
+            .iter()
+            .cloned()
+            .zip(inside_by_state.iter().copied())
+            .collect(),
         out_dir: args.out.clone(),
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
-        println!("{} runs × {} steps, method {}, seed {}", args.runs, args.steps, args.method, args.seed);
-        println!("{:<6} {:>12} {:>14} {:>14} {:>10}", "axis", "truth", "rel err mean", "rel err std", "in ±3σ");
+        println!(
+            "{} runs × {} steps, method {}, seed {}",
+            args.runs, args.steps, args.method, args.seed
+        );
+        println!(
+            "{:<6} {:>12} {:>14} {:>14} {:>10}",
+            "axis", "truth", "rel err mean", "rel err std", "in ±3σ"
+        );
         for j in 0..A {
             println!(
                 "{:<6} {:>12.4e} {:>14.4} {:>14.4} {:>10.4}",
@@ -242,12 +284,20 @@ fn draw_figures<const A: usize>(
             },
             Series {
                 label: "+3σ".into(),
-                points: errors.iter().enumerate().map(|(k, (_, s))| (t(k), 3.0 * s[i])).collect(),
+                points: errors
+                    .iter()
+                    .enumerate()
+                    .map(|(k, (_, s))| (t(k), 3.0 * s[i]))
+                    .collect(),
                 style: LineStyle::Dashed(1),
             },
             Series {
                 label: "−3σ".into(),
-                points: errors.iter().enumerate().map(|(k, (_, s))| (t(k), -3.0 * s[i])).collect(),
+                points: errors
+                    .iter()
+                    .enumerate()
+                    .map(|(k, (_, s))| (t(k), -3.0 * s[i]))
+                    .collect(),
                 style: LineStyle::Dashed(1),
             },
         ],
@@ -258,7 +308,9 @@ fn draw_figures<const A: usize>(
         (1, "velocity_error.png", "velocity", "m/s"),
         (2, "bias_error.png", "bias", "m/s²"),
     ] {
-        let panels: Vec<Panel> = (0..A).map(|j| state_panel(STATES_PER_AXIS * j + offset, what, unit)).collect();
+        let panels: Vec<Panel> = (0..A)
+            .map(|j| state_panel(STATES_PER_AXIS * j + offset, what, unit))
+            .collect();
         let path = out.join(file);
         crate::plot::draw_png(&path, &panels, 1000, 320).with_context(|| format!("cannot draw {}", path.display()))?;
     }
@@ -267,7 +319,11 @@ fn draw_figures<const A: usize>(
     let clip = |e: f64, j: usize| e.clamp(-4.0 * truth[j], 4.0 * truth[j]);
     let panels: Vec<Panel> = (0..A)
         .map(|j| Panel {
-            title: format!("S_v,{} estimation error, {} Monte Carlo runs (clipped at ±4 S_v)", axes[j], results.len()),
+            title: format!(
+                "S_v,{} estimation error, {} Monte Carlo runs (clipped at ±4 S_v)",
+                axes[j],
+                results.len()
+            ),
             x_label: "time (s)".into(),
             y_label: "Ŝ_v − S_v (m²/s³)".into(),
             log_x: false,
@@ -277,7 +333,11 @@ fn draw_figures<const A: usize>(
                 .enumerate()
                 .map(|(run, r)| Series {
                     label: format!("run {run}"),
-                    points: r.s_v.iter().map(|(k, s, _)| (t(*k), clip(s[j] - truth[j], j))).collect(),
+                    points: r
+                        .s_v
+                        .iter()
+                        .map(|(k, s, _)| (t(*k), clip(s[j] - truth[j], j)))
+                        .collect(),
                     style: LineStyle::Thin(run),
                 })
                 .collect(),

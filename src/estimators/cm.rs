@@ -232,7 +232,10 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
         let mut rank = 0;
         for p in 2..=N + 1 {
             let epochs: Vec<_> = (0..p)
-                .map(|i| StackedEpoch { interval: (i > 0).then(|| interval.clone()), obs: obs.clone() })
+                .map(|i| StackedEpoch {
+                    interval: (i > 0).then(|| interval.clone()),
+                    obs: obs.clone(),
+                })
                 .collect();
             let rows: usize = epochs.iter().map(|e| e.obs.rows.len()).sum();
             if rows < N {
@@ -244,7 +247,11 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
                 return Ok(p);
             }
         }
-        Err(EstimateError::NotObservable { states: N, rank, max_stack: N + 1 })
+        Err(EstimateError::NotObservable {
+            states: N,
+            rank,
+            max_stack: N + 1,
+        })
     }
 
     /// Makes sure the cached model-only part matches the current `p + 1` epochs; false when the
@@ -252,16 +259,20 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
     fn refresh_z_model(&mut self) -> bool {
         let same = self.z_model.as_ref().is_some_and(|(key, _)| {
             key.len() == self.stack.len()
-                && key.iter().zip(&self.stack).all(|((iv, ob), e)| {
-                    same_model(iv.as_ref(), e.interval.as_ref()) && ob.same_geometry(&e.obs)
-                })
+                && key
+                    .iter()
+                    .zip(&self.stack)
+                    .all(|((iv, ob), e)| same_model(iv.as_ref(), e.interval.as_ref()) && ob.same_geometry(&e.obs))
         });
         if same {
             return true;
         }
         let stack = self.stack.make_contiguous();
         self.z_model = build_z_model(stack).map(|built| {
-            let key = stack.iter().map(|e| (e.interval.as_ref().map(Interval::without_input), e.obs.clone())).collect();
+            let key = stack
+                .iter()
+                .map(|e| (e.interval.as_ref().map(Interval::without_input), e.obs.clone()))
+                .collect();
             (key, built)
         });
         self.z_model.is_some()
@@ -293,7 +304,10 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
         };
         let newer_state = SVector::<f64, N>::from_iterator(x.iter().copied());
         if let (Some(older_state), true) = (self.prev_window_state, full) {
-            let first = stack[1].interval.as_ref().expect("every epoch after the first has an interval");
+            let first = stack[1]
+                .interval
+                .as_ref()
+                .expect("every epoch after the first has an interval");
             // 𝒵_k = M_o⁺ Y_k − F M_o⁺ Y_{k−1} − G Δṽ
             let z = newer_state - first.f * older_state - first.u;
             self.absorb(z);
@@ -355,7 +369,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for CovarianceMatching<N
             self.prev_window_state = None;
             self.recent.clear();
         }
-        self.stack.push_back(StackedEpoch { interval: interval.cloned(), obs: obs.clone() });
+        self.stack.push_back(StackedEpoch {
+            interval: interval.cloned(),
+            obs: obs.clone(),
+        });
         if let Some(p) = self.p {
             while self.stack.len() > p + 1 {
                 self.stack.pop_front();
@@ -383,7 +400,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for CovarianceMatching<N
             .and_then(|s| self.raw_covariance(&s))
             .map(|c| SVector::<f64, A>::from_fn(|a, _| c[(a, a)].max(0.0).sqrt()))
             .unwrap_or(SVector::repeat(f64::INFINITY));
-        std::array::from_fn(|a| SvEstimate { s_v_m2s3: self.s_v_in_use[a], std_m2s3: std[a] })
+        std::array::from_fn(|a| SvEstimate {
+            s_v_m2s3: self.s_v_in_use[a],
+            std_m2s3: std[a],
+        })
     }
 
     fn state(&self) -> &KalmanState<N> {
@@ -404,7 +424,12 @@ fn stacked_observability<const N: usize, const A: usize>(window: &[StackedEpoch<
     let mut row = rows;
     for (i, e) in window.iter().enumerate() {
         if i > 0 {
-            phi = e.interval.as_ref().expect("every epoch after a window's first has an interval").f * phi;
+            phi = e
+                .interval
+                .as_ref()
+                .expect("every epoch after a window's first has an interval")
+                .f
+                * phi;
         }
         row -= e.obs.rows.len();
         for (r, ob) in e.obs.rows.iter().enumerate() {
@@ -423,7 +448,10 @@ fn stacked_known_input<const N: usize, const A: usize>(window: &[StackedEpoch<N,
     let mut row = rows;
     for (i, e) in window.iter().enumerate() {
         if i > 0 {
-            let iv = e.interval.as_ref().expect("every epoch after a window's first has an interval");
+            let iv = e
+                .interval
+                .as_ref()
+                .expect("every epoch after a window's first has an interval");
             d = iv.f * d + iv.u;
         }
         row -= e.obs.rows.len();
@@ -445,7 +473,11 @@ fn same_model<const N: usize, const A: usize>(a: Option<&Interval<N, A>>, b: Opt
 
 /// The measured values of `window`, stacked newest first like [`stacked_observability`].
 fn stacked_values<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) -> DVector<f64> {
-    let values: Vec<f64> = window.iter().rev().flat_map(|e| e.obs.rows.iter().map(|r| r.z)).collect();
+    let values: Vec<f64> = window
+        .iter()
+        .rev()
+        .flat_map(|e| e.obs.rows.iter().map(|r| r.z))
+        .collect();
     DVector::from_vec(values)
 }
 
@@ -466,7 +498,11 @@ fn window_maps<const N: usize, const A: usize>(window: &[StackedEpoch<N, A>]) ->
         return None;
     }
     let rows = m_o.nrows();
-    let m_pinv = { let tol = RANK_RTOL * m_o.norm(); m_o.pseudo_inverse(tol) }.ok()?;
+    let m_pinv = {
+        let tol = RANK_RTOL * m_o.norm();
+        m_o.pseudo_inverse(tol)
+    }
+    .ok()?;
     let offsets = row_offsets(window);
     // Process noise of the interval into window epoch j (j ≥ 1) reaches epoch i ≥ j through
     // Φ(i, j) = F_i ⋯ F_{j+1}.
@@ -544,7 +580,12 @@ fn build_z_model<const N: usize, const A: usize>(stack: &[StackedEpoch<N, A>]) -
     }
     let m_dot_d = std::array::from_fn(|a| m[a].dot(&d));
     let gram = SMatrix::<f64, A, A>::from_fn(|a, b| m[a].dot(&m[b]));
-    Some(ZModel { newer, m, m_dot_d, gram })
+    Some(ZModel {
+        newer,
+        m,
+        m_dot_d,
+        gram,
+    })
 }
 
 #[cfg(test)]
@@ -578,9 +619,14 @@ mod tests {
         assert_eq!(CovarianceMatching::<3, 1>::find_stack_depth(&iv, &pv).unwrap(), 2);
         assert_eq!(CovarianceMatching::<3, 1>::find_stack_depth(&iv, &p).unwrap(), 3);
         // Velocity alone never determines position.
-        let v = Observation { rows: vec![crate::model::ScalarObs::of_state(1, 0.0, R_VEL)] };
+        let v = Observation {
+            rows: vec![crate::model::ScalarObs::of_state(1, 0.0, R_VEL)],
+        };
         let err = CovarianceMatching::<3, 1>::find_stack_depth(&iv, &v).unwrap_err();
-        assert!(matches!(err, EstimateError::NotObservable { states: 3, rank: 2, .. }), "{err}");
+        assert!(
+            matches!(err, EstimateError::NotObservable { states: 3, rank: 2, .. }),
+            "{err}"
+        );
     }
 
     #[test]
@@ -595,7 +641,10 @@ mod tests {
                 assert!((m_o[(r, c)] - row[c]).abs() < 1e-15);
             }
         }
-        assert_eq!(m_o.fixed_view::<2, 3>(2, 0), nalgebra::Matrix2x3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0));
+        assert_eq!(
+            m_o.fixed_view::<2, 3>(2, 0),
+            nalgebra::Matrix2x3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+        );
         assert_eq!(m_o.rank(1e-12), STATES_PER_AXIS);
     }
 
@@ -619,7 +668,12 @@ mod tests {
         let A2 = F * pinv * m_v - Matrix3::identity();
         let q = crate::model::axis_accel_noise_shape(T);
         let m_expected = A1 * q * A1.transpose() + A2 * q * A2.transpose();
-        assert!((zm.m[0] - m_expected).norm() <= 1e-9 * m_expected.norm(), "{} vs {}", zm.m[0], m_expected);
+        assert!(
+            (zm.m[0] - m_expected).norm() <= 1e-9 * m_expected.norm(),
+            "{} vs {}",
+            zm.m[0],
+            m_expected
+        );
 
         let R = nalgebra::Matrix2::new(R_POS, 0.0, 0.0, R_VEL);
         let top = pinv.fixed_view::<3, 2>(0, 0).into_owned();

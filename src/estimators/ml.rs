@@ -158,23 +158,14 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         self.kf.predict_interval(iv, s_v);
         let F = &iv.f;
         let Ft = F.transpose();
-        for ((dx, dp), (shape, s)) in self
-            .dx
-            .iter_mut()
-            .zip(&mut self.dp)
-            .zip(iv.q_a_shape.iter().zip(s_v))
-        {
+        for ((dx, dp), (shape, s)) in self.dx.iter_mut().zip(&mut self.dp).zip(iv.q_a_shape.iter().zip(s_v)) {
             *dx = F * *dx;
             *dp = symmetric(F * *dp * Ft + shape * *s);
         }
     }
 
     /// One scalar row: the likelihood terms it adds, then the filter and sensitivity updates.
-    fn update(
-        &mut self,
-        obs: &ScalarObs<N>,
-        row: usize,
-    ) -> Result<LikelihoodAndScore<A>, FilterError> {
+    fn update(&mut self, obs: &ScalarObs<N>, row: usize) -> Result<LikelihoodAndScore<A>, FilterError> {
         let h = &obs.h;
         let ph = self.kf.p * h;
         let s = h.dot(&ph) + obs.r;
@@ -201,10 +192,8 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
             let dK = (w[a] - K * ds[a]) / s;
             self.dx[a] += K * de[a] + dK * e;
             // (I − K hᵀ) P'_a (I − K hᵀ)ᵀ = P'_a − K wᵀ − w Kᵀ + s'_a K Kᵀ with w = P'_a h.
-            self.dp[a] = symmetric(
-                self.dp[a] - K * w[a].transpose() - w[a] * K.transpose()
-                    + K * K.transpose() * ds[a],
-            );
+            self.dp[a] =
+                symmetric(self.dp[a] - K * w[a].transpose() - w[a] * K.transpose() + K * K.transpose() * ds[a]);
         }
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())
@@ -267,8 +256,7 @@ impl<const N: usize, const A: usize> MaximumLikelihood<N, A> {
     /// fixed Ŝ_v).
     pub fn with_options(setup: &Setup<N, A>, options: MlOptions) -> Self {
         let theta = SVector::<f64, A>::from_fn(|a, _| clamp_theta(setup.initial_s_v_m2s3[a].ln()));
-        let prior_info =
-            SMatrix::<f64, A, A>::identity() / (options.prior_std_ln_s * options.prior_std_ln_s);
+        let prior_info = SMatrix::<f64, A, A>::identity() / (options.prior_std_ln_s * options.prior_std_ln_s);
         Self {
             options,
             prior_std: setup.prior_std,
@@ -325,11 +313,7 @@ impl<const N: usize, const A: usize> MaximumLikelihood<N, A> {
             // ∂/∂θ = S ∂/∂S, so Δ is the relative Gauss–Newton step in S; a step past zero is a
             // full clamped step down.
             let ratio = 1.0 + step[a];
-            let d_theta = if ratio > 0.0 {
-                ratio.ln().clamp(-max, max)
-            } else {
-                -max
-            };
+            let d_theta = if ratio > 0.0 { ratio.ln().clamp(-max, max) } else { -max };
             self.theta[a] = clamp_theta(self.theta[a] + d_theta);
         }
     }
@@ -343,11 +327,7 @@ fn clamp_theta(theta: f64) -> f64 {
 }
 
 impl<const N: usize, const A: usize> VrwEstimator<N, A> for MaximumLikelihood<N, A> {
-    fn step(
-        &mut self,
-        interval: Option<&Interval<N, A>>,
-        obs: &Observation<N>,
-    ) -> Result<(), EstimateError> {
+    fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
         let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
             self.filter = Some(SensitivityFilter::first(obs, &self.prior_std));
             return Ok(());
@@ -383,11 +363,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for MaximumLikelihood<N,
     }
 
     fn state(&self) -> &KalmanState<N> {
-        &self
-            .filter
-            .as_ref()
-            .expect("state() is called after the first step")
-            .kf
+        &self.filter.as_ref().expect("state() is called after the first step").kf
     }
 
     fn method(&self) -> Method {

@@ -104,7 +104,10 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
 }
 
 /// Builds the estimator for `method`.
-pub fn build<const N: usize, const A: usize>(method: Method, setup: &Setup<N, A>) -> Box<dyn VrwEstimator<N, A> + Send> {
+pub fn build<const N: usize, const A: usize>(
+    method: Method,
+    setup: &Setup<N, A>,
+) -> Box<dyn VrwEstimator<N, A> + Send> {
     match method {
         Method::Cm => Box::new(cm::CovarianceMatching::new(setup)),
         Method::Ml => Box::new(ml::MaximumLikelihood::new(setup)),
