@@ -32,9 +32,10 @@ use vrwcal::config::{Checked, Scenario};
 use vrwcal::estimators::{Method, build};
 use vrwcal::ingest::assemble::{Action, Assembler, NoiseOverride};
 use vrwcal::ingest::config::IngestConfig;
+use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
-use vrwcal::ingest::strapdown::{STANDARD_GRAVITY_MPS2, quaternion_from_euler, rotation_from_quaternion};
+use vrwcal::ingest::strapdown::{STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
 use vrwcal::tlog::{TlogItem, TlogReader, TlogWriter};
 
 const UNIX_START_US: u64 = 1_700_000_000_000_000;
@@ -101,7 +102,7 @@ fn generate(duration_s: f64, imu_hz: f64) -> (Vec<u8>, u64) {
         let t_us = (t * 1e6).round() as u64;
         let (p, v, a) = trajectory(t);
         let tilt = 10f64.to_radians();
-        let q = quaternion_from_euler(
+        let q = quaternion_from_euler_zyx(
             tilt * (2.0 * std::f64::consts::PI * t / 20.0).sin(),
             tilt * (2.0 * std::f64::consts::PI * t / 27.0 + 0.5).sin(),
             20f64.to_radians() + 3f64.to_radians() * t,

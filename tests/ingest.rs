@@ -8,11 +8,10 @@ use nalgebra::{Matrix3, SVector, Vector3};
 use vrwcal::config::Scenario;
 use vrwcal::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride, RestartReason};
 use vrwcal::ingest::config::IngestConfig;
+use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
-use vrwcal::ingest::strapdown::{
-    IntervalAccumulator, STANDARD_GRAVITY_MPS2, quaternion_from_euler, rotation_from_quaternion,
-};
+use vrwcal::ingest::strapdown::{IntervalAccumulator, STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
 use vrwcal::model::{BiasModel, Interval};
 use vrwcal::params::{Autopilot, AxisRule, EkfConfig, ParamsError, ekf_param};
 
@@ -88,7 +87,7 @@ fn isotropic_noise_is_heading_and_tilt_invariant() {
     let t_s = 0.2;
     let mut acc = IntervalAccumulator::new(G);
     for (i, (start, dt)) in uneven_pieces(t_s, 40).into_iter().enumerate() {
-        let q = quaternion_from_euler(0.3 + 0.01 * i as f64, -0.2, 1.0 + 0.05 * i as f64);
+        let q = quaternion_from_euler_zyx(0.3 + 0.01 * i as f64, -0.2, 1.0 + 0.05 * i as f64);
         acc.add_piece(start, dt, &Vector3::zeros(), &rotation_from_quaternion(q));
     }
     let iv = acc.finish(t_s, &bias3());
@@ -102,7 +101,7 @@ fn isotropic_noise_is_heading_and_tilt_invariant() {
 fn constant_acceleration_integrates_exactly() {
     let t_s = 0.3;
     let a_ned = Vector3::new(1.5, -2.0, 0.25);
-    let r = rotation_from_quaternion(quaternion_from_euler(0.2, -0.1, 2.5));
+    let r = rotation_from_quaternion(quaternion_from_euler_zyx(0.2, -0.1, 2.5));
     // Specific force that produces `a_ned` at this attitude: f = Rᵀ (a − g).
     let f_body = r.transpose() * (a_ned - Vector3::new(0.0, 0.0, G));
     let mut acc = IntervalAccumulator::new(G);
@@ -143,7 +142,7 @@ fn piecewise_acceleration_integrates_to_its_closed_form() {
 fn rotated_frame_maps_body_axes_to_ned() {
     // Heading east (yaw 90°): body x is NED east, body y is NED south (−north).
     let t_s = 0.2;
-    let r = rotation_from_quaternion(quaternion_from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2));
+    let r = rotation_from_quaternion(quaternion_from_euler_zyx(0.0, 0.0, std::f64::consts::FRAC_PI_2));
     let mut acc = IntervalAccumulator::new(G);
     for (start, dt) in uneven_pieces(t_s, 10) {
         acc.add_piece(start, dt, &Vector3::new(1.0, 0.0, -G), &r);
@@ -166,7 +165,7 @@ fn noise_shape_matches_direct_sum_with_rotating_attitude() {
     let mut acc = IntervalAccumulator::new(G);
     let mut direct = [nalgebra::SMatrix::<f64, 9, 9>::zeros(); 3];
     for (i, (start, dt)) in pieces.iter().enumerate() {
-        let r = rotation_from_quaternion(quaternion_from_euler(0.4 * i as f64, 0.1, -0.3 * i as f64));
+        let r = rotation_from_quaternion(quaternion_from_euler_zyx(0.4 * i as f64, 0.1, -0.3 * i as f64));
         acc.add_piece(*start, *dt, &Vector3::zeros(), &r);
         let m = start + dt / 2.0;
         for (l, d) in direct.iter_mut().enumerate() {
@@ -191,7 +190,7 @@ fn noise_shape_matches_direct_sum_with_rotating_attitude() {
 fn gravity_is_removed_at_rest_at_any_attitude() {
     let t_s = 0.2;
     for (roll, pitch, yaw) in [(0.0, 0.0, 0.0), (0.3, -0.2, 2.0), (-1.2, 0.7, -2.9)] {
-        let r = rotation_from_quaternion(quaternion_from_euler(roll, pitch, yaw));
+        let r = rotation_from_quaternion(quaternion_from_euler_zyx(roll, pitch, yaw));
         let f = r.transpose() * Vector3::new(0.0, 0.0, -G);
         let mut acc = IntervalAccumulator::new(G);
         for (start, dt) in uneven_pieces(t_s, 40) {

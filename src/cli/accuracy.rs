@@ -62,15 +62,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs >= 2, "--runs must be at least 2 to measure a spread");
     anyhow::ensure!(args.steps >= 100, "--steps must be at least 100");
     let scenario = Scenario::load(&args.config)?;
-    match scenario.axis_count() {
-        1 => run_axes::<3, 1>(&args, &scenario),
-        2 => run_axes::<6, 2>(&args, &scenario),
-        3 => run_axes::<9, 3>(&args, &scenario),
-        n => anyhow::bail!(
-            "{}: `model.axes` names {n} axes; 1 to 3 are supported",
-            args.config.display()
-        ),
-    }
+    for_axis_count!(scenario.axis_count(), args.config, run_axes(&args, &scenario))
 }
 
 /// Run lengths at which the estimates are sampled: halvings of `steps` down to 100 epochs.

@@ -38,15 +38,7 @@ struct Summary {
 /// Runs `vrwcal estimate`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let scenario = Scenario::load(&args.config)?;
-    match scenario.axis_count() {
-        1 => run_axes::<3, 1>(&args, &scenario),
-        2 => run_axes::<6, 2>(&args, &scenario),
-        3 => run_axes::<9, 3>(&args, &scenario),
-        n => anyhow::bail!(
-            "{}: `model.axes` names {n} axes; 1 to 3 are supported",
-            args.config.display()
-        ),
-    }
+    for_axis_count!(scenario.axis_count(), args.config, run_axes(&args, &scenario))
 }
 
 fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) -> anyhow::Result<()> {

@@ -1,6 +1,19 @@
 //! The subcommands of the `vrwcal` binary. Each module owns one subcommand: its arguments (whose
 //! `///` docs are the help text) and its `run`.
 
+/// Calls `$run::<N, A>($args…)` with the state and axis counts of a scenario with `$axes` axes
+/// (1 to 3), or fails naming the config file `$path`.
+macro_rules! for_axis_count {
+    ($axes:expr, $path:expr, $run:ident($($arg:expr),* $(,)?)) => {
+        match $axes {
+            1 => $run::<3, 1>($($arg),*),
+            2 => $run::<6, 2>($($arg),*),
+            3 => $run::<9, 3>($($arg),*),
+            n => anyhow::bail!("{}: `model.axes` names {n} axes; 1 to 3 are supported", $path.display()),
+        }
+    };
+}
+
 pub mod accuracy;
 pub mod estimate;
 pub mod replay;

@@ -27,7 +27,7 @@ use mavlink::dialects::ardupilotmega::{HighresImuUpdatedFlags, MavFrame, MavMess
 use crate::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 
 /// Standard gravity used by ArduPilot to convert m/s² to milli-g (AP_Math `GRAVITY_MSS`), m/s².
-pub const GRAVITY_MSS: f64 = 9.80665;
+pub const GRAVITY_MSS: f64 = crate::ingest::strapdown::STANDARD_GRAVITY_MPS2;
 /// One milli-g in m/s².
 pub const MILLI_G_MPS2: f64 = GRAVITY_MSS / 1000.0;
 /// `time_usec` values at or above this (µs, ≈ 31.7 years of uptime) are Unix time, not boot time;

@@ -96,20 +96,6 @@ pub fn rotation_from_quaternion(q: [f64; 4]) -> Matrix3<f64> {
     )
 }
 
-/// The unit quaternion (w, x, y, z) of a 3-2-1 (yaw ψ, pitch θ, roll φ) Euler sequence in
-/// radians, body → NED, as MAVLink's ATTITUDE message gives it.
-pub fn quaternion_from_euler(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [f64; 4] {
-    let (sr, cr) = (roll_rad / 2.0).sin_cos();
-    let (sp, cp) = (pitch_rad / 2.0).sin_cos();
-    let (sy, cy) = (yaw_rad / 2.0).sin_cos();
-    [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
-}
-
 /// Spherical linear interpolation from unit quaternion `q0` (at `t = 0`) to `q1` (at `t = 1`)
 /// along the shorter arc (q and −q are the same rotation); normalised linear interpolation when
 /// the two are within 1.8° of each other, where slerp's formula loses precision.
@@ -421,10 +407,11 @@ impl IntervalAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ingest::decode::quaternion_from_euler_zyx;
 
     #[test]
     fn quaternion_rotation_is_orthonormal_and_matches_euler_yaw() {
-        let q = quaternion_from_euler(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let q = quaternion_from_euler_zyx(0.0, 0.0, std::f64::consts::FRAC_PI_2);
         let r = rotation_from_quaternion(q);
         // Yaw 90°: body forward (x) points east.
         assert!((r * Vector3::x() - Vector3::y()).norm() < 1e-15);
@@ -436,10 +423,10 @@ mod tests {
 
     #[test]
     fn slerp_halfway_is_half_the_angle_and_takes_the_short_arc() {
-        let q0 = quaternion_from_euler(0.0, 0.0, 0.0);
-        let q1 = quaternion_from_euler(0.0, 0.0, 1.0);
+        let q0 = quaternion_from_euler_zyx(0.0, 0.0, 0.0);
+        let q1 = quaternion_from_euler_zyx(0.0, 0.0, 1.0);
         let h = slerp(q0, q1, 0.5);
-        let e = quaternion_from_euler(0.0, 0.0, 0.5);
+        let e = quaternion_from_euler_zyx(0.0, 0.0, 0.5);
         assert!(h.iter().zip(&e).all(|(a, b)| (a - b).abs() < 1e-12), "{h:?}");
         // −q1 is the same rotation: the result must be too.
         let h2 = slerp(q0, q1.map(|v| -v), 0.5);
@@ -450,20 +437,20 @@ mod tests {
     fn attitude_track_interpolates_holds_and_refuses_stale() {
         let mut tr = AttitudeTrack::new(16);
         assert_eq!(
-            tr.insert(1_000_000, quaternion_from_euler(0.0, 0.0, 0.0)),
+            tr.insert(1_000_000, quaternion_from_euler_zyx(0.0, 0.0, 0.0)),
             AttitudeInsert::Stored
         );
         assert_eq!(
-            tr.insert(1_100_000, quaternion_from_euler(0.0, 0.0, 0.2)),
+            tr.insert(1_100_000, quaternion_from_euler_zyx(0.0, 0.0, 0.2)),
             AttitudeInsert::Stored
         );
         assert_eq!(
-            tr.insert(1_100_000, quaternion_from_euler(0.0, 0.0, 0.2)),
+            tr.insert(1_100_000, quaternion_from_euler_zyx(0.0, 0.0, 0.2)),
             AttitudeInsert::Duplicate
         );
         assert_eq!(tr.insert(1_050_000, [f64::NAN, 0.0, 0.0, 0.0]), AttitudeInsert::Invalid);
         let q = tr.quaternion_at(1_050_000, 100_000).unwrap();
-        let e = quaternion_from_euler(0.0, 0.0, 0.1);
+        let e = quaternion_from_euler_zyx(0.0, 0.0, 0.1);
         assert!(q.iter().zip(&e).all(|(a, b)| (a - b).abs() < 1e-12));
         assert!(tr.quaternion_at(1_150_000, 100_000).is_ok());
         assert!(matches!(
