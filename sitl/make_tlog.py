@@ -67,6 +67,8 @@ def parse_args(argv):
     p.add_argument("--mavlink2", action="store_true", help="MAVLink 2 frames (default MAVLink 1)")
     p.add_argument("--origin", type=float, nargs=3, default=[30.2672, -97.7431, 150.0],
                    metavar=("LAT_DEG", "LON_DEG", "ALT_M"))
+    p.add_argument("--gps-unix-time", action="store_true",
+                   help="stamp GPS_RAW_INT.time_usec in Unix time (MAVLink allows either)")
     p.add_argument("--unix-start-s", type=float, default=1_700_000_000.0,
                    help="Unix time of boot (s); record timestamps are this + boot time")
     p.add_argument("--boot-offset-s", type=float, default=10.0,
@@ -254,7 +256,8 @@ def main(argv=None):
             if a.feedback == "gps":
                 ext = dict(alt_ellipsoid=int(alt_mm[i]), h_acc=pos_mm, v_acc=pos_mm, vel_acc=vel_mms) \
                     if a.mavlink2 else {}
-                msg = mav.gps_raw_int_encode(int(t_fb_us[i]), 3, int(lat_e7[i]), int(lon_e7[i]),
+                gps_time_us = int(t_fb_us[i]) + (int(round(a.unix_start_s * 1e6)) if a.gps_unix_time else 0)
+                msg = mav.gps_raw_int_encode(gps_time_us, 3, int(lat_e7[i]), int(lon_e7[i]),
                                              int(alt_mm[i]), 120, 180, int(vel_cms[i]),
                                              int(cog_cdeg[i]), 14, **ext)
                 events.append((t_us, pack(msg), "GPS_RAW_INT"))

@@ -240,8 +240,32 @@ fn saturated_accelerometers_are_rejected() {
 }
 
 #[test]
+fn unix_epoch_time_usec_moves_onto_boot_time_when_the_boot_instant_is_known() {
+    // MAVLink lets GPS_RAW_INT.time_usec be Unix time; knowing when boot time was zero aligns it.
+    let boot_at = 1_700_000_000_000_000;
+    let opts = DecodeOptions {
+        unix_time_at_boot_us: Some(boot_at),
+        ..ardupilot()
+    };
+    let gps = MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+        time_usec: boot_at + 42_000_000,
+        ..gps_fix()
+    });
+    match decode(&gps, &opts) {
+        Decoded::Event(Event::Feedback(f)) => assert_eq!(f.time_us, 42_000_000),
+        other => panic!("expected a feedback event, got {other:?}"),
+    }
+    // A Unix time before the boot instant cannot be a time since boot.
+    let early = MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+        time_usec: boot_at - 1,
+        ..gps_fix()
+    });
+    assert_eq!(rejected(early, &opts), Reject::UnixTime);
+}
+
+#[test]
 fn unix_epoch_time_usec_is_rejected() {
-    // 2023-11-14 as µs since the Unix epoch: cannot be aligned with boot time.
+    // 2023-11-14 as µs since the Unix epoch: without the boot instant it cannot be aligned.
     let msg = MavMessage::RAW_IMU(RAW_IMU_DATA {
         time_usec: 1_700_000_000_000_000,
         ..raw_imu(0, 0, -1000)

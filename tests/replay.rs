@@ -246,6 +246,19 @@ fn heading_changes_and_tilt_still_recover_per_axis_truth() {
 }
 
 #[test]
+fn gps_stamped_in_unix_time_is_aligned_with_boot_time() {
+    // MAVLink lets GPS_RAW_INT.time_usec be Unix time; the log's own timestamps of the
+    // boot-stamped IMU and attitude messages tell when boot time was zero.
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(dir.path(), "unix", &["--mavlink2", "--seed", "13", "--gps-unix-time"]);
+    let s = replay_json(&tlog, &method_args());
+    assert_eq!(s["sources"]["feedback"], "GPS_RAW_INT");
+    assert_eq!(s["feedback_samples"], 3000);
+    assert!(s["skipped"].as_object().unwrap().is_empty(), "{}", s["skipped"]);
+    assert_recovers_truth(&s, "unix-time GPS");
+}
+
+#[test]
 fn corruption_and_outage_are_survived_counted_and_still_accurate() {
     // 5 % of frames damaged and a 20 s feedback outage, MAVLink 1 (no accuracy fields: the
     // noise comes from the flags, which override everything).

@@ -218,6 +218,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Updates the estimate of the Unix time (µs) at which the vehicle's boot clock read zero, from a
+/// boot-stamped message logged at `logged_unix_us`: the smallest difference is the least delayed
+/// one, and a difference more than 5 s above the estimate means the vehicle rebooted. Messages
+/// whose `time_usec` is Unix time (MAVLink allows it, e.g. GPS_RAW_INT) are put on boot time
+/// with it.
+fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -> Option<u64> {
+    const REBOOT_JUMP_US: u64 = 5_000_000;
+    let Some(candidate) = logged_unix_us.checked_sub(boot_us) else {
+        return estimate;
+    };
+    match estimate {
+        Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
+        _ => Some(candidate),
+    }
+}
+
 /// Who sent a message, for the one-vehicle filter.
 fn is_vehicle_only(event: &Event) -> bool {
     match event {
@@ -241,7 +257,7 @@ fn replay(args: &Args, scenario: &Scenario, cfg: &Checked<AXES>, method: Method)
     };
     let mut asm = Assembler::new(&scenario.ingest, cfg.bias, noise);
     let mut est = build::<STATES, AXES>(method, &cfg.setup());
-    let opts = DecodeOptions {
+    let mut opts = DecodeOptions {
         raw_imu_is_milli_g: scenario
             .ekf
             .as_ref()
@@ -277,6 +293,9 @@ fn replay(args: &Args, scenario: &Scenario, cfg: &Checked<AXES>, method: Method)
                 continue;
             }
         };
+        if matches!(event, Event::Imu(_) | Event::Attitude(_)) {
+            opts.unix_time_at_boot_us = unix_time_at_boot(opts.unix_time_at_boot_us, rec.unix_us, event.time_us());
+        }
         if is_vehicle_only(&event) {
             let sysid = rec.header.system_id;
             if matches!(event, Event::Imu(_) | Event::Attitude(_)) && vehicle.is_none() {
@@ -443,5 +462,24 @@ fn print_table(s: &Summary) {
     }
     for w in &s.warnings {
         println!("warning: {w}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unix_time_at_boot_keeps_the_least_delayed_and_follows_a_reboot() {
+        let boot0 = 1_700_000_000_000_000;
+        let e = unix_time_at_boot(None, boot0 + 5_000, 1_000).unwrap();
+        assert_eq!(e, boot0 + 4_000);
+        // A message that waited longer in the link does not move the estimate.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 12_000, 2_000), Some(e));
+        // A less delayed one does.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 3_500, 1_000), Some(boot0 + 2_500));
+        // After a reboot the boot clock starts again from zero: the Unix time at boot jumps.
+        let later = boot0 + 600_000_000;
+        assert_eq!(unix_time_at_boot(Some(e), later + 100, 100), Some(later));
     }
 }

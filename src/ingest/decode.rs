@@ -19,8 +19,10 @@
 //! | VISION_POSITION_ESTIMATE (102) | `usec` µs | x, y, z m (local NED); `covariance` |
 //!
 //! GPS_RAW_INT's `eph`/`epv` are HDOP/VDOP·100, dimensionless, and are never used as a standard
-//! deviation. Every time becomes µs since boot; a `time_usec` that is clearly Unix time cannot be
-//! put on the IMU's time base and is rejected ([`Reject::UnixTime`]).
+//! deviation. Every time becomes µs since boot. MAVLink lets `time_usec` be Unix time instead
+//! ("the receiving end can infer the format from the magnitude"); such a time is moved onto boot
+//! time with [`DecodeOptions::unix_time_at_boot_us`] when the caller knows it, and rejected
+//! ([`Reject::UnixTime`]) otherwise.
 
 use mavlink::dialects::ardupilotmega::{HighresImuUpdatedFlags, MavFrame, MavMessage};
 
@@ -53,6 +55,10 @@ pub struct DecodeOptions {
     /// An accelerometer component whose magnitude is at or above this (m/s²) is taken as
     /// saturated/clipped; default 156.9 (16 g, the common MEMS full-scale range).
     pub accel_limit_mps2: f64,
+    /// The Unix time (µs) at which the vehicle's boot clock read zero, if known (a log reader
+    /// estimates it from the messages stamped in boot time and the log's own timestamps). A Unix
+    /// `time_usec` is then converted to boot time; without it, such a message is rejected.
+    pub unix_time_at_boot_us: Option<u64>,
 }
 
 impl Default for DecodeOptions {
@@ -62,6 +68,7 @@ impl Default for DecodeOptions {
             raw_imu_scale_mps2_per_lsb: None,
             raw_imu_is_milli_g: true,
             accel_limit_mps2: 156.9,
+            unix_time_at_boot_us: None,
         }
     }
 }
@@ -130,7 +137,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
                 return Err(Reject::UnknownScale);
             }
             imu_from_counts(
-                boot_us(m.time_usec)?,
+                boot_us(m.time_usec, opts)?,
                 ImuSource::RawImu,
                 [m.xacc, m.yacc, m.zacc],
                 scale,
@@ -171,7 +178,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
                 return Ok(None);
             }
             let f = [f64::from(m.xacc), f64::from(m.yacc), f64::from(m.zacc)];
-            imu_event(boot_us(m.time_usec)?, ImuSource::HighresImu, f, opts)
+            imu_event(boot_us(m.time_usec, opts)?, ImuSource::HighresImu, f, opts)
         }
         MavMessage::ATTITUDE_QUATERNION(m) => {
             let q = unit_quaternion([f64::from(m.q1), f64::from(m.q2), f64::from(m.q3), f64::from(m.q4)])?;
@@ -194,7 +201,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             if (m.fix_type as u8) < 3 {
                 return Err(Reject::NoFix);
             }
-            let time_us = boot_us(m.time_usec)?;
+            let time_us = boot_us(m.time_usec, opts)?;
             let position = geodetic(m.lat, m.lon, m.alt)?;
             // Ground speed and course over ground give north/east; GPS_RAW_INT has no vertical
             // velocity.
@@ -253,7 +260,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             )
         }
         MavMessage::ODOMETRY(m) => {
-            let time_us = boot_us(m.time_usec)?;
+            let time_us = boot_us(m.time_usec, opts)?;
             // Pose frame: a local, earth-fixed NED frame. LOCAL_FRD/FLU are heading-aligned, not
             // north-aligned, and are refused.
             if !is_local_ned(m.frame_id) {
@@ -295,7 +302,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             // Position only: the mocap attitude `q` is not used as an attitude source.
             let pos = local_position([m.x, m.y, m.z])?;
             feedback(
-                boot_us(m.time_usec)?,
+                boot_us(m.time_usec, opts)?,
                 FeedbackSource::AttPosMocap,
                 Some(Position::Ned(pos)),
                 [None; 3],
@@ -306,7 +313,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
         MavMessage::VISION_POSITION_ESTIMATE(m) => {
             let pos = local_position([m.x, m.y, m.z])?;
             feedback(
-                boot_us(m.usec)?,
+                boot_us(m.usec, opts)?,
                 FeedbackSource::VisionPositionEstimate,
                 Some(Position::Ned(pos)),
                 [None; 3],
@@ -341,13 +348,16 @@ fn is_body_frd_for_velocity(frame: MavFrame) -> bool {
     )
 }
 
-/// µs since boot from a `time_usec` field, refusing Unix time.
-fn boot_us(time_usec: u64) -> Result<u64, Reject> {
-    if time_usec >= UNIX_TIME_THRESHOLD_US {
-        Err(Reject::UnixTime)
-    } else {
-        Ok(time_usec)
+/// µs since boot from a `time_usec` field; Unix time is converted with
+/// [`DecodeOptions::unix_time_at_boot_us`], or refused when that is unknown (or later than the
+/// time itself).
+fn boot_us(time_usec: u64, opts: &DecodeOptions) -> Result<u64, Reject> {
+    if time_usec < UNIX_TIME_THRESHOLD_US {
+        return Ok(time_usec);
     }
+    opts.unix_time_at_boot_us
+        .and_then(|boot| time_usec.checked_sub(boot))
+        .ok_or(Reject::UnixTime)
 }
 
 /// µs since boot from a `time_boot_ms` field.
