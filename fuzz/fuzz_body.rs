@@ -33,6 +33,7 @@ pub fn tlog_fuzz_body(data: &[u8]) {
             raw_imu_scale_mps2_per_lsb: Some(1.0 / 2048.0),
             raw_imu_is_milli_g: false,
             accel_limit_mps2: 78.45,
+            unix_time_at_boot_us: Some(1_600_000_000_000_000),
         },
     ];
     // Debug strings compare NaN payloads as equal, which `PartialEq` on f32 fields does not.
