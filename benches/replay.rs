@@ -27,7 +27,6 @@ use mavlink::{MavHeader, MavlinkVersion};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
-use vrwcal::cli::replay::default_method;
 use vrwcal::config::{Checked, Scenario};
 use vrwcal::estimators::{Method, build};
 use vrwcal::ingest::assemble::{Action, Assembler, NoiseOverride};
@@ -248,7 +247,7 @@ fn bench(c: &mut Criterion) {
     let cfg_path = root.join("config/ardupilot.toml");
     let scenario = Scenario::load(&cfg_path).expect("config/ardupilot.toml");
     let cfg: Checked<3> = scenario.check(&cfg_path).expect("valid config");
-    let method = default_method();
+    let method = Method::Ml;
 
     let (bytes, label) = match std::env::var("VRWCAL_BENCH_TLOG") {
         Ok(p) => (std::fs::read(&p).expect("VRWCAL_BENCH_TLOG readable"), p),

@@ -89,7 +89,7 @@ fn replay_json(file: &Path, args: &[&str]) -> Value {
 }
 
 fn method_args() -> Vec<&'static str> {
-    vec!["--method", vrwcal::cli::replay::default_method().name()]
+    vec!["--method", "ml"]
 }
 
 /// Every axis's estimate lies within 3 reported σ of the truth, and σ is positive and finite.

@@ -41,9 +41,9 @@ pub struct Args {
     /// Scenario file (TOML) with three body axes, `[ingest]` and `[ekf]` (see config/ardupilot.toml).
     #[arg(long)]
     pub config: PathBuf,
-    /// Estimation method [default: ml when built in, else cm].
-    #[arg(long, value_enum)]
-    pub method: Option<Method>,
+    /// Estimation method; ml is near the Cramér–Rao bound, cm is the published covariance matching.
+    #[arg(long, value_enum, default_value_t = Method::Ml)]
+    pub method: Method,
     /// Position noise standard deviation (m) for every axis, overriding the source's own accuracy
     /// and the config.
     #[arg(long, value_name = "M")]
@@ -156,15 +156,6 @@ struct Summary {
     warnings: Vec<String>,
 }
 
-/// The default method: `ml` when the build has it, else `cm`.
-pub fn default_method() -> Method {
-    Method::ALL
-        .iter()
-        .copied()
-        .find(|m| m.name() == "ml")
-        .unwrap_or(Method::Cm)
-}
-
 fn check_std(flag: &'static str, v: Option<f64>) -> Result<(), ReplayError> {
     match v {
         Some(x) if !(x.is_finite() && x > 0.0) => Err(ReplayError::BadArgument {
@@ -207,7 +198,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ekf.check()
             .with_context(|| format!("config {}", args.config.display()))?;
     }
-    let method = args.method.unwrap_or_else(default_method);
+    let method = args.method;
     // Stage 2: the log.
     let summary = replay(&args, &scenario, &cfg, method)?;
     if args.json {
