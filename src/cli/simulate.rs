@@ -22,8 +22,8 @@ pub struct Args {
     /// Number of Monte Carlo runs.
     #[arg(long, default_value_t = 20)]
     pub runs: usize,
-    /// Feedback epochs per run.
-    #[arg(long, default_value_t = 20_000)]
+    /// Feedback epochs per run (50 000 epochs of 0.1 s: the 5000 s of the published figures).
+    #[arg(long, default_value_t = 50_000)]
     pub steps: usize,
     /// Seed of the first run; the same seed gives the same result.
     #[arg(long, default_value_t = 1)]
