@@ -48,6 +48,7 @@ use nalgebra::{SMatrix, SVector};
 
 use crate::kalman::{FilterError, KalmanState};
 use crate::model::{Interval, Observation, ScalarObs};
+use crate::sensitivity::{CovarianceSensitivity, symmetric};
 
 /// Relative change of the per-epoch information below which it counts as converged.
 const CONVERGED_RTOL: f64 = 1e-12;
@@ -68,16 +69,17 @@ pub enum BoundError {
 /// Covariance, covariance sensitivities and sensitivity second moments at the true θ.
 #[derive(Debug, Clone, PartialEq)]
 struct BoundState<const N: usize, const A: usize> {
-    p: SMatrix<f64, N, N>,
-    dp: [SMatrix<f64, N, N>; A],
+    /// The filter at the true θ; only its covariance matters here.
+    kf: KalmanState<N>,
+    cov: CovarianceSensitivity<N, A>,
     sigma: [[SMatrix<f64, N, N>; A]; A],
 }
 
 impl<const N: usize, const A: usize> BoundState<N, A> {
     fn first(obs: &Observation<N>, prior_std: &SVector<f64, N>) -> Self {
         Self {
-            p: KalmanState::from_first_observation(obs, prior_std).p,
-            dp: [SMatrix::zeros(); A],
+            kf: KalmanState::from_first_observation(obs, prior_std),
+            cov: CovarianceSensitivity::zero(),
             sigma: [[SMatrix::zeros(); A]; A],
         }
     }
@@ -85,10 +87,8 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
     fn predict(&mut self, iv: &Interval<N, A>, s_v: &[f64; A]) {
         let F = &iv.f;
         let Ft = F.transpose();
-        self.p = symmetric(F * self.p * Ft + iv.process_noise(s_v));
-        for (dp, (shape, s)) in self.dp.iter_mut().zip(iv.q_a_shape.iter().zip(s_v)) {
-            *dp = symmetric(F * *dp * Ft + shape * *s);
-        }
+        self.kf.predict_interval(iv, s_v);
+        self.cov.predict(iv, s_v);
         // Σ_ab for b ≥ a; the others are their transposes.
         for (a, row) in self.sigma.iter_mut().enumerate() {
             for m in row.iter_mut().skip(a) {
@@ -101,34 +101,21 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
     /// One scalar row; returns its expected information.
     fn update(&mut self, obs: &ScalarObs<N>, row: usize) -> Result<SMatrix<f64, A, A>, FilterError> {
         let h = &obs.h;
-        let ph = self.p * h;
-        let s = h.dot(&ph) + obs.r;
-        if !s.is_finite() {
-            return Err(FilterError::NonFinite {
-                what: "innovation variance",
-            });
-        }
-        if s <= 0.0 {
-            return Err(FilterError::NotPositiveDefinite { row, value: s });
-        }
+        let sens = self.cov.at_row(h);
+        let ph = self.kf.p * h;
+        // The shared filter checks s and updates P (Joseph form); the values it sees do not matter.
+        let s = self.kf.update_scalar(obs, row)?.s;
         let K = ph / s;
-        let mut w = [SVector::<f64, N>::zeros(); A];
-        let mut ds = SVector::<f64, A>::zeros();
-        let mut dK = [SVector::<f64, N>::zeros(); A];
-        for a in 0..A {
-            w[a] = self.dp[a] * h;
-            ds[a] = h.dot(&w[a]);
-            dK[a] = (w[a] - K * ds[a]) / s;
-        }
+        let ds = sens.ds;
+        let dK: [SVector<f64, N>; A] = std::array::from_fn(|a| sens.gain_derivative(a, &K, s));
         // ½ s'_a s'_b / s² + h Σ_ab hᵀ / s.
         let increment =
             SMatrix::<f64, A, A>::from_fn(|a, b| 0.5 * ds[a] * ds[b] / (s * s) + h.dot(&(self.sigma[a][b] * h)) / s);
-        // Joseph form for a scalar row, expanded: (I − K hᵀ) P (I − K hᵀ)ᵀ + r K Kᵀ.
+        self.cov.update(&K, &sens);
         let KKt = K * K.transpose();
-        self.p = symmetric(self.p - K * ph.transpose() - ph * K.transpose() + KKt * s);
         for a in 0..A {
-            self.dp[a] = symmetric(self.dp[a] - K * w[a].transpose() - w[a] * K.transpose() + KKt * ds[a]);
             for b in a..A {
+                // Σ_ab ← (I − K hᵀ) Σ_ab (I − K hᵀ)ᵀ + s K'_a K'_bᵀ.
                 let m = &self.sigma[a][b];
                 let (u, v) = (m * h, m.transpose() * h);
                 let hmh = h.dot(&u);
@@ -168,14 +155,10 @@ impl<const N: usize, const A: usize> BoundState<N, A> {
     fn same_as(&self, other: &Self) -> bool {
         let close =
             |x: &SMatrix<f64, N, N>, y: &SMatrix<f64, N, N>| (x - y).amax() <= CONVERGED_RTOL * x.amax().max(y.amax());
-        close(&self.p, &other.p)
-            && (0..A).all(|a| close(&self.dp[a], &other.dp[a]))
+        close(&self.kf.p, &other.kf.p)
+            && (0..A).all(|a| close(&self.cov.dp[a], &other.cov.dp[a]))
             && (0..A).all(|a| (0..A).all(|b| close(&self.sigma[a][b], &other.sigma[a][b])))
     }
-}
-
-fn symmetric<const N: usize>(m: SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
-    (m + m.transpose()) * 0.5
 }
 
 fn increments_close<const A: usize>(x: &SMatrix<f64, A, A>, y: &SMatrix<f64, A, A>) -> bool {

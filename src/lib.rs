@@ -7,6 +7,7 @@
 //! - [`kalman`]: the Kalman filter every estimator runs (Joseph form, scalar updates).
 //! - [`estimators`]: the S_v estimators (`cm`: the published covariance matching).
 //! - [`crlb`]: the Cramér–Rao bound on S_v from the filter's sensitivity equations.
+//! - [`sensitivity`]: the covariance sensitivities ∂P/∂ln S_v shared by `ml` and `crlb`.
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
@@ -26,5 +27,6 @@ pub mod kalman;
 pub mod model;
 pub mod params;
 pub mod plot;
+pub mod sensitivity;
 pub mod sim;
 pub mod tlog;

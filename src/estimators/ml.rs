@@ -73,6 +73,7 @@ use nalgebra::{SMatrix, SVector};
 use super::{EstimateError, Method, Setup, SvEstimate, VrwEstimator};
 use crate::kalman::{FilterError, KalmanState};
 use crate::model::{Interval, Observation, ScalarObs};
+use crate::sensitivity::CovarianceSensitivity;
 
 /// Smallest Ŝ_v the estimator will report (m²/s³).
 pub const MIN_S_V_M2S3: f64 = 1e-14;
@@ -140,7 +141,7 @@ struct SensitivityFilter<const N: usize, const A: usize> {
     /// x̂'_a = ∂x̂/∂θ_a.
     dx: [SVector<f64, N>; A],
     /// P'_a = ∂P/∂θ_a.
-    dp: [SMatrix<f64, N, N>; A],
+    cov: CovarianceSensitivity<N, A>,
 }
 
 #[allow(non_snake_case)]
@@ -149,19 +150,17 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         Self {
             kf: KalmanState::from_first_observation(obs, prior_std),
             dx: [SVector::zeros(); A],
-            dp: [SMatrix::zeros(); A],
+            cov: CovarianceSensitivity::zero(),
         }
     }
 
     /// x̂⁻ = F x̂ + u, P⁻ = F P Fᵀ + Q; x̂'_a ← F x̂'_a, P'_a ← F P'_a Fᵀ + S_a ∂Q/∂S_a.
     fn predict(&mut self, iv: &Interval<N, A>, s_v: &[f64; A]) {
         self.kf.predict_interval(iv, s_v);
-        let F = &iv.f;
-        let Ft = F.transpose();
-        for ((dx, dp), (shape, s)) in self.dx.iter_mut().zip(&mut self.dp).zip(iv.q_a_shape.iter().zip(s_v)) {
-            *dx = F * *dx;
-            *dp = symmetric(F * *dp * Ft + shape * *s);
+        for dx in &mut self.dx {
+            *dx = iv.f * *dx;
         }
+        self.cov.predict(iv, s_v);
     }
 
     /// One scalar row: the likelihood terms it adds, then the filter and sensitivity updates.
@@ -171,14 +170,9 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         let s = h.dot(&ph) + obs.r;
         let e = obs.z - h.dot(&self.kf.x);
         let K = ph / s;
-        let mut w = [SVector::<f64, N>::zeros(); A];
-        let mut ds = SVector::<f64, A>::zeros();
-        let mut de = SVector::<f64, A>::zeros();
-        for a in 0..A {
-            w[a] = self.dp[a] * h;
-            ds[a] = h.dot(&w[a]);
-            de[a] = -h.dot(&self.dx[a]);
-        }
+        let sens = self.cov.at_row(h);
+        let ds = sens.ds;
+        let de = SVector::<f64, A>::from_fn(|a, _| -h.dot(&self.dx[a]));
         // Innovation-form likelihood and its θ-derivatives (Gupta & Mehra 1974).
         let mut terms = LikelihoodAndScore::zero();
         terms.log_likelihood = -0.5 * ((2.0 * std::f64::consts::PI * s).ln() + e * e / s);
@@ -187,14 +181,11 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
 
         // The shared filter checks s and e and does the Joseph update of x̂ and P.
         self.kf.update_scalar(obs, row)?;
-        for a in 0..A {
-            // K'_a = (P'_a h − K s'_a)/s;  x̂'_a ← (I − K hᵀ) x̂'_a + K'_a e.
-            let dK = (w[a] - K * ds[a]) / s;
-            self.dx[a] += K * de[a] + dK * e;
-            // (I − K hᵀ) P'_a (I − K hᵀ)ᵀ = P'_a − K wᵀ − w Kᵀ + s'_a K Kᵀ with w = P'_a h.
-            self.dp[a] =
-                symmetric(self.dp[a] - K * w[a].transpose() - w[a] * K.transpose() + K * K.transpose() * ds[a]);
+        for (a, dx) in self.dx.iter_mut().enumerate() {
+            // x̂'_a ← (I − K hᵀ) x̂'_a + K'_a e.
+            *dx += K * de[a] + sens.gain_derivative(a, &K, s) * e;
         }
+        self.cov.update(&K, &sens);
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())
             && terms.information.iter().all(|v| v.is_finite()))
@@ -220,10 +211,6 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         }
         Ok(terms)
     }
-}
-
-fn symmetric<const N: usize>(m: SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
-    (m + m.transpose()) * 0.5
 }
 
 /// The recursive maximum-likelihood estimator of S_v for `A` axes with `N = 3·A` states.
