@@ -21,6 +21,7 @@ fn published_epochs() -> (
         steps: 4000,
         s_v_m2s3: [1e-6, 1e-6],
         seed: 7,
+        dt_jitter: 0.0,
     };
     let run = simulate::<6, 2>(&cfg, &spec);
     let epochs = run.data.epochs::<6>(&cfg).collect();

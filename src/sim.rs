@@ -89,6 +89,9 @@ pub struct SimSpec<const A: usize> {
     pub s_v_m2s3: [f64; A],
     /// Seed of the run's random numbers.
     pub seed: u64,
+    /// Relative jitter of the feedback intervals: each is `dt_s · (1 + U(−j, j))`; 0 for the
+    /// published fixed period.
+    pub dt_jitter: f64,
 }
 
 fn normal(rng: &mut StdRng) -> f64 {
@@ -101,14 +104,19 @@ fn normal(rng: &mut StdRng) -> f64 {
 pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec<A>) -> Run<N, A> {
     assert_eq!(N, STATES_PER_AXIS * A, "state dimension must be 3 per axis");
     let mut rng = StdRng::seed_from_u64(spec.seed);
-    let T = spec.dt_s;
-    let shape = axis_accel_noise_shape(T).fixed_view::<2, 2>(0, 0).into_owned();
-    let chol: [Matrix2<f64>; A] = std::array::from_fn(|j| {
-        (shape * spec.s_v_m2s3[j])
-            .cholesky()
-            .expect("noise shape is positive definite")
-            .l()
-    });
+    // Cholesky factors of each axis's (r, v) accelerometer-noise covariance over `T`.
+    let noise_chol = |T: f64| -> [Matrix2<f64>; A] {
+        let shape = axis_accel_noise_shape(T).fixed_view::<2, 2>(0, 0).into_owned();
+        std::array::from_fn(|j| {
+            (shape * spec.s_v_m2s3[j])
+                .cholesky()
+                .expect("noise shape is positive definite")
+                .l()
+        })
+    };
+    let regular_chol = noise_chol(spec.dt_s);
+    // The interval lengths have their own stream, so a jittered run keeps the noise of a regular one.
+    let mut jitter_rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0F_D7);
     let phases: Vec<[f64; A]> = cfg
         .trajectory
         .periods_s
@@ -138,8 +146,18 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
     }
     let mut data = Dataset::<A>::default();
     let mut truth = Vec::with_capacity(spec.steps);
+    let mut t = 0.0;
     for k in 0..spec.steps {
-        let t = k as f64 * T;
+        let T = if spec.dt_jitter > 0.0 {
+            spec.dt_s * (1.0 + spec.dt_jitter * jitter_rng.gen_range(-1.0..1.0))
+        } else {
+            spec.dt_s
+        };
+        let chol = if spec.dt_jitter > 0.0 {
+            noise_chol(T)
+        } else {
+            regular_chol
+        };
         let meas = |sd: Option<[f64; A]>, j: usize, rng: &mut StdRng, value: f64| {
             sd.map_or(value, |r| value + r[j].sqrt() * normal(rng))
         };
@@ -161,6 +179,11 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
             x[o + VEL] = xj[1] - nu[1];
             x[o + BIAS] = xj[2] + w;
         }
+        t = if spec.dt_jitter > 0.0 {
+            t + T
+        } else {
+            (k + 1) as f64 * spec.dt_s
+        };
     }
     Run { data, truth }
 }

@@ -24,6 +24,7 @@ fn monte_carlo(cfg: &Checked<2>, truth: [f64; 2], steps: usize, runs: usize) -> 
                 steps,
                 s_v_m2s3: truth,
                 seed: run_seed(99, run),
+                dt_jitter: 0.0,
             };
             let sim = simulate::<6, 2>(cfg, &spec);
             let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
@@ -83,6 +84,7 @@ fn position_only_feedback_stacks_three_epochs_and_still_recovers() {
         steps: 8000,
         s_v_m2s3: truth,
         seed: 5,
+        dt_jitter: 0.0,
     };
     let sim = simulate::<6, 2>(&cfg, &spec);
     let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
@@ -116,6 +118,7 @@ fn filter_errors_stay_inside_three_sigma() {
             steps,
             s_v_m2s3: truth,
             seed: run_seed(7, run),
+            dt_jitter: 0.0,
         };
         let sim = simulate::<6, 2>(&cfg, &spec);
         let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
@@ -147,6 +150,7 @@ fn restart_keeps_what_was_learned() {
         steps: 3000,
         s_v_m2s3: truth,
         seed: 3,
+        dt_jitter: 0.0,
     };
     let sim = simulate::<6, 2>(&cfg, &spec);
     let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
@@ -166,4 +170,52 @@ fn restart_keeps_what_was_learned() {
         cm.step(iv.as_ref(), obs).unwrap();
     }
     assert_eq!(cm.sample_covariance().1, before + (3000 - 1502) as u64);
+}
+
+#[test]
+fn irregular_feedback_intervals_use_their_own_models() {
+    // Each interval is 0.1 s ± 30 %: every 𝒵 has its own M_o, A_j and Cov(ℰ), and the normal
+    // equations weigh each epoch by its own model. The estimate must stay unbiased and its
+    // reported spread honest.
+    let truth = [5e-5, 2e-5];
+    let cfg = scenario(|t| t);
+    let (runs, steps) = (16, 5000);
+    let results: Vec<([f64; 2], [f64; 2])> = (0..runs)
+        .map(|run| {
+            let spec = SimSpec {
+                dt_s: 0.1,
+                steps,
+                s_v_m2s3: truth,
+                seed: run_seed(41, run),
+                dt_jitter: 0.3,
+            };
+            let sim = simulate::<6, 2>(&cfg, &spec);
+            let spacing: Vec<f64> = sim.data.t_s.windows(2).map(|w| w[1] - w[0]).collect();
+            assert!(spacing.iter().any(|d| *d < 0.08) && spacing.iter().any(|d| *d > 0.12));
+            let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+            sim.data.feed(&cfg, &mut cm, |_, _| {}).unwrap();
+            let raw = cm.raw_estimate().unwrap();
+            let s = cm.s_v();
+            (
+                std::array::from_fn(|j| raw[j] / truth[j] - 1.0),
+                std::array::from_fn(|j| s[j].std_m2s3 / truth[j]),
+            )
+        })
+        .collect();
+    let (lo, hi) = std_ratio_interval(runs);
+    for j in 0..2 {
+        let rel: Vec<f64> = results.iter().map(|r| r.0[j]).collect();
+        let mean = rel.iter().sum::<f64>() / runs as f64;
+        let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
+        let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
+        assert!(
+            mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
+            "axis {j}: mean rel error {mean}, reported {reported}"
+        );
+        let ratio = std / reported;
+        assert!(
+            (lo..hi).contains(&ratio),
+            "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})"
+        );
+    }
 }

@@ -115,6 +115,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
             steps: args.steps,
             s_v_m2s3: truth,
             seed: run_seed(args.seed, run),
+            dt_jitter: 0.0,
         };
         let sim = simulate::<N, A>(&cfg, &spec);
         let per_method = methods

@@ -94,6 +94,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         steps: args.steps,
         s_v_m2s3: truth,
         seed: run_seed(args.seed, run),
+        dt_jitter: 0.0,
     };
     if let Some(path) = &args.export_csv {
         let data: Dataset<A> = simulate::<N, A>(&cfg, &spec(0)).data;
