@@ -116,7 +116,7 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
     };
     let regular_chol = noise_chol(spec.dt_s);
     // The interval lengths have their own stream, so a jittered run keeps the noise of a regular one.
-    let mut jitter_rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0F_D7);
+    let mut jitter_rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0FD7);
     let phases: Vec<[f64; A]> = cfg
         .trajectory
         .periods_s
