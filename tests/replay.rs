@@ -215,6 +215,7 @@ fn level_fixed_heading_recovers_per_axis_truth() {
     assert!(s["restarts"].as_object().unwrap().is_empty(), "{}", s["restarts"]);
     assert!(s["skipped"].as_object().unwrap().is_empty(), "{}", s["skipped"]);
     assert_recovers_truth(&s, "level");
+    assert!(s["warnings"].as_array().unwrap().is_empty(), "{}", s["warnings"]);
     assert_sigma_near_the_bound(&s, &tlog, "level");
     assert_params_follow(&s);
     for a in AXES {
@@ -243,6 +244,27 @@ fn heading_changes_and_tilt_still_recover_per_axis_truth() {
     assert_recovers_truth(&s, "turning");
     assert_sigma_near_the_bound(&s, &tlog, "turning");
     assert_params_follow(&s);
+}
+
+#[test]
+fn a_short_real_log_warns_that_the_estimate_is_not_fit_for_tuning() {
+    // Ten seconds of a real ArduPilot log (tests/fixtures/tlog/): the estimate exists but its
+    // standard error is far too wide to write to an EKF, and the summary must say so.
+    let s = replay_json(
+        &root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"),
+        &method_args(),
+    );
+    let warnings: Vec<&str> = s["warnings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w.as_str().unwrap())
+        .collect();
+    assert!(warnings.iter().any(|w| w.contains("uncertain")), "{warnings:?}");
+    assert!(
+        warnings.iter().any(|w| w.contains("autopilot's own filter output")),
+        "{warnings:?}"
+    );
 }
 
 #[test]

@@ -338,6 +338,10 @@ fn replay(args: &Args, scenario: &Scenario, cfg: &Checked<AXES>, method: Method)
     Ok(summarize(path, messages, counts, &stats, est.as_ref(), cfg, scenario))
 }
 
+/// Relative standard error of S_v above which the summary warns that the estimate is not yet
+/// fit to tune an EKF with (a factor of ±1.5 in S_v at 2σ, ±25 % in the parameter √(S_v/dt)).
+const MAX_TRUSTED_REL_STD: f64 = 0.25;
+
 /// Feeds the actions to the estimator; an epoch the estimator refuses restarts it.
 fn apply(actions: &mut Vec<Action>, est: &mut (dyn VrwEstimator<STATES, AXES> + Send), asm: &mut Assembler) {
     for action in actions.drain(..) {
@@ -373,6 +377,15 @@ fn summarize(
             "feedback includes the autopilot's own filter output, already fused with this IMU: S_v is biased low"
                 .to_string(),
         );
+    }
+    for (axis, e) in cfg.axes.iter().zip(&s) {
+        let rel = e.std_m2s3 / e.s_v_m2s3;
+        if !(rel <= MAX_TRUSTED_REL_STD) {
+            warnings.push(format!(
+                "S_v,{axis} is uncertain (±{:.0} % at 1σ): record longer, or with more feedback, before tuning the EKF",
+                rel * 100.0
+            ));
+        }
     }
     let s_v: Vec<f64> = s.iter().map(|e| e.s_v_m2s3).collect();
     let params = scenario.ekf.as_ref().and_then(|ekf| match ekf_param(ekf, &s_v) {
