@@ -380,7 +380,8 @@ fn summarize(
     }
     for (axis, e) in cfg.axes.iter().zip(&s) {
         let rel = e.std_m2s3 / e.s_v_m2s3;
-        if !(rel <= MAX_TRUSTED_REL_STD) {
+        // A NaN or infinite σ (no information yet) counts as uncertain too.
+        if rel.is_nan() || rel > MAX_TRUSTED_REL_STD {
             warnings.push(format!(
                 "S_v,{axis} is uncertain (±{:.0} % at 1σ): record longer, or with more feedback, before tuning the EKF",
                 rel * 100.0
