@@ -687,4 +687,69 @@ mod tests {
         assert!((zm.m_dot_d[0] - d_dot).abs() <= 1e-9 * d_dot.abs());
         assert!((zm.gram[(0, 0)] - m_expected.norm_squared()).abs() <= 1e-9 * m_expected.norm_squared());
     }
+
+    /// With unequal intervals every 𝒵 has its own model; a Monte Carlo of the model itself must
+    /// give E[𝒵ᵀ M 𝒵] − ⟨M, D⟩ = S ⟨M, M⟩ for that one epoch (per-epoch exactness is what keeps
+    /// the estimate unbiased and its standard error honest).
+    #[test]
+    fn time_varying_noise_model_is_exact_for_one_epoch() {
+        use rand::{SeedableRng, rngs::StdRng};
+        use rand_distr::{Distribution, StandardNormal};
+        let (s_v, r_pos, r_vel): (f64, f64, f64) = (1e-2, 1e-4, 1e-4);
+        let bias = [BiasModel {
+            tau_s: 100.0,
+            sigma_ss_mps2: 1e-2,
+        }];
+        let dts = [0.07, 0.13];
+        let intervals: Vec<Interval<3, 1>> = dts.iter().map(|dt| Interval::published(*dt, &[0.0], &bias)).collect();
+        let mut rng = StdRng::seed_from_u64(17);
+        let mut normal = move || -> f64 { StandardNormal.sample(&mut rng) };
+        let reps = 40_000;
+        let (mut sum_g, mut sum_g2) = (0.0, 0.0);
+        let mut model = None;
+        for _ in 0..reps {
+            let setup = Setup {
+                initial_s_v_m2s3: [s_v],
+                prior_std: SVector::<f64, 3>::new(1.0, 1.0, 1e-2),
+            };
+            let mut cm = CovarianceMatching::<3, 1>::new(&setup);
+            let mut x = SVector::<f64, 3>::zeros();
+            for k in 0..3 {
+                if k > 0 {
+                    let iv = &intervals[k - 1];
+                    let q = iv.process_noise(&[s_v]);
+                    let l = q.cholesky().map(|c| c.l()).unwrap_or_else(|| {
+                        // Q is singular in the bias-free directions; factor the (r, v) block and the bias apart.
+                        let mut l = SMatrix::<f64, 3, 3>::zeros();
+                        let rv = q.fixed_view::<2, 2>(0, 0).into_owned().cholesky().unwrap().l();
+                        l.fixed_view_mut::<2, 2>(0, 0).copy_from(&rv);
+                        l[(2, 2)] = q[(2, 2)].sqrt();
+                        l
+                    });
+                    x = iv.f * x + l * SVector::<f64, 3>::from_fn(|_, _| normal());
+                }
+                let obs = Observation::pos_vel(
+                    &[Some((x[0] + r_pos.sqrt() * normal(), r_pos))],
+                    &[Some((x[1] + r_vel.sqrt() * normal(), r_vel))],
+                );
+                cm.step((k > 0).then(|| &intervals[k - 1]), &obs).unwrap();
+            }
+            let zm = cm.z_model.as_ref().map(|(_, m)| m.clone()).unwrap();
+            let (zz, count) = cm.sample_covariance();
+            assert_eq!(count, 1);
+            let g = zm.m[0].dot(&zz) - zm.m_dot_d[0];
+            sum_g += g;
+            sum_g2 += g * g;
+            model = Some(zm);
+        }
+        let zm = model.unwrap();
+        let mean = sum_g / reps as f64;
+        let sd = (sum_g2 / reps as f64 - mean * mean).sqrt();
+        let expected = s_v * zm.gram[(0, 0)];
+        assert!(
+            (mean - expected).abs() < 4.0 * sd / (reps as f64).sqrt(),
+            "E[g] = {mean:e} ± {:e}, model {expected:e}",
+            sd / (reps as f64).sqrt()
+        );
+    }
 }
