@@ -48,9 +48,22 @@ fn simulate_writes_figures_and_a_deterministic_summary() {
     assert_eq!(first["runs"], 3);
     assert_eq!(first["final"].as_array().unwrap().len(), 3);
     assert_eq!(first["truth"]["x"], 1e-6);
-    for key in ["rel_error_mean", "rel_error_std", "inside_3sigma"] {
+    for key in ["rel_error_mean", "rel_error_std", "inside_3sigma_by_axis"] {
         assert!(first[key]["x"].is_f64() && first[key]["y"].is_f64(), "{key}");
     }
+    // The pooled fraction lies between the strictest reading (every state at once) and the
+    // per-state ones it averages.
+    let pooled = first["inside_3sigma"].as_f64().unwrap();
+    let all = first["inside_3sigma_all_states"].as_f64().unwrap();
+    let by_state: Vec<f64> = first["inside_3sigma_by_state"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    assert_eq!(by_state.len(), 6);
+    assert!((pooled - by_state.iter().sum::<f64>() / 6.0).abs() < 1e-12);
+    assert!(all <= by_state.iter().copied().fold(1.0, f64::min) && all > 0.0);
     for file in [
         "position_error.png",
         "velocity_error.png",

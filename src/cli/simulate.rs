@@ -59,6 +59,8 @@ struct RunResult<const A: usize> {
     s_v: Vec<(usize, [f64; A], [f64; A])>,
     /// Per state: steps after the burn-in, and how many of them had |error| ≤ 3σ.
     inside: Vec<(u64, u64)>,
+    /// Steps after the burn-in with every state's |error| ≤ 3σ at once.
+    inside_all: u64,
     /// Error and σ of every state at every step, kept for the first run only.
     errors: Option<Vec<(Vec<f64>, Vec<f64>)>>,
 }
@@ -76,7 +78,13 @@ struct Summary {
     final_std: Vec<BTreeMap<String, f64>>,
     rel_error_mean: BTreeMap<String, f64>,
     rel_error_std: BTreeMap<String, f64>,
-    inside_3sigma: BTreeMap<String, f64>,
+    /// Fraction of (run, step, state) after the first 10 % with |error| ≤ 3σ.
+    inside_3sigma: f64,
+    /// Fraction of (run, step) after the first 10 % with every state's |error| ≤ 3σ at once.
+    inside_3sigma_all_states: f64,
+    /// Per axis, the smallest of its states' fractions.
+    inside_3sigma_by_axis: BTreeMap<String, f64>,
+    /// Per state (`px`, `vx`, `bx`, …), its fraction.
     inside_3sigma_by_state: BTreeMap<String, f64>,
     out_dir: PathBuf,
 }
@@ -108,6 +116,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         let mut res = RunResult {
             s_v: Vec::new(),
             inside: vec![(0, 0); N],
+            inside_all: 0,
             errors: (run == 0).then(Vec::new),
         };
         sim.data
@@ -119,6 +128,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
                         res.inside[i].0 += 1;
                         res.inside[i].1 += u64::from(err[i].abs() <= 3.0 * st.std(i));
                     }
+                    res.inside_all += u64::from((0..N).all(|i| err[i].abs() <= 3.0 * st.std(i)));
                 }
                 if let Some(errors) = res.errors.as_mut() {
                     errors.push((err.iter().copied().collect(), (0..N).map(|i| st.std(i)).collect()));
@@ -172,6 +182,9 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
             k as f64 / n.max(1) as f64
         })
         .collect();
+    let inside_pooled = inside_by_state.iter().sum::<f64>() / N as f64;
+    let counted: u64 = results.iter().map(|r| r.inside[0].0).sum();
+    let inside_all = results.iter().map(|r| r.inside_all).sum::<u64>() as f64 / counted.max(1) as f64;
     let inside_axis: [f64; A] = std::array::from_fn(|j| {
         (0..STATES_PER_AXIS)
             .map(|s| inside_by_state[STATES_PER_AXIS * j + s])
@@ -191,7 +204,9 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         final_std: final_std.iter().map(|f| per_axis(*f)).collect(),
         rel_error_mean: per_axis(mean),
         rel_error_std: per_axis(std),
-        inside_3sigma: per_axis(inside_axis),
+        inside_3sigma: inside_pooled,
+        inside_3sigma_all_states: inside_all,
+        inside_3sigma_by_axis: per_axis(inside_axis),
         inside_3sigma_by_state: state_names
             .iter()
             .cloned()
