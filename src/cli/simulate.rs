@@ -231,6 +231,9 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
                 axes[j], truth[j], mean[j], std[j], inside_axis[j]
             );
         }
+        println!(
+            "inside ±3σ after the first 10 %: {inside_pooled:.4} of all state-steps; the column is each axis's worst state"
+        );
         println!("figures and Ŝ_v trajectories in {}", args.out.display());
     }
     Ok(())
