@@ -15,18 +15,31 @@ fn scenario(edit: impl Fn(String) -> String) -> Checked<2> {
     Scenario::parse(&text, &path).unwrap().check::<2>(&path).unwrap()
 }
 
-/// Final relative errors and reported relative standard errors of `runs` seeded runs.
-fn monte_carlo(cfg: &Checked<2>, truth: [f64; 2], steps: usize, runs: usize) -> Vec<([f64; 2], [f64; 2])> {
+/// Final relative errors and reported relative standard errors of `runs` seeded runs whose
+/// feedback intervals are 0.1 s · (1 + U(−jitter, jitter)).
+fn monte_carlo(
+    cfg: &Checked<2>,
+    truth: [f64; 2],
+    steps: usize,
+    runs: usize,
+    seed: u64,
+    dt_jitter: f64,
+) -> Vec<([f64; 2], [f64; 2])> {
     (0..runs)
         .map(|run| {
             let spec = SimSpec {
                 dt_s: 0.1,
                 steps,
                 s_v_m2s3: truth,
-                seed: run_seed(99, run),
-                dt_jitter: 0.0,
+                seed: run_seed(seed, run),
+                dt_jitter,
             };
             let sim = simulate::<6, 2>(cfg, &spec);
+            if dt_jitter > 0.0 {
+                let spacing: Vec<f64> = sim.data.t_s.windows(2).map(|w| w[1] - w[0]).collect();
+                assert!(spacing.iter().any(|d| *d < 0.1 * (1.0 - dt_jitter * 2.0 / 3.0)));
+                assert!(spacing.iter().any(|d| *d > 0.1 * (1.0 + dt_jitter * 2.0 / 3.0)));
+            }
             let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
             sim.data.feed(cfg, &mut cm, |_, _| {}).unwrap();
             let raw = cm.raw_estimate().unwrap();
@@ -37,6 +50,28 @@ fn monte_carlo(cfg: &Checked<2>, truth: [f64; 2], steps: usize, runs: usize) -> 
             )
         })
         .collect()
+}
+
+/// Per axis: the mean relative error is within four standard errors of zero, and the spread
+/// over runs is inside the 99.9 % chi-square interval of the mean reported standard error.
+fn assert_unbiased_and_honest(results: &[([f64; 2], [f64; 2])]) {
+    let runs = results.len();
+    let (lo, hi) = std_ratio_interval(runs);
+    for j in 0..2 {
+        let rel: Vec<f64> = results.iter().map(|r| r.0[j]).collect();
+        let mean = rel.iter().sum::<f64>() / runs as f64;
+        let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
+        let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
+        assert!(
+            mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
+            "axis {j}: mean rel error {mean}, reported {reported}"
+        );
+        let ratio = std / reported;
+        assert!(
+            (lo..hi).contains(&ratio),
+            "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})"
+        );
+    }
 }
 
 /// 99.9 % interval of sample std / true std for n samples, from the chi-square distribution
@@ -54,24 +89,7 @@ fn recovers_s_v_and_reports_its_own_spread() {
     // short test: per-step velocity noise S_v·T = 5e-6 m²/s² against R = 1e-6 m²/s².
     let truth = [5e-5, 2e-5];
     let cfg = scenario(|t| t);
-    let (runs, steps) = (24, 6000);
-    let results = monte_carlo(&cfg, truth, steps, runs);
-    let (lo, hi) = std_ratio_interval(runs);
-    for j in 0..2 {
-        let rel: Vec<f64> = results.iter().map(|r| r.0[j]).collect();
-        let mean = rel.iter().sum::<f64>() / runs as f64;
-        let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
-        let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
-        assert!(
-            mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
-            "axis {j}: mean rel error {mean}, reported {reported}"
-        );
-        let ratio = std / reported;
-        assert!(
-            (lo..hi).contains(&ratio),
-            "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})"
-        );
-    }
+    assert_unbiased_and_honest(&monte_carlo(&cfg, truth, 6000, 24, 99, 0.0));
 }
 
 #[test]
@@ -179,43 +197,5 @@ fn irregular_feedback_intervals_use_their_own_models() {
     // reported spread honest.
     let truth = [5e-5, 2e-5];
     let cfg = scenario(|t| t);
-    let (runs, steps) = (16, 5000);
-    let results: Vec<([f64; 2], [f64; 2])> = (0..runs)
-        .map(|run| {
-            let spec = SimSpec {
-                dt_s: 0.1,
-                steps,
-                s_v_m2s3: truth,
-                seed: run_seed(41, run),
-                dt_jitter: 0.3,
-            };
-            let sim = simulate::<6, 2>(&cfg, &spec);
-            let spacing: Vec<f64> = sim.data.t_s.windows(2).map(|w| w[1] - w[0]).collect();
-            assert!(spacing.iter().any(|d| *d < 0.08) && spacing.iter().any(|d| *d > 0.12));
-            let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
-            sim.data.feed(&cfg, &mut cm, |_, _| {}).unwrap();
-            let raw = cm.raw_estimate().unwrap();
-            let s = cm.s_v();
-            (
-                std::array::from_fn(|j| raw[j] / truth[j] - 1.0),
-                std::array::from_fn(|j| s[j].std_m2s3 / truth[j]),
-            )
-        })
-        .collect();
-    let (lo, hi) = std_ratio_interval(runs);
-    for j in 0..2 {
-        let rel: Vec<f64> = results.iter().map(|r| r.0[j]).collect();
-        let mean = rel.iter().sum::<f64>() / runs as f64;
-        let std = (rel.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (runs - 1) as f64).sqrt();
-        let reported = results.iter().map(|r| r.1[j]).sum::<f64>() / runs as f64;
-        assert!(
-            mean.abs() < 4.0 * reported / (runs as f64).sqrt(),
-            "axis {j}: mean rel error {mean}, reported {reported}"
-        );
-        let ratio = std / reported;
-        assert!(
-            (lo..hi).contains(&ratio),
-            "axis {j}: spread {std} vs reported {reported} (ratio {ratio}, allowed {lo}..{hi})"
-        );
-    }
+    assert_unbiased_and_honest(&monte_carlo(&cfg, truth, 5000, 16, 41, 0.3));
 }
