@@ -27,13 +27,11 @@ use mavlink::{MavHeader, MavlinkVersion};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
-use vrwcal::config::{Checked, Scenario};
-use vrwcal::estimators::{Method, build};
-use vrwcal::ingest::assemble::{Action, Assembler, NoiseOverride};
-use vrwcal::ingest::config::IngestConfig;
+use vrwcal::estimators::Method;
 use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
+use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::ingest::strapdown::{STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
 use vrwcal::tlog::{TlogItem, TlogReader, TlogWriter};
 
@@ -190,12 +188,9 @@ fn read_decode(bytes: &[u8]) -> u64 {
     events
 }
 
-/// The whole path, as `vrwcal replay` runs it.
-fn full_path(bytes: &[u8], method: Method, cfg: &Checked<3>, ingest: &IngestConfig) -> Pass {
-    let opts = DecodeOptions::default();
-    let mut asm = Assembler::new(ingest, cfg.bias, NoiseOverride::default());
-    let mut est = build::<9, 3>(method, &cfg.setup());
-    let mut actions = Vec::new();
+/// The whole path, as `vrwcal replay` runs it: the library pipeline, record by record.
+fn full_path(bytes: &[u8], config: &PipelineConfig) -> Pass {
+    let mut pipeline = Pipeline::new(config.clone(), "bench");
     let mut pass = Pass {
         messages: 0,
         epochs: 0,
@@ -203,37 +198,21 @@ fn full_path(bytes: &[u8], method: Method, cfg: &Checked<3>, ingest: &IngestConf
         max_attitude: 0,
         s_v: [0.0; 3],
     };
-    let mut feed = |actions: &mut Vec<Action>, asm: &mut Assembler, pass: &mut Pass| {
-        for a in actions.drain(..) {
-            match a {
-                Action::Epoch(ep) => {
-                    pass.epochs += 1;
-                    if est.step(ep.interval.as_ref(), &ep.obs).is_err() {
-                        est.restart();
-                        asm.estimator_failed();
-                    }
-                }
-                Action::Restart { .. } => est.restart(),
-            }
-        }
-    };
     for item in TlogReader::new(bytes) {
         let Ok(TlogItem::Record(r)) = item else {
             continue;
         };
         pass.messages += 1;
-        if let Decoded::Event(e) = decode(&r.message, &opts) {
-            asm.push(e, &mut actions);
-            feed(&mut actions, &mut asm, &mut pass);
-            if pass.messages.is_multiple_of(1024) {
-                pass.max_queue = pass.max_queue.max(asm.queued_events());
-                pass.max_attitude = pass.max_attitude.max(asm.attitude_samples_held());
-            }
+        pipeline.push_message(r.unix_us, &r.header, &r.message);
+        if pass.messages.is_multiple_of(1024) {
+            let (queue, attitude) = pipeline.buffered();
+            pass.max_queue = pass.max_queue.max(queue);
+            pass.max_attitude = pass.max_attitude.max(attitude);
         }
     }
-    asm.finish(&mut actions);
-    feed(&mut actions, &mut asm, &mut pass);
-    pass.s_v = est.s_v().map(|e| e.s_v_m2s3);
+    pipeline.finish();
+    pass.epochs = pipeline.ingest_stats().epochs;
+    pass.s_v = pipeline.estimate().map_or([f64::NAN; 3], |e| e.map(|e| e.s_v_m2s3));
     pass
 }
 
@@ -245,9 +224,8 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn bench(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let cfg_path = root.join("config/ardupilot.toml");
-    let scenario = Scenario::load(&cfg_path).expect("config/ardupilot.toml");
-    let cfg: Checked<3> = scenario.check(&cfg_path).expect("valid config");
     let method = Method::Ml;
+    let config = PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid");
 
     let (bytes, label) = match std::env::var("VRWCAL_BENCH_TLOG") {
         Ok(p) => (std::fs::read(&p).expect("VRWCAL_BENCH_TLOG readable"), p),
@@ -264,7 +242,7 @@ fn bench(c: &mut Criterion) {
             (b, format!("generated {duration} s at {imu_hz} Hz"))
         }
     };
-    let check = full_path(&bytes, method, &cfg, &scenario.ingest);
+    let check = full_path(&bytes, &config);
     let messages = check.messages;
 
     // Own timing, for a median to put next to pymavlink's.
@@ -276,7 +254,7 @@ fn bench(c: &mut Criterion) {
         black_box(read_decode(&bytes));
         decode_rate.push(messages as f64 / t.elapsed().as_secs_f64());
         let t = Instant::now();
-        black_box(full_path(&bytes, method, &cfg, &scenario.ingest).epochs);
+        black_box(full_path(&bytes, &config).epochs);
         full_rate.push(messages as f64 / t.elapsed().as_secs_f64());
     }
     eprintln!(
@@ -298,7 +276,7 @@ fn bench(c: &mut Criterion) {
     group.throughput(Throughput::Elements(messages));
     group.bench_function("read_decode", |b| b.iter(|| black_box(read_decode(&bytes))));
     group.bench_function(format!("full_path_{method}"), |b| {
-        b.iter(|| black_box(full_path(&bytes, method, &cfg, &scenario.ingest).epochs))
+        b.iter(|| black_box(full_path(&bytes, &config).epochs))
     });
     group.finish();
 }

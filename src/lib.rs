@@ -14,6 +14,9 @@
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
+//! - [`replay`]: a recorded log through the pipeline, with the configuration its autopilot implies.
+//! - [`report`]: the summary `replay` and `run` print, its JSON form and its table.
+//! - [`units`]: physical constants and unit conversions (S_v, VRW, datasheet densities).
 //! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
@@ -27,6 +30,9 @@ pub mod kalman;
 pub mod model;
 pub mod params;
 pub mod plot;
+pub mod replay;
+pub mod report;
 pub mod sensitivity;
 pub mod sim;
 pub mod tlog;
+pub mod units;

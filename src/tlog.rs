@@ -100,6 +100,19 @@ pub enum TlogSkip {
     InvalidPayload,
 }
 
+impl TlogSkip {
+    /// The name used in summaries (snake case, as serialised).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TlogSkip::BadCrc => "bad_crc",
+            TlogSkip::UnknownMessage => "unknown_message",
+            TlogSkip::Truncated => "truncated",
+            TlogSkip::Garbage => "garbage",
+            TlogSkip::InvalidPayload => "invalid_payload",
+        }
+    }
+}
+
 /// What the framer wants the reader to do next.
 #[allow(clippy::large_enum_variant)] // as TlogItem: moved once per record, never stored
 #[derive(Debug)]

@@ -5,12 +5,13 @@
 use std::path::Path;
 
 use nalgebra::{Matrix3, SVector, Vector3};
+use vrwcal::config::IngestConfig;
 use vrwcal::config::Scenario;
 use vrwcal::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride, RestartReason};
-use vrwcal::ingest::config::IngestConfig;
 use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
+use vrwcal::ingest::reason::SkipReason;
 use vrwcal::ingest::strapdown::{IntervalAccumulator, STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
 use vrwcal::model::{BiasModel, Interval};
 use vrwcal::params::{Autopilot, AxisRule, EkfConfig, ParamsError, ekf_param};
@@ -401,9 +402,12 @@ fn feedback_gap_restarts_once_and_counts_the_lost_samples() {
         .collect();
     let (actions, stats) = run(&IngestConfig::default(), ev);
     assert_eq!(restarts(&actions), vec![RestartReason::FeedbackGap]);
-    assert_eq!(stats.restarts.get("feedback_gap"), Some(&1));
+    assert_eq!(stats.restarts.get(&RestartReason::FeedbackGap), Some(&1));
     // The IMU samples of the 2.6 s interval across the gap were not used.
-    assert_eq!(stats.skipped.get("feedback_gap"), Some(&520));
+    assert_eq!(
+        stats.skipped.get(&SkipReason::Broken(RestartReason::FeedbackGap)),
+        Some(&520)
+    );
     assert_chains_well_formed(&actions);
 }
 
@@ -414,7 +418,7 @@ fn reboot_restarts_and_forgets_the_clock() {
     ev.extend(Stream::new(3_000_000, 20.0).events());
     let (actions, stats) = run(&IngestConfig::default(), ev);
     assert_eq!(restarts(&actions), vec![RestartReason::Reboot]);
-    assert_eq!(stats.restarts.get("reboot"), Some(&1));
+    assert_eq!(stats.restarts.get(&RestartReason::Reboot), Some(&1));
     assert_chains_well_formed(&actions);
     // Both halves give a full chain (the second half's last epochs are released by `finish`).
     assert_eq!(epochs(&actions).len(), 200);
@@ -427,7 +431,7 @@ fn time_going_backwards_restarts() {
     ev.extend(Stream::new(T0_US - 20_000_000, 20.0).events());
     let (actions, stats) = run(&IngestConfig::default(), ev);
     assert_eq!(restarts(&actions), vec![RestartReason::TimeBackwards]);
-    assert_eq!(stats.restarts.get("time_backwards"), Some(&1));
+    assert_eq!(stats.restarts.get(&RestartReason::TimeBackwards), Some(&1));
     assert_chains_well_formed(&actions);
 }
 
@@ -445,7 +449,7 @@ fn duplicates_are_dropped_and_counted() {
     }
     let (a_clean, _) = run(&IngestConfig::default(), clean);
     let (a_dup, stats) = run(&IngestConfig::default(), dup);
-    assert_eq!(stats.skipped.get("duplicate"), Some(&n_dup));
+    assert_eq!(stats.skipped.get(&SkipReason::Duplicate), Some(&n_dup));
     assert_eq!(a_clean, a_dup, "duplicates must not change the epochs");
 }
 
@@ -458,7 +462,12 @@ fn imu_gap_breaks_the_interval() {
         .collect();
     let (actions, stats) = run(&IngestConfig::default(), ev);
     assert_eq!(restarts(&actions), vec![RestartReason::ImuGap]);
-    assert!(stats.skipped.get("imu_gap").is_some_and(|n| *n > 0));
+    assert!(
+        stats
+            .skipped
+            .get(&SkipReason::Broken(RestartReason::ImuGap))
+            .is_some_and(|n| *n > 0)
+    );
     assert_chains_well_formed(&actions);
 }
 
@@ -471,7 +480,12 @@ fn stale_attitude_breaks_the_interval() {
         .collect();
     let (actions, stats) = run(&IngestConfig::default(), ev);
     assert_eq!(restarts(&actions), vec![RestartReason::StaleAttitude]);
-    assert!(stats.skipped.get("stale_attitude").is_some_and(|n| *n > 0));
+    assert!(
+        stats
+            .skipped
+            .get(&SkipReason::Broken(RestartReason::StaleAttitude))
+            .is_some_and(|n| *n > 0)
+    );
     assert_chains_well_formed(&actions);
 }
 

@@ -12,8 +12,8 @@ use std::process::Command;
 
 use serde_json::Value;
 use vrwcal::config::{Checked, Scenario};
-use vrwcal::ingest::assemble::{Action, Assembler, NoiseOverride};
-use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
+use vrwcal::estimators::Method;
+use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::ingest::strapdown::{Interval3, STATES};
 use vrwcal::model::Observation;
 use vrwcal::tlog::{TlogItem, TlogReader};
@@ -116,25 +116,22 @@ fn assert_recovers_truth(summary: &Value, what: &str) {
     }
 }
 
-/// The epochs `replay` would feed the estimator, rebuilt in-process from the library.
+/// The epochs `replay` feeds the estimator, observed on the library pipeline itself.
 fn epochs_of(tlog: &Path) -> Vec<(Option<Interval3>, Observation<STATES>)> {
-    let cfg_path = root().join("config/ardupilot.toml");
-    let scenario = Scenario::load(&cfg_path).unwrap();
-    let cfg: Checked<3> = scenario.check(&cfg_path).unwrap();
-    let mut asm = Assembler::new(&scenario.ingest, cfg.bias, NoiseOverride::default());
-    let mut actions = Vec::new();
-    let mut epochs = Vec::new();
+    let config = PipelineConfig::from_file(&root().join("config/ardupilot.toml"), Method::Ml).unwrap();
+    let mut pipeline = Pipeline::new(config, "epochs");
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = seen.clone();
+    pipeline.observe_epochs(Box::new(move |ep| {
+        sink.lock().unwrap().push((ep.interval.clone(), ep.obs.clone()));
+    }));
     for item in TlogReader::new(std::fs::File::open(tlog).unwrap()) {
-        let Ok(TlogItem::Record(r)) = item else { continue };
-        if let Decoded::Event(e) = decode(&r.message, &DecodeOptions::default()) {
-            asm.push(e, &mut actions);
+        if let Ok(TlogItem::Record(r)) = item {
+            pipeline.push_message(r.unix_us, &r.header, &r.message);
         }
-        epochs.extend(actions.drain(..).filter_map(|a| match a {
-            Action::Epoch(ep) => Some((ep.interval, ep.obs)),
-            Action::Restart { .. } => None,
-        }));
     }
-    epochs
+    pipeline.finish();
+    std::mem::take(&mut *seen.lock().unwrap())
 }
 
 /// The reported σ is sane: no wider than twice the Cramér–Rao bound of these very epochs, at the
@@ -375,4 +372,49 @@ fn bad_arguments_are_refused_before_reading_the_log() {
     assert!(!ok && stderr.contains("model.axes"), "{stderr}");
     let (ok, _, stderr) = run_replay(missing, &root().join("config/ardupilot.toml"), &[]);
     assert!(!ok && stderr.contains("never.tlog"), "{stderr}");
+}
+
+#[test]
+fn without_config_the_logs_autopilot_picks_the_embedded_configuration() {
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = simulate(
+        dir.path(),
+        "noconfig",
+        &["--mavlink2", "--seed", "14", "--duration-s", "120"],
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(&tlog)
+        .arg("--json")
+        .output()
+        .expect("vrwcal runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["autopilot"], "ardupilot");
+    assert!(
+        s["config"].as_str().unwrap().starts_with("embedded ardupilot"),
+        "{}",
+        s["config"]
+    );
+    // The same log with the same configuration given explicitly: the same estimate.
+    let explicit = replay_json(&tlog, &[]);
+    assert_eq!(s["s_v"], explicit["s_v"]);
+}
+
+#[test]
+fn warnings_are_said_once_in_the_summary_and_the_diagnostic_log_stays_quiet() {
+    // Regression: the autopilot-output warning used to appear in the summary and twice more on
+    // stderr (tracing), the last copy glued to the table's final line.
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"))
+        .env_remove("RUST_LOG")
+        .output()
+        .expect("vrwcal runs");
+    assert!(out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.trim().is_empty(), "stderr: {stderr}");
+    assert_eq!(stdout.matches("autopilot's own filter output").count(), 1, "{stdout}");
+    assert!(stdout.contains("recommendation: none"), "{stdout}");
 }

@@ -19,8 +19,8 @@ pub struct Args {
     #[arg(long)]
     pub config: PathBuf,
     /// Estimation method.
-    #[arg(long, value_enum, default_value_t = Method::Cm)]
-    pub method: Method,
+    #[arg(long, value_enum, default_value_t = super::MethodArg::Cm)]
+    pub method: super::MethodArg,
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -57,7 +57,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
         }
         .into());
     }
-    let mut est = build::<N, A>(args.method, &cfg.setup());
+    let mut est = build::<N, A>(args.method.into(), &cfg.setup());
     let bar = super::progress_bar(data.len() as u64, "epochs");
     data.feed(&cfg, est.as_mut(), |k, _| {
         if k % 4096 == 0 {
@@ -68,7 +68,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     bar.finish_and_clear();
     let s = est.s_v();
     let summary = Summary {
-        method: args.method,
+        method: args.method.into(),
         samples: data.len(),
         s_v: cfg.axes.iter().cloned().zip(s.iter().map(|e| e.s_v_m2s3)).collect(),
         s_v_std: cfg.axes.iter().cloned().zip(s.iter().map(|e| e.std_m2s3)).collect(),
@@ -80,7 +80,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
             "{} epochs from {}, method {}",
             data.len(),
             args.input.display(),
-            args.method
+            Method::from(args.method)
         );
         println!(
             "{:<6} {:>14} {:>14} {:>16}",

@@ -19,7 +19,27 @@ pub mod estimate;
 pub mod replay;
 pub mod simulate;
 
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
+
+use crate::estimators::Method;
+
+/// The estimation method, as the command line names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// Covariance matching, as published (Moghe, Zanetti, Akella 2018).
+    Cm,
+    /// Recursive maximum likelihood, near the Cramér–Rao bound.
+    Ml,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Cm => Method::Cm,
+            MethodArg::Ml => Method::Ml,
+        }
+    }
+}
 
 /// Online calibration of accelerometer velocity random walk (VRW) for EKF tuning.
 #[derive(Debug, Parser)]

@@ -29,8 +29,8 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Estimation method.
-    #[arg(long, value_enum, default_value_t = Method::Cm)]
-    pub method: Method,
+    #[arg(long, value_enum, default_value_t = super::MethodArg::Cm)]
+    pub method: super::MethodArg,
     /// Folder for the figures and CSV files.
     #[arg(long, default_value = "out/simulate")]
     pub out: PathBuf,
@@ -112,7 +112,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     let bar = super::progress_bar(args.runs as u64, "runs");
     let one_run = |run: usize| -> anyhow::Result<RunResult<A>> {
         let sim = simulate::<N, A>(&cfg, &spec(run));
-        let mut est = build::<N, A>(args.method, &cfg.setup());
+        let mut est = build::<N, A>(args.method.into(), &cfg.setup());
         let mut res = RunResult {
             s_v: Vec::new(),
             inside: vec![(0, 0); N],
@@ -195,7 +195,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     draw_figures(&args.out, axes, dt_s, &truth, &results, &state_names)?;
 
     let summary = Summary {
-        method: args.method,
+        method: args.method.into(),
         runs: args.runs,
         steps: args.steps,
         seed: args.seed,
@@ -219,7 +219,10 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
     } else {
         println!(
             "{} runs × {} steps, method {}, seed {}",
-            args.runs, args.steps, args.method, args.seed
+            args.runs,
+            args.steps,
+            Method::from(args.method),
+            args.seed
         );
         println!(
             "{:<6} {:>12} {:>14} {:>14} {:>10}",

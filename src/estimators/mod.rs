@@ -16,7 +16,7 @@ use crate::kalman::{FilterError, KalmanState};
 use crate::model::{Interval, Observation};
 
 /// The estimation methods the tool offers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     /// Covariance matching, as published.

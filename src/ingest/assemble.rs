@@ -94,9 +94,11 @@ use std::collections::{BTreeMap, VecDeque};
 use nalgebra::{Matrix3, Vector3};
 use tracing::{debug, info, warn};
 
-use crate::ingest::config::IngestConfig;
+use crate::config::IngestConfig;
 use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use crate::ingest::geodetic::LocalTangentPlane;
+pub use crate::ingest::reason::RestartReason;
+use crate::ingest::reason::SkipReason;
 use crate::ingest::strapdown::{AttitudeInsert, AttitudeTrack, Interval3, IntervalAccumulator, STATES};
 use crate::model::{BiasModel, Observation};
 
@@ -109,41 +111,6 @@ pub const ATTITUDE_CAPACITY: usize = 4096;
 pub const MAX_WAITING_EPOCHS: usize = 64;
 /// Number of recent IMU sample spacings the nominal period is the median of.
 const PERIOD_HISTORY: usize = 16;
-
-/// Why the chain of epochs was broken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RestartReason {
-    /// The feedback interval was longer than `max_gap_s`.
-    FeedbackGap,
-    /// A stream's clock jumped back by more than the reorder window, to a time past boot.
-    TimeBackwards,
-    /// A stream's clock jumped back to near zero: the vehicle rebooted.
-    Reboot,
-    /// IMU samples were missing for part of an interval.
-    ImuGap,
-    /// No attitude close enough in time for part of an interval.
-    StaleAttitude,
-    /// The feedback source changed to a better one.
-    SourceSwitch,
-    /// The estimator refused an epoch.
-    EstimatorError,
-}
-
-impl RestartReason {
-    /// The name used in summaries and logs.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            RestartReason::FeedbackGap => "feedback_gap",
-            RestartReason::TimeBackwards => "time_backwards",
-            RestartReason::Reboot => "reboot",
-            RestartReason::ImuGap => "imu_gap",
-            RestartReason::StaleAttitude => "stale_attitude",
-            RestartReason::SourceSwitch => "source_switch",
-            RestartReason::EstimatorError => "estimator_error",
-        }
-    }
-}
 
 /// One feedback epoch ready for [`crate::estimators::VrwEstimator::step`].
 #[derive(Debug, Clone, PartialEq)]
@@ -194,9 +161,9 @@ pub struct IngestStats {
     /// Epochs emitted.
     pub epochs: u64,
     /// Messages not used, by reason.
-    pub skipped: BTreeMap<String, u64>,
+    pub skipped: BTreeMap<SkipReason, u64>,
     /// Restart actions emitted, by reason.
-    pub restarts: BTreeMap<String, u64>,
+    pub restarts: BTreeMap<RestartReason, u64>,
     /// IMU events seen, by source (chosen or not).
     pub seen_imu: BTreeMap<&'static str, u64>,
     /// Feedback events seen, by source (chosen or not).
@@ -211,77 +178,21 @@ pub struct IngestStats {
     pub epoch_time_range_us: Option<(u64, u64)>,
 }
 
-/// The MAVLink message name of an IMU source.
-pub fn imu_source_name(s: ImuSource) -> &'static str {
-    match s {
-        ImuSource::HighresImu => "HIGHRES_IMU",
-        ImuSource::RawImu => "RAW_IMU",
-        ImuSource::ScaledImu => "SCALED_IMU",
-        ImuSource::ScaledImu2 => "SCALED_IMU2",
-        ImuSource::ScaledImu3 => "SCALED_IMU3",
-    }
-}
+/// Number of IMU sources.
+const IMU_STREAMS: usize = ImuSource::ALL.len();
+/// Number of feedback sources.
+const FEEDBACK_STREAMS: usize = FeedbackSource::ALL.len();
+/// Streams with their own clock check: every IMU source, every feedback source, attitude.
+const STREAMS: usize = IMU_STREAMS + FEEDBACK_STREAMS + 1;
+const ATTITUDE_STREAM: usize = STREAMS - 1;
 
-/// The MAVLink message name of a feedback source.
-pub fn feedback_source_name(s: FeedbackSource) -> &'static str {
-    match s {
-        FeedbackSource::GpsRawInt => "GPS_RAW_INT",
-        FeedbackSource::Odometry => "ODOMETRY",
-        FeedbackSource::AttPosMocap => "ATT_POS_MOCAP",
-        FeedbackSource::VisionPositionEstimate => "VISION_POSITION_ESTIMATE",
-        FeedbackSource::LocalPositionNed => "LOCAL_POSITION_NED",
-        FeedbackSource::GlobalPositionInt => "GLOBAL_POSITION_INT",
-    }
-}
-
-/// Preference rank of an IMU source (lower is better).
-pub fn imu_rank(s: ImuSource) -> usize {
-    match s {
-        ImuSource::HighresImu => 0,
-        ImuSource::RawImu => 1,
-        ImuSource::ScaledImu => 2,
-        ImuSource::ScaledImu2 => 3,
-        ImuSource::ScaledImu3 => 4,
-    }
-}
-
-/// Preference rank of a feedback source (lower is better): raw sensors before the autopilot's
-/// filter output.
-pub fn feedback_rank(s: FeedbackSource) -> usize {
-    match s {
-        FeedbackSource::GpsRawInt => 0,
-        FeedbackSource::AttPosMocap => 1,
-        FeedbackSource::Odometry => 2,
-        FeedbackSource::VisionPositionEstimate => 3,
-        FeedbackSource::LocalPositionNed => 4,
-        FeedbackSource::GlobalPositionInt => 5,
-    }
-}
-
-const IMU_SOURCES: [ImuSource; 5] = [
-    ImuSource::HighresImu,
-    ImuSource::RawImu,
-    ImuSource::ScaledImu,
-    ImuSource::ScaledImu2,
-    ImuSource::ScaledImu3,
-];
-const FEEDBACK_SOURCES: [FeedbackSource; 6] = [
-    FeedbackSource::GpsRawInt,
-    FeedbackSource::AttPosMocap,
-    FeedbackSource::Odometry,
-    FeedbackSource::VisionPositionEstimate,
-    FeedbackSource::LocalPositionNed,
-    FeedbackSource::GlobalPositionInt,
-];
-/// Streams with their own clock check: 5 IMU, 6 feedback, attitude.
-const STREAMS: usize = 12;
-const ATTITUDE_STREAM: usize = 11;
-
-fn stream_of(event: &Event) -> usize {
+/// The clock-check stream of an event; `None` for events the assembler does not use.
+fn stream_of(event: &Event) -> Option<usize> {
     match event {
-        Event::Imu(s) => imu_rank(s.source),
-        Event::Feedback(s) => 5 + feedback_rank(s.source),
-        Event::Attitude(_) => ATTITUDE_STREAM,
+        Event::Imu(s) => Some(s.source.rank()),
+        Event::Feedback(s) => Some(IMU_STREAMS + s.source.rank()),
+        Event::Attitude(_) => Some(ATTITUDE_STREAM),
+        Event::Flight(_) => None,
     }
 }
 
@@ -372,8 +283,8 @@ pub struct Assembler {
     chain: Chain,
     open: Option<OpenInterval>,
 
-    seen_imu: [u64; 5],
-    seen_feedback: [u64; 6],
+    seen_imu: [u64; IMU_STREAMS],
+    seen_feedback: [u64; FEEDBACK_STREAMS],
     stats: IngestStats,
 }
 
@@ -413,8 +324,8 @@ impl Assembler {
             ltp: None,
             chain: Chain::Idle,
             open: None,
-            seen_imu: [0; 5],
-            seen_feedback: [0; 6],
+            seen_imu: [0; IMU_STREAMS],
+            seen_feedback: [0; FEEDBACK_STREAMS],
             stats: IngestStats::default(),
         };
         if !selecting {
@@ -428,15 +339,20 @@ impl Assembler {
     /// What was seen, used, skipped and restarted so far.
     pub fn stats(&self) -> IngestStats {
         let mut s = self.stats.clone();
-        s.seen_imu = IMU_SOURCES
+        s.seen_imu = ImuSource::ALL
             .iter()
-            .filter(|src| self.seen_imu[imu_rank(**src)] > 0)
-            .map(|src| (imu_source_name(*src), self.seen_imu[imu_rank(*src)]))
+            .filter(|src| self.seen_imu[ImuSource::rank(**src)] > 0)
+            .map(|src| (ImuSource::name(*src), self.seen_imu[ImuSource::rank(*src)]))
             .collect();
-        s.seen_feedback = FEEDBACK_SOURCES
+        s.seen_feedback = FeedbackSource::ALL
             .iter()
-            .filter(|src| self.seen_feedback[feedback_rank(**src)] > 0)
-            .map(|src| (feedback_source_name(*src), self.seen_feedback[feedback_rank(*src)]))
+            .filter(|src| self.seen_feedback[FeedbackSource::rank(**src)] > 0)
+            .map(|src| {
+                (
+                    FeedbackSource::name(*src),
+                    self.seen_feedback[FeedbackSource::rank(*src)],
+                )
+            })
             .collect();
         s
     }
@@ -453,26 +369,16 @@ impl Assembler {
 
     /// Counts `n` messages skipped for `reason` outside the assembler (decoder rejections,
     /// corrupt tlog frames), so one summary holds every skip.
-    pub fn count_skipped(&mut self, reason: &str, n: u64) {
-        if n == 0 {
-            return;
-        }
-        match self.stats.skipped.get_mut(reason) {
-            Some(c) => *c += n,
-            None => {
-                self.stats.skipped.insert(reason.to_string(), n);
-            }
+    pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
+        if n > 0 {
+            *self.stats.skipped.entry(reason).or_default() += n;
         }
     }
 
     /// Tells the assembler that the estimator refused the last epoch and was restarted by the
     /// caller: the chain starts again at the next feedback sample.
     pub fn estimator_failed(&mut self) {
-        *self
-            .stats
-            .restarts
-            .entry(RestartReason::EstimatorError.as_str().to_string())
-            .or_default() += 1;
+        *self.stats.restarts.entry(RestartReason::EstimatorError).or_default() += 1;
         self.chain = Chain::Idle;
         self.open = None;
     }
@@ -480,23 +386,26 @@ impl Assembler {
     /// Takes one event, in the order received, and appends the resulting actions to `out`.
     pub fn push(&mut self, event: Event, out: &mut Vec<Action>) {
         let raw_us = event.time_us();
-        let stream = stream_of(&event);
+        let Some(stream) = stream_of(&event) else {
+            return;
+        };
         // Streams not in use (nor candidates for an upgrade) are only counted: their clocks may
         // be on another time base and their duplicates do not matter.
         let relevant = match &event {
             Event::Attitude(_) => true,
+            Event::Flight(_) => false,
             Event::Imu(s) => {
-                self.seen_imu[imu_rank(s.source)] += 1;
+                self.seen_imu[ImuSource::rank(s.source)] += 1;
                 self.selecting || self.active_imu.is_none_or(|a| a == s.source)
             }
             Event::Feedback(f) => {
-                self.seen_feedback[feedback_rank(f.source)] += 1;
+                self.seen_feedback[FeedbackSource::rank(f.source)] += 1;
                 self.selecting
                     || self.push_feedback == Some(f.source)
                     || (self.config.feedback_source.is_none()
                         && self
                             .push_feedback
-                            .is_none_or(|cur| feedback_rank(f.source) < feedback_rank(cur)))
+                            .is_none_or(|cur| FeedbackSource::rank(f.source) < FeedbackSource::rank(cur)))
             }
         };
         if !relevant {
@@ -510,7 +419,7 @@ impl Assembler {
         };
         if let Some(newest) = self.newest_by_stream[stream].filter(|_| checked) {
             if raw_us == newest {
-                self.count_skipped("duplicate", 1);
+                self.count_skipped(SkipReason::Duplicate, 1);
                 return;
             }
             if raw_us.saturating_add(self.reorder_us) < newest {
@@ -531,8 +440,8 @@ impl Assembler {
             Event::Attitude(a) => {
                 match self.attitude.insert(a.time_us, a.q_body_to_ned) {
                     AttitudeInsert::Stored => self.stats.attitude_samples += 1,
-                    AttitudeInsert::Duplicate => self.count_skipped("duplicate", 1),
-                    AttitudeInsert::Invalid => self.count_skipped("invalid_attitude", 1),
+                    AttitudeInsert::Duplicate => self.count_skipped(SkipReason::Duplicate, 1),
+                    AttitudeInsert::Invalid => self.count_skipped(SkipReason::InvalidAttitude, 1),
                 }
                 self.note_selection_time(raw_us);
                 self.advance_horizon(raw_us);
@@ -557,7 +466,7 @@ impl Assembler {
                     // Not the source in use, yet relevant: a better one, to upgrade to.
                     if self.released_until_us.is_some_and(|r| t < r) {
                         // Too late to switch at its own time; the next sample of the source will.
-                        self.count_skipped("late", 1);
+                        self.count_skipped(SkipReason::Late, 1);
                         return;
                     }
                     info!(from = ?self.push_feedback, to = ?f.source, time_us = t, "feedback source upgraded");
@@ -567,6 +476,7 @@ impl Assembler {
                 self.advance_horizon(raw_us);
                 self.enqueue(t, Queued::Feedback(f));
             }
+            Event::Flight(_) => unreachable!("flight events have no stream and returned above"),
         }
         if self.selecting && self.queue.len() >= MAX_QUEUED_EVENTS {
             self.select_sources();
@@ -585,6 +495,24 @@ impl Assembler {
         }
     }
 
+    /// The input went quiet (a live link lost): processes everything queued and breaks the chain
+    /// with [`RestartReason::LinkQuiet`], since the next data cannot continue this interval. The
+    /// stream clocks are kept, so a reboot during the silence is still recognised.
+    pub fn flush(&mut self, out: &mut Vec<Action>) {
+        if self.selecting {
+            self.select_sources();
+        }
+        while let Some(e) = self.queue.pop_front() {
+            self.process(e, out);
+        }
+        let t = self.released_until_us.unwrap_or(self.newest_us);
+        self.count_skipped(SkipReason::Broken(RestartReason::LinkQuiet), self.waiting.len() as u64);
+        self.waiting.clear();
+        self.break_chain(RestartReason::LinkQuiet, t, out);
+        self.prev_imu = None;
+        self.imu_time_us = None;
+    }
+
     fn note_selection_time(&mut self, t: u64) {
         if !self.selecting {
             return;
@@ -601,7 +529,7 @@ impl Assembler {
 
     fn enqueue(&mut self, time_us: u64, item: Queued) {
         if self.released_until_us.is_some_and(|r| time_us < r) {
-            self.count_skipped("late", 1);
+            self.count_skipped(SkipReason::Late, 1);
             return;
         }
         // Insert after every entry at or before `time_us` (stable for ties); data arrive nearly in
@@ -630,7 +558,7 @@ impl Assembler {
     fn choose_imu(&mut self, s: ImuSource) {
         self.active_imu = Some(s);
         self.stats.imu_source = Some(s);
-        info!(imu = imu_source_name(s), "IMU source chosen");
+        info!(imu = ImuSource::name(s), "IMU source chosen");
     }
 
     fn note_feedback_choice(&mut self) {
@@ -641,7 +569,7 @@ impl Assembler {
             if !self.warned_autopilot_output {
                 self.warned_autopilot_output = true;
                 warn!(
-                    feedback = feedback_source_name(f),
+                    feedback = FeedbackSource::name(f),
                     "feedback is the autopilot's own filter output, already fused with this IMU: \
                      S_v will be biased low"
                 );
@@ -652,20 +580,20 @@ impl Assembler {
     fn select_sources(&mut self) {
         self.selecting = false;
         if self.active_imu.is_none()
-            && let Some(s) = IMU_SOURCES.iter().find(|s| self.seen_imu[imu_rank(**s)] > 0)
+            && let Some(s) = ImuSource::ALL.iter().find(|s| self.seen_imu[ImuSource::rank(**s)] > 0)
         {
             self.choose_imu(*s);
         }
         if self.push_feedback.is_none() {
-            self.push_feedback = FEEDBACK_SOURCES
+            self.push_feedback = FeedbackSource::ALL
                 .iter()
                 .copied()
-                .find(|s| self.seen_feedback[feedback_rank(*s)] > 0);
+                .find(|s| self.seen_feedback[FeedbackSource::rank(*s)] > 0);
             self.active_feedback = self.push_feedback;
         }
         self.stats.feedback_source = self.active_feedback;
         if let Some(f) = self.active_feedback {
-            info!(feedback = feedback_source_name(f), "feedback source chosen");
+            info!(feedback = FeedbackSource::name(f), "feedback source chosen");
         }
         self.note_feedback_choice();
         let (imu, fb) = (self.active_imu, self.active_feedback);
@@ -679,8 +607,8 @@ impl Assembler {
         self.newest_us = 0;
         for (i, n) in self.newest_by_stream.iter().enumerate() {
             let used = i == ATTITUDE_STREAM
-                || imu.is_some_and(|s| imu_rank(s) == i)
-                || fb.is_some_and(|s| 5 + feedback_rank(s) == i);
+                || imu.is_some_and(|s| ImuSource::rank(s) == i)
+                || fb.is_some_and(|s| IMU_STREAMS + FeedbackSource::rank(s) == i);
             if used {
                 self.newest_us = self.newest_us.max(n.unwrap_or(0));
             }
@@ -695,7 +623,7 @@ impl Assembler {
         while let Some(e) = self.queue.pop_front() {
             self.process(e, out);
         }
-        self.count_skipped(reason.as_str(), self.waiting.len() as u64);
+        self.count_skipped(SkipReason::Broken(reason), self.waiting.len() as u64);
         self.break_chain(reason, to_us, out);
         self.newest_by_stream = [None; STREAMS];
         self.last_released_by_stream = [None; STREAMS];
@@ -711,14 +639,14 @@ impl Assembler {
         self.released_until_us = Some(self.released_until_us.map_or(e.time_us, |r| r.max(e.time_us)));
         match e.item {
             Queued::Imu(s) => {
-                if Some(s.source) != self.active_imu || self.released_duplicate(imu_rank(s.source), e.time_us) {
+                if Some(s.source) != self.active_imu || self.released_duplicate(ImuSource::rank(s.source), e.time_us) {
                     return;
                 }
                 self.on_imu(s, out);
             }
             Queued::Feedback(f) => {
                 if Some(f.source) != self.active_feedback
-                    || self.released_duplicate(5 + feedback_rank(f.source), e.time_us)
+                    || self.released_duplicate(IMU_STREAMS + FeedbackSource::rank(f.source), e.time_us)
                 {
                     return;
                 }
@@ -736,7 +664,7 @@ impl Assembler {
     /// True (and counted) when the stream already released an event at this time.
     fn released_duplicate(&mut self, stream: usize, t: u64) -> bool {
         if self.last_released_by_stream[stream] == Some(t) {
-            self.count_skipped("duplicate", 1);
+            self.count_skipped(SkipReason::Duplicate, 1);
             return true;
         }
         self.last_released_by_stream[stream] = Some(t);
@@ -874,7 +802,7 @@ impl Assembler {
             return;
         };
         if t <= open.start_us {
-            self.count_skipped("duplicate", 1);
+            self.count_skipped(SkipReason::Duplicate, 1);
             return;
         }
         let t_us = t - open.start_us;
@@ -952,9 +880,9 @@ impl Assembler {
     fn break_chain(&mut self, reason: RestartReason, t: u64, out: &mut Vec<Action>) {
         let lost =
             self.open.as_ref().map_or(0, |o| o.imu_samples) + u64::from(matches!(self.chain, Chain::Pending { .. }));
-        self.count_skipped(reason.as_str(), lost);
+        self.count_skipped(SkipReason::Broken(reason), lost);
         if self.chain == Chain::Running {
-            *self.stats.restarts.entry(reason.as_str().to_string()).or_default() += 1;
+            *self.stats.restarts.entry(reason).or_default() += 1;
             info!(
                 reason = reason.as_str(),
                 time_us = t,
@@ -1011,7 +939,7 @@ impl Assembler {
                     Ok(p) => Some(p),
                     Err(e) => {
                         debug!(error = %e, "feedback position dropped");
-                        self.count_skipped("bad_position", 1);
+                        self.count_skipped(SkipReason::BadPosition, 1);
                         return None;
                     }
                 }
@@ -1029,7 +957,7 @@ impl Assembler {
         });
         let obs = Observation::pos_vel(&pos_rows, &vel_rows);
         if obs.rows.is_empty() {
-            self.count_skipped("no_feedback_rows", 1);
+            self.count_skipped(SkipReason::NoFeedbackRows, 1);
             return None;
         }
         Some(obs)

@@ -29,7 +29,7 @@ use mavlink::dialects::ardupilotmega::{HighresImuUpdatedFlags, MavFrame, MavMess
 use crate::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 
 /// Standard gravity used by ArduPilot to convert m/s² to milli-g (AP_Math `GRAVITY_MSS`), m/s².
-pub const GRAVITY_MSS: f64 = crate::ingest::strapdown::STANDARD_GRAVITY_MPS2;
+pub const GRAVITY_MSS: f64 = crate::units::STANDARD_GRAVITY_MPS2;
 /// One milli-g in m/s².
 pub const MILLI_G_MPS2: f64 = GRAVITY_MSS / 1000.0;
 /// `time_usec` values at or above this (µs, ≈ 31.7 years of uptime) are Unix time, not boot time;
@@ -95,6 +95,22 @@ pub enum Reject {
     UnixTime,
     /// ODOMETRY whose pose is not in a local NED frame. Addition to the original interface.
     UnsupportedFrame,
+}
+
+impl Reject {
+    /// The name used in summaries (snake case, as serialised).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reject::NonFinite => "non_finite",
+            Reject::Saturated => "saturated",
+            Reject::OutOfRange => "out_of_range",
+            Reject::NoFix => "no_fix",
+            Reject::UnknownScale => "unknown_scale",
+            Reject::BadQuaternion => "bad_quaternion",
+            Reject::UnixTime => "unix_time",
+            Reject::UnsupportedFrame => "unsupported_frame",
+        }
+    }
 }
 
 /// What one message means for ingestion.

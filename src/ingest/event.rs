@@ -38,13 +38,91 @@ pub enum FeedbackSource {
     GlobalPositionInt,
 }
 
+impl ImuSource {
+    /// Every IMU source, best first: [`ImuSource::rank`] is the index here.
+    pub const ALL: [ImuSource; 5] = [
+        ImuSource::HighresImu,
+        ImuSource::RawImu,
+        ImuSource::ScaledImu,
+        ImuSource::ScaledImu2,
+        ImuSource::ScaledImu3,
+    ];
+
+    /// The MAVLink message name, as summaries and configuration files spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            ImuSource::HighresImu => "HIGHRES_IMU",
+            ImuSource::RawImu => "RAW_IMU",
+            ImuSource::ScaledImu => "SCALED_IMU",
+            ImuSource::ScaledImu2 => "SCALED_IMU2",
+            ImuSource::ScaledImu3 => "SCALED_IMU3",
+        }
+    }
+
+    /// Preference rank (lower is better), the index in [`ImuSource::ALL`].
+    pub fn rank(self) -> usize {
+        match self {
+            ImuSource::HighresImu => 0,
+            ImuSource::RawImu => 1,
+            ImuSource::ScaledImu => 2,
+            ImuSource::ScaledImu2 => 3,
+            ImuSource::ScaledImu3 => 4,
+        }
+    }
+}
+
 impl FeedbackSource {
+    /// Every feedback source, best first: raw sensors before the autopilot's filter output
+    /// (ODOMETRY before VISION_POSITION_ESTIMATE because it carries velocity).
+    /// [`FeedbackSource::rank`] is the index here.
+    pub const ALL: [FeedbackSource; 6] = [
+        FeedbackSource::GpsRawInt,
+        FeedbackSource::AttPosMocap,
+        FeedbackSource::Odometry,
+        FeedbackSource::VisionPositionEstimate,
+        FeedbackSource::LocalPositionNed,
+        FeedbackSource::GlobalPositionInt,
+    ];
+
+    /// The MAVLink message name, as summaries and configuration files spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            FeedbackSource::GpsRawInt => "GPS_RAW_INT",
+            FeedbackSource::Odometry => "ODOMETRY",
+            FeedbackSource::AttPosMocap => "ATT_POS_MOCAP",
+            FeedbackSource::VisionPositionEstimate => "VISION_POSITION_ESTIMATE",
+            FeedbackSource::LocalPositionNed => "LOCAL_POSITION_NED",
+            FeedbackSource::GlobalPositionInt => "GLOBAL_POSITION_INT",
+        }
+    }
+
+    /// Preference rank (lower is better), the index in [`FeedbackSource::ALL`].
+    pub fn rank(self) -> usize {
+        match self {
+            FeedbackSource::GpsRawInt => 0,
+            FeedbackSource::AttPosMocap => 1,
+            FeedbackSource::Odometry => 2,
+            FeedbackSource::VisionPositionEstimate => 3,
+            FeedbackSource::LocalPositionNed => 4,
+            FeedbackSource::GlobalPositionInt => 5,
+        }
+    }
+
     /// True for the autopilot's own filter output, which is already fused with the IMU being
     /// calibrated (using it is allowed, but biases the estimate low).
     pub fn is_autopilot_filter_output(self) -> bool {
         matches!(
             self,
             FeedbackSource::LocalPositionNed | FeedbackSource::GlobalPositionInt
+        )
+    }
+
+    /// True for external pose sources (motion capture, vision, odometry), which a ground station
+    /// or companion computer sends under its own system id.
+    pub fn is_external_pose(self) -> bool {
+        matches!(
+            self,
+            FeedbackSource::AttPosMocap | FeedbackSource::VisionPositionEstimate | FeedbackSource::Odometry
         )
     }
 }
@@ -103,6 +181,31 @@ pub struct FeedbackSample {
     pub vel_std_mps: Option<f64>,
 }
 
+/// MAVLink's MAV_LANDED_STATE, as far as ingestion cares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LandedState {
+    /// On the ground.
+    OnGround,
+    /// Taking off.
+    Takeoff,
+    /// Flying.
+    InAir,
+    /// Landing.
+    Landing,
+}
+
+/// What the vehicle says about its flight: armed, and on the ground or in the air.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlightState {
+    /// Time (µs since boot); 0 when the message carries no time (HEARTBEAT).
+    pub time_us: u64,
+    /// Armed, when the message says.
+    pub armed: Option<bool>,
+    /// Landed state, when the message says.
+    pub landed: Option<LandedState>,
+}
+
 /// Everything ingestion consumes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Event {
@@ -112,6 +215,8 @@ pub enum Event {
     Attitude(AttitudeSample),
     /// A position/velocity feedback sample.
     Feedback(FeedbackSample),
+    /// Armed / landed state (the assembler ignores it; data selection uses it).
+    Flight(FlightState),
 }
 
 impl Event {
@@ -121,6 +226,7 @@ impl Event {
             Event::Imu(s) => s.time_us,
             Event::Attitude(s) => s.time_us,
             Event::Feedback(s) => s.time_us,
+            Event::Flight(s) => s.time_us,
         }
     }
 }

@@ -2,14 +2,16 @@
 //!
 //! - [`event`]: the SI-unit events a MAVLink message turns into.
 //! - [`decode`]: the pure function from one MAVLink message to an event (units, rejections).
-//! - [`config`]: the `[ingest]` section of a scenario file (sources, gaps, latency, fallback noise).
 //! - [`geodetic`]: WGS-84 latitude/longitude/altitude to a local NED tangent plane, exactly.
 //! - [`strapdown`]: IMU samples and attitude integrated into the 3-axis model of one interval.
+//! - [`reason`]: typed reasons for skipped data and broken chains.
+//! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
 
 pub mod assemble;
-pub mod config;
 pub mod decode;
 pub mod event;
 pub mod geodetic;
+pub mod pipeline;
+pub mod reason;
 pub mod strapdown;

@@ -56,8 +56,7 @@ use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use crate::model::{BIAS, BiasModel, Interval, POS, STATES_PER_AXIS, VEL};
 
-/// Standard gravity (m/s²), the default magnitude of g.
-pub const STANDARD_GRAVITY_MPS2: f64 = 9.806_65;
+pub use crate::units::STANDARD_GRAVITY_MPS2;
 
 /// Number of states of the 3-axis strapdown model.
 pub const STATES: usize = 9;

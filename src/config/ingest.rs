@@ -22,7 +22,7 @@ use std::path::Path;
 
 use serde::Deserialize;
 
-use crate::config::ConfigError;
+use super::ConfigError;
 use crate::ingest::event::{FeedbackSource, ImuSource};
 
 /// How events are turned into epochs: source choice, timing limits, latency, fallback noise.
@@ -71,7 +71,7 @@ impl Default for IngestConfig {
             attitude_max_age_s: 0.2,
             reboot_max_boot_time_s: 60.0,
             feedback_delay_s: 0.0,
-            gravity_mps2: crate::ingest::strapdown::STANDARD_GRAVITY_MPS2,
+            gravity_mps2: crate::units::STANDARD_GRAVITY_MPS2,
             default_pos_std_m: [2.0, 2.0, 4.0],
             default_vel_std_mps: [0.3, 0.3, 0.5],
         }

@@ -9,6 +9,16 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::model::BiasModel;
+use crate::params::{Autopilot, EkfConfig};
+
+pub mod ingest;
+
+pub use ingest::IngestConfig;
+
+/// The embedded scenario for ArduPilot telemetry (`config/ardupilot.toml`).
+pub const ARDUPILOT_TOML: &str = include_str!("../../config/ardupilot.toml");
+/// The embedded scenario for PX4 telemetry (`config/px4.toml`).
+pub const PX4_TOML: &str = include_str!("../../config/px4.toml");
 
 /// Why a scenario file could not be used.
 #[derive(Debug, thiserror::Error)]
@@ -57,9 +67,9 @@ pub struct Scenario {
     pub trajectory: TrajectoryConfig,
     /// How `replay` turns MAVLink data into epochs (sources, gaps, latency, fallback noise).
     #[serde(default)]
-    pub ingest: crate::ingest::config::IngestConfig,
+    pub ingest: IngestConfig,
     /// The autopilot EKF the estimate is converted for (`replay`'s `params`); absent: none.
-    pub ekf: Option<crate::params::EkfConfig>,
+    pub ekf: Option<EkfConfig>,
 }
 
 /// The estimator's model: axes, feedback period, bias model, initial guess.
@@ -175,12 +185,22 @@ impl Scenario {
         })
     }
 
+    /// The scenario compiled into the binary for `autopilot`'s telemetry.
+    pub fn embedded(autopilot: Autopilot) -> Self {
+        let (text, name) = match autopilot {
+            Autopilot::Ardupilot => (ARDUPILOT_TOML, "config/ardupilot.toml"),
+            Autopilot::Px4 => (PX4_TOML, "config/px4.toml"),
+        };
+        Self::parse(text, Path::new(name)).expect("the embedded configurations parse (tested)")
+    }
+
     /// Number of axes the file describes.
     pub fn axis_count(&self) -> usize {
         self.model.axes.len()
     }
 
-    /// Checks the values and fixes the axis count at `A`.
+    /// Checks every section's values and fixes the axis count at `A`: the one validation every
+    /// command runs, so none can forget a section.
     pub fn check<const A: usize>(&self, path: &Path) -> Result<Checked<A>, ConfigError> {
         let invalid = |key: &str, problem: String| ConfigError::Invalid {
             path: path.into(),
@@ -273,6 +293,13 @@ impl Scenario {
             .as_ref()
             .map(|t| per_axis("truth.s_v_m2s3", &t.s_v_m2s3))
             .transpose()?;
+        self.ingest.check(path)?;
+        if let Some(ekf) = &self.ekf {
+            ekf.check().map_err(|e| match e {
+                crate::params::ParamsError::BadConfig { key, problem } => invalid(&format!("ekf.{key}"), problem),
+                other => invalid("ekf", other.to_string()),
+            })?;
+        }
         Ok(Checked {
             axes,
             dt_s: m.dt_s,
@@ -328,7 +355,7 @@ impl<const A: usize> Checked<A> {
 mod tests {
     use super::*;
 
-    const SEED: &str = include_str!("../config/seed.toml");
+    const SEED: &str = include_str!("../../config/seed.toml");
 
     #[test]
     fn seed_config_holds_the_published_parameters() {
@@ -340,6 +367,31 @@ mod tests {
         assert_eq!(c.pos_var_m2, Some([1e-8, 1e-8]));
         assert_eq!(c.vel_var_m2s2, Some([1e-6, 1e-6]));
         assert!((c.bias[0].step_variance_m2s4(0.1) - 5.55e-11).abs() < 1e-20);
+    }
+
+    #[test]
+    fn embedded_configurations_are_valid_three_axis_scenarios_for_their_autopilot() {
+        for ap in [Autopilot::Ardupilot, Autopilot::Px4] {
+            let s = Scenario::embedded(ap);
+            s.check::<3>(Path::new("embedded")).unwrap();
+            assert_eq!(s.ekf.as_ref().map(|e| e.autopilot), Some(ap));
+        }
+    }
+
+    #[test]
+    fn check_covers_the_ekf_section() {
+        let text = ARDUPILOT_TOML.replace(
+            "autopilot = \"ardupilot\"",
+            "autopilot = \"ardupilot\"\nekf2_predict_us = 10000",
+        );
+        let err = Scenario::parse(&text, Path::new("x.toml"))
+            .unwrap()
+            .check::<3>(Path::new("x.toml"))
+            .unwrap_err();
+        assert!(
+            matches!(&err, ConfigError::Invalid { key, .. } if key == "ekf.ekf2_predict_us"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -1,0 +1,154 @@
+//! What `replay` and `run` report: the summary of one stream of vehicle data, its JSON form, and
+//! the table a person reads.
+//!
+//! The summary is built by [`crate::ingest::pipeline::Pipeline::summary`]; the CLI only prints
+//! it (`--json`: [`serde_json`]; otherwise [`Summary`]'s `Display`, the table).
+
+use std::collections::BTreeMap;
+use std::fmt;
+
+use serde::Serialize;
+
+use crate::estimators::Method;
+use crate::ingest::reason::{RestartReason, SkipReason};
+use crate::params::{Autopilot, EkfParam};
+
+/// Relative standard error of S_v above which an estimate is not fit to tune an EKF with (a
+/// factor of ±1.5 in S_v at 2σ, ±25 % in the parameter √(S_v/dt)).
+pub const MAX_TRUSTED_REL_STD: f64 = 0.25;
+
+/// The IMU and feedback sources used.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Sources {
+    /// The IMU message in use.
+    pub imu: Option<&'static str>,
+    /// The feedback message in use (the last one, after any upgrade).
+    pub feedback: Option<&'static str>,
+    /// True when (some of) the feedback was the autopilot's own filter output.
+    pub feedback_is_autopilot_output: bool,
+}
+
+/// The EKF parameter the data support, and what it stands for. Only present when the estimate
+/// is usable: see [`crate::ingest::pipeline::Pipeline::summary`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Recommendation {
+    /// Parameter name (EK3_ACC_P_NSE or EKF2_ACC_NOISE).
+    pub name: &'static str,
+    /// The value to write (m/s²): √(S_v / dt), inside the autopilot's range without clamping.
+    pub value: f64,
+    /// The EKF prediction interval the value is for (s).
+    pub dt_s: f64,
+    /// The S_v it comes from (m²/s³), after the axis rule.
+    pub s_v_m2s3: f64,
+}
+
+/// The summary of one stream (a log file or a live run).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// The input: a file path, or the link address.
+    pub file: String,
+    /// Which scenario was used: a file path, or `embedded ardupilot` / `embedded px4`.
+    pub config: String,
+    /// The autopilot the vehicle's HEARTBEAT names, when one was seen.
+    pub autopilot: Option<Autopilot>,
+    /// Records read (CRC-valid frames).
+    pub messages: u64,
+    /// Messages by type.
+    pub message_counts: BTreeMap<&'static str, u64>,
+    /// IMU samples of the chosen source that reached integration.
+    pub imu_samples: u64,
+    /// Feedback samples of the chosen source that reached the interval logic.
+    pub feedback_samples: u64,
+    /// Attitude samples stored.
+    pub attitude_samples: u64,
+    /// Epochs the estimator received.
+    pub epochs: u64,
+    /// Span of the epochs used (s).
+    pub duration_s: f64,
+    /// Messages not used, by reason.
+    pub skipped: BTreeMap<SkipReason, u64>,
+    /// The estimation method.
+    pub method: Method,
+    /// The sources used.
+    pub sources: Sources,
+    /// Breaks of the chain of epochs, by reason.
+    pub restarts: BTreeMap<RestartReason, u64>,
+    /// S_v per body axis (m²/s³); empty before the first epoch.
+    pub s_v: BTreeMap<String, f64>,
+    /// Standard error of S_v per body axis (m²/s³); infinite (null in JSON) while unknown.
+    pub s_v_std: BTreeMap<String, f64>,
+    /// Velocity random walk per body axis (m/s/√h): 60·√S_v.
+    pub vrw: BTreeMap<String, f64>,
+    /// The EKF parameter this estimate implies, clamped or not; null without an `[ekf]` section.
+    pub params: Option<EkfParam>,
+    /// Where the EKF prediction interval came from (the vehicle's parameter, or the config).
+    pub dt_source: Option<String>,
+    /// The parameter to write, or null when the data do not support one (`warnings` say why).
+    pub recommendation: Option<Recommendation>,
+    /// Vehicle parameters seen in the stream (PARAM_VALUE), by name.
+    pub vehicle_params: BTreeMap<String, f64>,
+    /// Everything a reader should know about the result, each said once.
+    pub warnings: Vec<String>,
+}
+
+/// "k1 v1, k2 v2" or "none".
+pub fn join_counts<K: fmt::Display>(m: &BTreeMap<K, u64>) -> String {
+    if m.is_empty() {
+        return "none".into();
+    }
+    m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+}
+
+/// The table a person reads.
+impl fmt::Display for Summary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "{}: {} messages, {} IMU samples ({}), {} feedback samples ({}), {} epochs over {:.0} s, method {}",
+            self.file,
+            self.messages,
+            self.imu_samples,
+            self.sources.imu.unwrap_or("-"),
+            self.feedback_samples,
+            self.sources.feedback.unwrap_or("-"),
+            self.epochs,
+            self.duration_s,
+            self.method
+        )?;
+        writeln!(f, "config: {}", self.config)?;
+        writeln!(f, "skipped: {}", join_counts(&self.skipped))?;
+        writeln!(f, "restarts: {}", join_counts(&self.restarts))?;
+        writeln!(
+            f,
+            "{:<6} {:>14} {:>14} {:>16}",
+            "axis", "S_v (m²/s³)", "std (m²/s³)", "VRW (m/s/√h)"
+        )?;
+        for (axis, v) in &self.s_v {
+            writeln!(
+                f,
+                "{:<6} {:>14.4e} {:>14.4e} {:>16.4}",
+                axis, v, self.s_v_std[axis], self.vrw[axis]
+            )?;
+        }
+        if let Some(p) = &self.params {
+            let note = if p.clamped {
+                format!(" (clamped from {:.4})", p.unclamped)
+            } else {
+                String::new()
+            };
+            writeln!(
+                f,
+                "{} = {:.4}{note}  (S_v {:.4e} m²/s³, dt {} s)",
+                p.name, p.value, p.s_v_m2s3, p.dt_s
+            )?;
+        }
+        match &self.recommendation {
+            Some(r) => writeln!(f, "recommendation: {} = {:.4}", r.name, r.value)?,
+            None => writeln!(f, "recommendation: none (see the warnings)")?,
+        }
+        for w in &self.warnings {
+            writeln!(f, "warning: {w}")?;
+        }
+        Ok(())
+    }
+}
