@@ -28,11 +28,11 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use vrwcal::estimators::Method;
-use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
 use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
-use vrwcal::ingest::strapdown::{STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
+use vrwcal::ingest::quaternion::{quaternion_from_euler_zyx, rotation_from_quaternion};
+use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;
 use vrwcal::tlog::{TlogItem, TlogReader, TlogWriter};
 
 const UNIX_START_US: u64 = 1_700_000_000_000_000;

@@ -165,11 +165,6 @@ fn increments_close<const A: usize>(x: &SMatrix<f64, A, A>, y: &SMatrix<f64, A, 
     (x - y).amax() <= CONVERGED_RTOL * x.amax().max(y.amax())
 }
 
-/// True when two intervals have the same covariance model (F and noise shapes; the input may differ).
-fn same_model<const N: usize, const A: usize>(x: &Interval<N, A>, y: &Interval<N, A>) -> bool {
-    std::ptr::eq(x, y) || (x.f == y.f && x.q_a_shape == y.q_a_shape && x.q_b == y.q_b)
-}
-
 /// The Fisher information of θ = ln S_v (per axis) carried by a record of epochs, at the true
 /// PSDs `s_v_true_m2s3`.
 ///
@@ -196,7 +191,7 @@ pub fn fisher_information<'a, const N: usize, const A: usize>(
         };
         let same = last
             .as_ref()
-            .is_some_and(|(liv, lobs, _)| same_model(liv, iv) && lobs.same_geometry(obs));
+            .is_some_and(|(liv, lobs, _)| liv.same_model(iv) && lobs.same_geometry(obs));
         if let (true, true, Some((_, _, increment))) = (same, steady >= CONVERGED_EPOCHS, last.as_ref()) {
             // Converged on a constant model: this epoch adds the same information again.
             info += increment;

@@ -111,6 +111,12 @@ pub struct Interval<const N: usize, const A: usize> {
 }
 
 impl<const N: usize, const A: usize> Interval<N, A> {
+    /// True when `self` and `other` have the same covariance model (F and noise shapes), whatever
+    /// their inputs: the filter's covariance then evolves identically over both.
+    pub fn same_model(&self, other: &Self) -> bool {
+        std::ptr::eq(self, other) || (self.f == other.f && self.q_a_shape == other.q_a_shape && self.q_b == other.q_b)
+    }
+
     /// The published model for a step of `dt_s` with per-axis delta-v `dv_mps` (navigation frame).
     pub fn published(dt_s: f64, dv_mps: &[f64; A], bias: &[BiasModel; A]) -> Self {
         assert_eq!(N, STATES_PER_AXIS * A, "state dimension must be 3 per axis");

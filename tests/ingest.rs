@@ -8,11 +8,11 @@ use nalgebra::{Matrix3, SVector, Vector3};
 use vrwcal::config::IngestConfig;
 use vrwcal::config::Scenario;
 use vrwcal::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride, RestartReason};
-use vrwcal::ingest::decode::quaternion_from_euler_zyx;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
+use vrwcal::ingest::quaternion::{quaternion_from_euler_zyx, rotation_from_quaternion};
 use vrwcal::ingest::reason::SkipReason;
-use vrwcal::ingest::strapdown::{IntervalAccumulator, STANDARD_GRAVITY_MPS2, rotation_from_quaternion};
+use vrwcal::ingest::strapdown::{IntervalAccumulator, STANDARD_GRAVITY_MPS2};
 use vrwcal::model::{BiasModel, Interval};
 use vrwcal::params::{Autopilot, AxisRule, EkfConfig, ParamsError, ekf_param};
 

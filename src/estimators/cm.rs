@@ -262,7 +262,11 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
                 && key
                     .iter()
                     .zip(&self.stack)
-                    .all(|((iv, ob), e)| same_model(iv.as_ref(), e.interval.as_ref()) && ob.same_geometry(&e.obs))
+                    .all(|((iv, ob), e)| match (iv.as_ref(), e.interval.as_ref()) {
+                        (None, None) => true,
+                        (Some(a), Some(b)) => a.same_model(b),
+                        _ => false,
+                    } && ob.same_geometry(&e.obs))
         });
         if same {
             return true;
@@ -460,15 +464,6 @@ fn stacked_known_input<const N: usize, const A: usize>(window: &[StackedEpoch<N,
         }
     }
     known
-}
-
-/// True when two intervals have the same model, whatever their inputs.
-fn same_model<const N: usize, const A: usize>(a: Option<&Interval<N, A>>, b: Option<&Interval<N, A>>) -> bool {
-    match (a, b) {
-        (None, None) => true,
-        (Some(a), Some(b)) => a.f == b.f && a.q_a_shape == b.q_a_shape && a.q_b == b.q_b,
-        _ => false,
-    }
 }
 
 /// The measured values of `window`, stacked newest first like [`stacked_observability`].

@@ -27,6 +27,7 @@
 use mavlink::dialects::ardupilotmega::{HighresImuUpdatedFlags, MavFrame, MavMessage};
 
 use crate::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
+use crate::ingest::quaternion::{quaternion_from_euler_zyx, rotate};
 
 /// Standard gravity used by ArduPilot to convert m/s² to milli-g (AP_Math `GRAVITY_MSS`), m/s².
 pub const GRAVITY_MSS: f64 = crate::units::STANDARD_GRAVITY_MPS2;
@@ -294,7 +295,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             } else if is_local_ned(m.child_frame_id) {
                 Some(v)
             } else if is_body_frd_for_velocity(m.child_frame_id) {
-                unit_quaternion(m.q.map(f64::from)).ok().map(|q| rotate(&q, v))
+                unit_quaternion(m.q.map(f64::from)).ok().map(|q| rotate(q, v))
             } else {
                 None
             };
@@ -488,34 +489,4 @@ fn unit_quaternion(q: [f64; 4]) -> Result<[f64; 4], Reject> {
         return Err(Reject::BadQuaternion);
     }
     Ok(q.map(|c| c / norm))
-}
-
-/// The body → NED quaternion (w, x, y, z) of ZYX Euler angles (rad): R = Rz(yaw) Ry(pitch)
-/// Rx(roll), the aeronautical convention of MAVLink's ATTITUDE.
-pub fn quaternion_from_euler_zyx(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) -> [f64; 4] {
-    let (sr, cr) = (roll_rad / 2.0).sin_cos();
-    let (sp, cp) = (pitch_rad / 2.0).sin_cos();
-    let (sy, cy) = (yaw_rad / 2.0).sin_cos();
-    [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
-}
-
-/// `v` rotated by the unit quaternion `q` (w, x, y, z): q ⊗ v ⊗ q*.
-fn rotate(q: &[f64; 4], v: [f64; 3]) -> [f64; 3] {
-    let [w, x, y, z] = *q;
-    // v + 2 w (u × v) + 2 u × (u × v), u = (x, y, z)
-    let t = [
-        2.0 * (y * v[2] - z * v[1]),
-        2.0 * (z * v[0] - x * v[2]),
-        2.0 * (x * v[1] - y * v[0]),
-    ];
-    [
-        v[0] + w * t[0] + (y * t[2] - z * t[1]),
-        v[1] + w * t[1] + (z * t[0] - x * t[2]),
-        v[2] + w * t[2] + (x * t[1] - y * t[0]),
-    ]
 }

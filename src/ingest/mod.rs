@@ -3,6 +3,7 @@
 //! - [`event`]: the SI-unit events a MAVLink message turns into.
 //! - [`decode`]: the pure function from one MAVLink message to an event (units, rejections).
 //! - [`geodetic`]: WGS-84 latitude/longitude/altitude to a local NED tangent plane, exactly.
+//! - [`quaternion`]: attitude quaternions to rotations, Euler angles, slerp (nalgebra).
 //! - [`strapdown`]: IMU samples and attitude integrated into the 3-axis model of one interval.
 //! - [`reason`]: typed reasons for skipped data and broken chains.
 //! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
@@ -13,5 +14,6 @@ pub mod decode;
 pub mod event;
 pub mod geodetic;
 pub mod pipeline;
+pub mod quaternion;
 pub mod reason;
 pub mod strapdown;

@@ -54,6 +54,7 @@ use std::collections::VecDeque;
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
+use crate::ingest::quaternion::{normalize_quaternion, rotation_from_quaternion, slerp};
 use crate::model::{BIAS, BiasModel, Interval, POS, STATES_PER_AXIS, VEL};
 
 pub use crate::units::STANDARD_GRAVITY_MPS2;
@@ -65,56 +66,6 @@ pub const AXES: usize = 3;
 
 /// The 3-axis interval model real-vehicle ingestion produces.
 pub type Interval3 = Interval<STATES, AXES>;
-
-/// Normalises a quaternion (w, x, y, z); `None` when it is not finite or has (near) zero norm.
-pub fn normalize_quaternion(q: [f64; 4]) -> Option<[f64; 4]> {
-    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-    if !n.is_finite() || n < 1e-6 {
-        return None;
-    }
-    Some(q.map(|v| v / n))
-}
-
-/// Rotation matrix of the unit quaternion (w, x, y, z); applied to body vectors it gives NED ones
-/// when `q` rotates body into NED (Hamilton convention, as MAVLink's ATTITUDE_QUATERNION).
-pub fn rotation_from_quaternion(q: [f64; 4]) -> Matrix3<f64> {
-    let [w, x, y, z] = q;
-    let (xx, yy, zz) = (x * x, y * y, z * z);
-    let (xy, xz, yz) = (x * y, x * z, y * z);
-    let (wx, wy, wz) = (w * x, w * y, w * z);
-    Matrix3::new(
-        1.0 - 2.0 * (yy + zz),
-        2.0 * (xy - wz),
-        2.0 * (xz + wy),
-        2.0 * (xy + wz),
-        1.0 - 2.0 * (xx + zz),
-        2.0 * (yz - wx),
-        2.0 * (xz - wy),
-        2.0 * (yz + wx),
-        1.0 - 2.0 * (xx + yy),
-    )
-}
-
-/// Spherical linear interpolation from unit quaternion `q0` (at `t = 0`) to `q1` (at `t = 1`)
-/// along the shorter arc (q and −q are the same rotation); normalised linear interpolation when
-/// the two are within 1.8° of each other, where slerp's formula loses precision.
-pub fn slerp(q0: [f64; 4], q1: [f64; 4], t: f64) -> [f64; 4] {
-    let mut dot: f64 = q0.iter().zip(&q1).map(|(a, b)| a * b).sum();
-    let mut q1 = q1;
-    if dot < 0.0 {
-        q1 = q1.map(|v| -v);
-        dot = -dot;
-    }
-    let (w0, w1) = if dot > 0.9999 {
-        (1.0 - t, t)
-    } else {
-        let theta = dot.min(1.0).acos();
-        let s = theta.sin();
-        (((1.0 - t) * theta).sin() / s, (t * theta).sin() / s)
-    };
-    let q = [0, 1, 2, 3].map(|i| w0 * q0[i] + w1 * q1[i]);
-    normalize_quaternion(q).unwrap_or(q0)
-}
 
 /// Why no attitude was available for a time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -406,7 +357,7 @@ impl IntervalAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ingest::decode::quaternion_from_euler_zyx;
+    use crate::ingest::quaternion::quaternion_from_euler_zyx;
 
     #[test]
     fn quaternion_rotation_is_orthonormal_and_matches_euler_yaw() {
