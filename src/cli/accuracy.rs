@@ -217,6 +217,7 @@ fn run_axes<const N: usize, const A: usize>(args: &Args, scenario: &Scenario) ->
                 log_y: true,
                 series,
                 legend: true,
+                ..Panel::default()
             }
         })
         .collect();

@@ -313,6 +313,7 @@ fn draw_figures<const A: usize>(
             },
         ],
         legend: true,
+        ..Panel::default()
     };
     for (offset, file, what, unit) in [
         (0, "position_error.png", "position", "m"),
@@ -353,6 +354,7 @@ fn draw_figures<const A: usize>(
                 })
                 .collect(),
             legend: false,
+            ..Panel::default()
         })
         .collect();
     let path = out.join("s_v_error.png");
