@@ -46,14 +46,11 @@ impl Typeface {
     /// Parses a TrueType font and measures its cap height.
     fn parse(bytes: &'static [u8]) -> Option<Self> {
         let font = FontRef::try_from_slice(bytes).ok()?;
-        // The top row of `H` at a large size, over that size: the cap height.
-        const PROBE_PX: f32 = 1000.0;
-        let h = font.glyph_id('H').with_scale_and_position(PROBE_PX, point(0.0, 0.0));
-        let cap_px = -font.outline_glyph(h)?.px_bounds().min.y;
-        (cap_px > 0.0).then_some(Typeface {
-            font,
-            cap_per_size: cap_px / PROBE_PX,
-        })
+        // The top of `H` in font units (ab_glyph's outline bounds hold y_max in `min.y`) over
+        // the ascender-to-descender height that a text size measures.
+        let cap_units = font.outline(font.glyph_id('H'))?.bounds.min.y;
+        let cap_per_size = cap_units / font.height_unscaled();
+        (cap_per_size > 0.0 && cap_per_size < 1.0).then_some(Typeface { font, cap_per_size })
     }
 
     /// The layout box `(width, height)` in pixels of a text at a size (see the module doc).
@@ -145,7 +142,7 @@ mod tests {
     }
 
     #[test]
-    fn box_width_follows_advances_and_kerning_like_plotters() {
+    fn box_width_follows_advances_and_kerning() {
         let face = typeface().expect("font");
         // DejaVu Sans advance widths (font units, of 2384 per size): 'H' 1540, space 651.
         let (w, h) = face.box_size("HH H", 2384.0);
@@ -155,6 +152,39 @@ mod tests {
         let pair = face.box_size("AV", 100.0).0;
         let apart = face.box_size("A", 100.0).0 + face.box_size("V", 100.0).0;
         assert!(pair + 2 < apart, "{pair} vs {apart}");
+    }
+
+    #[test]
+    fn boxes_agree_with_plotters_own_layout() {
+        // Plotters' legend lays its rows out with plotters' font and we draw them: the two
+        // measures must agree (plotters truncates where we round up and round).
+        use plotters::style::{FontStyle, IntoFont, register_font};
+        assert!(register_font("plot-text-test", FontStyle::Normal, FONT_BYTES).is_ok());
+        let face = typeface().expect("font");
+        for text in [
+            "time (s)",
+            "1e-6",
+            "-0.25",
+            "Cramér–Rao bound",
+            "AVATAR Tea",
+            "±3σ m²/s³",
+        ] {
+            for size in [9.0, 15.0, 40.0] {
+                let theirs = ("plot-text-test", size)
+                    .into_font()
+                    .box_size(text)
+                    .expect("plotters measures");
+                let ours = face.box_size(text, size);
+                assert!(
+                    ours.0.abs_diff(theirs.0) <= 1,
+                    "{text:?} at {size}: {ours:?} vs {theirs:?}"
+                );
+                assert!(
+                    ours.1.abs_diff(theirs.1) <= 1,
+                    "{text:?} at {size}: {ours:?} vs {theirs:?}"
+                );
+            }
+        }
     }
 
     #[test]
