@@ -14,7 +14,8 @@
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
-//! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
+//! - [`plot`]: PNG figures (lines, bands, vertical markers, log axes) drawn by plotters, text by
+//!   `ab_glyph` with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
 pub mod cli;

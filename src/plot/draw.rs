@@ -95,7 +95,8 @@ where
     let x_area = label_dist + text_box("0", sizes.tick).1 + desc_room(&panel.x_label);
     let y_area = label_dist + widest_y.unwrap_or(0) + gap + desc_room(&panel.y_label);
 
-    // The title is drawn below, centred on the plot (plotters' caption centres on the panel).
+    // Room for the title, drawn once the plot is placed: centred on the plot, where plotters'
+    // caption would centre it on the panel.
     let title_h = if panel.title.is_empty() {
         0
     } else {
