@@ -51,6 +51,12 @@
 //!    for it (at most [`MAX_WAITING_EPOCHS`]). Holds are cut at epochs ([`IntervalAccumulator`]).
 //!    A feedback sample closes the interval started by the previous one.
 //!
+//! # Files
+//!
+//! One job each, all `impl Assembler` blocks over the state in this file: `clock.rs` (
+//! step 1), `select.rs` (step 2), `reorder.rs` (step 3), `interval.rs` (step 4, epochs and broken
+//! chains) and `observe.rs` (a feedback sample's rows and their noise).
+//!
 //! # Restarts and skips
 //!
 //! An interval is unusable, and the chain of epochs is broken, when:
@@ -91,15 +97,23 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
-use nalgebra::{Matrix3, Vector3};
-use tracing::{debug, info, warn};
+mod clock;
+mod interval;
+mod observe;
+mod reorder;
+mod select;
+
+use interval::{Chain, Held, OpenInterval};
+use reorder::{Entry, Queued};
+
+use tracing::info;
 
 use crate::config::IngestConfig;
-use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
+use crate::ingest::event::{Event, FeedbackSource, ImuSource};
 use crate::ingest::geodetic::LocalTangentPlane;
 pub use crate::ingest::reason::RestartReason;
 use crate::ingest::reason::SkipReason;
-use crate::ingest::strapdown::{AttitudeInsert, AttitudeTrack, Interval3, IntervalAccumulator, STATES};
+use crate::ingest::strapdown::{AttitudeInsert, AttitudeTrack, Interval3, STATES};
 use crate::model::{BiasModel, Observation};
 
 /// Largest number of events the reorder queue (and the selection look-ahead) holds; beyond it the
@@ -194,51 +208,6 @@ fn stream_of(event: &Event) -> Option<usize> {
         Event::Attitude(_) => Some(ATTITUDE_STREAM),
         Event::Flight(_) => None,
     }
-}
-
-/// What waits in the reorder queue.
-#[derive(Debug, Clone, PartialEq)]
-enum Queued {
-    Imu(ImuSample),
-    /// Feedback with its time already shifted by the delay.
-    Feedback(FeedbackSample),
-    /// Switch the feedback source at this time.
-    Switch(FeedbackSource),
-}
-
-#[derive(Debug, Clone, PartialEq)]
-struct Entry {
-    time_us: u64,
-    item: Queued,
-}
-
-/// Where the chain of epochs stands.
-#[derive(Debug, Clone, PartialEq)]
-enum Chain {
-    /// No epoch yet since the last break.
-    Idle,
-    /// The first epoch of a new chain, held back until the interval after it proves usable.
-    Pending { obs: Observation<STATES>, time_us: u64 },
-    /// Epochs of this chain have reached the estimator.
-    Running,
-}
-
-/// What an IMU sample's hold applies: its specific force and the attitude at its time (`None`
-/// when the attitude was stale).
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Held {
-    force_body_mps2: Vector3<f64>,
-    rot: Option<Matrix3<f64>>,
-}
-
-/// The interval being integrated since the last feedback epoch.
-#[derive(Debug, Clone)]
-struct OpenInterval {
-    start_us: u64,
-    covered_us: u64,
-    acc: IntervalAccumulator,
-    fault: Option<RestartReason>,
-    imu_samples: u64,
 }
 
 /// The ingestion state machine; see the module documentation.
@@ -417,23 +386,8 @@ impl Assembler {
             Event::Feedback(f) => !self.selecting && self.push_feedback == Some(f.source),
             _ => true,
         };
-        if let Some(newest) = self.newest_by_stream[stream].filter(|_| checked) {
-            if raw_us == newest {
-                self.count_skipped(SkipReason::Duplicate, 1);
-                return;
-            }
-            if raw_us.saturating_add(self.reorder_us) < newest {
-                let reason = if raw_us < self.reboot_us {
-                    RestartReason::Reboot
-                } else {
-                    RestartReason::TimeBackwards
-                };
-                self.discontinuity(reason, newest, raw_us, out);
-            }
-        }
-        if checked {
-            let newest = self.newest_by_stream[stream].map_or(raw_us, |n| n.max(raw_us));
-            self.newest_by_stream[stream] = Some(newest);
+        if !self.clock_check(stream, raw_us, checked, out) {
+            return;
         }
 
         match event {
@@ -511,455 +465,5 @@ impl Assembler {
         self.break_chain(RestartReason::LinkQuiet, t, out);
         self.prev_imu = None;
         self.imu_time_us = None;
-    }
-
-    fn note_selection_time(&mut self, t: u64) {
-        if !self.selecting {
-            return;
-        }
-        let start = *self.selection_start_us.get_or_insert(t);
-        if t >= start.saturating_add((self.config.selection_window_s * 1e6) as u64) {
-            self.select_sources();
-        }
-    }
-
-    fn advance_horizon(&mut self, raw_us: u64) {
-        self.newest_us = self.newest_us.max(raw_us);
-    }
-
-    fn enqueue(&mut self, time_us: u64, item: Queued) {
-        if self.released_until_us.is_some_and(|r| time_us < r) {
-            self.count_skipped(SkipReason::Late, 1);
-            return;
-        }
-        // Insert after every entry at or before `time_us` (stable for ties); data arrive nearly in
-        // order, so the scan from the back is short.
-        let mut at = self.queue.len();
-        while at > 0 && self.queue[at - 1].time_us > time_us {
-            at -= 1;
-        }
-        self.queue.insert(at, Entry { time_us, item });
-    }
-
-    fn release(&mut self, out: &mut Vec<Action>) {
-        if self.selecting {
-            return;
-        }
-        let horizon = self.newest_us.saturating_sub(self.reorder_us + self.delay_us);
-        while let Some(front) = self.queue.front() {
-            if front.time_us > horizon && self.queue.len() <= MAX_QUEUED_EVENTS {
-                break;
-            }
-            let e = self.queue.pop_front().expect("front exists");
-            self.process(e, out);
-        }
-    }
-
-    fn choose_imu(&mut self, s: ImuSource) {
-        self.active_imu = Some(s);
-        self.stats.imu_source = Some(s);
-        info!(imu = ImuSource::name(s), "IMU source chosen");
-    }
-
-    fn note_feedback_choice(&mut self) {
-        if let Some(f) = self.push_feedback
-            && f.is_autopilot_filter_output()
-        {
-            self.stats.used_autopilot_output = true;
-            if !self.warned_autopilot_output {
-                self.warned_autopilot_output = true;
-                warn!(
-                    feedback = FeedbackSource::name(f),
-                    "feedback is the autopilot's own filter output, already fused with this IMU: \
-                     S_v will be biased low"
-                );
-            }
-        }
-    }
-
-    fn select_sources(&mut self) {
-        self.selecting = false;
-        if self.active_imu.is_none()
-            && let Some(s) = ImuSource::ALL.iter().find(|s| self.seen_imu[ImuSource::rank(**s)] > 0)
-        {
-            self.choose_imu(*s);
-        }
-        if self.push_feedback.is_none() {
-            self.push_feedback = FeedbackSource::ALL
-                .iter()
-                .copied()
-                .find(|s| self.seen_feedback[FeedbackSource::rank(*s)] > 0);
-            self.active_feedback = self.push_feedback;
-        }
-        self.stats.feedback_source = self.active_feedback;
-        if let Some(f) = self.active_feedback {
-            info!(feedback = FeedbackSource::name(f), "feedback source chosen");
-        }
-        self.note_feedback_choice();
-        let (imu, fb) = (self.active_imu, self.active_feedback);
-        self.queue.retain(|e| match &e.item {
-            Queued::Imu(s) => Some(s.source) == imu,
-            Queued::Feedback(f) => Some(f.source) == fb,
-            Queued::Switch(_) => true,
-        });
-        // The horizon only follows streams in use, so a source on another time base cannot
-        // release everything at once.
-        self.newest_us = 0;
-        for (i, n) in self.newest_by_stream.iter().enumerate() {
-            let used = i == ATTITUDE_STREAM
-                || imu.is_some_and(|s| ImuSource::rank(s) == i)
-                || fb.is_some_and(|s| IMU_STREAMS + FeedbackSource::rank(s) == i);
-            if used {
-                self.newest_us = self.newest_us.max(n.unwrap_or(0));
-            }
-        }
-    }
-
-    fn discontinuity(&mut self, reason: RestartReason, from_us: u64, to_us: u64, out: &mut Vec<Action>) {
-        warn!(reason = reason.as_str(), from_us, to_us, "clock discontinuity");
-        if self.selecting {
-            self.select_sources();
-        }
-        while let Some(e) = self.queue.pop_front() {
-            self.process(e, out);
-        }
-        self.count_skipped(SkipReason::Broken(reason), self.waiting.len() as u64);
-        self.break_chain(reason, to_us, out);
-        self.newest_by_stream = [None; STREAMS];
-        self.last_released_by_stream = [None; STREAMS];
-        self.newest_us = 0;
-        self.released_until_us = None;
-        self.attitude.clear();
-        self.prev_imu = None;
-        self.imu_time_us = None;
-        self.waiting.clear();
-    }
-
-    fn process(&mut self, e: Entry, out: &mut Vec<Action>) {
-        self.released_until_us = Some(self.released_until_us.map_or(e.time_us, |r| r.max(e.time_us)));
-        match e.item {
-            Queued::Imu(s) => {
-                if Some(s.source) != self.active_imu || self.released_duplicate(ImuSource::rank(s.source), e.time_us) {
-                    return;
-                }
-                self.on_imu(s, out);
-            }
-            Queued::Feedback(f) => {
-                if Some(f.source) != self.active_feedback
-                    || self.released_duplicate(IMU_STREAMS + FeedbackSource::rank(f.source), e.time_us)
-                {
-                    return;
-                }
-                self.on_feedback(f, out);
-            }
-            Queued::Switch(src) => {
-                self.active_feedback = Some(src);
-                self.stats.feedback_source = Some(src);
-                self.note_feedback_choice();
-                self.break_chain(RestartReason::SourceSwitch, e.time_us, out);
-            }
-        }
-    }
-
-    /// True (and counted) when the stream already released an event at this time.
-    fn released_duplicate(&mut self, stream: usize, t: u64) -> bool {
-        if self.last_released_by_stream[stream] == Some(t) {
-            self.count_skipped(SkipReason::Duplicate, 1);
-            return true;
-        }
-        self.last_released_by_stream[stream] = Some(t);
-        false
-    }
-
-    fn on_imu(&mut self, s: ImuSample, out: &mut Vec<Action>) {
-        self.stats.imu_samples += 1;
-        // The attitude of a sample is taken at the sample's own time: f and R then describe the
-        // same instant (see the module documentation).
-        let rot = self.attitude.rotation_at(s.time_us, self.attitude_max_age_us).ok();
-        let current = Held {
-            force_body_mps2: Vector3::from(s.specific_force_body_mps2),
-            rot,
-        };
-        match self.prev_imu.take() {
-            Some((t_prev, prev)) => {
-                let dt = s.time_us.saturating_sub(t_prev);
-                if dt > self.gap_limit_us {
-                    self.advance(s.time_us, None, out);
-                } else {
-                    // Centred holds: the boundary between two samples is half way between them.
-                    self.advance(t_prev + dt / 2, Some(prev), out);
-                    self.advance(s.time_us, Some(current), out);
-                }
-                self.note_spacing(dt);
-            }
-            None => self.advance(s.time_us, None, out),
-        }
-        if let Some(open) = self.open.as_mut() {
-            open.imu_samples += 1;
-        }
-        self.attitude.prune_before(s.time_us);
-        self.prev_imu = Some((s.time_us, current));
-    }
-
-    fn note_spacing(&mut self, dt_us: u64) {
-        self.spacings_us[self.spacing_count % PERIOD_HISTORY] = dt_us;
-        self.spacing_count += 1;
-        let n = self.spacing_count.min(PERIOD_HISTORY);
-        // The median is refreshed every few samples: the limit only needs to follow slow changes.
-        if n >= 3 && (self.spacing_count.is_multiple_of(4) || n < PERIOD_HISTORY) {
-            let mut v = self.spacings_us;
-            let v = &mut v[..n];
-            v.sort_unstable();
-            let median = v[n / 2] as f64;
-            self.gap_limit_us = ((median * self.config.imu_gap_periods) as u64).max(1);
-        }
-    }
-
-    /// Consumes IMU time up to `to_us` with `held` (`None`: no IMU data there), closing every
-    /// waiting epoch on the way.
-    fn advance(&mut self, to_us: u64, held: Option<Held>, out: &mut Vec<Action>) {
-        let Some(mut from) = self.imu_time_us else {
-            // Nothing consumed yet: time starts at the first sample; epochs waiting before it
-            // have no IMU data behind them.
-            self.imu_time_us = Some(to_us);
-            while self.waiting.front().is_some_and(|(t, _)| *t <= to_us) {
-                let (t, obs) = self.waiting.pop_front().expect("front exists");
-                self.integrate_piece(t, None);
-                self.close_epoch(t, obs, out);
-            }
-            return;
-        };
-        loop {
-            let cut = self.waiting.front().map(|(t, _)| *t).filter(|t| *t <= to_us);
-            let end = cut.unwrap_or(to_us).max(from);
-            self.integrate_piece_from(from, end, held.as_ref());
-            from = end;
-            self.imu_time_us = Some(end);
-            if cut.is_none() {
-                break;
-            }
-            let (t, obs) = self.waiting.pop_front().expect("front exists");
-            self.close_epoch(t, obs, out);
-        }
-    }
-
-    /// Marks the open interval as lacking IMU data up to `t` (used before the first sample).
-    fn integrate_piece(&mut self, t: u64, held: Option<&Held>) {
-        if let Some(open) = self.open.as_ref() {
-            let from = open.start_us;
-            self.integrate_piece_from(from, t, held);
-        }
-    }
-
-    /// Adds the piece [`from`, `to`) of the held sample to the open interval.
-    fn integrate_piece_from(&mut self, from: u64, to: u64, held: Option<&Held>) {
-        let Some(open) = self.open.as_mut() else {
-            return;
-        };
-        let from = from.max(open.start_us);
-        if to <= from || open.fault.is_some() {
-            return;
-        }
-        match held {
-            None => open.fault = Some(RestartReason::ImuGap),
-            Some(Held { rot: None, .. }) => open.fault = Some(RestartReason::StaleAttitude),
-            Some(Held {
-                force_body_mps2,
-                rot: Some(r),
-            }) => {
-                let start_s = (from - open.start_us) as f64 * 1e-6;
-                open.acc
-                    .add_piece(start_s, (to - from) as f64 * 1e-6, force_body_mps2, r);
-                open.covered_us += to - from;
-            }
-        }
-    }
-
-    fn on_feedback(&mut self, f: FeedbackSample, out: &mut Vec<Action>) {
-        self.stats.feedback_samples += 1;
-        let Some(obs) = self.observation(&f) else {
-            return;
-        };
-        let t = f.time_us;
-        if self.imu_time_us.is_some_and(|i| t <= i) {
-            // IMU time already reaches the epoch (a sample at the same time came first).
-            self.close_epoch(t, obs, out);
-            return;
-        }
-        if self.waiting.len() >= MAX_WAITING_EPOCHS {
-            // No IMU sample for that many epochs: the oldest can never get an interval.
-            let (t_old, obs_old) = self.waiting.pop_front().expect("front exists");
-            self.integrate_piece(t_old, None);
-            self.close_epoch(t_old, obs_old, out);
-        }
-        self.waiting.push_back((t, obs));
-    }
-
-    /// Ends the open interval at the feedback epoch `t` (or starts a chain there).
-    fn close_epoch(&mut self, t: u64, obs: Observation<STATES>, out: &mut Vec<Action>) {
-        let Some(open) = self.open.as_ref() else {
-            self.start_chain(t, obs);
-            return;
-        };
-        if t <= open.start_us {
-            self.count_skipped(SkipReason::Duplicate, 1);
-            return;
-        }
-        let t_us = t - open.start_us;
-        let fault = if t_us > self.max_gap_us {
-            Some(RestartReason::FeedbackGap)
-        } else if open.fault.is_some() {
-            open.fault
-        } else if open.covered_us != t_us {
-            Some(RestartReason::ImuGap)
-        } else {
-            None
-        };
-        if let Some(reason) = fault {
-            self.break_chain(reason, t, out);
-            self.start_chain(t, obs);
-            return;
-        }
-        let interval = open.acc.finish(t_us as f64 * 1e-6, &self.bias);
-        if let Chain::Pending { obs: first, time_us } = std::mem::replace(&mut self.chain, Chain::Running) {
-            self.emit(
-                Epoch {
-                    interval: None,
-                    obs: first,
-                    time_us,
-                },
-                out,
-            );
-        }
-        self.emit(
-            Epoch {
-                interval: Some(interval),
-                obs,
-                time_us: t,
-            },
-            out,
-        );
-        self.open_interval(t);
-    }
-
-    fn emit(&mut self, epoch: Epoch, out: &mut Vec<Action>) {
-        self.stats.epochs += 1;
-        let t = epoch.time_us;
-        self.stats.epoch_time_range_us = Some(self.stats.epoch_time_range_us.map_or((t, t), |(a, _)| (a, t)));
-        out.push(Action::Epoch(epoch));
-    }
-
-    fn open_interval(&mut self, t: u64) {
-        let gravity = self.config.gravity_mps2;
-        match self.open.as_mut() {
-            Some(open) => {
-                open.start_us = t;
-                open.covered_us = 0;
-                open.acc.reset();
-                open.fault = None;
-                open.imu_samples = 0;
-            }
-            None => {
-                self.open = Some(OpenInterval {
-                    start_us: t,
-                    covered_us: 0,
-                    acc: IntervalAccumulator::new(gravity),
-                    fault: None,
-                    imu_samples: 0,
-                })
-            }
-        }
-    }
-
-    fn start_chain(&mut self, t: u64, obs: Observation<STATES>) {
-        self.chain = Chain::Pending { obs, time_us: t };
-        self.open_interval(t);
-    }
-
-    /// Breaks the chain: counts what is lost, emits a restart if the estimator saw this chain.
-    fn break_chain(&mut self, reason: RestartReason, t: u64, out: &mut Vec<Action>) {
-        let lost =
-            self.open.as_ref().map_or(0, |o| o.imu_samples) + u64::from(matches!(self.chain, Chain::Pending { .. }));
-        self.count_skipped(SkipReason::Broken(reason), lost);
-        if self.chain == Chain::Running {
-            *self.stats.restarts.entry(reason).or_default() += 1;
-            info!(
-                reason = reason.as_str(),
-                time_us = t,
-                lost_messages = lost,
-                "measurement stack restarted"
-            );
-            out.push(Action::Restart { reason, time_us: t });
-        } else {
-            debug!(
-                reason = reason.as_str(),
-                time_us = t,
-                lost_messages = lost,
-                "interval dropped"
-            );
-        }
-        self.chain = Chain::Idle;
-        self.open = None;
-    }
-
-    /// Standard deviations (m, m/s) of the rows of a feedback sample, north, east, down.
-    fn row_std(&self, f: &FeedbackSample) -> ([f64; 3], [f64; 3]) {
-        let good = |v: &[f64; 3]| v.iter().all(|x| x.is_finite() && *x > 0.0);
-        let pos = match self.noise.pos_std_m {
-            Some(s) => [s; 3],
-            None => f.pos_std_m.filter(good).unwrap_or(self.config.default_pos_std_m),
-        };
-        let vel = match self.noise.vel_std_mps {
-            Some(s) => [s; 3],
-            None => f
-                .vel_std_mps
-                .map(|s| [s; 3])
-                .filter(good)
-                .unwrap_or(self.config.default_vel_std_mps),
-        };
-        (pos, vel)
-    }
-
-    /// The observation rows of a feedback sample: NED position and the velocity components it
-    /// has; `None` (and counted) when it has none usable.
-    fn observation(&mut self, f: &FeedbackSample) -> Option<Observation<STATES>> {
-        let pos = match f.position {
-            None => None,
-            Some(Position::Ned(p)) => Some(p),
-            Some(Position::Geodetic {
-                lat_deg,
-                lon_deg,
-                alt_m,
-            }) => {
-                let ltp = match self.ltp {
-                    Some(l) => Ok(l),
-                    None => LocalTangentPlane::new(lat_deg, lon_deg, alt_m).inspect(|l| self.ltp = Some(*l)),
-                };
-                match ltp.and_then(|l| l.to_ned_m(lat_deg, lon_deg, alt_m)) {
-                    Ok(p) => Some(p),
-                    Err(e) => {
-                        debug!(error = %e, "feedback position dropped");
-                        self.count_skipped(SkipReason::BadPosition, 1);
-                        return None;
-                    }
-                }
-            }
-        };
-        let (pos_std, vel_std) = self.row_std(f);
-        let pos_rows: [Option<(f64, f64)>; 3] = std::array::from_fn(|j| {
-            pos.map(|p| (p[j], pos_std[j] * pos_std[j]))
-                .filter(|(z, _)| z.is_finite())
-        });
-        let vel_rows: [Option<(f64, f64)>; 3] = std::array::from_fn(|j| {
-            f.vel_ned_mps[j]
-                .filter(|v| v.is_finite())
-                .map(|v| (v, vel_std[j] * vel_std[j]))
-        });
-        let obs = Observation::pos_vel(&pos_rows, &vel_rows);
-        if obs.rows.is_empty() {
-            self.count_skipped(SkipReason::NoFeedbackRows, 1);
-            return None;
-        }
-        Some(obs)
     }
 }
