@@ -1,7 +1,9 @@
 //! Cost of one `--method ml` epoch for three axes (N = 9, six scalar feedback rows) and of the
 //! Cramér–Rao bound for a long record.
 
-use criterion::{Criterion, black_box, criterion_group, criterion_main};
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::SVector;
 use rand::SeedableRng;
 use rand::rngs::StdRng;

@@ -8,7 +8,7 @@
 //! not fed back) and the bias's steady-state spread.
 
 use nalgebra::{Matrix2, SVector, Vector2};
-use rand::{Rng, SeedableRng, rngs::StdRng};
+use rand::{RngExt, SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::Checked;
@@ -121,7 +121,7 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
         .trajectory
         .periods_s
         .iter()
-        .map(|_| std::array::from_fn(|_| rng.gen_range(0.0..std::f64::consts::TAU)))
+        .map(|_| std::array::from_fn(|_| rng.random_range(0.0..std::f64::consts::TAU)))
         .collect();
     let accel = |t: f64, j: usize| -> f64 {
         let n = cfg.trajectory.periods_s.len().max(1) as f64;
@@ -149,7 +149,7 @@ pub fn simulate<const N: usize, const A: usize>(cfg: &Checked<A>, spec: &SimSpec
     let mut t = 0.0;
     for k in 0..spec.steps {
         let T = if spec.dt_jitter > 0.0 {
-            spec.dt_s * (1.0 + spec.dt_jitter * jitter_rng.gen_range(-1.0..1.0))
+            spec.dt_s * (1.0 + spec.dt_jitter * jitter_rng.random_range(-1.0..1.0))
         } else {
             spec.dt_s
         };
