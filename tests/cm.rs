@@ -1,6 +1,7 @@
 //! Statistical behaviour of the covariance-matching filter on seeded simulations of the model it
-//! assumes. Tolerances come from the number of runs: a mean is checked against four standard
-//! errors, a spread against the 99.9 % chi-square interval for that many runs.
+//! assumes. Tolerances come from the sample size: a mean is checked against four standard
+//! errors, a spread against the 99.9 % chi-square interval for that many runs, and a ±3σ
+//! fraction against four binomial standard errors of the effective number of independent steps.
 
 use std::path::Path;
 
@@ -121,16 +122,49 @@ fn position_only_feedback_stacks_three_epochs_and_still_recovers() {
     }
 }
 
+/// P(|u| ≤ 3) for a standard normal u: erf(3/√2).
+const GAUSS_3SIGMA: f64 = 0.997_300_203_936_739_8;
+
+/// How many standard errors below [`GAUSS_3SIGMA`] a fraction may fall. One-sided; 4 rather than
+/// 3 because the count of outside steps is skewed (rare, clustered events), so its upper tail is
+/// heavier than the normal approximation's.
+const FRACTION_SE: f64 = 4.0;
+
+/// Integrated autocorrelation time of `1{|u_k| ≤ 3}` for a stationary Gaussian sequence `u` of
+/// unit variance, bounded from the correlation ρ_h of `u` itself.
+///
+/// The indicator is an even function of a Gaussian, so its Hermite expansion has only even terms
+/// and (Mehler's formula) its correlation at lag h is at most ρ_h² in magnitude. The time is
+/// `1 + 2 Σ_h ρ_h²`, summed over the lags before the sample ρ_h first drops to zero (Geyer's
+/// initial positive sequence, which stops before the estimate is noise).
+fn indicator_correlation_time(u: &[f64]) -> f64 {
+    let lag0: f64 = u.iter().map(|x| x * x).sum();
+    let mut tau = 1.0;
+    for h in 1..u.len() / 2 {
+        let rho = u.iter().zip(&u[h..]).map(|(a, b)| a * b).sum::<f64>() / lag0;
+        if rho <= 0.0 {
+            break;
+        }
+        tau += 2.0 * rho * rho;
+    }
+    tau
+}
+
 #[test]
 fn filter_errors_stay_inside_three_sigma() {
     // With a well-estimated S_v the filter is consistent: after the first 10 % of the run each
-    // state's error is inside its ±3σ on nearly every step (99.7 % for a consistent Gaussian).
+    // state's error divided by its reported σ is a standard normal, inside ±3 with probability
+    // 0.9973. The normalised errors are correlated from step to step (the bias error over
+    // hundreds of steps), so the binomial standard error of the fraction uses the effective
+    // number of independent steps, n / τ, with τ measured on each run.
     let truth = [5e-5, 5e-5];
     let cfg = scenario(|t| t);
     let steps = 8000;
+    let runs = 6;
     let mut inside = [0usize; 6];
     let mut counted = 0;
-    for run in 0..3 {
+    let mut n_eff = [0.0f64; 6];
+    for run in 0..runs {
         let spec = SimSpec {
             dt_s: 0.1,
             steps,
@@ -140,22 +174,34 @@ fn filter_errors_stay_inside_three_sigma() {
         };
         let sim = simulate::<6, 2>(&cfg, &spec);
         let mut cm = CovarianceMatching::<6, 2>::new(&cfg.setup());
+        let mut normalised: [Vec<f64>; 6] = Default::default();
         sim.data
             .feed(&cfg, &mut cm, |k, e| {
                 if k >= steps / 10 {
                     let st = e.state();
                     let err = sim.truth[k] - st.x;
-                    counted += 1;
-                    for (i, n) in inside.iter_mut().enumerate() {
-                        *n += usize::from(err[i].abs() <= 3.0 * st.std(i));
+                    for (i, u) in normalised.iter_mut().enumerate() {
+                        u.push(err[i] / st.std(i));
                     }
                 }
             })
             .unwrap();
+        counted += normalised[0].len();
+        for (i, u) in normalised.iter().enumerate() {
+            inside[i] += u.iter().filter(|x| x.abs() <= 3.0).count();
+            n_eff[i] += u.len() as f64 / indicator_correlation_time(u);
+        }
     }
-    for (i, n) in inside.iter().enumerate() {
-        let frac = *n as f64 / counted as f64;
-        assert!(frac >= 0.97, "state {i}: {frac} of steps inside ±3σ");
+    for i in 0..6 {
+        let frac = inside[i] as f64 / counted as f64;
+        let se = (GAUSS_3SIGMA * (1.0 - GAUSS_3SIGMA) / n_eff[i]).sqrt();
+        let bound = GAUSS_3SIGMA - FRACTION_SE * se;
+        assert!(
+            frac >= bound,
+            "state {i}: {frac} of {counted} steps inside ±3σ, below {bound} \
+             ({FRACTION_SE} standard errors of {se} with {} effective steps)",
+            n_eff[i]
+        );
     }
 }
 

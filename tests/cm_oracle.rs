@@ -57,7 +57,10 @@ fn check(scenario: &str, csv: &str, json: &str) {
             exp["s_v_std"][axis].as_f64().unwrap(),
         );
         // Positive raw estimates are what the filter uses and what `estimate` reports.
-        assert!(raw[j] > 0.0, "{csv} axis {axis}: the fixtures were chosen with positive estimates");
+        assert!(
+            raw[j] > 0.0,
+            "{csv} axis {axis}: the fixtures were chosen with positive estimates"
+        );
         assert_eq!(reported[j].s_v_m2s3, raw[j]);
     }
 }
