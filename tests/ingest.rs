@@ -4,6 +4,8 @@
 
 use std::path::Path;
 
+use mavlink::dialects::ardupilotmega::{MavMessage, MavParamType, PARAM_SET_DATA};
+use mavlink::{MavHeader, MavlinkVersion};
 use nalgebra::{Matrix3, SVector, Vector3};
 use vrwcal::config::Scenario;
 use vrwcal::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride, RestartReason};
@@ -676,11 +678,38 @@ fn parameter_is_clamped_at_both_ends_and_says_so() {
 }
 
 #[test]
-fn parameter_is_a_float_that_survives_the_mavlink_round_trip() {
-    // PARAM_SET carries an f32; 0.35 comes back as 0.3499999940.
-    let c = EkfConfig::defaults_for(Autopilot::Ardupilot);
-    let p = ekf_param(&c, &[0.35 * 0.35 * 0.012]).unwrap();
-    assert!((f64::from(p.value_f32()) - p.value).abs() < 1e-7);
+fn parameter_goes_out_in_a_param_set_frame_and_reads_back_as_sent() {
+    // The live link writes the value as PARAM_SET's f32 and matches the vehicle's PARAM_VALUE by
+    // name: the frame the mavlink crate builds from an `EkfParam` must carry the full name and
+    // the f32 nearest the computed value (0.12 travels as 0.1199999973), for both autopilots.
+    for autopilot in [Autopilot::Ardupilot, Autopilot::Px4] {
+        let c = EkfConfig::defaults_for(autopilot);
+        let p = ekf_param(&c, &[0.12 * 0.12 * c.prediction_dt_s()]).unwrap();
+        let msg = MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: p.value_f32(),
+            target_system: 1,
+            target_component: 1,
+            param_id: p.name.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        });
+        let mut frame = Vec::new();
+        mavlink::write_versioned_msg(&mut frame, MavlinkVersion::V2, MavHeader::default(), &msg).unwrap();
+        let (_, back) = mavlink::MavlinkReader::new(&frame[..])
+            .read_any_message::<MavMessage>()
+            .unwrap();
+        let MavMessage::PARAM_SET(back) = back else {
+            panic!("{back:?} is not a PARAM_SET");
+        };
+        assert_eq!(back.param_id.to_str().unwrap(), p.name);
+        // Round to nearest: at most half an f32 ulp (≤ ε·|x|/2) from the computed value.
+        let sent = f64::from(back.param_value);
+        assert!(
+            (sent - p.value).abs() <= f64::from(f32::EPSILON) * p.value / 2.0,
+            "{}: sent {sent} for {}",
+            p.name,
+            p.value
+        );
+    }
 }
 
 #[test]

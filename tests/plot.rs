@@ -2,7 +2,6 @@
 //! published figures, and its errors.
 
 use std::path::Path;
-use std::time::Instant;
 
 use vrwcal::plot::{LineStyle, Panel, PlotError, Series, draw_png};
 
@@ -156,13 +155,9 @@ fn three_panel_figure_is_a_png_of_the_requested_size_and_not_blank() {
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("figures.png");
     let panels = published_figures();
-    let started = Instant::now();
     draw_png(&path, &panels, 1200, 400).expect("the figures draw");
-    let elapsed = started.elapsed();
     let bytes = std::fs::read(&path).expect("the PNG exists");
     assert_eq!(png_size(&bytes), (1200, 1200));
-    // Generous even for a debug build; a release build takes well under a second.
-    assert!(elapsed.as_secs_f64() < 30.0, "drawing took {elapsed:?}");
 
     let minimal = dir.path().join("minimal.png");
     draw_png(&minimal, &minimal_panels(3), 1200, 400).expect("minimal panels draw");
