@@ -8,6 +8,7 @@ use std::path::Path;
 use vrwcal::config::{Checked, Scenario};
 use vrwcal::estimators::VrwEstimator;
 use vrwcal::estimators::cm::CovarianceMatching;
+use vrwcal::model::{BIAS, STATES_PER_AXIS};
 use vrwcal::sim::{SimSpec, run_seed, simulate};
 
 fn scenario(edit: impl Fn(String) -> String) -> Checked<2> {
@@ -130,6 +131,11 @@ const GAUSS_3SIGMA: f64 = 0.997_300_203_936_739_8;
 /// heavier than the normal approximation's.
 const FRACTION_SE: f64 = 4.0;
 
+/// The binomial standard error of a fraction means something only when the expected number of
+/// independent outside events, n_eff·(1 − 0.9973), is large enough for the normal approximation
+/// (the usual rule: at least 5).
+const MIN_OUTSIDE_EVENTS: f64 = 5.0;
+
 /// Integrated autocorrelation time of `1{|u_k| ≤ 3}` for a stationary Gaussian sequence `u` of
 /// unit variance, bounded from the correlation ρ_h of `u` itself.
 ///
@@ -150,13 +156,30 @@ fn indicator_correlation_time(u: &[f64]) -> f64 {
     tau
 }
 
+/// 99.9 % interval of a chi-square variable with `dof` degrees of freedom divided by `dof`
+/// (Wilson–Hilferty).
+fn chi2_mean_interval(dof: usize) -> (f64, f64) {
+    let k = dof as f64;
+    let z = 3.29;
+    let q = |z: f64| (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3);
+    (q(-z), q(z))
+}
+
 #[test]
 fn filter_errors_stay_inside_three_sigma() {
     // With a well-estimated S_v the filter is consistent: after the first 10 % of the run each
     // state's error divided by its reported σ is a standard normal, inside ±3 with probability
-    // 0.9973. The normalised errors are correlated from step to step (the bias error over
-    // hundreds of steps), so the binomial standard error of the fraction uses the effective
-    // number of independent steps, n / τ, with τ measured on each run.
+    // 0.9973. The normalised errors are correlated from step to step, so the binomial standard
+    // error of the fraction uses the effective number of independent steps, n / τ, with τ
+    // measured on each run.
+    //
+    // Position and velocity errors are nearly white (n_eff ≈ 30 000 of 43 200 steps), so their
+    // fractions are tested to ±0.001. The bias error is correlated over most of a run
+    // (n_eff ≈ 30, 0.08 expected outside events): its fraction says nothing at this length,
+    // and an early transient is real (the first raw Ŝ_v can be 300 times low, the filter then
+    // puts velocity noise into the bias and stays overconfident for minutes). The bias is
+    // checked instead by the normalised error at the end of each run, independent across runs
+    // and axes: the mean of u² against the chi-square interval for that many samples.
     let truth = [5e-5, 5e-5];
     let cfg = scenario(|t| t);
     let steps = 8000;
@@ -164,6 +187,7 @@ fn filter_errors_stay_inside_three_sigma() {
     let mut inside = [0usize; 6];
     let mut counted = 0;
     let mut n_eff = [0.0f64; 6];
+    let mut final_bias_u2 = Vec::new();
     for run in 0..runs {
         let spec = SimSpec {
             dt_s: 0.1,
@@ -191,8 +215,19 @@ fn filter_errors_stay_inside_three_sigma() {
             inside[i] += u.iter().filter(|x| x.abs() <= 3.0).count();
             n_eff[i] += u.len() as f64 / indicator_correlation_time(u);
         }
+        final_bias_u2.extend([BIAS, STATES_PER_AXIS + BIAS].map(|i| normalised[i].last().unwrap().powi(2)));
     }
     for i in 0..6 {
+        let testable = n_eff[i] * (1.0 - GAUSS_3SIGMA) >= MIN_OUTSIDE_EVENTS;
+        assert_eq!(
+            testable,
+            i % STATES_PER_AXIS != BIAS,
+            "state {i}: {} effective steps; position and velocity must be testable, the bias not",
+            n_eff[i]
+        );
+        if !testable {
+            continue;
+        }
         let frac = inside[i] as f64 / counted as f64;
         let se = (GAUSS_3SIGMA * (1.0 - GAUSS_3SIGMA) / n_eff[i]).sqrt();
         let bound = GAUSS_3SIGMA - FRACTION_SE * se;
@@ -203,6 +238,13 @@ fn filter_errors_stay_inside_three_sigma() {
             n_eff[i]
         );
     }
+    let mean_u2 = final_bias_u2.iter().sum::<f64>() / final_bias_u2.len() as f64;
+    let (lo, hi) = chi2_mean_interval(final_bias_u2.len());
+    assert!(
+        (lo..hi).contains(&mean_u2),
+        "bias: mean normalised squared error {mean_u2} over the last steps of {} (run, axis) pairs, allowed {lo}..{hi}",
+        final_bias_u2.len()
+    );
 }
 
 #[test]
