@@ -1,32 +1,29 @@
 #!/usr/bin/env python3
-"""Simulated ArduPilot-like vehicle that writes a .tlog with known truth.
+"""Simulated ArduPilot- or PX4-like vehicle that writes a .tlog with known truth.
 
 Independent of the Rust code (pymavlink + numpy + stdlib only), so it can serve as an outside
-oracle for vrwcal's ingestion and estimators.
+oracle for vrwcal's ingestion and estimators. The truth (trajectory, attitude, accelerometer,
+GPS and the real-world effects) is simulated by sitl/physics.py, the same module the live
+sitl/mock_vehicle.py uses; sitl/personality.py turns it into each autopilot's messages.
 
-Physics (all SI; NED world frame, FRD body frame):
-  - position  p(t) = [20 sin(2 pi t/60), 15 sin(2 pi t/45 + 0.7), 2 sin(2 pi t/30)] m  (a few m/s)
-  - attitude  yaw = yaw0 + heading_rate * t, roll = tilt sin(2 pi t/20),
-              pitch = tilt sin(2 pi t/27 + 0.5), ZYX Euler (R_nb = Rz(yaw) Ry(pitch) Rx(roll));
-              not dynamically consistent with the trajectory, which ingestion does not need
-  - specific force  f_body = R_nb^T (a_ned - g_ned), g_ned = [0, 0, 9.80665] m/s^2
-  - accelerometer  f_meas = f_body + b + n, n white per body axis j with per-sample std
-              sqrt(S_j * imu_rate) (discrete white noise of two-sided PSD S_j, m^2/s^3),
-              b a small constant bias
-  - RAW_IMU   xacc/yacc/zacc = round(f_meas * 1000 / 9.80665) milli-g (ArduPilot convention),
-              time_usec = boot time; gyro/mag fields are 0 (not simulated)
-  - ATTITUDE_QUATERNION at the IMU rate, the true attitude (q1..q4 = w,x,y,z body FRD -> NED),
-              time_boot_ms = boot time rounded to ms
-  - feedback  gps: GPS_RAW_INT, fix_type 3, lat/lon/alt from NED + white position noise through
-              an exact WGS-84 local tangent plane at the origin; vel/cog from the noisy horizontal
-              velocity; h_acc/v_acc = pos_std (mm), vel_acc = vel_std (mm/s) (MAVLink 2 only:
-              MAVLink 1 frames cannot carry these extension fields). alt and alt_ellipsoid are
-              both the ellipsoidal height (the sim has no geoid). eph/epv are fixed DOPs (x100).
-              local: LOCAL_POSITION_NED with noisy position and velocity.
-  - HEARTBEAT at 1 Hz (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA)
+Messages (boot time = the physics clock; record timestamps are unix_start + boot time):
+  - ardupilot: RAW_IMU at --imu-rate-hz (milli-g, gyro mrad/s = body rates of the attitude);
+    px4: HIGHRES_IMU (m/s^2, rad/s)
+  - ATTITUDE_QUATERNION at --attitude-rate-hz, on a grid offset by --attitude-offset-s from the
+    IMU's (so ingestion must interpolate to each IMU sample's own time), body rates filled in;
+    the grid starts before the first IMU sample and ends after the last
+  - feedback gps: GPS_RAW_INT (fix 3, WGS-84, vel/cog, h_acc/v_acc/vel_acc in MAVLink 2 only) or
+    local: LOCAL_POSITION_NED, at --feedback-rate-hz
+  - HEARTBEAT (ArduCopter or PX4, armed flag in base_mode) and EXTENDED_SYS_STATE (landed
+    state) at 1 Hz; PARAM_VALUE of the loop rate / IMU filter / EKF noise parameters once at
+    the start (ArduPilot SCHED_LOOP_RATE, INS_ACCEL_FILTER, EK3_ACC_P_NSE, EK3_VELNE_M_NSE,
+    EK3_POSNE_M_NSE; PX4 EKF2_PREDICT_US, IMU_ACCEL_CUTOFF, EKF2_ACC_NOISE, EKF2_GPS_V_NOISE,
+    EKF2_GPS_P_NOISE; PX4 integers bytewise as PX4 sends them)
 
-Record timestamps are unix_start + boot time. --corrupt-fraction damages that fraction of frames
-(half flip one byte, half lose a random tail); the truth JSON counts what was written intact.
+Armed: throughout, or with --ground-s G from 2 s before take-off to 2 s after landing.
+--corrupt-fraction damages that fraction of frames (half flip one byte, half lose a random
+tail); the truth JSON counts what was written intact. The physics options are listed under
+"physics" and "real-world effects" in --help; the truth JSON records every one of them.
 """
 
 import argparse
@@ -36,131 +33,61 @@ import os
 import sys
 import time
 
-GRAVITY_MSS = 9.80665
-# WGS-84
-WGS84_A = 6378137.0
-WGS84_F = 1.0 / 298.257223563
-WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import physics  # noqa: E402
+import personality  # noqa: E402
 
 
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="output .tlog path")
     p.add_argument("--truth-out", required=True, help="output truth JSON path")
+    p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--imu-rate-hz", type=float, default=100.0)
+    p.add_argument("--attitude-rate-hz", type=float, default=50.0,
+                   help="ATTITUDE_QUATERNION rate (Hz); equal to the IMU rate with offset 0 stamps "
+                        "attitude at the IMU times")
+    p.add_argument("--attitude-offset-s", type=float, default=0.007,
+                   help="offset of the attitude time grid against the IMU's (s)")
     p.add_argument("--feedback", choices=["gps", "local"], default="gps")
     p.add_argument("--feedback-rate-hz", type=float, default=5.0)
-    p.add_argument("--s-v", type=float, nargs=3, default=[1e-3, 1e-3, 2e-3], metavar=("X", "Y", "Z"),
-                   help="true accelerometer white-noise PSD per body axis (two-sided, m^2/s^3)")
-    p.add_argument("--bias", type=float, nargs=3, default=[0.02, -0.015, 0.03], metavar=("X", "Y", "Z"),
-                   help="constant accelerometer bias per body axis (m/s^2)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--heading-rate-dps", type=float, default=3.0)
-    p.add_argument("--tilt-deg", type=float, default=10.0)
-    p.add_argument("--pos-std", type=float, default=0.5, help="feedback position noise std per axis (m)")
-    p.add_argument("--vel-std", type=float, default=0.1, help="feedback velocity noise std per axis (m/s)")
     p.add_argument("--corrupt-fraction", type=float, default=0.0,
                    help="fraction of frames to damage (flip a byte or truncate)")
     p.add_argument("--outage", type=float, nargs=2, default=None, metavar=("START_S", "LENGTH_S"),
                    help="no feedback in [START_S, START_S + LENGTH_S) of boot time")
     p.add_argument("--mavlink2", action="store_true", help="MAVLink 2 frames (default MAVLink 1)")
-    p.add_argument("--origin", type=float, nargs=3, default=[30.2672, -97.7431, 150.0],
-                   metavar=("LAT_DEG", "LON_DEG", "ALT_M"))
     p.add_argument("--gps-unix-time", action="store_true",
                    help="stamp GPS_RAW_INT.time_usec in Unix time (MAVLink allows either)")
     p.add_argument("--unix-start-s", type=float, default=1_700_000_000.0,
                    help="Unix time of boot (s); record timestamps are this + boot time")
     p.add_argument("--boot-offset-s", type=float, default=10.0,
                    help="boot time of the first sample (s)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter value for the log's PARAM_VALUE (repeatable)")
+    p.add_argument("--no-params", action="store_true", help="write no PARAM_VALUE messages")
+    physics.add_physics_args(p)
     a = p.parse_args(argv)
-    if a.duration_s <= 0 or a.imu_rate_hz <= 0 or a.feedback_rate_hz <= 0:
+    if a.duration_s <= 0 or a.imu_rate_hz <= 0 or a.feedback_rate_hz <= 0 or a.attitude_rate_hz <= 0:
         p.error("durations and rates must be positive")
-    if any(s < 0 for s in a.s_v) or a.pos_std < 0 or a.vel_std < 0:
-        p.error("noise levels must be non-negative")
     if not 0.0 <= a.corrupt_fraction <= 1.0:
         p.error("--corrupt-fraction must be in [0, 1]")
+    physics.check_physics_args(p, a)
+    params = personality.default_params(a.autopilot)
+    if a.imu_filter_hz is not None:
+        params[personality.FILTER_PARAM[a.autopilot]] = a.imu_filter_hz
+    types = personality.param_types(a.autopilot)
+    for item in a.param:
+        name, sep, value = item.partition("=")
+        if not sep or name not in params:
+            p.error(f"--param {item}: expected NAME=VALUE with NAME one of {', '.join(params)}")
+        try:
+            params[name] = personality.coerce(float(value), types[name])
+        except ValueError:
+            p.error(f"--param {item}: {value!r} is not a number")
+    a.params = params
     return a
-
-
-def ned_to_geodetic(ned, origin):
-    """Exact WGS-84: local NED offsets (N x 3, m) at origin (lat deg, lon deg, h m) -> lat, lon, h."""
-    import numpy as np
-
-    lat0, lon0, h0 = math.radians(origin[0]), math.radians(origin[1]), origin[2]
-    sl, cl, so, co = math.sin(lat0), math.cos(lat0), math.sin(lon0), math.cos(lon0)
-    n0 = WGS84_A / math.sqrt(1.0 - WGS84_E2 * sl * sl)
-    ecef0 = np.array([(n0 + h0) * cl * co, (n0 + h0) * cl * so, (n0 * (1.0 - WGS84_E2) + h0) * sl])
-    # Columns: north, east, down unit vectors in ECEF.
-    r = np.array([[-sl * co, -so, -cl * co],
-                  [-sl * so, co, -cl * so],
-                  [cl, 0.0, -sl]])
-    ecef = ecef0 + ned @ r.T
-    x, y, z = ecef[:, 0], ecef[:, 1], ecef[:, 2]
-    lon = np.arctan2(y, x)
-    p = np.hypot(x, y)
-    lat = np.arctan2(z, p * (1.0 - WGS84_E2))
-    for _ in range(6):  # converges to < 1e-12 rad in 3-4 iterations near the surface
-        n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
-        h = p / np.cos(lat) - n
-        lat = np.arctan2(z, p * (1.0 - WGS84_E2 * n / (n + h)))
-    n = WGS84_A / np.sqrt(1.0 - WGS84_E2 * np.sin(lat) ** 2)
-    h = p / np.cos(lat) - n
-    return np.degrees(lat), np.degrees(lon), h
-
-
-def trajectory(t):
-    """NED position (m), velocity (m/s), acceleration (m/s^2) at times t (N,)."""
-    import numpy as np
-
-    amp = np.array([20.0, 15.0, 2.0])
-    w = 2.0 * np.pi / np.array([60.0, 45.0, 30.0])
-    ph = np.array([0.0, 0.7, 0.0])
-    arg = np.outer(t, w) + ph
-    pos = amp * np.sin(arg)
-    vel = amp * w * np.cos(arg)
-    acc = -amp * w * w * np.sin(arg)
-    return pos, vel, acc
-
-
-def attitude(t, heading_rate_dps, tilt_deg):
-    """ZYX Euler angles (rad) and the unit quaternion (w, x, y, z) body FRD -> NED at times t."""
-    import numpy as np
-
-    tilt = math.radians(tilt_deg)
-    yaw = math.radians(20.0) + math.radians(heading_rate_dps) * t
-    roll = tilt * np.sin(2.0 * np.pi * t / 20.0)
-    pitch = tilt * np.sin(2.0 * np.pi * t / 27.0 + 0.5)
-    cr, sr = np.cos(roll / 2), np.sin(roll / 2)
-    cp, sp = np.cos(pitch / 2), np.sin(pitch / 2)
-    cy, sy = np.cos(yaw / 2), np.sin(yaw / 2)
-    q = np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=1)
-    return roll, pitch, yaw, q
-
-
-def rotation_body_to_ned(roll, pitch, yaw):
-    """R_nb (N x 3 x 3) = Rz(yaw) Ry(pitch) Rx(roll)."""
-    import numpy as np
-
-    cr, sr = np.cos(roll), np.sin(roll)
-    cp, sp = np.cos(pitch), np.sin(pitch)
-    cy, sy = np.cos(yaw), np.sin(yaw)
-    r = np.empty((len(roll), 3, 3))
-    r[:, 0, 0] = cy * cp
-    r[:, 0, 1] = cy * sp * sr - sy * cr
-    r[:, 0, 2] = cy * sp * cr + sy * sr
-    r[:, 1, 0] = sy * cp
-    r[:, 1, 1] = sy * sp * sr + cy * cr
-    r[:, 1, 2] = sy * sp * cr - cy * sr
-    r[:, 2, 0] = -sp
-    r[:, 2, 1] = cp * sr
-    r[:, 2, 2] = cp * cr
-    return r
 
 
 def main(argv=None):
@@ -174,41 +101,71 @@ def main(argv=None):
         from pymavlink.dialects.v10 import ardupilotmega as mavlink
 
     started = time.time()
-    rng = np.random.default_rng(a.seed)
+    t0, t_end = a.boot_offset_s, a.boot_offset_s + a.duration_s
+    cfg = physics.config_from_args(a, t0, t_end)
+    veh = physics.Vehicle(cfg)
+    imu = veh.imu_sensor(0)
+    gps = veh.gps_receiver()
+    att = veh.attitude_reporter()
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    px4 = a.autopilot == "px4"
 
-    # ---- IMU and attitude at the IMU rate ----
+    # ---- IMU ----
     n_imu = int(math.floor(a.duration_s * a.imu_rate_hz))
-    t_imu = a.boot_offset_s + np.arange(n_imu) / a.imu_rate_hz
-    _, _, acc_ned = trajectory(t_imu)
-    roll, pitch, yaw, q = attitude(t_imu, a.heading_rate_dps, a.tilt_deg)
-    r_nb = rotation_body_to_ned(roll, pitch, yaw)
-    g_ned = np.array([0.0, 0.0, GRAVITY_MSS])
-    f_body = np.einsum("nji,nj->ni", r_nb, acc_ned - g_ned)  # R^T (a - g)
-    s_v = np.array(a.s_v)
-    sample_std = np.sqrt(s_v * a.imu_rate_hz)
-    f_meas = f_body + np.array(a.bias) + rng.standard_normal((n_imu, 3)) * sample_std
-    acc_mg = np.clip(np.rint(f_meas * 1000.0 / GRAVITY_MSS), -32768, 32767).astype(np.int64)
-    t_imu_us = np.rint(t_imu * 1e6).astype(np.int64)
-    t_imu_ms = np.rint(t_imu * 1e3).astype(np.int64)
+    t_imu = imu.grid(t0 + np.arange(n_imu) / a.imu_rate_hz)
+    acc, gyro = imu.sample(t_imu)
+
+    # ---- attitude, on its own grid bracketing the IMU samples ----
+    att_dt = 1.0 / a.attitude_rate_hz
+    if a.attitude_offset_s == 0.0 and a.attitude_rate_hz == a.imu_rate_hz:
+        t_att = t_imu.copy()
+    else:
+        first = t0 + a.attitude_offset_s - att_dt * math.ceil(a.attitude_offset_s / att_dt + 1e-9)
+        if first > t0:
+            first -= att_dt
+        n_att = int(math.ceil((t_imu[-1] - first) / att_dt + 1e-9)) + 1 if n_imu else 0
+        t_att = first + np.arange(n_att) * att_dt
+    q_att, rates_att = att.sample(t_att)
 
     # ---- feedback ----
     n_fb = int(math.floor(a.duration_s * a.feedback_rate_hz))
-    t_fb = a.boot_offset_s + np.arange(n_fb) / a.feedback_rate_hz
+    t_fb = t0 + np.arange(n_fb) / a.feedback_rate_hz
     if a.outage is not None:
-        o0, olen = a.boot_offset_s + a.outage[0], a.outage[1]
-        keep = (t_fb < o0) | (t_fb >= o0 + olen)
-    else:
-        keep = np.ones(n_fb, dtype=bool)
-    t_fb = t_fb[keep]
+        o0, olen = t0 + a.outage[0], a.outage[1]
+        t_fb = t_fb[(t_fb < o0) | (t_fb >= o0 + olen)]
     n_fb = len(t_fb)
-    pos_fb, vel_fb, _ = trajectory(t_fb)
-    pos_meas = pos_fb + rng.standard_normal((n_fb, 3)) * a.pos_std
-    vel_meas = vel_fb + rng.standard_normal((n_fb, 3)) * a.vel_std
-    t_fb_us = np.rint(t_fb * 1e6).astype(np.int64)
-    t_fb_ms = np.rint(t_fb * 1e3).astype(np.int64)
+    fix = gps.sample(t_fb)
 
-    # (boot time µs, order within a tick, packed frame, message name)
+    # ---- 1 Hz: heartbeat (armed) and landed state ----
+    n_hb = int(math.floor(a.duration_s))
+    t_hb = t0 + np.arange(n_hb, dtype=float)
+    landed = veh.landed_state(t_hb)
+    if cfg.ground_s > 0:
+        armed_from, armed_to = t0 + cfg.ground_s - 2.0, t_end - cfg.ground_s + 2.0
+    else:
+        armed_from, armed_to = -math.inf, math.inf
+    armed = (t_hb >= armed_from) & (t_hb <= armed_to)
+
+    def us(t):
+        return np.rint(np.asarray(t) * 1e6).astype(np.int64)
+
+    # (boot µs, kind, index): merged so sequence numbers increase with time.
+    kinds = [(us(t_imu), 0), (us(t_att), 1), (us(t_fb), 2), (us(t_hb), 3), (us(t_hb), 4)]
+    if not a.no_params:
+        kinds.append((np.full(len(personality.TLOG_PARAMS[a.autopilot]), int(round(t0 * 1e6))), 5))
+    order = np.concatenate([np.stack([tt, np.full(len(tt), k, np.int64), np.arange(len(tt))], axis=1)
+                            for tt, k in kinds])
+    order = order[np.lexsort((order[:, 2], order[:, 1], order[:, 0]))]
+
+    types = personality.param_types(a.autopilot)
+    all_names = [n for n, _, _ in personality.PARAMS[a.autopilot]]
+    acc_l, gyro_l = acc.tolist(), gyro.tolist()
+    q_l, r_l = q_att.tolist(), rates_att.tolist()
+    t_imu_l, t_att_l = t_imu.tolist(), t_att.tolist()
+    pos_l, vel_l = fix["pos_ned"].tolist(), fix["vel_ned"].tolist()
+    lat_l, lon_l, h_l = fix["lat_deg"].tolist(), fix["lon_deg"].tolist(), fix["alt_m"].tolist()
+    t_fb_l = t_fb.tolist()
+    unix_start_us = int(round(a.unix_start_s * 1e6))
     events = []
     seq = 0
 
@@ -218,62 +175,35 @@ def main(argv=None):
         seq = (seq + 1) % 256
         return msg.pack(mav)
 
-    # Pack in time order (so sequence numbers increase with time): merge the three streams.
-    n_hb = int(math.floor(a.duration_s))
-    t_hb_us = np.rint((a.boot_offset_s + np.arange(n_hb)) * 1e6).astype(np.int64)
-    if a.feedback == "gps":
-        lat, lon, h = ned_to_geodetic(pos_meas, a.origin)
-        lat_e7 = np.rint(lat * 1e7).astype(np.int64)
-        lon_e7 = np.rint(lon * 1e7).astype(np.int64)
-        alt_mm = np.rint(h * 1000.0).astype(np.int64)
-        speed = np.hypot(vel_meas[:, 0], vel_meas[:, 1])
-        vel_cms = np.clip(np.rint(speed * 100.0), 0, 65534).astype(np.int64)
-        cog_cdeg = np.rint(np.degrees(np.arctan2(vel_meas[:, 1], vel_meas[:, 0])) % 360.0 * 100.0)
-        cog_cdeg = (cog_cdeg.astype(np.int64)) % 36000
-        pos_mm = int(round(a.pos_std * 1000.0))
-        vel_mms = int(round(a.vel_std * 1000.0))
-
-    order = np.concatenate([
-        np.stack([t_imu_us, np.zeros(n_imu, np.int64), np.arange(n_imu)], axis=1),
-        np.stack([t_fb_us, np.ones(n_fb, np.int64), np.arange(n_fb)], axis=1),
-        np.stack([t_hb_us, np.full(n_hb, 2, np.int64), np.arange(n_hb)], axis=1),
-    ])
-    order = order[np.lexsort((order[:, 1], order[:, 0]))]
-
-    acc_l = acc_mg.tolist()
-    q_l = q.astype(float).tolist()
-    t_imu_us_l, t_imu_ms_l = t_imu_us.tolist(), t_imu_ms.tolist()
     for t_us, kind, i in order.tolist():
         if kind == 0:
-            x, y, z = acc_l[i]
-            events.append((t_us, pack(mav.raw_imu_encode(t_imu_us_l[i], x, y, z, 0, 0, 0, 0, 0, 0)),
-                           "RAW_IMU"))
-            w, qx, qy, qz = q_l[i]
-            events.append((t_us, pack(mav.attitude_quaternion_encode(t_imu_ms_l[i], w, qx, qy, qz,
-                                                                     0.0, 0.0, 0.0)),
-                           "ATTITUDE_QUATERNION"))
-        elif kind == 1:
-            if a.feedback == "gps":
-                ext = dict(alt_ellipsoid=int(alt_mm[i]), h_acc=pos_mm, v_acc=pos_mm, vel_acc=vel_mms) \
-                    if a.mavlink2 else {}
-                gps_time_us = int(t_fb_us[i]) + (int(round(a.unix_start_s * 1e6)) if a.gps_unix_time else 0)
-                msg = mav.gps_raw_int_encode(gps_time_us, 3, int(lat_e7[i]), int(lon_e7[i]),
-                                             int(alt_mm[i]), 120, 180, int(vel_cms[i]),
-                                             int(cog_cdeg[i]), 14, **ext)
-                events.append((t_us, pack(msg), "GPS_RAW_INT"))
+            if px4:
+                msg = personality.highres_imu(mav, t_imu_l[i], acc_l[i], gyro_l[i])
             else:
-                px, py, pz = (float(v) for v in pos_meas[i])
-                vx, vy, vz = (float(v) for v in vel_meas[i])
-                msg = mav.local_position_ned_encode(int(t_fb_ms[i]), px, py, pz, vx, vy, vz)
-                events.append((t_us, pack(msg), "LOCAL_POSITION_NED"))
+                msg = personality.raw_imu(mav, t_imu_l[i], acc_l[i], gyro_l[i])
+        elif kind == 1:
+            msg = personality.attitude_quaternion(mav, t_att_l[i], q_l[i], r_l[i])
+        elif kind == 2:
+            if a.feedback == "gps":
+                gps_time_us = int(round(t_fb_l[i] * 1e6)) + (unix_start_us if a.gps_unix_time else 0)
+                msg = personality.gps_raw_int(mav, gps_time_us, lat_l[i], lon_l[i], h_l[i], vel_l[i],
+                                              fix["h_acc_m"], fix["v_acc_m"], fix["vel_acc_mps"],
+                                              extensions=a.mavlink2)
+            else:
+                msg = mav.local_position_ned_encode(int(round(t_fb_l[i] * 1e3)), *pos_l[i], *vel_l[i])
+        elif kind == 3:
+            msg = personality.heartbeat(mav, mavlink, a.autopilot, bool(armed[i]))
+        elif kind == 4:
+            msg = mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, int(landed[i]))
         else:
-            msg = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-                                       mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0,
-                                       mavlink.MAV_STATE_ACTIVE)
-            events.append((t_us, pack(msg), "HEARTBEAT"))
+            name = personality.TLOG_PARAMS[a.autopilot][i]
+            msg = mav.param_value_encode(personality.param_id_bytes(name),
+                                         personality.wire_value(a.autopilot, a.params[name], types[name]),
+                                         types[name], len(all_names), all_names.index(name))
+        events.append((t_us, pack(msg), msg.get_type()))
 
     # ---- write, corrupting a fraction of frames ----
-    unix_start_us = int(round(a.unix_start_s * 1e6))
+    rng = veh.rng("manoeuvre", k=99)  # its own stream: damage never moves the physics
     n_events = len(events)
     corrupt = rng.random(n_events) < a.corrupt_fraction
     kind_flip = rng.random(n_events) < 0.5
@@ -299,25 +229,46 @@ def main(argv=None):
     with open(a.out, "wb") as f:
         f.write(b"".join(chunks))
 
-    quantum = GRAVITY_MSS / 1000.0
+    quantum = physics.GRAVITY_MSS / 1000.0
+    eff = cfg.effects
     truth = {
         "generator": "sitl/make_tlog.py",
+        "autopilot": a.autopilot,
         "s_v_body_m2ps3": list(a.s_v),
         "vrw_body_mps_per_sqrt_s": [math.sqrt(s) for s in a.s_v],
-        "accel_sample_std_mps2": sample_std.tolist(),
+        # Per-sample std of the accelerometer noise in the messages (band-limited: the filter's
+        # output, sqrt(S_v fs sum h^2); otherwise sqrt(S_v rate)).
+        "accel_sample_std_mps2": np.sqrt(imu.per_sample_variance(a.imu_rate_hz)).tolist(),
         "accel_bias_body_mps2": list(a.bias),
-        "accel_quantum_mps2": quantum,
+        "accel_bias_gm": {"sigma_mps2": a.bias_gm_sigma, "tau_s": a.bias_gm_tau},
+        "accel_quantum_mps2": None if px4 else quantum,
         # Rounding to 1 milli-g adds white noise of variance quantum^2/12 per sample.
-        "accel_quantisation_psd_m2ps3": quantum * quantum / 12.0 / a.imu_rate_hz,
-        "gravity_mps2": GRAVITY_MSS,
+        "accel_quantisation_psd_m2ps3": 0.0 if px4 else quantum * quantum / 12.0 / a.imu_rate_hz,
+        "gravity_mps2": physics.GRAVITY_MSS,
+        "imu_message": "HIGHRES_IMU" if px4 else "RAW_IMU",
         "imu_rate_hz": a.imu_rate_hz,
-        "attitude_rate_hz": a.imu_rate_hz,
+        "imu_filter": None if eff.imu_filter_hz is None else {
+            "kind": "2nd-order Butterworth low-pass (bilinear, pre-warped)",
+            "cutoff_hz": eff.imu_filter_hz, "internal_rate_hz": cfg.internal_rate_hz},
+        # Delta-v variance of the integrated samples / (S_v T): 1 + 2 sum |H(m rate)|^2.
+        "imu_delta_v_variance_factor": veh.imu_delta_v_variance_factor(a.imu_rate_hz),
+        "gyro": "body rates of the reported attitude's truth (finite difference, rad/s FRD)",
+        "attitude_message": "ATTITUDE_QUATERNION",
+        "attitude_rate_hz": a.attitude_rate_hz,
+        "attitude_offset_s": a.attitude_offset_s,
         "feedback": a.feedback,
         "feedback_message": "GPS_RAW_INT" if a.feedback == "gps" else "LOCAL_POSITION_NED",
         "feedback_rate_hz": a.feedback_rate_hz,
         "pos_std_m": a.pos_std,
         "vel_std_mps": a.vel_std,
+        "gps_real_std": {"pos_m": gps.pos_real_std_m, "vel_mps": gps.vel_real_std_mps},
+        "gps_claimed_acc": {"h_acc_m": fix["h_acc_m"], "v_acc_m": fix["v_acc_m"],
+                            "vel_acc_mps": fix["vel_acc_mps"]},
         "gps_accuracy_fields_sent": a.feedback == "gps" and a.mavlink2,
+        "effects": physics.asdict(eff),
+        "params": a.params,
+        "params_in_log": [] if a.no_params else personality.TLOG_PARAMS[a.autopilot],
+        "ekf": physics.implied_param(a.autopilot, a.s_v, a.params),
         "origin": {"lat_deg": a.origin[0], "lon_deg": a.origin[1], "alt_m": a.origin[2],
                    "alt_reference": "WGS-84 ellipsoid (the sim has no geoid; alt = alt_ellipsoid)"},
         "duration_s": a.duration_s,
@@ -325,14 +276,29 @@ def main(argv=None):
         "unix_start_us": unix_start_us,
         "heading_rate_dps": a.heading_rate_dps,
         "tilt_deg": a.tilt_deg,
+        "manoeuvre": a.manoeuvre,
+        "attitude_model": a.attitude_model,
+        "landed": None if cfg.ground_s <= 0 else {
+            "ground_s": cfg.ground_s, "ramp_s": cfg.ramp_s,
+            "takeoff_boot_s": t0 + cfg.ground_s, "in_air_boot_s": [t0 + cfg.ground_s + cfg.ramp_s,
+                                                                   t_end - cfg.ground_s - cfg.ramp_s],
+            "landed_boot_s": t_end - cfg.ground_s},
+        "armed_boot_s": [None if math.isinf(armed_from) else armed_from,
+                         None if math.isinf(armed_to) else armed_to],
         "outage": None if a.outage is None else {"start_s": a.outage[0], "length_s": a.outage[1]},
         "seed": a.seed,
         "mavlink2": a.mavlink2,
-        "trajectory": "p = [20 sin(2pi t/60), 15 sin(2pi t/45 + 0.7), 2 sin(2pi t/30)] m NED, t = boot time",
-        "attitude": "ZYX: yaw = 20 deg + heading_rate t, roll = tilt sin(2pi t/20), "
-                    "pitch = tilt sin(2pi t/27 + 0.5)",
+        "physics": cfg.to_json(),
+        "trajectory": {"legacy": "p = [20 sin(2pi t/60), 15 sin(2pi t/45 + 0.7), 2 sin(2pi t/30)] m NED, "
+                                 "t = boot time",
+                       "sines": "seeded sums of sinusoids, peak horizontal accel --accel-amp-mps2",
+                       "static": "at rest"}[a.manoeuvre],
+        "attitude": "ZYX: yaw = 20 deg + heading_rate t (+ heading_amp sin(2pi t/40)), "
+                    + ("roll = tilt sin(2pi t/20), pitch = tilt sin(2pi t/27 + 0.5)"
+                       if a.attitude_model == "sines" else "tilt along the thrust (a multirotor)"),
         "counts": {
             "imu_samples": n_imu,
+            "attitude_samples": len(t_att),
             "feedback_samples": n_fb,
             "frames_written": n_events,
             "frames_corrupted": int(corrupt.sum()),
