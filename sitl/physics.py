@@ -327,13 +327,22 @@ class GaussMarkov:
 
     def _extend(self, t_max):
         need = int(math.ceil((t_max - self.t0) / self.step)) + 2
-        while len(self.nodes) < need:
-            n = min(need - len(self.nodes), 100)  # phi^-100 = e^1: the cumulative form is stable
+        have = len(self.nodes)
+        if need <= have:
+            return
+        # x_k = phi^k (x_0 + sum_{j<=k} phi^-j e_j) per block; phi^-n stays below e^30.
+        block = max(1, int(30 * self.tau / self.step))
+        pieces = [self.nodes]
+        x0 = self.nodes[-1]
+        while have < need:
+            n = min(need - have, block)
             e = self.rng.standard_normal((n, len(self.sigma))) * self.sigma * math.sqrt(1 - self.phi ** 2)
             k = np.arange(1, n + 1)[:, None]
-            x0 = self.nodes[-1]
             x = self.phi ** k * (x0 + np.cumsum(self.phi ** (-k) * e, axis=0))
-            self.nodes = np.vstack([self.nodes, x])
+            pieces.append(x)
+            x0 = x[-1]
+            have += n
+        self.nodes = np.vstack(pieces)
 
     def at(self, t):
         t = np.asarray(t, float)
@@ -563,8 +572,16 @@ class ImuSensor:
         gyro = self.v.body_rates(t)
         if self.filtered:
             k = np.round(t * self.fs).astype(np.int64)
-            self._generate_to(int(k[0]), int(k[-1]) + 1)
-            return self.buf[k - self.buf_k0], gyro
+            out = np.empty((len(k), 3))
+            # In pieces of ~20 s of internal samples: memory stays bounded for long requests.
+            step = int(20 * self.fs)
+            start = 0
+            while start < len(k):
+                stop = int(np.searchsorted(k, k[start] + step, side="right"))
+                self._generate_to(int(k[start]), int(k[stop - 1]) + 1)
+                out[start:stop] = self.buf[k[start:stop] - self.buf_k0]
+                start = stop
+            return out, gyro
         prev = np.concatenate([[self.t_prev if self.t_prev is not None else np.nan], t[:-1]])
         span = t - prev
         if not np.isfinite(span[0]) or span[0] <= 0:
