@@ -413,6 +413,15 @@ class MockVehicle:
         self.sent[name] = self.sent.get(name, 0) + 1
 
     # --- scheduled events
+    def pending_events(self, t0, t1):
+        a = self.a
+        times = []
+        if a.reboot_at is not None and not self.rebooted:
+            times.append(a.reboot_at)
+        if a.stream_override is not None and not self.overridden:
+            times.append(a.stream_override)
+        return sorted(t for t in times if t0 < t <= t1)
+
     def scheduled(self, t):
         a = self.a
         if a.reboot_at is not None and not self.rebooted and t >= a.reboot_at:
@@ -634,6 +643,11 @@ def run(a):
         if a.duration is not None and t_now >= a.duration:
             t_now = a.duration
             stop["reason"] = "duration"
+        # Scheduled events (reboot, stream override) take effect at their own simulated time.
+        for t_event in v.pending_events(t_done, t_now):
+            v.produce(t_done, t_event)
+            t_done = max(t_done, t_event)
+            v.scheduled(t_event)
         v.scheduled(t_now)
         if t_now > t_done:
             v.produce(t_done, t_now)
