@@ -323,3 +323,35 @@ def test_band_limited_imu_over_mavlink_inflates_delta_v_variance(mock):
     assert truth["imu_delta_v_variance_factor"]["HIGHRES_IMU"] == pytest.approx(pred, rel=5e-3)
     # The truth is still the sensor's S_v: the EKF integrates the unfiltered delta velocity.
     assert truth["s_v_body_m2ps3"] == [s_v] * 3
+
+
+def test_connect_udpout_sends_first_to_a_listening_ground_station(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import MOCK
+
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255, source_component=190)
+    port = gcs.port.getsockname()[1]
+    truth = tmp_path / "out.json"
+    p = subprocess.Popen([sys.executable, MOCK, "--connect", f"udpout:127.0.0.1:{port}", "--speed", "5",
+                          "--duration", "10", "--truth-out", str(truth)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().split()[:2] == ["SENDING", "udp"]
+        hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert hb is not None and hb.get_srcSystem() == 1  # nothing was sent to the vehicle first
+        gcs.mav.param_request_read_send(1, 1, b"EK3_ACC_P_NSE", -1)
+        pv = None
+        end = time.monotonic() + 3
+        while pv is None and time.monotonic() < end:
+            pv = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+        assert pv is not None and pv.param_value == pytest.approx(0.35)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait(5)
+        p.stdout.close()
+        gcs.close()
+    import json
+    assert json.loads(truth.read_text())["exit_reason"] == "duration"
