@@ -320,7 +320,7 @@ def test_band_limited_imu_over_mavlink_inflates_delta_v_variance(mock):
     f = np.arange(1, 200_000) * 10.0
     pred = 1 + 2 * np.sum(1 / (1 + (f / 20.0) ** 4))
     assert abs(ratio / pred - 1) < 4 * math.sqrt(2 / (3 * n)), (ratio, pred, n)
-    assert truth["imu_delta_v_variance_factor"]["HIGHRES_IMU"] == pytest.approx(pred, rel=5e-3)
+    assert truth["imu_delta_v_variance_factor"]["HIGHRES_IMU"] == pytest.approx(pred, rel=1e-2)  # bilinear warping < 1 %
     # The truth is still the sensor's S_v: the EKF integrates the unfiltered delta velocity.
     assert truth["s_v_body_m2ps3"] == [s_v] * 3
 

@@ -115,7 +115,9 @@ def test_band_limited_imu_inflates_delta_v_variance_as_poisson_summation_predict
     # 3 axes of `blocks` independent windows each: relative std sqrt(2/blocks) per axis.
     tol = 4 * math.sqrt(2 / (3 * blocks))
     assert abs(ratio.mean() / pred - 1) < tol, (ratio, pred, tol)
-    assert abs(v.imu_delta_v_variance_factor(rate_hz) / pred - 1) < 2e-3
+    # The simulator's digital filter (bilinear, 1 kHz) against the analog one: frequency warping
+    # moves |H|^2 by < 1 % below 100 Hz.
+    assert abs(v.imu_delta_v_variance_factor(rate_hz) / pred - 1) < 1e-2
     if rate_hz == 10.0:
         assert 4.2 < pred < 4.6  # domain notes: 4.4x at 10 Hz
 
