@@ -29,8 +29,12 @@ Behaviour per personality
     gets STATUSTEXT "[pm] unknown param: NAME". SET_MESSAGE_INTERVAL in µs as asked;
     REQUEST_DATA_STREAM is ignored (PX4 does not implement it).
 Both: MAV_CMD_SET_MESSAGE_INTERVAL (param2 -1 = off, 0 = default) and
-MAV_CMD_GET_MESSAGE_INTERVAL answered with COMMAND_ACK (and MESSAGE_INTERVAL); other commands
-get COMMAND_ACK UNSUPPORTED. Message timestamps are boot time in simulated time.
+MAV_CMD_GET_MESSAGE_INTERVAL answered with COMMAND_ACK (and MESSAGE_INTERVAL);
+MAV_CMD_REQUEST_MESSAGE (a streamed message, or AUTOPILOT_VERSION with the parameter-encoding
+capability bit: ArduPilot C_CAST, PX4 BYTEWISE) and MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES; other
+commands get COMMAND_ACK UNSUPPORTED. Message timestamps are boot time in simulated time.
+--signing-key FILE signs every outgoing frame (MAVLink 2 signing, link id = link index) and
+refuses unsigned or badly signed frames unless --allow-unsigned (counted in the truth record).
 
 Faults: --drop P (each frame, both directions), --corrupt P (one byte of an outgoing frame
 flipped), --gps-outage T0:T1 (no GPS_RAW_INT), --link-cut T0:T1 (nothing sent, everything
@@ -120,6 +124,10 @@ def parse_args(argv):
     p.add_argument("--reject-param", action="append", default=[], metavar="NAME")
     p.add_argument("--stream-override", type=float, default=None, metavar="T")
     p.add_argument("--stream-override-hz", type=float, default=4.0)
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing: 32-byte key (raw, or 64 hex digits); outgoing frames signed, "
+                        "unsigned or badly signed incoming frames refused")
+    p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key: accept unsigned frames")
     p.add_argument("--tlog", default=None, metavar="FILE", help="write the sent stream as a .tlog")
     p.add_argument("--truth-out", default=None, metavar="FILE", help="truth JSON written at exit")
     p.add_argument("--unix-start-s", type=float, default=1_700_000_000.0,
@@ -147,6 +155,19 @@ def parse_args(argv):
             a.params[name] = personality.coerce(float(value), types[name])
         except ValueError:
             p.error(f"--param {item}: {value!r} is not a number")
+    a.key = None
+    if a.signing_key is not None:
+        try:
+            raw = open(a.signing_key, "rb").read()
+        except OSError as e:
+            p.error(f"--signing-key {a.signing_key}: {e}")
+        text = raw.strip()
+        if len(text) == 64 and all(c in b"0123456789abcdefABCDEF" for c in text):
+            a.key = bytes.fromhex(text.decode())
+        elif len(raw) == 32:
+            a.key = raw
+        else:
+            p.error(f"--signing-key {a.signing_key}: expected 32 raw bytes or 64 hex digits, got {len(raw)} bytes")
     for name in a.reject_param:
         if name not in a.params:
             p.error(f"--reject-param {name}: not a parameter of {a.autopilot}")
@@ -302,6 +323,16 @@ class MockVehicle:
         self.sent = {}
         self.received = {}
         self.faults = {"dropped_out": 0, "dropped_in": 0, "corrupted": 0, "cut_out": 0, "cut_in": 0}
+        if a.key is not None:
+            # MAVLink 2 signing timestamp: 10 µs units since 2015-01-01 (pymavlink increments it).
+            stamp = int((time.time() - 1420070400) * 1e5)
+            for i, link in enumerate(links):
+                link.mav.signing.secret_key = a.key
+                link.mav.signing.sign_outgoing = True
+                link.mav.signing.link_id = i
+                link.mav.signing.timestamp = stamp
+                link.mav.signing.allow_unsigned_callback = (lambda _mav, _id: True) if a.allow_unsigned else None
+        self.faults["refused_signature"] = 0
         self.tlog = open(a.tlog, "wb") if a.tlog else None
         self.unix_start_us = int(round(a.unix_start_s * 1e6))
 
@@ -448,6 +479,8 @@ class MockVehicle:
         for m in msgs:
             name = m.get_type()
             if name == "BAD_DATA":
+                if "signature" in str(getattr(m, "reason", "")).lower():
+                    self.faults["refused_signature"] += 1
                 continue
             if self.in_cut(t) or t < self.silent_until:
                 self.faults["cut_in"] += 1
@@ -573,8 +606,30 @@ class MockVehicle:
             self.send(mavlink.MAVLink_message_interval_message(int(m.param1),
                                                                int(round(1e6 / hz)) if hz > 0 else -1),
                       t, [link])
+        elif m.command in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            wanted = (mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+                      if m.command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(m.param1))
+            if wanted == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self.ack(link, m, mavlink.MAV_RESULT_ACCEPTED, t)
+                self.send(self.autopilot_version(), t, [link])
+            elif wanted in self.by_id and self.by_id[wanted] != "HEARTBEAT":
+                self.ack(link, m, mavlink.MAV_RESULT_ACCEPTED, t)
+                self.send(self.messages(self.by_id[wanted], np.array([t]))[0], t, [link])
+            else:
+                self.ack(link, m, mavlink.MAV_RESULT_DENIED, t)
         else:
             self.ack(link, m, mavlink.MAV_RESULT_UNSUPPORTED, t)
+
+    def autopilot_version(self):
+        """AUTOPILOT_VERSION with the capability bits a client reads for the parameter encoding:
+        ArduPilot PARAM_ENCODE_C_CAST, PX4 PARAM_ENCODE_BYTEWISE; both MAVLINK2, PARAM_FLOAT,
+        SET_ATTITUDE_TARGET etc. left out (not simulated)."""
+        caps = mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+        caps |= (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.px4
+                 else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+        version = (1 << 24) | (15 << 16) | (0 << 8) | 255 if self.px4 else (4 << 24) | (5 << 16) | (7 << 8) | 255
+        return mavlink.MAVLink_autopilot_version_message(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                         0, 0, 0)
 
     def data_stream(self, stream_id, rate_hz, start_stop, t):
         for name in AP_GROUPS.get(stream_id, []):

@@ -355,3 +355,33 @@ def test_connect_udpout_sends_first_to_a_listening_ground_station(tmp_path):
         gcs.close()
     import json
     assert json.loads(truth.read_text())["exit_reason"] == "duration"
+
+
+def test_autopilot_version_names_each_personalitys_param_encoding(mock):
+    for autopilot, bit in (("ardupilot", mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST),
+                           ("px4", mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)):
+        m = mock("--autopilot", autopilot, "--speed", "2")
+        m.conn.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
+                                     mavutil.mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0)
+        ack = m.recv("COMMAND_ACK", 3.0, lambda a: a.command == mavutil.mavlink.MAV_CMD_REQUEST_MESSAGE)
+        assert ack.result == mavutil.mavlink.MAV_RESULT_ACCEPTED
+        v = m.recv("AUTOPILOT_VERSION", 3.0)
+        assert v is not None and v.capabilities & bit and v.capabilities & mavutil.mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+
+
+def test_signing_refuses_unsigned_frames_and_signs_its_own(mock, tmp_path):
+    key = bytes(range(32))
+    key_file = tmp_path / "key.hex"
+    key_file.write_text(key.hex())
+    m = mock("--autopilot", "ardupilot", "--speed", "2", "--signing-key", str(key_file))
+    param_set(m, "EK3_ACC_P_NSE", 0.3)  # unsigned: refused, no echo
+    assert m.recv("PARAM_VALUE", 1.5, is_param("EK3_ACC_P_NSE")) is None
+    m.conn.setup_signing(key, sign_outgoing=True)  # the client now checks signatures too
+    hb = m.recv("HEARTBEAT", 3.0)
+    assert hb is not None and hb._signed  # the vehicle's frames carry a valid signature
+    param_set(m, "EK3_ACC_P_NSE", 0.25)
+    echo = m.recv("PARAM_VALUE", 3.0, is_param("EK3_ACC_P_NSE"))
+    assert echo is not None and echo.param_value == pytest.approx(0.25, abs=1e-7)
+    truth = m.stop()
+    assert truth["counts"]["refused_signature"] >= 1
+    assert [s["value"] for s in truth["param_sets"]] == [pytest.approx(0.25, abs=1e-7)]
