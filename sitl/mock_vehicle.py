@@ -288,8 +288,12 @@ def open_link(spec, listen):
 # ---------------------------------------------------------------- the vehicle
 
 class MockVehicle:
+    """The vehicle's state (parameters, stream rates, boot time, faults) and its handlers: telemetry
+    for a span of simulated time out, MAVLink messages in, the truth record at the end."""
+
     def __init__(self, a, links):
         self.a = a
+        self.events = []
         self.links = links
         self.ap = a.autopilot
         self.px4 = a.autopilot == "px4"
@@ -315,11 +319,9 @@ class MockVehicle:
         self.silent_until = -math.inf
         self.rebooted = False
         self.overridden = False
-        self.t = 0.0
         self.streams = {}
         self.reset_streams(0.0)
         self.param_sets = []
-        self.events = []
         self.sent = {}
         self.received = {}
         self.faults = {"dropped_out": 0, "dropped_in": 0, "corrupted": 0, "cut_out": 0, "cut_in": 0}
