@@ -323,26 +323,33 @@ class GaussMarkov:
         self.phi = math.exp(-self.step / self.tau)
         self.rng = rng
         self.t0 = t0
-        self.nodes = (rng.standard_normal(axes) * self.sigma)[None, :]
+        # Nodes in a buffer that doubles when full: a live vehicle extends it every tick, so
+        # growth must not copy the whole history each time.
+        self.buf = np.empty((1024, axes))
+        self.buf[0] = rng.standard_normal(axes) * self.sigma
+        self.n = 1
+
+    @property
+    def nodes(self):
+        return self.buf[: self.n]
 
     def _extend(self, t_max):
         need = int(math.ceil((t_max - self.t0) / self.step)) + 2
-        have = len(self.nodes)
-        if need <= have:
+        if need <= self.n:
             return
+        if need > len(self.buf):
+            grown = np.empty((max(need, 2 * len(self.buf)), self.buf.shape[1]))
+            grown[: self.n] = self.buf[: self.n]
+            self.buf = grown
         # x_k = phi^k (x_0 + sum_{j<=k} phi^-j e_j) per block; phi^-n stays below e^30.
         block = max(1, int(30 * self.tau / self.step))
-        pieces = [self.nodes]
-        x0 = self.nodes[-1]
-        while have < need:
-            n = min(need - have, block)
-            e = self.rng.standard_normal((n, len(self.sigma))) * self.sigma * math.sqrt(1 - self.phi ** 2)
-            k = np.arange(1, n + 1)[:, None]
-            x = self.phi ** k * (x0 + np.cumsum(self.phi ** (-k) * e, axis=0))
-            pieces.append(x)
-            x0 = x[-1]
-            have += n
-        self.nodes = np.vstack(pieces)
+        while self.n < need:
+            k_n = min(need - self.n, block)
+            e = self.rng.standard_normal((k_n, len(self.sigma))) * self.sigma * math.sqrt(1 - self.phi ** 2)
+            k = np.arange(1, k_n + 1)[:, None]
+            self.buf[self.n:self.n + k_n] = self.phi ** k * (self.buf[self.n - 1]
+                                                             + np.cumsum(self.phi ** (-k) * e, axis=0))
+            self.n += k_n
 
     def at(self, t):
         t = np.asarray(t, float)
