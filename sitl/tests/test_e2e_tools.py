@@ -8,6 +8,7 @@ import shutil
 import struct
 import subprocess
 import sys
+import sysconfig
 import time
 
 from pymavlink import mavutil
@@ -30,11 +31,15 @@ def recv(c, types, timeout, cond=None):
 
 
 def test_mavproxy_routes_telemetry_and_a_confirmed_param_write(tmp_path):
-    exe = shutil.which("mavproxy.py")
+    # The interpreter's own scripts directory first: `python3 -m pip install` does not refresh
+    # pyenv's shims, so PATH may not know a freshly installed mavproxy.py.
+    exe = os.path.join(sysconfig.get_path("scripts"), "mavproxy.py")
+    if not os.path.exists(exe):
+        exe = shutil.which("mavproxy.py")
     assert exe, "mavproxy.py not found: pip install --no-deps -r sitl/requirements-e2e.txt"
     mock = Mock(["--autopilot", "ardupilot", "--speed", "1"], tmp_path / "truth.json")
     client, port = udpin_client()
-    mp = subprocess.Popen([exe, f"--master=udpout:127.0.0.1:{mock.port}", f"--out=udpout:127.0.0.1:{port}",
+    mp = subprocess.Popen([sys.executable, exe, f"--master=udpout:127.0.0.1:{mock.port}", f"--out=udpout:127.0.0.1:{port}",
                            "--daemon", "--non-interactive", f"--state-basedir={tmp_path}"],
                           stdout=open(tmp_path / "mavproxy.log", "w"), stderr=subprocess.STDOUT)
     try:
