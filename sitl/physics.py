@@ -22,7 +22,8 @@ Truth
     y_c = [-sin yaw, cos yaw, 0], so the ZYX yaw is the commanded yaw exactly and the specific
     force in the body is [0, 0, -|g - a|].
   - body rates: w_b = 2 vec(q* (x) dq/dt), dq/dt by a central difference (h = 1 ms) of the
-    attitude itself, so the gyro carries the rates of the attitude that is reported.
+    true attitude, so the gyro carries the rates of the attitude (the slow error of a reported
+    attitude, below, is not in the gyro: it is the attitude estimate's error, not motion).
   - specific force f_b = R_nb^T (a - g), g = [0, 0, 9.80665] m/s^2.
 
 Accelerometer (one `ImuSensor` per IMU stream, each with its own noise)
