@@ -695,11 +695,14 @@ def run(a):
     tick_wall_s = 0.005
     wall0 = time.monotonic()
     t_done = 0.0
+    # At most this much simulated time per step: a vehicle that falls behind (a loaded machine,
+    # a high --speed) catches up in bounded steps instead of one large, memory-hungry batch.
+    max_step_s = 0.25
     while stop["reason"] is None:
-        t_now = (time.monotonic() - wall0) * a.speed
-        if a.duration is not None and t_now >= a.duration:
-            t_now = a.duration
-            stop["reason"] = "duration"
+        t_clock = (time.monotonic() - wall0) * a.speed
+        if a.duration is not None:
+            t_clock = min(t_clock, a.duration)
+        t_now = min(t_clock, t_done + max_step_s)
         # Scheduled events (reboot, stream override) take effect at their own simulated time.
         for t_event in v.pending_events(t_done, t_now):
             v.produce(t_done, t_event)
@@ -709,9 +712,11 @@ def run(a):
         if t_now > t_done:
             v.produce(t_done, t_now)
             t_done = t_now
+        if a.duration is not None and t_done >= a.duration:
+            stop["reason"] = "duration"
         fds = [fd for link in links for fd in link.fds()]
         try:
-            readable, _, _ = select.select(fds, [], [], tick_wall_s)
+            readable, _, _ = select.select(fds, [], [], 0.0 if t_done < t_clock else tick_wall_s)
         except InterruptedError:
             continue
         for link in links:
