@@ -48,7 +48,7 @@
 //!    100 Hz). Its hold is centred: from half way after the previous sample to half way before
 //!    the next (the midpoint rule, second-order accurate for a smooth acceleration), so an epoch
 //!    can only be closed once the IMU sample after it has been released; released epochs wait
-//!    for it (at most [`MAX_WAITING_EPOCHS`]). Holds are cut at epochs ([`IntervalAccumulator`]).
+//!    for it (at most [`MAX_WAITING_EPOCHS`]). Holds are cut at epochs ([`IntervalAccumulator`](crate::ingest::strapdown::IntervalAccumulator)).
 //!    A feedback sample closes the interval started by the previous one.
 //!
 //! # Files
@@ -88,7 +88,7 @@
 //! - **Correlated feedback error** (GPS velocity error is Gauss–Markov with τ ≈ 1 s): either
 //!   measurement differencing (z'_k = z_k − φ z_{k−1}, h' = h F − φ h) in
 //!   `Assembler::observation`, which keeps the state size, or shaping-filter states appended by
-//!   [`IntervalAccumulator::finish`] with matching rows here.
+//!   [`IntervalAccumulator::finish`](crate::ingest::strapdown::IntervalAccumulator::finish) with matching rows here.
 //! - **Estimated R**: every row's variance comes from `Assembler::row_std`; an online estimate of R
 //!   would replace it without changing the epochs' shape.
 //!
