@@ -3,5 +3,5 @@
 # numpy, pytest) and, without their dependency trees, MAVProxy (headless) and MAVSDK.
 set -euo pipefail
 cd "$(dirname "$0")"
-python3 -m pip install --quiet --disable-pip-version-check -r requirements.txt
-python3 -m pip install --quiet --disable-pip-version-check --no-deps -r requirements-e2e.txt
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore -r requirements.txt
+python3 -m pip install --quiet --disable-pip-version-check --root-user-action=ignore --no-deps -r requirements-e2e.txt

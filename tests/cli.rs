@@ -189,10 +189,14 @@ fn accuracy_compares_every_method_with_the_bound() {
             }
         }
         // No unbiased estimator beats the bound by more than the spread of a 6-run estimate of
-        // a standard deviation allows, and the published method is far above it.
+        // a standard deviation allows: (n−1)·s²/σ² is χ²(5), whose 0.1 % quantile is 0.2102
+        // (scipy.stats.chi2.ppf(0.001, 5)), so s/σ ≥ √(0.2102/5) = 0.205 at 99.9 % for an
+        // estimator on the bound. The published method is far above it.
+        const CHI2_5_Q001: f64 = 0.2102;
+        let lower = (CHI2_5_Q001 / 5.0_f64).sqrt();
         let ml = out["methods"]["ml"]["rel_error_std"][axis].as_f64().unwrap();
         let cm = out["methods"]["cm"]["rel_error_std"][axis].as_f64().unwrap();
-        assert!(ml > 0.3 * bound, "{axis}: ml {ml} vs bound {bound}");
+        assert!(ml > lower * bound, "{axis}: ml {ml} vs bound {bound}");
         assert!(cm > 3.0 * bound, "{axis}: cm {cm} vs bound {bound}");
     }
     assert!(std::fs::metadata(dir.path().join("accuracy.png")).unwrap().len() > 1000);
