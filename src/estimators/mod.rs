@@ -3,12 +3,15 @@
 //!
 //! - [`cm`]: the published covariance-matching filter (Moghe, Zanetti, Akella 2018).
 //! - [`ml`]: recursive maximum likelihood on the innovations (prediction error, Gauss–Newton).
+//! - [`mlx`]: `ml` extended with what real feedback does (estimated R, Gauss–Markov GPS errors,
+//!   attitude-error leak); the white model is its special case.
 //!
 //! Every estimator is pure: epochs go in through [`VrwEstimator::step`], estimates come out; no
 //! I/O, no clocks, no MAVLink types.
 
 pub mod cm;
 pub mod ml;
+pub mod mlx;
 
 use nalgebra::SVector;
 
@@ -23,6 +26,9 @@ pub enum Method {
     Cm,
     /// Recursive maximum likelihood (prediction error with the filter's sensitivities).
     Ml,
+    /// Recursive maximum likelihood with the real-feedback model: S_v jointly with the feedback
+    /// noise, Gauss–Markov GPS errors and the attitude-error leak.
+    Mlx,
 }
 
 impl Method {
@@ -31,11 +37,12 @@ impl Method {
         match self {
             Method::Cm => "cm",
             Method::Ml => "ml",
+            Method::Mlx => "mlx",
         }
     }
 
     /// Every method, in the order reports list them.
-    pub const ALL: [Method; 2] = [Method::Cm, Method::Ml];
+    pub const ALL: [Method; 3] = [Method::Cm, Method::Ml, Method::Mlx];
 }
 
 impl std::fmt::Display for Method {
@@ -111,5 +118,6 @@ pub fn build<const N: usize, const A: usize>(
     match method {
         Method::Cm => Box::new(cm::CovarianceMatching::new(setup)),
         Method::Ml => Box::new(ml::MaximumLikelihood::new(setup)),
+        Method::Mlx => Box::new(mlx::ExtendedMl::new(setup)),
     }
 }

@@ -1,0 +1,920 @@
+//! Extended online maximum likelihood (`--method mlx`): S_v estimated jointly with what real
+//! feedback does: its white noise (scale of the reported R, horizontal and vertical, position and
+//! velocity), a time-correlated GPS velocity error, a slow GPS position error, and the gravity a
+//! slightly wrong attitude leaks into the horizontal axes.
+//!
+//! # Why a separate method
+//!
+//! `ml` stays the white-noise model on the Cramér–Rao bound ([`crate::crlb`] is its oracle).
+//! `mlx` holds that model as a special case (every added σ → 0, every R scale → 1) and costs more
+//! (17 states, 13 parameters). It takes the same [`Interval`] and [`Observation`] as every other
+//! estimator ([`VrwEstimator`]) and augments them itself, so ingestion does not change.
+//!
+//! # Model
+//!
+//! Augmented state (`M = 17`): the base states `[r_j, v_j, b_j]` of up to 3 axes (indices 0–8,
+//! unused ones stay zero), then
+//!
+//! ```text
+//! ε_v,j  (9–11)   GPS velocity error of navigation axis j, first-order Gauss–Markov
+//! ε_p,j  (12–14)  GPS position error of navigation axis j, first-order Gauss–Markov (slow)
+//! ζ_j    (15–16)  horizontal acceleration error from attitude error, j = north, east
+//! ```
+//!
+//! Per interval of length T (the base F, u, Q come from the [`Interval`]):
+//!
+//! ```text
+//! ε ← φ ε + w,   φ = e^(−T/τ),   Var w = (1 − φ²) σ²                    (each Gauss–Markov state)
+//! v_j ← v_j − T ζ_j,   r_j ← r_j − (T²/2) ζ_j                            (ζ acts like a NED bias)
+//! position row:  z = r_j + ε_p,j + η,   Var η = κ_pos · r_reported
+//! velocity row:  z = v_j + ε_v,j + η,   Var η = κ_vel · r_reported
+//! ```
+//!
+//! Horizontal (axes 0, 1) and vertical (axis 2) rows have their own κ. The receiver's accuracy
+//! fields (or the configured defaults) only give r_reported: the starting point and the shape of
+//! R over time, never its level.
+//!
+//! **Attitude error: tilt states, not the body bias.** A tilt error δθ leaks `g × δθ` (0.3° ≈
+//! 0.05 m/s²) into the north/east acceleration. It is fixed in the navigation frame, not in the
+//! body: a yawing vehicle turns a body-axis bias under it, so the existing body bias states (with
+//! their configured σ_ss, τ) would see a rotating error and model it poorly. ζ is a NED-frame
+//! Gauss–Markov state whose σ and τ are estimated.
+//!
+//! **Correlated errors: states, not measurement differencing.** Differencing (z'_k = z_k −
+//! φ z_{k−1}) keeps the state small but makes the differenced noise correlated with the process
+//! noise and φ a parameter of the measurement equation, which complicates the sensitivities more
+//! than three scalar states cost; with the sparse propagation below the states cost ≈ 20 % more.
+//!
+//! # Parameters and sensitivities
+//!
+//! θ (all logarithms, so every parameter stays positive): `ln S_v,a` (3), `ln κ_pos,h`,
+//! `ln κ_pos,v`, `ln κ_vel,h`, `ln κ_vel,v`, `ln σ_εv²`, `ln τ_εv`, `ln σ_εp²`, `ln τ_εp`,
+//! `ln σ_ζ²`, `ln τ_ζ`. The recursion is that of [`crate::estimators::ml`] (Gupta & Mehra 1974;
+//! Ljung & Söderström 1983: score, Gauss–Newton information, forgetting profile, step applied
+//! as `p ← p (1 + Δ)`), generalised to parameters in F and R (`'` = ∂/∂θ_a):
+//!
+//! ```text
+//! predict:  x'⁻ = F x' + F' x,            P'⁻ = F P' Fᵀ + F' P Fᵀ + F P F'ᵀ + Q'
+//! row h:    s = hᵀPh + r,  s' = hᵀP'h + r',  e' = −hᵀx',  K = Ph/s,  K' = (P'h − K s')/s
+//! update:   x'⁺ = x' + K e' + K' e,       P'⁺ = P' − K yᵀ − y Kᵀ,  y = P'h − s' K/2
+//! ∂φ/∂ln τ = φ T/τ,  ∂Q_ε/∂ln σ² = Q_ε,  ∂Q_ε/∂ln τ = −2 φ² (T/τ) σ²,  ∂r/∂ln κ = r
+//! ```
+//!
+//! At the start of a stack the Gauss–Markov states take their stationary variance σ² (so
+//! `∂P₀/∂ln σ² = σ²` there) and the first epoch's rows are applied as an ordinary update without
+//! likelihood, so the correlated error is not mistaken for the state.
+//!
+//! **Cost.** F is sparse (≈ 50 of 289 entries): `F M Fᵀ` is computed as two sparse products
+//! (`2 · nnz · M` multiply-adds instead of `2 M³`), and measurement rows touch one or two states;
+//! see `benches/ml.rs` for the measured time per epoch.
+//!
+//! **Identifiability.** With ideal data every σ shrinks toward zero, where its information
+//! vanishes; the weak prior information R₀ keeps the Gauss–Newton system positive definite, so
+//! the S_v standard error stays that of the white model plus what estimating the R scales costs.
+//!
+//! References: N. K. Gupta and R. K. Mehra, IEEE TAC 19(6), 1974; L. Ljung and T. Söderström,
+//! *Theory and Practice of Recursive Identification*, MIT Press, 1983; A. Gelb (ed.), *Applied
+//! Optimal Estimation*, MIT Press, 1974, §4.6 (shaping filters for coloured measurement noise).
+//!
+//! Symbol map: `x`, `p` = x̂, P; `dx[a]`, `dp[a]` = x̂'_a, P'_a; `theta` = θ; `info` = R_k;
+//! `kappa` = κ.
+#![allow(non_snake_case)]
+
+use nalgebra::{SMatrix, SVector};
+
+use super::{EstimateError, Method, Setup, SvEstimate, VrwEstimator};
+use crate::kalman::{FilterError, KalmanState};
+use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
+
+/// Number of augmented states.
+pub const STATES: usize = 17;
+/// Number of parameters.
+pub const PARAMS: usize = 13;
+
+const BASE_AXES: usize = 3;
+const GV: usize = 9;
+const GP: usize = 12;
+const TILT: usize = 15;
+/// Horizontal axes, which the tilt error reaches.
+const TILT_AXES: usize = 2;
+
+type V = SVector<f64, STATES>;
+type Mat = SMatrix<f64, STATES, STATES>;
+type PVec = SVector<f64, PARAMS>;
+type PMat = SMatrix<f64, PARAMS, PARAMS>;
+
+/// The parameters, by index into θ.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Param {
+    /// ln S_v of accelerometer axis `a` (m²/s³).
+    SV(usize),
+    /// ln of the scale of the reported position variance, horizontal rows.
+    PosScaleH,
+    /// ln of the scale of the reported position variance, vertical rows.
+    PosScaleV,
+    /// ln of the scale of the reported velocity variance, horizontal rows.
+    VelScaleH,
+    /// ln of the scale of the reported velocity variance, vertical rows.
+    VelScaleV,
+    /// ln σ² of the Gauss–Markov velocity error (m²/s²).
+    VelGmVar,
+    /// ln τ of the Gauss–Markov velocity error (s).
+    VelGmTau,
+    /// ln σ² of the Gauss–Markov position error (m²).
+    PosGmVar,
+    /// ln τ of the Gauss–Markov position error (s).
+    PosGmTau,
+    /// ln σ² of the horizontal tilt-leak acceleration error (m²/s⁴).
+    TiltVar,
+    /// ln τ of the tilt-leak acceleration error (s).
+    TiltTau,
+}
+
+impl Param {
+    /// Index of the parameter in θ.
+    pub const fn index(self) -> usize {
+        match self {
+            Param::SV(a) => a,
+            Param::PosScaleH => 3,
+            Param::PosScaleV => 4,
+            Param::VelScaleH => 5,
+            Param::VelScaleV => 6,
+            Param::VelGmVar => 7,
+            Param::VelGmTau => 8,
+            Param::PosGmVar => 9,
+            Param::PosGmTau => 10,
+            Param::TiltVar => 11,
+            Param::TiltTau => 12,
+        }
+    }
+}
+
+/// Start and limits of one first-order Gauss–Markov error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GaussMarkovStart {
+    /// Initial steady-state standard deviation (m/s, m or m/s²).
+    pub sigma: f64,
+    /// Initial correlation time (s).
+    pub tau_s: f64,
+    /// Range τ is kept in (s).
+    pub tau_range_s: (f64, f64),
+}
+
+/// Which effects `mlx` models and how its recursion is tuned; the defaults are what
+/// `--method mlx` uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MlxOptions {
+    /// Estimate the four R scales κ (otherwise κ = 1: the reported noise is taken as truth).
+    pub estimate_r: bool,
+    /// The GPS velocity error (`None`: not modelled).
+    pub vel_gm: Option<GaussMarkovStart>,
+    /// The slow GPS position error (`None`: not modelled).
+    pub pos_gm: Option<GaussMarkovStart>,
+    /// The tilt leak (`None`: not modelled).
+    pub tilt: Option<GaussMarkovStart>,
+    /// Prior standard deviation of every logarithmic parameter but the τ's (R₀ = 1/σ²).
+    pub prior_std_ln: f64,
+    /// Prior standard deviation of ln τ.
+    pub prior_std_ln_tau: f64,
+    /// Largest change of any parameter's logarithm in one epoch.
+    pub max_step_ln: f64,
+    /// Forgetting 1 − λ₁ at the first epoch.
+    pub forgetting_initial: f64,
+    /// Decay λ₀ of the forgetting per epoch.
+    pub forgetting_decay: f64,
+    /// Keep θ fixed: the filter, likelihood, score and information still run.
+    pub frozen: bool,
+}
+
+impl Default for MlxOptions {
+    fn default() -> Self {
+        Self {
+            estimate_r: true,
+            vel_gm: Some(GaussMarkovStart {
+                sigma: 0.05,
+                tau_s: 1.0,
+                tau_range_s: (0.1, 30.0),
+            }),
+            pos_gm: Some(GaussMarkovStart {
+                sigma: 0.05,
+                tau_s: 30.0,
+                tau_range_s: (2.0, 1000.0),
+            }),
+            tilt: Some(GaussMarkovStart {
+                sigma: 0.01,
+                tau_s: 30.0,
+                tau_range_s: (2.0, 1000.0),
+            }),
+            prior_std_ln: 2.0,
+            prior_std_ln_tau: 1.0,
+            max_step_ln: 0.5,
+            forgetting_initial: 0.1,
+            forgetting_decay: 0.99,
+            frozen: false,
+        }
+    }
+}
+
+impl MlxOptions {
+    /// The white-noise model: nothing but S_v is estimated and no error state is added (the
+    /// special case `mlx` reduces to; it equals `ml` up to the first epoch's initialisation).
+    pub fn white() -> Self {
+        Self {
+            estimate_r: false,
+            vel_gm: None,
+            pos_gm: None,
+            tilt: None,
+            ..Self::default()
+        }
+    }
+}
+
+/// A parameter estimate with its standard error (delta method from θ's covariance).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ValueStd {
+    /// The value in use.
+    pub value: f64,
+    /// Its standard error; infinite before any data.
+    pub std: f64,
+}
+
+/// One Gauss–Markov error's estimate.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GaussMarkovEstimate {
+    /// Steady-state standard deviation (m/s, m or m/s²).
+    pub sigma: ValueStd,
+    /// Correlation time (s).
+    pub tau_s: ValueStd,
+}
+
+/// Everything `mlx` estimates besides S_v.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct FeedbackModelEstimate {
+    /// √κ: the factor by which the true white position noise exceeds the reported one, horizontal.
+    pub pos_std_factor_h: ValueStd,
+    /// The same, vertical.
+    pub pos_std_factor_v: ValueStd,
+    /// √κ for velocity, horizontal.
+    pub vel_std_factor_h: ValueStd,
+    /// √κ for velocity, vertical.
+    pub vel_std_factor_v: ValueStd,
+    /// The GPS velocity error, if modelled.
+    pub vel_gm: Option<GaussMarkovEstimate>,
+    /// The GPS position error, if modelled.
+    pub pos_gm: Option<GaussMarkovEstimate>,
+    /// The tilt-leak acceleration error, if modelled.
+    pub tilt: Option<GaussMarkovEstimate>,
+}
+
+/// The nonzero entries (row, column, value) of a sparse F.
+#[derive(Debug, Clone, Default)]
+struct SparseF {
+    entries: Vec<(usize, usize, f64)>,
+}
+
+impl SparseF {
+    /// F M Fᵀ for symmetric M: T = M Fᵀ and C = (F M) Fᵀ = Tᵀ Fᵀ, each by column axpys.
+    fn sandwich(&self, m: &Mat) -> Mat {
+        let t = self.times_transpose(m);
+        let c = self.times_transpose(&t.transpose());
+        (c + c.transpose()) * 0.5
+    }
+
+    /// M Fᵀ: column k is Σ_j F[k, j] M[:, j].
+    fn times_transpose(&self, m: &Mat) -> Mat {
+        let mut t = Mat::zeros();
+        for &(k, j, f) in &self.entries {
+            let col = m.column(j);
+            let mut out = t.column_mut(k);
+            out.axpy(f, &col, 1.0);
+        }
+        t
+    }
+
+    /// F v.
+    fn times(&self, v: &V) -> V {
+        let mut out = V::zeros();
+        for &(i, j, f) in &self.entries {
+            out[i] += f * v[j];
+        }
+        out
+    }
+}
+
+/// Which class a measurement row belongs to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum RowKind {
+    /// Position of axis j.
+    Pos(usize),
+    /// Velocity of axis j.
+    Vel(usize),
+    /// Anything else: no error state, r as given.
+    Other,
+}
+
+/// One augmented measurement row: the nonzero entries of h, the reported r, and its class.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    idx: [usize; 2],
+    val: [f64; 2],
+    len: usize,
+    /// For rows with more than two nonzeros, the dense h.
+    dense: Option<V>,
+    z: f64,
+    r_reported: f64,
+    kind: RowKind,
+}
+
+impl Row {
+    fn new<const N: usize>(h: &SVector<f64, N>, z: f64, r: f64, axes: usize) -> Self {
+        let nz: Vec<usize> = (0..N).filter(|i| h[*i] != 0.0).collect();
+        let unit = nz.len() == 1 && h[nz[0]] == 1.0;
+        let kind = match (unit, nz.first()) {
+            (true, Some(&i)) if i / STATES_PER_AXIS < axes && i % STATES_PER_AXIS == POS => {
+                RowKind::Pos(i / STATES_PER_AXIS)
+            }
+            (true, Some(&i)) if i / STATES_PER_AXIS < axes && i % STATES_PER_AXIS == VEL => {
+                RowKind::Vel(i / STATES_PER_AXIS)
+            }
+            _ => RowKind::Other,
+        };
+        let mut row = Row {
+            idx: [0; 2],
+            val: [0.0; 2],
+            len: 0,
+            dense: None,
+            z,
+            r_reported: r,
+            kind,
+        };
+        match kind {
+            RowKind::Pos(j) | RowKind::Vel(j) => {
+                let err = if matches!(kind, RowKind::Pos(_)) { GP } else { GV };
+                row.idx = [nz[0], err + j];
+                row.val = [1.0, 1.0];
+                row.len = 2;
+            }
+            RowKind::Other if nz.len() <= 2 => {
+                for (k, &i) in nz.iter().enumerate() {
+                    row.idx[k] = i;
+                    row.val[k] = h[i];
+                }
+                row.len = nz.len();
+            }
+            RowKind::Other => {
+                let mut d = V::zeros();
+                for &i in &nz {
+                    d[i] = h[i];
+                }
+                row.dense = Some(d);
+            }
+        }
+        row
+    }
+
+    /// M h.
+    fn apply(&self, m: &Mat) -> V {
+        if let Some(d) = &self.dense {
+            return m * d;
+        }
+        let mut out = V::zeros();
+        for k in 0..self.len {
+            out.axpy(self.val[k], &m.column(self.idx[k]), 1.0);
+        }
+        out
+    }
+
+    /// hᵀ v.
+    fn dot(&self, v: &V) -> f64 {
+        if let Some(d) = &self.dense {
+            return d.dot(v);
+        }
+        (0..self.len).map(|k| self.val[k] * v[self.idx[k]]).sum()
+    }
+
+    /// The parameter whose exponential scales this row's r.
+    fn scale_param(&self, axes_vertical: usize) -> Option<Param> {
+        match self.kind {
+            RowKind::Pos(j) if j < axes_vertical => Some(Param::PosScaleH),
+            RowKind::Pos(_) => Some(Param::PosScaleV),
+            RowKind::Vel(j) if j < axes_vertical => Some(Param::VelScaleH),
+            RowKind::Vel(_) => Some(Param::VelScaleV),
+            RowKind::Other => None,
+        }
+    }
+}
+
+/// Per-epoch quantities that depend on θ.
+#[derive(Debug, Clone, Copy)]
+struct Resolved {
+    s_v: [f64; BASE_AXES],
+    /// κ for PosScaleH, PosScaleV, VelScaleH, VelScaleV.
+    kappa: [f64; 4],
+    /// (σ², τ) of velocity error, position error, tilt.
+    gm: [(f64, f64); 3],
+}
+
+/// The augmented filter with its sensitivities.
+#[derive(Debug, Clone)]
+struct Filter {
+    x: V,
+    p: Mat,
+    dx: [V; PARAMS],
+    dp: [Mat; PARAMS],
+}
+
+/// Likelihood terms of one epoch.
+#[derive(Debug, Clone, Copy)]
+struct Terms {
+    log_likelihood: f64,
+    score: PVec,
+    information: PMat,
+}
+
+impl Terms {
+    fn zero() -> Self {
+        Self {
+            log_likelihood: 0.0,
+            score: PVec::zeros(),
+            information: PMat::zeros(),
+        }
+    }
+}
+
+/// The extended recursive maximum-likelihood estimator; see the module documentation.
+#[derive(Debug, Clone)]
+pub struct ExtendedMl<const N: usize, const A: usize> {
+    options: MlxOptions,
+    prior_std: SVector<f64, N>,
+    filter: Option<Filter>,
+    /// The base part of the filter, for [`VrwEstimator::state`].
+    base: KalmanState<N>,
+    theta: PVec,
+    theta_min: PVec,
+    theta_max: PVec,
+    active: [bool; PARAMS],
+    prior_info: PMat,
+    info: PMat,
+    forgetting: f64,
+    rows_used: u64,
+    last_log_likelihood: Option<f64>,
+    total_log_likelihood: f64,
+    sparse: SparseF,
+}
+
+/// Smallest and largest S_v (m²/s³), as in `ml`.
+const S_V_RANGE: (f64, f64) = (super::ml::MIN_S_V_M2S3, super::ml::MAX_S_V_M2S3);
+/// Range of the R scales κ.
+const KAPPA_RANGE: (f64, f64) = (1e-4, 1e4);
+/// Range of the Gauss–Markov variances (relative to their start).
+const GM_VAR_RANGE: (f64, f64) = (1e-8, 1e4);
+
+impl<const N: usize, const A: usize> ExtendedMl<N, A> {
+    /// An estimator with the default options.
+    pub fn new(setup: &Setup<N, A>) -> Self {
+        Self::with_options(setup, MlxOptions::default())
+    }
+
+    /// An estimator with explicit options.
+    pub fn with_options(setup: &Setup<N, A>, options: MlxOptions) -> Self {
+        assert!(
+            A <= BASE_AXES && N == STATES_PER_AXIS * A,
+            "mlx needs 3 states per axis and at most 3 axes"
+        );
+        let mut theta = PVec::zeros();
+        let mut lo = PVec::repeat(-1e3);
+        let mut hi = PVec::repeat(1e3);
+        let mut active = [false; PARAMS];
+        let mut prior = PVec::repeat(1.0);
+        let ln_prior = 1.0 / (options.prior_std_ln * options.prior_std_ln);
+        let tau_prior = 1.0 / (options.prior_std_ln_tau * options.prior_std_ln_tau);
+        for a in 0..A {
+            theta[a] = setup.initial_s_v_m2s3[a].ln();
+            (lo[a], hi[a]) = (S_V_RANGE.0.ln(), S_V_RANGE.1.ln());
+            active[a] = true;
+            prior[a] = ln_prior;
+        }
+        let horizontal_axes = A.min(TILT_AXES);
+        let scales = [
+            (Param::PosScaleH, horizontal_axes > 0),
+            (Param::PosScaleV, A > TILT_AXES),
+            (Param::VelScaleH, horizontal_axes > 0),
+            (Param::VelScaleV, A > TILT_AXES),
+        ];
+        for (p, present) in scales {
+            let i = p.index();
+            (lo[i], hi[i]) = (KAPPA_RANGE.0.ln(), KAPPA_RANGE.1.ln());
+            active[i] = options.estimate_r && present;
+            prior[i] = ln_prior;
+        }
+        let gms = [
+            (options.vel_gm, Param::VelGmVar, Param::VelGmTau),
+            (options.pos_gm, Param::PosGmVar, Param::PosGmTau),
+            (options.tilt, Param::TiltVar, Param::TiltTau),
+        ];
+        for (gm, var, tau) in gms {
+            let (iv, it) = (var.index(), tau.index());
+            if let Some(g) = gm {
+                let var0 = g.sigma * g.sigma;
+                theta[iv] = var0.ln();
+                (lo[iv], hi[iv]) = ((var0 * GM_VAR_RANGE.0).ln(), (var0 * GM_VAR_RANGE.1).ln());
+                theta[it] = g.tau_s.ln();
+                (lo[it], hi[it]) = (g.tau_range_s.0.ln(), g.tau_range_s.1.ln());
+                active[iv] = true;
+                active[it] = true;
+                prior[iv] = ln_prior;
+                prior[it] = tau_prior;
+            }
+        }
+        let prior_info = PMat::from_diagonal(&prior);
+        let mut sparse = SparseF::default();
+        sparse.entries.reserve(STATES * 6);
+        Self {
+            options,
+            prior_std: setup.prior_std,
+            filter: None,
+            base: KalmanState {
+                x: SVector::zeros(),
+                p: SMatrix::zeros(),
+            },
+            theta: theta.zip_zip_map(&lo, &hi, |t, l, h| t.clamp(l, h)),
+            theta_min: lo,
+            theta_max: hi,
+            active,
+            prior_info,
+            info: prior_info,
+            forgetting: options.forgetting_initial,
+            rows_used: 0,
+            last_log_likelihood: None,
+            total_log_likelihood: 0.0,
+            sparse,
+        }
+    }
+
+    /// θ (logarithms of every parameter; see [`Param`]).
+    pub fn theta(&self) -> PVec {
+        self.theta
+    }
+
+    /// True when the parameter is estimated.
+    pub fn is_active(&self, p: Param) -> bool {
+        self.active[p.index()]
+    }
+
+    /// The accumulated (discounted) information in θ; its inverse is θ̂'s covariance.
+    pub fn information(&self) -> PMat {
+        self.info
+    }
+
+    /// The log-likelihood the last epoch added (at the θ then in use); `None` for a first epoch
+    /// of a stack, which adds none.
+    pub fn last_log_likelihood(&self) -> Option<f64> {
+        self.last_log_likelihood
+    }
+
+    /// The log-likelihood summed over every epoch so far, each at the θ in use at its epoch.
+    pub fn total_log_likelihood(&self) -> f64 {
+        self.total_log_likelihood
+    }
+
+    /// Everything estimated besides S_v, with standard errors.
+    pub fn feedback_model(&self) -> FeedbackModelEstimate {
+        let var = self.theta_variance();
+        let exp_half = |p: Param| {
+            let i = p.index();
+            let v = (0.5 * self.theta[i]).exp();
+            ValueStd {
+                value: v,
+                std: if self.active[i] { 0.5 * v * var[i].sqrt() } else { 0.0 },
+            }
+        };
+        let gm = |var_p: Param, tau_p: Param| {
+            self.active[var_p.index()].then(|| {
+                let t = tau_p.index();
+                let tau = self.theta[t].exp();
+                GaussMarkovEstimate {
+                    sigma: exp_half(var_p),
+                    tau_s: ValueStd {
+                        value: tau,
+                        std: tau * var[t].sqrt(),
+                    },
+                }
+            })
+        };
+        FeedbackModelEstimate {
+            pos_std_factor_h: exp_half(Param::PosScaleH),
+            pos_std_factor_v: exp_half(Param::PosScaleV),
+            vel_std_factor_h: exp_half(Param::VelScaleH),
+            vel_std_factor_v: exp_half(Param::VelScaleV),
+            vel_gm: gm(Param::VelGmVar, Param::VelGmTau),
+            pos_gm: gm(Param::PosGmVar, Param::PosGmTau),
+            tilt: gm(Param::TiltVar, Param::TiltTau),
+        }
+    }
+
+    /// Diagonal of θ̂'s covariance, R_k⁻¹; infinite before any data.
+    fn theta_variance(&self) -> PVec {
+        match (self.rows_used, self.info.cholesky()) {
+            (1.., Some(chol)) => chol.inverse().diagonal().map(|v| v.max(0.0)),
+            _ => PVec::repeat(f64::INFINITY),
+        }
+    }
+
+    fn resolved(&self) -> Resolved {
+        let e = |p: Param| self.theta[p.index()].exp();
+        Resolved {
+            s_v: std::array::from_fn(|a| if a < A { self.theta[a].exp() } else { 0.0 }),
+            kappa: [
+                e(Param::PosScaleH),
+                e(Param::PosScaleV),
+                e(Param::VelScaleH),
+                e(Param::VelScaleV),
+            ],
+            gm: [
+                (e(Param::VelGmVar), e(Param::VelGmTau)),
+                (e(Param::PosGmVar), e(Param::PosGmTau)),
+                (e(Param::TiltVar), e(Param::TiltTau)),
+            ],
+        }
+    }
+
+    /// The Gauss–Markov classes in use: (first state, number of states, σ² parameter, τ parameter).
+    fn gm_classes(&self) -> [(usize, usize, Param, Param, bool); 3] {
+        [
+            (GV, A, Param::VelGmVar, Param::VelGmTau, self.options.vel_gm.is_some()),
+            (GP, A, Param::PosGmVar, Param::PosGmTau, self.options.pos_gm.is_some()),
+            (
+                TILT,
+                A.min(TILT_AXES),
+                Param::TiltVar,
+                Param::TiltTau,
+                self.options.tilt.is_some(),
+            ),
+        ]
+    }
+
+    fn rows(&self, obs: &Observation<N>) -> Vec<Row> {
+        obs.rows.iter().map(|o| Row::new(&o.h, o.z, o.r, A)).collect()
+    }
+
+    /// A filter at the start of a stack: the prior, then the first epoch's rows without likelihood.
+    fn first(&self, obs: &Observation<N>) -> Result<Filter, FilterError> {
+        let res = self.resolved();
+        let mut f = Filter {
+            x: V::zeros(),
+            p: Mat::zeros(),
+            dx: [V::zeros(); PARAMS],
+            dp: [Mat::zeros(); PARAMS],
+        };
+        for i in 0..N {
+            f.p[(i, i)] = self.prior_std[i] * self.prior_std[i];
+        }
+        for (c, (start, n, var_p, _, on)) in self.gm_classes().into_iter().enumerate() {
+            if !on {
+                continue;
+            }
+            for i in start..start + n {
+                f.p[(i, i)] = res.gm[c].0;
+                // ∂σ²/∂ln σ² = σ².
+                f.dp[var_p.index()][(i, i)] = res.gm[c].0;
+            }
+        }
+        for (i, row) in self.rows(obs).iter().enumerate() {
+            self.update_row(&mut f, row, i, &res)?;
+        }
+        Ok(f)
+    }
+
+    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q.
+    fn predict(&mut self, f: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
+        let T = iv.dt_s;
+        let classes = self.gm_classes();
+        let entries = &mut self.sparse.entries;
+        entries.clear();
+        for i in 0..N {
+            for j in 0..N {
+                let v = iv.f[(i, j)];
+                if v != 0.0 {
+                    entries.push((i, j, v));
+                }
+            }
+        }
+        let mut q = Mat::zeros();
+        q.fixed_view_mut::<N, N>(0, 0).copy_from(&iv.q_b);
+        for a in 0..A {
+            let mut view = q.fixed_view_mut::<N, N>(0, 0);
+            view += iv.q_a_shape[a] * res.s_v[a];
+        }
+        // Derivatives: F' is diagonal on each Gauss–Markov class (∂φ/∂ln τ); Q' diagonal too.
+        let mut dphi = [0.0; STATES];
+        let mut dq_var = [0.0; STATES];
+        let mut dq_tau = [0.0; STATES];
+        for (c, &(start, n, _, _, on)) in classes.iter().enumerate() {
+            if !on {
+                continue;
+            }
+            let (var, tau) = res.gm[c];
+            let phi = (-T / tau).exp();
+            let qv = -(-2.0 * T / tau).exp_m1() * var;
+            for i in start..start + n {
+                entries.push((i, i, phi));
+                q[(i, i)] = qv;
+                dphi[i] = phi * T / tau;
+                dq_var[i] = qv;
+                dq_tau[i] = -2.0 * phi * phi * (T / tau) * var;
+            }
+            if start == TILT {
+                // v_j ← v_j − T ζ_j, r_j ← r_j − (T²/2) ζ_j.
+                for j in 0..n {
+                    let o = STATES_PER_AXIS * j;
+                    entries.push((o + VEL, TILT + j, -T));
+                    entries.push((o + POS, TILT + j, -0.5 * T * T));
+                }
+            }
+        }
+        let sp = &self.sparse;
+        let x_prev = f.x;
+        let mut u = V::zeros();
+        u.fixed_rows_mut::<N>(0).copy_from(&iv.u);
+        f.x = sp.times(&f.x) + u;
+        // P F ᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
+        let pft = sp.times_transpose(&f.p);
+        let fpft = sp.times_transpose(&pft.transpose());
+        let p_new = (fpft + fpft.transpose()) * 0.5 + q;
+        for a in 0..PARAMS {
+            if !self.active[a] {
+                continue;
+            }
+            let mut dp = sp.sandwich(&f.dp[a]);
+            let mut dx = sp.times(&f.dx[a]);
+            match a {
+                _ if a < A => {
+                    let mut view = dp.fixed_view_mut::<N, N>(0, 0);
+                    view += iv.q_a_shape[a] * res.s_v[a];
+                }
+                _ => {
+                    for &(start, n, var_p, tau_p, on) in &classes {
+                        if !on {
+                            continue;
+                        }
+                        if a == var_p.index() {
+                            for i in start..start + n {
+                                dp[(i, i)] += dq_var[i];
+                            }
+                        } else if a == tau_p.index() {
+                            for i in start..start + n {
+                                // F' P Fᵀ + F P F'ᵀ: row and column i of P Fᵀ scaled by ∂φ.
+                                for k in 0..STATES {
+                                    let d = dphi[i] * pft[(i, k)];
+                                    dp[(i, k)] += d;
+                                    dp[(k, i)] += d;
+                                }
+                                dp[(i, i)] += dq_tau[i];
+                                dx[i] += dphi[i] * x_prev[i];
+                            }
+                        }
+                    }
+                }
+            }
+            f.dp[a] = dp;
+            f.dx[a] = dx;
+        }
+        f.p = p_new;
+    }
+
+    /// One scalar row: its likelihood terms, then the filter and sensitivity updates.
+    fn update_row(&self, f: &mut Filter, row: &Row, index: usize, res: &Resolved) -> Result<Terms, FilterError> {
+        let scale = row.scale_param(A.min(TILT_AXES));
+        let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
+        let r = row.r_reported * kappa;
+        let ph = row.apply(&f.p);
+        let s = row.dot(&ph) + r;
+        let e = row.z - row.dot(&f.x);
+        if !s.is_finite() || !e.is_finite() {
+            return Err(FilterError::NonFinite { what: "innovation" });
+        }
+        if s <= 0.0 {
+            return Err(FilterError::NotPositiveDefinite { row: index, value: s });
+        }
+        let K = ph / s;
+        let mut terms = Terms::zero();
+        terms.log_likelihood = -0.5 * ((2.0 * std::f64::consts::PI * s).ln() + e * e / s);
+        let mut ds = PVec::zeros();
+        let mut de = PVec::zeros();
+        let mut w = [V::zeros(); PARAMS];
+        for a in (0..PARAMS).filter(|a| self.active[*a]) {
+            w[a] = row.apply(&f.dp[a]);
+            ds[a] = row.dot(&w[a]) + if scale.is_some_and(|p| p.index() == a) { r } else { 0.0 };
+            de[a] = -row.dot(&f.dx[a]);
+        }
+        terms.score = -0.5 * (ds / s + de * (2.0 * e / s) - ds * (e * e / (s * s)));
+        terms.information = ds * ds.transpose() * (0.5 / (s * s)) + de * de.transpose() / s;
+
+        f.x += K * e;
+        f.p -= ph * ph.transpose() / s;
+        for a in (0..PARAMS).filter(|a| self.active[*a]) {
+            let dK = (w[a] - K * ds[a]) / s;
+            f.dx[a] += K * de[a] + dK * e;
+            let y = w[a] - K * (0.5 * ds[a]);
+            let ky = K * y.transpose();
+            f.dp[a] -= ky + ky.transpose();
+        }
+        if !(terms.log_likelihood.is_finite()
+            && terms.score.iter().all(|v| v.is_finite())
+            && terms.information.iter().all(|v| v.is_finite()))
+        {
+            return Err(FilterError::NonFinite {
+                what: "likelihood sensitivity",
+            });
+        }
+        Ok(terms)
+    }
+
+    /// R_k = λ_k (R_{k−1} − R₀) + R₀ + I_k.
+    fn accumulate(&mut self, information: &PMat) {
+        let lambda = 1.0 - self.forgetting;
+        self.forgetting *= self.options.forgetting_decay;
+        self.info = (self.info - self.prior_info) * lambda + self.prior_info + information;
+    }
+
+    /// One Gauss–Newton step Δ = R_k⁻¹ g_k, applied as p ← p (1 + Δ) with |Δ ln p| clamped.
+    fn update_theta(&mut self, score: &PVec) {
+        let Some(chol) = self.info.cholesky() else {
+            return;
+        };
+        let step = chol.solve(score);
+        let max = self.options.max_step_ln;
+        for a in (0..PARAMS).filter(|a| self.active[*a]) {
+            if step[a].is_nan() {
+                continue;
+            }
+            let ratio = 1.0 + step[a];
+            let d = if ratio > 0.0 { ratio.ln().clamp(-max, max) } else { -max };
+            self.theta[a] = (self.theta[a] + d).clamp(self.theta_min[a], self.theta_max[a]);
+        }
+    }
+
+    fn refresh_base(&mut self) {
+        if let Some(f) = &self.filter {
+            self.base.x = f.x.fixed_rows::<N>(0).into_owned();
+            self.base.p = f.p.fixed_view::<N, N>(0, 0).into_owned();
+        }
+    }
+}
+
+impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
+    fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
+        let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
+            self.filter = Some(self.first(obs)?);
+            self.last_log_likelihood = None;
+            self.refresh_base();
+            return Ok(());
+        };
+        // Work on a copy so a refused epoch leaves the estimator as it was.
+        let mut next = filter.clone();
+        let res = self.resolved();
+        self.predict(&mut next, iv, &res);
+        let mut terms = Terms::zero();
+        for (i, row) in self.rows(obs).iter().enumerate() {
+            let t = self.update_row(&mut next, row, i, &res)?;
+            terms.log_likelihood += t.log_likelihood;
+            terms.score += t.score;
+            terms.information += t.information;
+        }
+        self.filter = Some(next);
+        self.accumulate(&terms.information);
+        self.rows_used += obs.rows.len() as u64;
+        self.last_log_likelihood = Some(terms.log_likelihood);
+        self.total_log_likelihood += terms.log_likelihood;
+        if !self.options.frozen {
+            self.update_theta(&terms.score);
+        }
+        self.refresh_base();
+        Ok(())
+    }
+
+    fn restart(&mut self) {
+        self.filter = None;
+        self.last_log_likelihood = None;
+    }
+
+    fn s_v(&self) -> [SvEstimate; A] {
+        let var = self.theta_variance();
+        std::array::from_fn(|a| {
+            let s = self.theta[a].exp();
+            SvEstimate {
+                s_v_m2s3: s,
+                std_m2s3: s * var[a].sqrt(),
+            }
+        })
+    }
+
+    fn state(&self) -> &KalmanState<N> {
+        assert!(self.filter.is_some(), "state() is called after the first step");
+        &self.base
+    }
+
+    fn method(&self) -> Method {
+        Method::Mlx
+    }
+}
