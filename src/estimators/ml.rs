@@ -278,6 +278,15 @@ impl<const N: usize, const A: usize> MaximumLikelihood<N, A> {
         self.totals
     }
 
+    /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
+    /// and keeps Ŝ_v: the estimator then learns again as if starting from Ŝ_v, for example after
+    /// the data it will see changed (a new feedback latency).
+    pub fn forget_information(&mut self) {
+        self.info = self.prior_info;
+        self.forgetting = self.options.forgetting_initial;
+        self.rows_used = 0;
+    }
+
     /// R_k = λ_k (R_{k−1} − R₀) + R₀ + I_k: the data part is discounted, the prior is kept as a floor.
     fn accumulate(&mut self, information: &SMatrix<f64, A, A>) {
         let lambda = 1.0 - self.forgetting;
@@ -355,6 +364,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for MaximumLikelihood<N,
 
     fn method(&self) -> Method {
         Method::Ml
+    }
+
+    fn log_likelihood(&self) -> Option<f64> {
+        Some(self.totals.log_likelihood)
     }
 }
 

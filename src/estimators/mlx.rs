@@ -447,6 +447,8 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     options: MlxOptions,
     prior_std: SVector<f64, N>,
     filter: Option<Filter>,
+    /// The filter before the last restart, whose slow error states the next stack keeps.
+    carried: Option<Filter>,
     /// The base part of the filter, for [`VrwEstimator::state`].
     base: KalmanState<N>,
     theta: PVec,
@@ -533,6 +535,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             options,
             prior_std: setup.prior_std,
             filter: None,
+            carried: None,
             base: KalmanState {
                 x: SVector::zeros(),
                 p: SMatrix::zeros(),
@@ -677,6 +680,26 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 f.p[(i, i)] = res.gm[c].0;
                 // ∂σ²/∂ln σ² = σ².
                 f.dp[var_p.index()][(i, i)] = res.gm[c].0;
+            }
+        }
+        if let Some(old) = &self.carried {
+            // A restart breaks the chain of intervals, not the receiver's slow position error
+            // nor the attitude error: both outlive a short gap, so their estimates, variances
+            // and sensitivities carry over (their cross terms with the re-initialised states
+            // are dropped).
+            for start in [GP, TILT] {
+                for i in start..start + BASE_AXES.min(STATES - start) {
+                    f.x[i] = old.x[i];
+                    for a in 0..PARAMS {
+                        f.dx[a][i] = old.dx[a][i];
+                    }
+                    for j in start..start + BASE_AXES.min(STATES - start) {
+                        f.p[(i, j)] = old.p[(i, j)];
+                        for a in 0..PARAMS {
+                            f.dp[a][(i, j)] = old.dp[a][(i, j)];
+                        }
+                    }
+                }
             }
         }
         for (i, row) in self.rows(obs).iter().enumerate() {
@@ -830,6 +853,15 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         Ok(terms)
     }
 
+    /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
+    /// and keeps θ: the estimator learns again from θ, for example after the data it sees changed
+    /// (a new feedback latency).
+    pub fn forget_information(&mut self) {
+        self.info = self.prior_info;
+        self.forgetting = self.options.forgetting_initial;
+        self.rows_used = 0;
+    }
+
     /// R_k = λ_k (R_{k−1} − R₀) + R₀ + I_k.
     fn accumulate(&mut self, information: &PMat) {
         let lambda = 1.0 - self.forgetting;
@@ -894,7 +926,9 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     }
 
     fn restart(&mut self) {
-        self.filter = None;
+        if let Some(f) = self.filter.take() {
+            self.carried = Some(f);
+        }
         self.last_log_likelihood = None;
     }
 
@@ -916,5 +950,9 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
 
     fn method(&self) -> Method {
         Method::Mlx
+    }
+
+    fn log_likelihood(&self) -> Option<f64> {
+        Some(self.total_log_likelihood)
     }
 }

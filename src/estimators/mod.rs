@@ -108,6 +108,14 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
 
     /// Which method this is.
     fn method(&self) -> Method;
+
+    /// The log-likelihood of every epoch so far (each at the parameters in use at its epoch), for
+    /// methods that have one (`None` for covariance matching). Differences between epochs give a
+    /// likelihood profile over anything the epochs were built with, such as the feedback latency
+    /// ([`crate::ingest::latency`]).
+    fn log_likelihood(&self) -> Option<f64> {
+        None
+    }
 }
 
 /// Builds the estimator for `method`.

@@ -1,0 +1,675 @@
+//! Feedback latency, estimated and compensated: a likelihood profile over parallel
+//! assembler + estimator chains at different `feedback_delay_s`, refined online.
+//!
+//! GPS data arrive 0.10–0.15 s late relative to the IMU; ignored under 1–2 m/s² manoeuvres that
+//! makes the white-model S_v several times too large (`/work/shared/notes/domain.md`). A feedback
+//! sample stamped t describes the vehicle at t − d; each [`Assembler`] applies one constant d.
+//!
+//! # Method
+//!
+//! [`LatencyTracker`] holds K chains at delays `d_i = c + (i − (K−1)/2) h` (shifted into the
+//! configured range). Every event goes to every chain; each chain's estimator reports the
+//! log-likelihood its epochs add ([`VrwEstimator::log_likelihood`]). Chains are compared on the
+//! same feedback samples only: an epoch is keyed by its feedback sample's message time
+//! (effective time + d_i), and a key counts once every chain has it (keys some chain lacks, at a
+//! restart for example, are dropped from every chain). Each chain adapts its own parameters, so
+//! the sums ℓ_i are the profile likelihood ℓ(d_i) (prequential, as the recursion runs).
+//!
+//! After every round of `round_epochs` common epochs the profile is fitted by a parabola through
+//! the best point and its two neighbours (spacing h):
+//!
+//! ```text
+//! D₂ = ℓ₊ − 2ℓ₀ + ℓ₋ < 0,   d̂_r = d₀ − h (ℓ₊ − ℓ₋) / (2 D₂),   σ_r² = −h² / D₂
+//! ```
+//!
+//! (ℓ(d) ≈ ℓ_max − (d − d̂)²/(2σ²): σ from the curvature). Rounds are independent data, so
+//! their information adds: `d̂ = Σ d̂_r/σ_r² / Σ 1/σ_r²`, `σ_d = (Σ 1/σ_r²)^(−½)`. A best point at
+//! the edge of the grid gives no curvature: the grid moves there and the round adds nothing.
+//! Then the grid is centred on d̂ with `h ← max(h/2, min_spacing_s)`: every chain becomes a copy
+//! of the best chain's estimator (its learned parameters and information; its state restarts)
+//! behind a fresh assembler at the new delay, with the IMU and feedback sources the best chain
+//! had chosen. The estimate reported is the centre chain's, whose delay is d̂ (to within the
+//! last round's refinement), so the latency is compensated.
+//!
+//! **Cost.** K chains cost K assemblers and K estimators per event: K = 5 by default. With a
+//! fixed latency ([`LatencyMode::Fixed`]) there is one chain and no overhead.
+//!
+//! **Counts.** A chain's assembler is replaced at every refinement; [`LatencyTracker::stats`]
+//! adds the counts of the centre chains retired so far to the current one's, so a summary counts
+//! every message once. The samples in flight in a retired assembler's reorder queue (at most
+//! `reorder_window_s` + d of data) are finished there and not seen by the new chains.
+
+use std::collections::VecDeque;
+
+use crate::estimators::cm::CovarianceMatching;
+use crate::estimators::ml::MaximumLikelihood;
+use crate::estimators::mlx::ExtendedMl;
+use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
+use crate::ingest::assemble::{Action, Assembler, IngestStats, NoiseOverride};
+use crate::ingest::config::IngestConfig;
+use crate::ingest::event::Event;
+use crate::ingest::strapdown::{AXES, STATES};
+use crate::model::BiasModel;
+
+/// Largest number of keyed log-likelihood terms a chain holds while waiting for the others.
+const MAX_PENDING: usize = 4096;
+
+/// Whether the latency is estimated or given.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LatencyMode {
+    /// Estimated from the likelihood profile (the default).
+    Estimate,
+    /// Taken as known (s): one chain.
+    Fixed(f64),
+}
+
+/// How the latency is estimated.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LatencyOptions {
+    /// Estimated or fixed.
+    pub mode: LatencyMode,
+    /// Range the latency is searched in (s).
+    pub range_s: (f64, f64),
+    /// Number of coarse chains spread evenly over the range (at least 3).
+    pub chains: usize,
+    /// Common epochs a profile needs before its vertex is used.
+    pub settle_epochs: usize,
+    /// Spacing of the three fine chains (s).
+    pub fine_spacing_s: f64,
+}
+
+impl Default for LatencyOptions {
+    fn default() -> Self {
+        Self {
+            mode: LatencyMode::Estimate,
+            range_s: (0.0, 0.3),
+            chains: 5,
+            settle_epochs: 300,
+            fine_spacing_s: 0.01,
+        }
+    }
+}
+
+/// Why a tracker could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LatencyError {
+    /// The method has no likelihood to profile.
+    #[error(
+        "method {method} has no likelihood, so the latency cannot be estimated with it; use ml or mlx, or give a fixed latency"
+    )]
+    NoLikelihood {
+        /// The method asked for.
+        method: Method,
+    },
+    /// The options do not describe a usable search.
+    #[error("latency search {what}; give a range within 0–5 s, at least 3 chains and a positive spacing")]
+    BadOptions {
+        /// What is wrong.
+        what: String,
+    },
+}
+
+/// One point of the latency profile.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ProfilePoint {
+    /// The chain's delay (s).
+    pub delay_s: f64,
+    /// Its log-likelihood over the common epochs of its group.
+    pub log_likelihood: f64,
+}
+
+/// The latency estimate.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LatencyEstimate {
+    /// The estimated latency (s): the vertex of the fine profile once it has settled, else of
+    /// the coarse one.
+    pub delay_s: f64,
+    /// Its standard error from the profile's curvature (s); infinite while no profile is
+    /// concave, 0 for a fixed latency.
+    pub std_s: f64,
+    /// The latency of the chain whose S_v is reported (s): within half the fine spacing of
+    /// `delay_s` once settled.
+    pub compensated_s: f64,
+    /// How many times the fine chains were placed.
+    pub placements: usize,
+    /// The coarse profile (whole record).
+    pub coarse: Vec<ProfilePoint>,
+    /// The fine profile (since the fine chains were last placed); empty before.
+    pub fine: Vec<ProfilePoint>,
+}
+
+/// An estimator a chain can hold, copy and make forget.
+trait ChainEstimator: VrwEstimator<STATES, AXES> + Send {
+    fn clone_box(&self) -> Box<dyn ChainEstimator>;
+    fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES>;
+}
+
+impl ChainEstimator for CovarianceMatching<STATES, AXES> {
+    fn clone_box(&self) -> Box<dyn ChainEstimator> {
+        Box::new(self.clone())
+    }
+    fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
+        self
+    }
+}
+
+impl ChainEstimator for MaximumLikelihood<STATES, AXES> {
+    fn clone_box(&self) -> Box<dyn ChainEstimator> {
+        Box::new(self.clone())
+    }
+    fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
+        self
+    }
+}
+
+impl ChainEstimator for ExtendedMl<STATES, AXES> {
+    fn clone_box(&self) -> Box<dyn ChainEstimator> {
+        Box::new(self.clone())
+    }
+    fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
+        self
+    }
+}
+
+fn build_chain_estimator(method: Method, setup: &Setup<STATES, AXES>) -> Box<dyn ChainEstimator> {
+    match method {
+        Method::Cm => Box::new(CovarianceMatching::new(setup)),
+        Method::Ml => Box::new(MaximumLikelihood::new(setup)),
+        Method::Mlx => Box::new(ExtendedMl::new(setup)),
+    }
+}
+
+/// One assembler + estimator at one delay.
+struct Chain {
+    delay_s: f64,
+    delay_us: u64,
+    asm: Assembler,
+    est: Box<dyn ChainEstimator>,
+    actions: Vec<Action>,
+    /// (feedback message time µs, log-likelihood of that epoch) not yet matched.
+    pending: VecDeque<(u64, f64)>,
+    /// ℓ over the group's common epochs.
+    ll: f64,
+}
+
+impl Chain {
+    fn new(
+        ingest: &IngestConfig,
+        delay_s: f64,
+        bias: [BiasModel; 3],
+        noise: NoiseOverride,
+        est: Box<dyn ChainEstimator>,
+    ) -> Self {
+        let config = IngestConfig {
+            feedback_delay_s: delay_s,
+            ..ingest.clone()
+        };
+        Self {
+            delay_s,
+            delay_us: config.feedback_delay_us(),
+            asm: Assembler::new(&config, bias, noise),
+            est,
+            actions: Vec::new(),
+            pending: VecDeque::new(),
+            ll: 0.0,
+        }
+    }
+
+    fn push(&mut self, event: Event) {
+        self.asm.push(event, &mut self.actions);
+        self.apply();
+    }
+
+    /// Feeds the actions to the estimator (an epoch it refuses restarts it) and keys the
+    /// log-likelihood each epoch added.
+    fn apply(&mut self) {
+        for action in self.actions.drain(..) {
+            match action {
+                Action::Epoch(ep) => {
+                    let before = self.est.log_likelihood();
+                    match self.est.step(ep.interval.as_ref(), &ep.obs) {
+                        Ok(()) => {
+                            if let (Some(b), Some(a), true) = (before, self.est.log_likelihood(), ep.interval.is_some())
+                            {
+                                self.pending.push_back((ep.time_us + self.delay_us, a - b));
+                                if self.pending.len() > MAX_PENDING {
+                                    self.pending.pop_front();
+                                }
+                            }
+                        }
+                        Err(e) => {
+                            tracing::debug!(error = %e, time_us = ep.time_us, delay_s = self.delay_s, "estimator refused an epoch; restarting it");
+                            self.est.restart();
+                            self.asm.estimator_failed();
+                        }
+                    }
+                }
+                Action::Restart { .. } => self.est.restart(),
+            }
+        }
+    }
+}
+
+/// Chains whose likelihoods are compared on common epochs.
+struct Group {
+    chains: Vec<Chain>,
+    /// Common epochs summed into every chain's ℓ.
+    epochs: usize,
+}
+
+impl Group {
+    fn new(chains: Vec<Chain>) -> Self {
+        Self { chains, epochs: 0 }
+    }
+
+    fn push(&mut self, event: Event) {
+        for c in &mut self.chains {
+            c.push(event);
+        }
+        self.match_epochs();
+    }
+
+    fn finish(&mut self) {
+        for c in &mut self.chains {
+            c.asm.finish(&mut c.actions);
+            c.apply();
+        }
+        self.match_epochs();
+    }
+
+    /// Adds the terms of keys every chain has; drops keys some chain lacks.
+    fn match_epochs(&mut self) {
+        if self.chains.len() == 1 {
+            self.chains[0].pending.clear();
+            return;
+        }
+        loop {
+            let mut min = u64::MAX;
+            let mut max = 0;
+            for c in &self.chains {
+                let Some(&(t, _)) = c.pending.front() else {
+                    return;
+                };
+                min = min.min(t);
+                max = max.max(t);
+            }
+            if min == max {
+                for c in &mut self.chains {
+                    let (_, ll) = c.pending.pop_front().expect("front exists");
+                    c.ll += ll;
+                }
+                self.epochs += 1;
+            } else {
+                for c in &mut self.chains {
+                    if c.pending.front().is_some_and(|p| p.0 == min) {
+                        c.pending.pop_front();
+                    }
+                }
+            }
+        }
+    }
+
+    /// The vertex of the parabola through the best chain and its neighbours (at an edge: the
+    /// edge and the next two), clamped into `range`, with the curvature's information 1/σ²
+    /// (`None` when the three points are not concave).
+    fn vertex(&self, range: (f64, f64)) -> (f64, Option<f64>) {
+        let k = self.chains.len();
+        let ll: Vec<f64> = self.chains.iter().map(|c| c.ll).collect();
+        let best = (0..k).max_by(|a, b| ll[*a].total_cmp(&ll[*b])).expect("chains exist");
+        let d_best = self.chains[best].delay_s;
+        if k < 3 {
+            return (d_best, None);
+        }
+        let mid = best.clamp(1, k - 2);
+        let h = self.chains[mid + 1].delay_s - self.chains[mid].delay_s;
+        let d2 = ll[mid + 1] - 2.0 * ll[mid] + ll[mid - 1];
+        if d2 >= 0.0 || h <= 0.0 {
+            return (d_best, None);
+        }
+        let vertex = self.chains[mid].delay_s - h * (ll[mid + 1] - ll[mid - 1]) / (2.0 * d2);
+        (vertex.clamp(range.0, range.1), Some(-d2 / (h * h)))
+    }
+
+    fn profile(&self) -> Vec<ProfilePoint> {
+        self.chains
+            .iter()
+            .map(|c| ProfilePoint {
+                delay_s: c.delay_s,
+                log_likelihood: c.ll,
+            })
+            .collect()
+    }
+}
+
+/// The feedback latency estimated online; holds what one assembler + estimator pair would.
+/// See the module documentation.
+pub struct LatencyTracker {
+    ingest: IngestConfig,
+    bias: [BiasModel; 3],
+    noise: NoiseOverride,
+    options: LatencyOptions,
+    /// The fixed grid over the whole range (or the single chain of a fixed latency).
+    coarse: Group,
+    /// Three chains at `fine_centre_s` and ± the fine spacing, once placed.
+    fine: Option<Group>,
+    fine_centre_s: f64,
+    /// Counts of the fine centre chains retired at re-centring.
+    retired: IngestStats,
+    /// Fine groups placed so far.
+    placements: usize,
+}
+
+impl std::fmt::Debug for LatencyTracker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LatencyTracker")
+            .field("latency", &self.latency())
+            .finish_non_exhaustive()
+    }
+}
+
+impl LatencyTracker {
+    /// Chains for `options` behind assemblers configured by `ingest` (its `feedback_delay_s` is
+    /// replaced by each chain's), estimators of `method` starting from `setup`.
+    pub fn new(
+        ingest: &IngestConfig,
+        bias: [BiasModel; 3],
+        noise: NoiseOverride,
+        method: Method,
+        setup: &Setup<STATES, AXES>,
+        options: LatencyOptions,
+    ) -> Result<Self, LatencyError> {
+        let est = build_chain_estimator(method, setup);
+        let delays = match options.mode {
+            LatencyMode::Fixed(d) => {
+                if !(d.is_finite() && (0.0..=5.0).contains(&d)) {
+                    return Err(LatencyError::BadOptions {
+                        what: format!("has a fixed latency of {d} s"),
+                    });
+                }
+                vec![d]
+            }
+            LatencyMode::Estimate => {
+                let (lo, hi) = options.range_s;
+                if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi && hi <= 5.0) {
+                    return Err(LatencyError::BadOptions {
+                        what: format!("has the range {lo}–{hi} s"),
+                    });
+                }
+                let fine_ok = options.fine_spacing_s > 0.0 && 2.0 * options.fine_spacing_s < hi - lo;
+                if options.chains < 3 || options.settle_epochs < 10 || !fine_ok {
+                    return Err(LatencyError::BadOptions {
+                        what: format!(
+                            "has {} chains, {} settling epochs, fine spacing {} s",
+                            options.chains, options.settle_epochs, options.fine_spacing_s
+                        ),
+                    });
+                }
+                if est.log_likelihood().is_none() {
+                    return Err(LatencyError::NoLikelihood { method });
+                }
+                let h = (hi - lo) / (options.chains - 1) as f64;
+                (0..options.chains).map(|i| lo + i as f64 * h).collect()
+            }
+        };
+        let chains = delays
+            .iter()
+            .map(|d| Chain::new(ingest, *d, bias, noise, est.clone_box()))
+            .collect();
+        Ok(Self {
+            ingest: ingest.clone(),
+            bias,
+            noise,
+            options,
+            coarse: Group::new(chains),
+            fine: None,
+            fine_centre_s: delays[0],
+            retired: IngestStats::default(),
+            placements: 0,
+        })
+    }
+
+    /// Takes one event, in the order received (as [`Assembler::push`]), and runs every chain's
+    /// estimator on what it produced.
+    pub fn push(&mut self, event: Event) {
+        self.coarse.push(event);
+        if let Some(f) = self.fine.as_mut() {
+            f.push(event);
+        }
+        self.place_fine();
+    }
+
+    /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
+    pub fn count_skipped(&mut self, reason: &str, n: u64) {
+        let fine = self.fine.iter_mut().flat_map(|g| g.chains.iter_mut());
+        for c in self.coarse.chains.iter_mut().chain(fine) {
+            c.asm.count_skipped(reason, n);
+        }
+    }
+
+    /// Ends the stream (as [`Assembler::finish`]).
+    pub fn finish(&mut self) {
+        self.coarse.finish();
+        if let Some(f) = self.fine.as_mut() {
+            f.finish();
+        }
+    }
+
+    /// The estimate of the chain at the compensated latency; `None` before its first epoch.
+    pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
+        let c = self.reported();
+        (c.asm.stats().epochs > 0).then(|| c.est.s_v())
+    }
+
+    /// The estimator of the chain at the compensated latency.
+    pub fn estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
+        self.reported().est.as_estimator()
+    }
+
+    /// What ingestion saw, used, skipped and restarted, counted by the chain whose estimate is
+    /// reported (plus, for a fine chain, the fine chains it replaced, and the coarse counts
+    /// before the first placement).
+    pub fn stats(&self) -> IngestStats {
+        match &self.fine {
+            Some(f) => merge_stats(&self.retired, &f.chains[1].asm.stats()),
+            None => self.reported().asm.stats(),
+        }
+    }
+
+    /// The latency estimate and the profiles.
+    pub fn latency(&self) -> LatencyEstimate {
+        let range = self.options.range_s;
+        let (delay_s, std_s) = self.delay_estimate();
+        LatencyEstimate {
+            delay_s,
+            std_s,
+            compensated_s: self.reported().delay_s,
+            placements: self.placements,
+            coarse: self.coarse.profile(),
+            fine: self.fine.as_ref().map(Group::profile).unwrap_or_default(),
+        }
+    }
+
+    /// The delays (s) of every chain running: the coarse grid, then the fine chains if placed.
+    pub fn delays_s(&self) -> Vec<f64> {
+        let fine = self.fine.iter().flat_map(|g| g.chains.iter());
+        self.coarse.chains.iter().chain(fine).map(|c| c.delay_s).collect()
+    }
+
+    /// The latency and its σ: the vertex of whichever profile is sharper (the fine one once
+    /// settled, else the coarse one); 0 σ for a fixed latency.
+    fn delay_estimate(&self) -> (f64, f64) {
+        if let LatencyMode::Fixed(d) = self.options.mode {
+            return (d, 0.0);
+        }
+        let range = self.options.range_s;
+        let std = |info: Option<f64>| info.map_or(f64::INFINITY, |i| i.sqrt().recip());
+        let (cv, ci) = self.coarse.vertex(range);
+        let coarse = (cv, std(ci));
+        match &self.fine {
+            Some(f) if f.epochs >= self.options.settle_epochs => {
+                let (fv, fi) = f.vertex(range);
+                let fine = (fv, std(fi));
+                if fine.1 <= coarse.1 { fine } else { coarse }
+            }
+            _ => coarse,
+        }
+    }
+
+    /// The chain whose estimate is reported: the fine chain (once placed, else the coarse chain)
+    /// nearest the latency estimate.
+    fn reported(&self) -> &Chain {
+        let v = self.delay_estimate().0;
+        let dist = |c: &Chain| (c.delay_s - v).abs();
+        let group = self.fine.as_ref().unwrap_or(&self.coarse);
+        group
+            .chains
+            .iter()
+            .min_by(|a, b| dist(a).total_cmp(&dist(b)))
+            .expect("chains exist")
+    }
+
+    /// Places the fine chains at the coarse vertex once the coarse profile has settled, and
+    /// moves them when a profile puts the latency outside them by more than 3 of its σ (so
+    /// they do not wander on noise: a 30 s profile is worth ≈ 20 ms, 20 min ≈ 3 ms).
+    fn place_fine(&mut self) {
+        if self.options.mode != LatencyMode::Estimate || self.coarse.epochs < self.options.settle_epochs {
+            return;
+        }
+        let range = self.options.range_s;
+        let h = self.options.fine_spacing_s;
+        let std = |info: Option<f64>| info.map_or(f64::INFINITY, |i| i.sqrt().recip());
+        let (coarse_v, coarse_info) = self.coarse.vertex(range);
+        let target = match &self.fine {
+            None => Some(coarse_v),
+            Some(f) => {
+                let c = self.fine_centre_s;
+                let (fine_v, fine_info) = f.vertex(range);
+                let fine_settled = f.epochs >= self.options.settle_epochs && fine_info.is_some();
+                if fine_settled && (fine_v - c).abs() > h.max(3.0 * std(fine_info)) {
+                    Some(fine_v)
+                } else if (coarse_v - c).abs() > h.max(3.0 * std(coarse_info)) {
+                    Some(coarse_v)
+                } else {
+                    None
+                }
+            }
+        };
+        let Some(centre) = target else {
+            return;
+        };
+        let centre = centre.clamp(range.0 + h, range.1 - h);
+        // The estimator to copy: the fine centre (it has learned at the nearest delay), else the
+        // coarse chain nearest the new centre.
+        let (template, sources) = {
+            let source = match &self.fine {
+                Some(f) => &f.chains[1],
+                None => {
+                    let dist = |c: &Chain| (c.delay_s - centre).abs();
+                    self.coarse
+                        .chains
+                        .iter()
+                        .min_by(|a, b| dist(a).total_cmp(&dist(b)))
+                        .expect("chains exist")
+                }
+            };
+            let st = source.asm.stats();
+            (source.est.clone_box(), (st.imu_source, st.feedback_source))
+        };
+        if let Some(mut old) = self.fine.take() {
+            let mut c = old.chains.swap_remove(1);
+            c.asm.finish(&mut c.actions);
+            c.apply();
+            self.retired = merge_stats(&self.retired, &c.asm.stats());
+        }
+        let ingest = IngestConfig {
+            imu_source: sources.0.or(self.ingest.imu_source),
+            feedback_source: sources.1.or(self.ingest.feedback_source),
+            ..self.ingest.clone()
+        };
+        let chains = [centre - h, centre, centre + h]
+            .iter()
+            .map(|d| {
+                let mut est = template.clone_box();
+                est.restart();
+                Chain::new(&ingest, *d, self.bias, self.noise, est)
+            })
+            .collect();
+        tracing::debug!(centre_s = centre, spacing_s = h, "latency fine chains placed");
+        self.fine = Some(Group::new(chains));
+        self.fine_centre_s = centre;
+        self.placements += 1;
+    }
+}
+
+/// The counts of two assemblers that saw consecutive parts of one stream.
+fn merge_stats(a: &IngestStats, b: &IngestStats) -> IngestStats {
+    let mut s = b.clone();
+    s.imu_samples += a.imu_samples;
+    s.feedback_samples += a.feedback_samples;
+    s.attitude_samples += a.attitude_samples;
+    s.epochs += a.epochs;
+    for (k, v) in &a.skipped {
+        *s.skipped.entry(k.clone()).or_default() += v;
+    }
+    for (k, v) in &a.restarts {
+        *s.restarts.entry(k.clone()).or_default() += v;
+    }
+    for (k, v) in &a.seen_imu {
+        *s.seen_imu.entry(k).or_default() += v;
+    }
+    for (k, v) in &a.seen_feedback {
+        *s.seen_feedback.entry(k).or_default() += v;
+    }
+    s.imu_source = b.imu_source.or(a.imu_source);
+    s.feedback_source = b.feedback_source.or(a.feedback_source);
+    s.used_autopilot_output |= a.used_autopilot_output;
+    s.epoch_time_range_us = match (a.epoch_time_range_us, b.epoch_time_range_us) {
+        (Some((a0, a1)), Some((b0, b1))) => Some((a0.min(b0), a1.max(b1))),
+        (x, y) => x.or(y),
+    };
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fixed_latency_needs_no_likelihood_but_estimation_does() {
+        let setup = Setup {
+            initial_s_v_m2s3: [1e-3; 3],
+            prior_std: nalgebra::SVector::repeat(1.0),
+        };
+        let cfg = IngestConfig::default();
+        let bias = [BiasModel {
+            tau_s: 3600.0,
+            sigma_ss_mps2: 1e-3,
+        }; 3];
+        let fixed = LatencyOptions {
+            mode: LatencyMode::Fixed(0.1),
+            ..LatencyOptions::default()
+        };
+        let t = LatencyTracker::new(&cfg, bias, NoiseOverride::default(), Method::Cm, &setup, fixed).unwrap();
+        assert_eq!(t.delays_s(), vec![0.1]);
+        let err = LatencyTracker::new(
+            &cfg,
+            bias,
+            NoiseOverride::default(),
+            Method::Cm,
+            &setup,
+            LatencyOptions::default(),
+        )
+        .unwrap_err();
+        assert!(matches!(err, LatencyError::NoLikelihood { method: Method::Cm }));
+        let t = LatencyTracker::new(
+            &cfg,
+            bias,
+            NoiseOverride::default(),
+            Method::Mlx,
+            &setup,
+            LatencyOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(t.delays_s().len(), 5);
+    }
+}
