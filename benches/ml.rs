@@ -1,5 +1,6 @@
-//! Cost of one `--method ml` epoch for three axes (N = 9, six scalar feedback rows) and of the
-//! Cramér–Rao bound for a long record.
+//! Cost of one `--method ml` epoch and one `--method mlx` epoch (the full real-feedback model:
+//! 17 states, 13 parameters) for three axes (N = 9, six scalar feedback rows), and of the
+//! Cramér–Rao bound for a long record. Issue 10's budget for the full model: ≤ 50 µs per epoch.
 
 use criterion::{Criterion, black_box, criterion_group, criterion_main};
 use nalgebra::SVector;
@@ -8,6 +9,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, Normal};
 use vrwcal::crlb;
 use vrwcal::estimators::ml::MaximumLikelihood;
+use vrwcal::estimators::mlx::ExtendedMl;
 use vrwcal::estimators::{Setup, VrwEstimator};
 use vrwcal::model::{BiasModel, Interval, Observation};
 
@@ -30,18 +32,43 @@ fn record(epochs: usize) -> Vec<(Interval<9, 3>, Observation<9>)> {
         .collect()
 }
 
-fn ml_step(c: &mut Criterion) {
-    let data = record(1024);
+fn setup() -> Setup<9, 3> {
     let mut prior = SVector::<f64, 9>::zeros();
     for j in 0..3 {
         prior[3 * j] = 100.0;
         prior[3 * j + 1] = 10.0;
         prior[3 * j + 2] = 0.01;
     }
-    let mut est = MaximumLikelihood::new(&Setup {
+    Setup {
         initial_s_v_m2s3: [3e-3; 3],
         prior_std: prior,
+    }
+}
+
+/// Settles `est` on a record, then measures its steady per-epoch cost.
+fn bench_steps(c: &mut Criterion, name: &str, est: &mut dyn VrwEstimator<9, 3>) {
+    let data = record(1024);
+    est.step(None, &data[0].1).expect("first epoch");
+    for (iv, obs) in &data[1..] {
+        est.step(Some(iv), obs).expect("epoch");
+    }
+    let mut k = 0;
+    c.bench_function(name, |b| {
+        b.iter(|| {
+            let (iv, obs) = &data[k % data.len()];
+            k += 1;
+            est.step(Some(black_box(iv)), black_box(obs)).expect("epoch");
+        })
     });
+}
+
+fn mlx_step(c: &mut Criterion) {
+    bench_steps(c, "mlx_step_3_axes", &mut ExtendedMl::new(&setup()));
+}
+
+fn ml_step(c: &mut Criterion) {
+    let data = record(1024);
+    let mut est = MaximumLikelihood::new(&setup());
     est.step(None, &data[0].1).expect("first epoch");
     // Settle the filter so the bench measures the steady per-epoch cost.
     for (iv, obs) in &data[1..] {
@@ -70,6 +97,6 @@ fn crlb_long_record(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(20);
-    targets = ml_step, crlb_long_record
+    targets = ml_step, mlx_step, crlb_long_record
 }
 criterion_main!(benches);

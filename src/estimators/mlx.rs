@@ -327,8 +327,16 @@ struct Row {
 
 impl Row {
     fn new<const N: usize>(h: &SVector<f64, N>, z: f64, r: f64, axes: usize) -> Self {
-        let nz: Vec<usize> = (0..N).filter(|i| h[*i] != 0.0).collect();
-        let unit = nz.len() == 1 && h[nz[0]] == 1.0;
+        let mut first = [usize::MAX; 2];
+        let mut count = 0;
+        for i in (0..N).filter(|i| h[*i] != 0.0) {
+            if count < 2 {
+                first[count] = i;
+            }
+            count += 1;
+        }
+        let nz = &first[..count.min(2)];
+        let unit = count == 1 && h[nz[0]] == 1.0;
         let kind = match (unit, nz.first()) {
             (true, Some(&i)) if i / STATES_PER_AXIS < axes && i % STATES_PER_AXIS == POS => {
                 RowKind::Pos(i / STATES_PER_AXIS)
@@ -354,7 +362,7 @@ impl Row {
                 row.val = [1.0, 1.0];
                 row.len = 2;
             }
-            RowKind::Other if nz.len() <= 2 => {
+            RowKind::Other if count <= 2 => {
                 for (k, &i) in nz.iter().enumerate() {
                     row.idx[k] = i;
                     row.val[k] = h[i];
@@ -363,9 +371,7 @@ impl Row {
             }
             RowKind::Other => {
                 let mut d = V::zeros();
-                for &i in &nz {
-                    d[i] = h[i];
-                }
+                d.fixed_rows_mut::<N>(0).copy_from(h);
                 row.dense = Some(d);
             }
         }
@@ -834,13 +840,14 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         terms.information = ds * ds.transpose() * (0.5 / (s * s)) + de * de.transpose() / s;
 
         f.x += K * e;
-        f.p -= ph * ph.transpose() / s;
+        f.p.ger(-1.0 / s, &ph, &ph, 1.0);
         for a in (0..PARAMS).filter(|a| self.active[*a]) {
             let dK = (w[a] - K * ds[a]) / s;
             f.dx[a] += K * de[a] + dK * e;
             let y = w[a] - K * (0.5 * ds[a]);
-            let ky = K * y.transpose();
-            f.dp[a] -= ky + ky.transpose();
+            // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
+            f.dp[a].ger(-1.0, &K, &y, 1.0);
+            f.dp[a].ger(-1.0, &y, &K, 1.0);
         }
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())

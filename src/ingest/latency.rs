@@ -7,37 +7,50 @@
 //!
 //! # Method
 //!
-//! [`LatencyTracker`] holds K chains at delays `d_i = c + (i − (K−1)/2) h` (shifted into the
-//! configured range). Every event goes to every chain; each chain's estimator reports the
-//! log-likelihood its epochs add ([`VrwEstimator::log_likelihood`]). Chains are compared on the
-//! same feedback samples only: an epoch is keyed by its feedback sample's message time
-//! (effective time + d_i), and a key counts once every chain has it (keys some chain lacks, at a
-//! restart for example, are dropped from every chain). Each chain adapts its own parameters, so
-//! the sums ℓ_i are the profile likelihood ℓ(d_i) (prequential, as the recursion runs).
+//! [`LatencyTracker`] runs chains, each an [`Assembler`] at one delay with its own estimator;
+//! every event goes to every chain, and each estimator reports the log-likelihood its epochs add
+//! ([`VrwEstimator::log_likelihood`]). Chains are compared on the same feedback samples only:
+//! an epoch is keyed by its feedback sample's message time (effective time + d), and a key
+//! counts once every chain of the group has it (keys some chain lacks, at a restart for example,
+//! are dropped). Each chain adapts its own parameters, so a chain's sum ℓ(d) is the profile
+//! likelihood at d (prequential, as the recursion runs).
 //!
-//! After every round of `round_epochs` common epochs the profile is fitted by a parabola through
-//! the best point and its two neighbours (spacing h):
+//! - **Coarse grid**: K chains (default 5) evenly over the configured range (default 0–0.3 s),
+//!   for the whole record.
+//! - **Fine chains**: once the coarse profile has `settle_epochs` common epochs, three chains at
+//!   the coarse vertex and ± `fine_spacing_s` (default 10 ms), copies of the nearest chain's
+//!   estimator (its learned parameters and information; its state restarts) behind fresh
+//!   assemblers with the sources it had chosen. They move when a profile puts the latency
+//!   outside them by more than max(spacing, 3σ) of that profile: the fine one once it has
+//!   settled, else the coarse one (so they do not wander on noise: 30 s of a 10 Hz GPS under
+//!   1–2 m/s² manoeuvres pin the latency to ≈ 20 ms, 20 minutes to ≈ 3 ms).
+//!
+//! A profile's vertex and σ come from the parabola through its best chain and the two
+//! neighbours (at an edge: the edge and the next two; the vertex is clamped into the range):
 //!
 //! ```text
-//! D₂ = ℓ₊ − 2ℓ₀ + ℓ₋ < 0,   d̂_r = d₀ − h (ℓ₊ − ℓ₋) / (2 D₂),   σ_r² = −h² / D₂
+//! D₂ = ℓ₊ − 2ℓ₀ + ℓ₋ < 0,   d̂ = d₀ − h (ℓ₊ − ℓ₋) / (2 D₂),   σ_d² = −h² / D₂
 //! ```
 //!
-//! (ℓ(d) ≈ ℓ_max − (d − d̂)²/(2σ²): σ from the curvature). Rounds are independent data, so
-//! their information adds: `d̂ = Σ d̂_r/σ_r² / Σ 1/σ_r²`, `σ_d = (Σ 1/σ_r²)^(−½)`. A best point at
-//! the edge of the grid gives no curvature: the grid moves there and the round adds nothing.
-//! Then the grid is centred on d̂ with `h ← max(h/2, min_spacing_s)`: every chain becomes a copy
-//! of the best chain's estimator (its learned parameters and information; its state restarts)
-//! behind a fresh assembler at the new delay, with the IMU and feedback sources the best chain
-//! had chosen. The estimate reported is the centre chain's, whose delay is d̂ (to within the
-//! last round's refinement), so the latency is compensated.
+//! (ℓ(d) ≈ ℓ_max − (d − d̂)²/(2σ_d²): σ from the curvature, as for any maximum-likelihood
+//! estimate). σ_d is the larger of that and the batch-means (sandwich)
+//! standard error of the score over 30 s batches: a slowly varying acceleration error ζ looks
+//! like a latency (a shift d of the trajectory is the input error −d·ȧ in velocity and
+//! position alike), so with the tilt-leak states in the model the curvature alone measured
+//! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine profile's vertex once it has settled (else the
+//! coarse one's); the S_v reported is
+//! that of the chain nearest it (a fine chain once placed, so the latency is compensated to
+//! within half the fine spacing, where its effect on S_v is below a few per cent).
 //!
-//! **Cost.** K chains cost K assemblers and K estimators per event: K = 5 by default. With a
-//! fixed latency ([`LatencyMode::Fixed`]) there is one chain and no overhead.
+//! **Cost.** K + 3 assemblers and estimators per event (8 by default). With a fixed latency
+//! ([`LatencyMode::Fixed`]) there is one chain and no overhead.
 //!
-//! **Counts.** A chain's assembler is replaced at every refinement; [`LatencyTracker::stats`]
-//! adds the counts of the centre chains retired so far to the current one's, so a summary counts
-//! every message once. The samples in flight in a retired assembler's reorder queue (at most
-//! `reorder_window_s` + d of data) are finished there and not seen by the new chains.
+//! **Counts.** Fine chains are replaced when they move; [`LatencyTracker::stats`] adds the
+//! counts of the fine centre chains retired so far to the current one's, so a summary counts
+//! every message once from the first placement on (before it, the reported coarse chain's). The
+//! samples in flight in a retired assembler's reorder queue (at most `reorder_window_s` + d of
+//! data) are finished there and not seen by the new chains. The fine chains have their sources
+//! fixed to those the coarse chain had chosen, so a later source upgrade is not followed.
 
 use std::collections::VecDeque;
 
@@ -250,16 +263,49 @@ impl Chain {
     }
 }
 
+/// Common epochs per batch of the batch-means score variance.
+const SCORE_BATCH_EPOCHS: usize = 300;
+/// Batches needed before the batch-means variance is used.
+const MIN_SCORE_BATCHES: usize = 8;
+
 /// Chains whose likelihoods are compared on common epochs.
 struct Group {
     chains: Vec<Chain>,
     /// Common epochs summed into every chain's ℓ.
     epochs: usize,
+    /// Every chain's ℓ over the batch being summed, and over every completed batch.
+    batch_ll: Vec<f64>,
+    batches: Vec<Vec<f64>>,
 }
 
 impl Group {
     fn new(chains: Vec<Chain>) -> Self {
-        Self { chains, epochs: 0 }
+        Self {
+            epochs: 0,
+            batch_ll: vec![0.0; chains.len()],
+            batches: Vec::new(),
+            chains,
+        }
+    }
+
+    /// The batch-means (sandwich) standard error of the vertex of chains `mid` ± 1,
+    /// J⁻¹ √Var(Σ g): with g_b = (ℓ₊ − ℓ₋)_b / 2h the score of batch b at the centre and
+    /// J = −D₂/h², `Var(Σ g) = B/(B−1) Σ_b (g_b − ḡ)²`. Equal to the curvature's σ when the
+    /// model holds; larger when the score is correlated over time or the model misses
+    /// something that mimics a latency (a slowly varying acceleration error looks like −d·ȧ).
+    fn batch_std(&self, mid: usize, h: f64, d2: f64) -> Option<f64> {
+        let b = self.batches.len();
+        if b < MIN_SCORE_BATCHES || d2 >= 0.0 || h <= 0.0 {
+            return None;
+        }
+        let g: Vec<f64> = self
+            .batches
+            .iter()
+            .map(|ll| (ll[mid + 1] - ll[mid - 1]) / (2.0 * h))
+            .collect();
+        let mean = g.iter().sum::<f64>() / b as f64;
+        let var_sum = g.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() * b as f64 / (b - 1) as f64;
+        Some(var_sum.sqrt() / (-d2 / (h * h)))
     }
 
     fn push(&mut self, event: Event) {
@@ -294,11 +340,16 @@ impl Group {
                 max = max.max(t);
             }
             if min == max {
-                for c in &mut self.chains {
+                for (c, batch) in self.chains.iter_mut().zip(self.batch_ll.iter_mut()) {
                     let (_, ll) = c.pending.pop_front().expect("front exists");
                     c.ll += ll;
+                    *batch += ll;
                 }
                 self.epochs += 1;
+                if self.epochs.is_multiple_of(SCORE_BATCH_EPOCHS) {
+                    let k = self.chains.len();
+                    self.batches.push(std::mem::replace(&mut self.batch_ll, vec![0.0; k]));
+                }
             } else {
                 for c in &mut self.chains {
                     if c.pending.front().is_some_and(|p| p.0 == min) {
@@ -310,8 +361,8 @@ impl Group {
     }
 
     /// The vertex of the parabola through the best chain and its neighbours (at an edge: the
-    /// edge and the next two), clamped into `range`, with the curvature's information 1/σ²
-    /// (`None` when the three points are not concave).
+    /// edge and the next two), clamped into `range`, with its σ: the larger of the curvature's
+    /// and the batch-means one (`None` when the three points are not concave).
     fn vertex(&self, range: (f64, f64)) -> (f64, Option<f64>) {
         let k = self.chains.len();
         let ll: Vec<f64> = self.chains.iter().map(|c| c.ll).collect();
@@ -327,7 +378,9 @@ impl Group {
             return (d_best, None);
         }
         let vertex = self.chains[mid].delay_s - h * (ll[mid + 1] - ll[mid - 1]) / (2.0 * d2);
-        (vertex.clamp(range.0, range.1), Some(-d2 / (h * h)))
+        let curvature_std = h / (-d2).sqrt();
+        let std = curvature_std.max(self.batch_std(mid, h, d2).unwrap_or(0.0));
+        (vertex.clamp(range.0, range.1), Some(std))
     }
 
     fn profile(&self) -> Vec<ProfilePoint> {
@@ -477,7 +530,6 @@ impl LatencyTracker {
 
     /// The latency estimate and the profiles.
     pub fn latency(&self) -> LatencyEstimate {
-        let range = self.options.range_s;
         let (delay_s, std_s) = self.delay_estimate();
         LatencyEstimate {
             delay_s,
@@ -495,21 +547,24 @@ impl LatencyTracker {
         self.coarse.chains.iter().chain(fine).map(|c| c.delay_s).collect()
     }
 
-    /// The latency and its σ: the vertex of whichever profile is sharper (the fine one once
-    /// settled, else the coarse one); 0 σ for a fixed latency.
+    /// The latency and its σ: the fine profile's vertex once it has settled and is concave,
+    /// else the coarse one's; 0 σ for a fixed latency.
     fn delay_estimate(&self) -> (f64, f64) {
         if let LatencyMode::Fixed(d) = self.options.mode {
             return (d, 0.0);
         }
         let range = self.options.range_s;
-        let std = |info: Option<f64>| info.map_or(f64::INFINITY, |i| i.sqrt().recip());
+        let std = |sigma: Option<f64>| sigma.unwrap_or(f64::INFINITY);
         let (cv, ci) = self.coarse.vertex(range);
         let coarse = (cv, std(ci));
         match &self.fine {
             Some(f) if f.epochs >= self.options.settle_epochs => {
                 let (fv, fi) = f.vertex(range);
-                let fine = (fv, std(fi));
-                if fine.1 <= coarse.1 { fine } else { coarse }
+                // The larger of the curvature's and the batch-means σ (see `Group::batch_std`).
+                match fi {
+                    Some(sigma) => (fv, sigma),
+                    None => coarse,
+                }
             }
             _ => coarse,
         }
@@ -537,7 +592,7 @@ impl LatencyTracker {
         }
         let range = self.options.range_s;
         let h = self.options.fine_spacing_s;
-        let std = |info: Option<f64>| info.map_or(f64::INFINITY, |i| i.sqrt().recip());
+        let std = |sigma: Option<f64>| sigma.unwrap_or(f64::INFINITY);
         let (coarse_v, coarse_info) = self.coarse.vertex(range);
         let target = match &self.fine {
             None => Some(coarse_v),
