@@ -19,7 +19,7 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use vrwcal::estimators::{Method, Setup};
 use vrwcal::ingest::assemble::NoiseOverride;
-use vrwcal::ingest::config::IngestConfig;
+use vrwcal::config::IngestConfig;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use vrwcal::ingest::latency::{LatencyMode, LatencyOptions, LatencyTracker};
 use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;

@@ -59,8 +59,9 @@ use crate::estimators::ml::MaximumLikelihood;
 use crate::estimators::mlx::ExtendedMl;
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
 use crate::ingest::assemble::{Action, Assembler, IngestStats, NoiseOverride};
-use crate::ingest::config::IngestConfig;
+use crate::config::IngestConfig;
 use crate::ingest::event::Event;
+use crate::ingest::reason::SkipReason;
 use crate::ingest::strapdown::{AXES, STATES};
 use crate::model::BiasModel;
 
@@ -323,6 +324,14 @@ impl Group {
         self.match_epochs();
     }
 
+    fn flush(&mut self) {
+        for c in &mut self.chains {
+            c.asm.flush(&mut c.actions);
+            c.apply();
+        }
+        self.match_epochs();
+    }
+
     /// Adds the terms of keys every chain has; drops keys some chain lacks.
     fn match_epochs(&mut self) {
         if self.chains.len() == 1 {
@@ -492,7 +501,7 @@ impl LatencyTracker {
     }
 
     /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
-    pub fn count_skipped(&mut self, reason: &str, n: u64) {
+    pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
         let fine = self.fine.iter_mut().flat_map(|g| g.chains.iter_mut());
         for c in self.coarse.chains.iter_mut().chain(fine) {
             c.asm.count_skipped(reason, n);
@@ -504,6 +513,15 @@ impl LatencyTracker {
         self.coarse.finish();
         if let Some(f) = self.fine.as_mut() {
             f.finish();
+        }
+    }
+
+    /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
+    /// its chain of epochs.
+    pub fn flush(&mut self) {
+        self.coarse.flush();
+        if let Some(f) = self.fine.as_mut() {
+            f.flush();
         }
     }
 
@@ -664,10 +682,10 @@ fn merge_stats(a: &IngestStats, b: &IngestStats) -> IngestStats {
     s.attitude_samples += a.attitude_samples;
     s.epochs += a.epochs;
     for (k, v) in &a.skipped {
-        *s.skipped.entry(k.clone()).or_default() += v;
+        *s.skipped.entry(*k).or_default() += v;
     }
     for (k, v) in &a.restarts {
-        *s.restarts.entry(k.clone()).or_default() += v;
+        *s.restarts.entry(*k).or_default() += v;
     }
     for (k, v) in &a.seen_imu {
         *s.seen_imu.entry(k).or_default() += v;
