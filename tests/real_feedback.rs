@@ -17,9 +17,9 @@
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
+use vrwcal::config::IngestConfig;
 use vrwcal::estimators::{Method, Setup};
 use vrwcal::ingest::assemble::NoiseOverride;
-use vrwcal::config::IngestConfig;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
 use vrwcal::ingest::latency::{LatencyMode, LatencyOptions, LatencyTracker};
 use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;

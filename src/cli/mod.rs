@@ -30,6 +30,9 @@ pub enum MethodArg {
     Cm,
     /// Recursive maximum likelihood, near the Cramér–Rao bound.
     Ml,
+    /// Maximum likelihood with the real-feedback model (estimated R, Gauss–Markov GPS errors,
+    /// attitude-error leak).
+    Mlx,
 }
 
 impl From<MethodArg> for Method {
@@ -37,6 +40,7 @@ impl From<MethodArg> for Method {
         match m {
             MethodArg::Cm => Method::Cm,
             MethodArg::Ml => Method::Ml,
+            MethodArg::Mlx => Method::Mlx,
         }
     }
 }

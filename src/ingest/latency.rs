@@ -54,12 +54,12 @@
 
 use std::collections::VecDeque;
 
+use crate::config::IngestConfig;
 use crate::estimators::cm::CovarianceMatching;
 use crate::estimators::ml::MaximumLikelihood;
 use crate::estimators::mlx::ExtendedMl;
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
 use crate::ingest::assemble::{Action, Assembler, IngestStats, NoiseOverride};
-use crate::config::IngestConfig;
 use crate::ingest::event::Event;
 use crate::ingest::reason::SkipReason;
 use crate::ingest::strapdown::{AXES, STATES};
