@@ -5,7 +5,8 @@
 //! - [`model`]: the linear kinematic model of one feedback interval, with the process noise
 //!   linear in the unknown PSDs S_v.
 //! - [`kalman`]: the Kalman filter every estimator runs (Joseph form, scalar updates).
-//! - [`estimators`]: the S_v estimators (`cm`: the published covariance matching).
+//! - [`estimators`]: the S_v estimators (`cm`: the published covariance matching; `ml`: maximum
+//!   likelihood on the bound; `mlx`: `ml` with the real-feedback model).
 //! - [`crlb`]: the Cramér–Rao bound on S_v from the filter's sensitivity equations.
 //! - [`sensitivity`]: the covariance sensitivities ∂P/∂ln S_v shared by `ml` and `crlb`.
 //! - [`config`]: TOML scenario files, unknown keys refused.

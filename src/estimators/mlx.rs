@@ -41,9 +41,11 @@
 //! Gauss–Markov state whose σ and τ are estimated.
 //!
 //! **Correlated errors: states, not measurement differencing.** Differencing (z'_k = z_k −
-//! φ z_{k−1}) keeps the state small but makes the differenced noise correlated with the process
-//! noise and φ a parameter of the measurement equation, which complicates the sensitivities more
-//! than three scalar states cost; with the sparse propagation below the states cost ≈ 20 % more.
+//! φ z_{k−1}, h' = h F − φ h) keeps the state small but is exact only with every row present at
+//! every epoch, makes the differenced noise correlated with the process noise (Bryson &
+//! Henrikson 1968), and puts φ(τ) into the measurement equation; the six scalar states need
+//! none of that, and with F sparse their propagation is cheap. The white model is the special
+//! case σ → 0, where the states stay at zero.
 //!
 //! # Parameters and sensitivities
 //!
@@ -64,9 +66,10 @@
 //! `∂P₀/∂ln σ² = σ²` there) and the first epoch's rows are applied as an ordinary update without
 //! likelihood, so the correlated error is not mistaken for the state.
 //!
-//! **Cost.** F is sparse (≈ 50 of 289 entries): `F M Fᵀ` is computed as two sparse products
-//! (`2 · nnz · M` multiply-adds instead of `2 M³`), and measurement rows touch one or two states;
-//! see `benches/ml.rs` for the measured time per epoch.
+//! **Cost.** F is sparse (≈ 30–60 of 289 entries): `F M Fᵀ` is computed as two sparse products
+//! (`2 · nnz · M` multiply-adds instead of `2 M³`), measurement rows touch one or two states,
+//! and P' takes its rank-one updates in place. `benches/ml.rs` measures the epoch
+//! (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`).
 //!
 //! **Identifiability.** With ideal data every σ shrinks toward zero, where its information
 //! vanishes; the weak prior information R₀ keeps the Gauss–Newton system positive definite, so

@@ -83,14 +83,13 @@
 //! # Extension points
 //!
 //! - **Feedback latency** is applied here (`feedback_delay_s`), before ordering: the estimator
-//!   only sees effective times. A latency estimated online would replace the constant in
-//!   [`Assembler::push`].
-//! - **Correlated feedback error** (GPS velocity error is Gauss–Markov with τ ≈ 1 s): either
-//!   measurement differencing (z'_k = z_k − φ z_{k−1}, h' = h F − φ h) in
-//!   `Assembler::observation`, which keeps the state size, or shaping-filter states appended by
-//!   [`IntervalAccumulator::finish`] with matching rows here.
-//! - **Estimated R**: every row's variance comes from `Assembler::row_std`; an online estimate of R
-//!   would replace it without changing the epochs' shape.
+//!   only sees effective times. [`crate::ingest::latency::LatencyTracker`] estimates it by
+//!   running assemblers at several constant delays and comparing their likelihoods.
+//! - **Correlated feedback error and estimated R** are modelled by the estimator
+//!   ([`crate::estimators::mlx`]: Gauss–Markov states appended to the state, R = κ · the
+//!   variance given here), so epochs keep their shape: every row's variance comes from
+//!   `Assembler::row_std` (the source's accuracy fields, else the configured defaults) and is
+//!   the starting point and scale of R, not its level.
 //!
 //! Memory is bounded: the queue by [`MAX_QUEUED_EVENTS`], the attitude track by its capacity,
 //! the interval by running sums; counters are fixed-size except `skipped`, keyed by reason.
