@@ -8,11 +8,13 @@
 //! - [`reason`]: typed reasons for skipped data and broken chains.
 //! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
+//! - [`latency`]: the feedback latency estimated from a likelihood profile over parallel chains.
 
 pub mod assemble;
 pub mod decode;
 pub mod event;
 pub mod geodetic;
+pub mod latency;
 pub mod pipeline;
 pub mod quaternion;
 pub mod reason;
