@@ -5,12 +5,19 @@
 //! as a delta-velocity variance:
 //!
 //! ```text
-//! ArduPilot EKF3:  dvVar = (dt · EK3_ACC_P_NSE)²,   dt = max(1 / SCHED_LOOP_RATE, EKF_TARGET_DT = 0.012 s)
+//! ArduPilot EKF3:  dvVar = (dt · EK3_ACC_P_NSE)²,   dt = n / SCHED_LOOP_RATE,
+//!                  n = max(1, round(EKF_TARGET_DT · SCHED_LOOP_RATE)),  EKF_TARGET_DT = 0.012 s
 //! PX4 EKF2:        d_vel_var = (dt · EKF2_ACC_NOISE)²,  dt = EKF2_PREDICT_US · 10⁻⁶ s (default 10 000 µs)
 //! ```
 //!
 //! (ArduPilot `libraries/AP_NavEKF3/AP_NavEKF3_core.cpp`, `CovariancePrediction`, and
-//! `AP_NavEKF3_core.h`, `EKF_TARGET_DT`; PX4 `src/modules/ekf2/EKF/covariance.cpp`.) A white noise
+//! `AP_NavEKF3_core.h`, `EKF_TARGET_DT`; PX4 `src/modules/ekf2/EKF/covariance.cpp`.) EKF3 does not
+//! predict every `EKF_TARGET_DT`: it accumulates whole IMU frames (one per main-loop tick) and
+//! predicts once `n` frames have been summed, `n` being the smallest count with
+//! `n · frame ≥ EKF_TARGET_DT − frame / 2` (`readIMUData`; the frontend's `_framesPerPrediction =
+//! uint8_t(EKF_TARGET_DT / frame + 0.5)` in `AP_NavEKF3.cpp` is the same rounding). The dt is
+//! therefore 12.5 ms at 400 Hz (5 frames), 13.3 ms at 300 Hz (4), 20 ms at 50 Hz (1): never exactly
+//! 12 ms at the usual loop rates. See [`ardupilot_frames_per_prediction`]. A white noise
 //! of PSD S_v gives a delta-velocity variance S_v · dt over dt, so the parameter that makes the EKF
 //! assume the measured noise is
 //!
@@ -25,7 +32,8 @@
 
 use serde::{Deserialize, Serialize};
 
-/// ArduPilot's `EKF_TARGET_DT`: the EKF3 prediction interval never goes below it (s).
+/// ArduPilot's `EKF_TARGET_DT` (s): the prediction interval EKF3 aims at; the interval it runs is a
+/// whole number of IMU frames near it ([`ardupilot_prediction_dt_s`]).
 pub const ARDUPILOT_EKF_TARGET_DT_S: f64 = 0.012;
 /// ArduCopter's default main-loop rate `SCHED_LOOP_RATE` (Hz).
 pub const ARDUCOPTER_DEFAULT_LOOP_RATE_HZ: f64 = 400.0;
@@ -37,6 +45,29 @@ pub const PARAM_MIN_MPS2: f64 = 0.01;
 pub const PARAM_MAX_MPS2: f64 = 1.0;
 /// The default value of both parameters (m/s²).
 pub const PARAM_DEFAULT_MPS2: f64 = 0.35;
+
+/// How many IMU frames (main-loop ticks at `loop_rate_hz` = SCHED_LOOP_RATE) ArduPilot EKF3 sums
+/// into one prediction: the smallest n ≥ 1 with n / rate ≥ EKF_TARGET_DT − 0.5 / rate, i.e.
+/// n = max(1, ⌈EKF_TARGET_DT · rate − ½⌉), which is max(1, round(0.012 · rate)) except at exact ties
+/// (125, 375, 625 Hz), where the core's `>=` takes the lower count.
+///
+/// Computed as ⌈(24 · rate / 1000 − 1) / 2⌉ so that integer loop rates stay exact in f64.
+pub fn ardupilot_frames_per_prediction(loop_rate_hz: f64) -> u32 {
+    // n ≥ 0.012·rate − 0.5  ⇔  n ≥ (0.024·rate − 1) / 2, with 0.024 = 24/1000 exactly.
+    let n = ((24.0 * loop_rate_hz / 1000.0 - 1.0) / 2.0).ceil();
+    if n.is_finite() && n >= 1.0 { n as u32 } else { 1 }
+}
+
+/// ArduPilot EKF3's prediction interval (s) at main-loop rate `loop_rate_hz` (SCHED_LOOP_RATE):
+/// [`ardupilot_frames_per_prediction`] frames of 1 / rate each.
+pub fn ardupilot_prediction_dt_s(loop_rate_hz: f64) -> f64 {
+    f64::from(ardupilot_frames_per_prediction(loop_rate_hz)) / loop_rate_hz
+}
+
+/// PX4 EKF2's prediction interval (s) for EKF2_PREDICT_US (µs).
+pub fn px4_prediction_dt_s(predict_us: u32) -> f64 {
+    f64::from(predict_us) * 1e-6
+}
 
 /// Why a parameter could not be computed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -150,10 +181,9 @@ impl EkfConfig {
     pub fn prediction_dt_s(&self) -> f64 {
         match self.autopilot {
             Autopilot::Ardupilot => {
-                let rate = self.sched_loop_rate_hz.unwrap_or(ARDUCOPTER_DEFAULT_LOOP_RATE_HZ);
-                (1.0 / rate).max(ARDUPILOT_EKF_TARGET_DT_S)
+                ardupilot_prediction_dt_s(self.sched_loop_rate_hz.unwrap_or(ARDUCOPTER_DEFAULT_LOOP_RATE_HZ))
             }
-            Autopilot::Px4 => f64::from(self.ekf2_predict_us.unwrap_or(PX4_DEFAULT_PREDICT_US)) * 1e-6,
+            Autopilot::Px4 => px4_prediction_dt_s(self.ekf2_predict_us.unwrap_or(PX4_DEFAULT_PREDICT_US)),
         }
     }
 
@@ -165,7 +195,8 @@ impl EkfConfig {
         }
     }
 
-    /// The S_v (m²/s³) that the parameter's default 0.35 m/s² stands for: 0.35² · dt.
+    /// The S_v (m²/s³) that the parameter's default 0.35 m/s² stands for: 0.35² · dt
+    /// (1.53e-3 m²/s³ for ArduCopter at 400 Hz, 1.23e-3 for PX4 at 10 ms).
     pub fn default_s_v_m2s3(&self) -> f64 {
         PARAM_DEFAULT_MPS2 * PARAM_DEFAULT_MPS2 * self.prediction_dt_s()
     }
@@ -236,11 +267,40 @@ pub fn ekf_param(config: &EkfConfig, s_v_m2s3: &[f64]) -> Result<EkfParam, Param
 mod tests {
     use super::*;
 
+    /// Regression: the ArduPilot prediction interval was `max(1/rate, 0.012 s)`, i.e. 12 ms at the
+    /// default 400 Hz, where EKF3 really predicts every 5 frames = 12.5 ms (4 % too small a dt,
+    /// 2 % too large an EK3_ACC_P_NSE). The expected intervals are the frame counts worked out by
+    /// hand from `readIMUData`'s `n · frame ≥ 0.012 − frame / 2`.
     #[test]
-    fn ardupilot_default_is_0_35_at_1_47e_3() {
+    fn ardupilot_dt_is_whole_imu_frames_not_0_012() {
+        for (rate_hz, frames, dt_s) in [
+            (400.0, 5, 0.0125),
+            (300.0, 4, 4.0 / 300.0),
+            (50.0, 1, 0.02),
+            (1000.0, 12, 0.012),
+            (250.0, 3, 0.012),
+            (200.0, 2, 0.01),
+            (20.0, 1, 0.05),
+            // exact tie 0.012 · 375 = 4.5: the core's `>=` stops at 4 frames
+            (375.0, 4, 4.0 / 375.0),
+        ] {
+            assert_eq!(ardupilot_frames_per_prediction(rate_hz), frames, "{rate_hz} Hz");
+            assert!(
+                (ardupilot_prediction_dt_s(rate_hz) - dt_s).abs() < 1e-15,
+                "{rate_hz} Hz"
+            );
+        }
         let c = EkfConfig::defaults_for(Autopilot::Ardupilot);
-        assert_eq!(c.prediction_dt_s(), 0.012);
-        let p = ekf_param(&c, &[1.47e-3, 1.0e-3, 1.2e-3]).unwrap();
+        assert_eq!(c.prediction_dt_s(), 0.0125);
+    }
+
+    #[test]
+    fn ardupilot_default_0_35_stands_for_1_53e_3_at_400_hz() {
+        let c = EkfConfig::defaults_for(Autopilot::Ardupilot);
+        // 0.35² · 0.0125 s
+        let s_v = 0.35 * 0.35 * 0.0125;
+        assert!((c.default_s_v_m2s3() - s_v).abs() < 1e-15);
+        let p = ekf_param(&c, &[s_v, 1.0e-3, 1.2e-3]).unwrap();
         assert!((p.value - 0.35).abs() < 1e-12, "{p:?}");
         assert!(!p.clamped);
         assert_eq!(p.name, "EK3_ACC_P_NSE");

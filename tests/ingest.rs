@@ -641,16 +641,18 @@ fn memory_stays_bounded_on_a_long_stream() {
 
 // ---------------------------------------------------------------- params
 
+/// EKF3 at 400 Hz predicts every 5 IMU frames = 12.5 ms (it was taken as 12 ms before).
 #[test]
-fn ardupilot_at_400_hz_maps_1_47e_3_to_0_35() {
+fn ardupilot_at_400_hz_maps_1_53e_3_to_0_35() {
     let c = EkfConfig {
         sched_loop_rate_hz: Some(400.0),
         ..EkfConfig::defaults_for(Autopilot::Ardupilot)
     };
-    let p = ekf_param(&c, &[1.0e-3, 1.47e-3, 0.5e-3]).unwrap();
+    let s_v = 0.35 * 0.35 * 0.0125;
+    let p = ekf_param(&c, &[1.0e-3, s_v, 0.5e-3]).unwrap();
     assert_eq!(p.name, "EK3_ACC_P_NSE");
-    assert!((p.value - 0.35).abs() < 1e-12 && !p.clamped && p.dt_s == 0.012);
-    // A slow loop (50 Hz) makes dt = 20 ms, longer than EKF_TARGET_DT.
+    assert!((p.value - 0.35).abs() < 1e-12 && !p.clamped && p.dt_s == 0.0125);
+    // A slow loop (50 Hz) makes dt = one frame = 20 ms, longer than EKF_TARGET_DT.
     let c50 = EkfConfig {
         sched_loop_rate_hz: Some(50.0),
         ..c.clone()

@@ -1,0 +1,1074 @@
+//! The whole calibrator session as one sans-IO state machine: messages, ticks and the user's
+//! answers in, [`SessionAction`]s out.
+//!
+//! What it does (issue 8, items 2, 4, 6, 7):
+//! - sends its own HEARTBEAT (MAV_TYPE_GCS by default) at 1 Hz from `own_system_id` /
+//!   `own_component_id`;
+//! - takes as target the first HEARTBEAT whose `autopilot` is ArduPilotMega or PX4 (or only the
+//!   configured one) and learns the autopilot from it ([`SessionAction::Autopilot`]); armed is
+//!   base_mode's MAV_MODE_FLAG_SAFETY_ARMED;
+//! - reads the parameters it needs ([`param_read`](crate::link::param_read)), then asks for the
+//!   streams ([`streams`](crate::link::streams));
+//! - link lost when no HEARTBEAT from the target for `link_timeout_us`: [`SessionAction::LinkQuiet`]
+//!   once (the driver flushes the pipeline), no write starts; it comes back by itself with the
+//!   next HEARTBEAT and keeps everything learned. A write already in flight keeps its tries and
+//!   ends with an outcome like any other;
+//! - a reboot (the vehicle's boot time going back by more than [`REBOOT_BACKSTEP_MS`] in
+//!   SYSTEM_TIME / ATTITUDE / ATTITUDE_QUATERNION) is reported and the streams asked for again;
+//! - write-back: [`write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
+//!   [`SessionAction::SaveOriginal`] (before the first write of a parameter for this vehicle; the
+//!   driver answers with [`Session::on_save_result`]) and then a confirmed PARAM_SET
+//!   ([`param_write`](crate::link::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
+//! - a PARAM_VALUE showing a value nobody here wrote stops writing that parameter for the run.
+
+use std::collections::BTreeMap;
+
+use mavlink::MavHeader;
+use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType};
+use serde::{Deserialize, Serialize};
+
+use crate::link::param_read::{self, ParamReader, ReadConfig, vehicle_prediction_dt_s, writing_blocker};
+use crate::link::param_write::{ParamWrite, WriteConfig, WriteFailure, WriteOutcome};
+use crate::link::state_file::{SavedParams, VehicleKey};
+use crate::link::streams::{StreamRates, StreamStatus, Streams};
+use crate::link::write_guard::{self, BlockReason, GuardConfig, GuardInput, Proposal, Recommendation, WaitReason};
+use crate::link::{param_name, same_f32};
+use crate::params::Autopilot;
+
+/// A boot time going back by more than this (ms) is a reboot, not reordering.
+pub const REBOOT_BACKSTEP_MS: u64 = 2_000;
+/// After a write ends, PARAM_VALUEs with its old or new value are late echoes, not someone else's
+/// change, for this long (µs).
+pub const SETTLE_US: u64 = 3_000_000;
+/// Own HEARTBEAT period (µs).
+pub const HEARTBEAT_PERIOD_US: u64 = 1_000_000;
+
+/// Whether and how recommendations are written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WriteMode {
+    /// Only report (default).
+    #[default]
+    Off,
+    /// Ask before each write ([`SessionAction::Ask`], answered by [`Session::on_user_answer`]).
+    Ask,
+    /// Write by itself.
+    Auto,
+}
+
+/// Everything a session needs, decided before the link opens.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionConfig {
+    /// Our system id (default 255). ≤ 255 by type: the crate sets a non-standard flag above.
+    pub own_system_id: u8,
+    /// Our component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER).
+    pub own_component_id: u8,
+    /// Our HEARTBEAT's type (default MAV_TYPE_GCS; MAV_TYPE_ONBOARD_CONTROLLER on a companion).
+    pub heartbeat_type: MavType,
+    /// Only this (system, component) is the vehicle; `None`: the first autopilot HEARTBEAT.
+    pub target: Option<(u8, u8)>,
+    /// Off (default), Ask or Auto.
+    pub write_mode: WriteMode,
+    /// The write guard's thresholds.
+    pub guard: GuardConfig,
+    /// Write while armed.
+    pub allow_armed: bool,
+    /// Parameters that may be written (default: the accelerometer-noise parameter of either
+    /// autopilot; only the one the vehicle's autopilot has is ever read, so only it can be written).
+    pub allow_list: Vec<String>,
+    /// Stream rates and their checks.
+    pub stream_rates_hz: StreamRates,
+    /// No HEARTBEAT from the target for this long = link lost (µs, default 3 s).
+    pub link_timeout_us: u64,
+    /// Parameter reads' retries.
+    pub read_retry: ReadConfig,
+    /// Parameter writes' retries.
+    pub write_retry: WriteConfig,
+    /// The original values saved by earlier runs (the state file).
+    pub saved: SavedParams,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        Self {
+            own_system_id: 255,
+            own_component_id: 191,
+            heartbeat_type: MavType::MAV_TYPE_GCS,
+            target: None,
+            write_mode: WriteMode::Off,
+            guard: GuardConfig::default(),
+            allow_armed: false,
+            allow_list: vec!["EK3_ACC_P_NSE".to_string(), "EKF2_ACC_NOISE".to_string()],
+            stream_rates_hz: StreamRates::default(),
+            link_timeout_us: 3_000_000,
+            read_retry: ReadConfig::default(),
+            write_retry: WriteConfig::default(),
+            saved: SavedParams::default(),
+        }
+    }
+}
+
+/// What the driver must do.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SessionAction {
+    /// Send this message (in order, never raced against another send).
+    Send(MavMessage),
+    /// Report this event (one JSONL line each with `--log`).
+    Event(SessionEvent),
+    /// Ask the user whether to write `name` = `new` (now `old`); answer with
+    /// [`Session::on_user_answer`].
+    Ask {
+        /// Parameter.
+        name: String,
+        /// Current value.
+        old: f64,
+        /// Value to write.
+        new: f64,
+    },
+    /// Save `name` = `value` as the vehicle's original in the state file, atomically, then call
+    /// [`Session::on_save_result`]; nothing is written before that.
+    SaveOriginal {
+        /// Parameter.
+        name: String,
+        /// The vehicle's value before vrwcal's first write.
+        value: f64,
+    },
+    /// The link went quiet: the driver calls `pipeline.flush()`.
+    LinkQuiet,
+    /// The vehicle's autopilot, learned from its HEARTBEAT: the driver picks the embedded config.
+    Autopilot(Autopilot),
+}
+
+/// Something worth a log line (serde: `{"event": "link_lost", ...}`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum SessionEvent {
+    /// The target's first HEARTBEAT.
+    VehicleFound {
+        /// System id.
+        system_id: u8,
+        /// Component id.
+        component_id: u8,
+        /// Autopilot.
+        autopilot: Autopilot,
+    },
+    /// No HEARTBEAT for the link timeout.
+    LinkLost {
+        /// Time since the last HEARTBEAT (s).
+        silent_s: f64,
+    },
+    /// HEARTBEATs are back.
+    LinkBack {
+        /// How long the link was lost (s).
+        lost_s: f64,
+    },
+    /// The vehicle's boot time went back.
+    Reboot {
+        /// Boot time before (ms).
+        boot_ms_before: u64,
+        /// Boot time after (ms).
+        boot_ms_after: u64,
+    },
+    /// The arming state changed (or was first seen).
+    Armed {
+        /// Armed now.
+        armed: bool,
+    },
+    /// A parameter was read.
+    ParamRead {
+        /// Name.
+        name: String,
+        /// Value.
+        value: f64,
+    },
+    /// A parameter got no answer.
+    ParamMissing {
+        /// Name.
+        name: String,
+        /// Without it writing is off.
+        required: bool,
+    },
+    /// Writing is off for the rest of the run.
+    WritingDisabled {
+        /// Why, and what to do.
+        why: String,
+    },
+    /// SET_MESSAGE_INTERVAL accepted.
+    StreamAccepted {
+        /// Message.
+        message: &'static str,
+        /// Rate (Hz).
+        rate_hz: f64,
+    },
+    /// A stream request refused or unanswered.
+    StreamRefused {
+        /// Message.
+        message: &'static str,
+        /// COMMAND_ACK result, `no_ack`, or why no fallback exists.
+        result: String,
+    },
+    /// Warning: SET_MESSAGE_INTERVAL unsupported, asked with REQUEST_DATA_STREAM instead.
+    StreamFallback {
+        /// Message.
+        message: &'static str,
+        /// The stream group asked for.
+        stream: String,
+        /// Rate (Hz).
+        rate_hz: f64,
+    },
+    /// The autopilot's stream cap is below 4 × the accelerometer filter cutoff.
+    ImuRateLimited {
+        /// 4 × cutoff (Hz).
+        wanted_hz: f64,
+        /// The cap (Hz).
+        cap_hz: f64,
+    },
+    /// A measured rate changed by more than 20 % (or was measured first).
+    RateChange {
+        /// Message measured.
+        message: &'static str,
+        /// Previous measurement (Hz).
+        from_hz: Option<f64>,
+        /// This measurement (Hz).
+        to_hz: f64,
+    },
+    /// A rate fell below the request and was asked for again.
+    RateRerequest {
+        /// Message.
+        message: &'static str,
+        /// Requested (Hz).
+        requested_hz: f64,
+        /// Measured (Hz).
+        measured_hz: f64,
+    },
+    /// A rate stays below the request after every re-request.
+    RateBelowRequest {
+        /// Message.
+        message: &'static str,
+        /// Requested (Hz).
+        requested_hz: f64,
+        /// Measured (Hz).
+        measured_hz: f64,
+    },
+    /// The user was asked.
+    WriteAsked {
+        /// Parameter.
+        name: String,
+        /// Current value.
+        old: f64,
+        /// Proposed value.
+        new: f64,
+    },
+    /// The user said no.
+    WriteDeclined {
+        /// Parameter.
+        name: String,
+        /// Proposed value.
+        new: f64,
+    },
+    /// A PARAM_SET was sent.
+    WriteAttempted {
+        /// Parameter.
+        name: String,
+        /// Value before.
+        old: f64,
+        /// Value sent.
+        new: f64,
+        /// Try number (1-based).
+        attempt: u32,
+    },
+    /// The vehicle echoed the value.
+    WriteConfirmed {
+        /// Parameter.
+        name: String,
+        /// Value before.
+        old: f64,
+        /// Value now.
+        new: f64,
+        /// PARAM_SETs sent.
+        tries: u32,
+    },
+    /// The write was refused or not confirmed; the parameter is not written again in this run.
+    WriteRefused {
+        /// Parameter.
+        name: String,
+        /// Value before.
+        old: f64,
+        /// Value sent.
+        new: f64,
+        /// PARAM_SETs sent.
+        tries: u32,
+        /// What happened.
+        why: WriteFailure,
+    },
+    /// The parameter was changed by someone else; it is not written again in this run.
+    ParamChangedElsewhere {
+        /// Parameter.
+        name: String,
+        /// The value known here.
+        expected: f64,
+        /// The value the vehicle reported.
+        seen: f64,
+    },
+}
+
+/// The link's phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkPhase {
+    /// No target HEARTBEAT yet.
+    Searching,
+    /// HEARTBEATs arrive.
+    Connected,
+    /// No HEARTBEAT for the link timeout.
+    Lost,
+}
+
+/// The link state for the status line: phase, and why the next write waits (`None`: nothing
+/// stops it, it happens at the next tick).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LinkState {
+    /// Searching, connected or lost.
+    pub phase: LinkPhase,
+    /// Why the next write waits.
+    pub waiting: Option<WaitReason>,
+}
+
+/// The target vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct VehicleInfo {
+    /// System id.
+    pub system_id: u8,
+    /// Component id.
+    pub component_id: u8,
+    /// Autopilot.
+    pub autopilot: Autopilot,
+}
+
+/// One write, as the summary lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WriteRecord {
+    /// Parameter.
+    pub name: String,
+    /// Value before.
+    pub old: f64,
+    /// Value sent.
+    pub new: f64,
+    /// PARAM_SETs sent.
+    pub tries: u32,
+    /// The vehicle echoed it.
+    pub confirmed: bool,
+    /// Why not, when not.
+    pub why_not: Option<WriteFailure>,
+}
+
+/// A parameter that is not written again in this run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Refusal {
+    /// Parameter.
+    pub name: String,
+    /// Why.
+    #[serde(flatten)]
+    pub why: BlockReason,
+}
+
+/// What the session learned and did (serde, for the final summary).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SessionReport {
+    /// The target, once found.
+    pub vehicle: Option<VehicleInfo>,
+    /// Link phase and why the next write waits.
+    pub link: LinkState,
+    /// Armed at the last HEARTBEAT.
+    pub armed: Option<bool>,
+    /// The streams: requested and measured rates.
+    pub rates: Vec<StreamStatus>,
+    /// Vehicle parameters read (latest values).
+    pub vehicle_params: BTreeMap<String, f64>,
+    /// Parameters that got no answer.
+    pub missing_params: Vec<String>,
+    /// Why writing is off for the run, if it is.
+    pub writing_disabled: Option<String>,
+    /// Every write.
+    pub writes: Vec<WriteRecord>,
+    /// Parameters not written again in this run, and why.
+    pub refusals: Vec<Refusal>,
+    /// Link losses.
+    pub link_losses: u32,
+    /// Reboots seen.
+    pub reboots: u32,
+    /// Events emitted.
+    pub events: u64,
+}
+
+#[derive(Debug, Clone)]
+struct InFlight {
+    write: ParamWrite,
+}
+
+/// The calibrator session (see the module doc).
+#[derive(Debug, Clone)]
+pub struct Session {
+    config: SessionConfig,
+    vehicle: Option<VehicleInfo>,
+    phase: LinkPhase,
+    last_heartbeat_us: u64,
+    armed: Option<bool>,
+    last_own_heartbeat_us: Option<u64>,
+    boot_ms: Option<u64>,
+    reader: Option<ParamReader>,
+    params_done: bool,
+    params: BTreeMap<String, f64>,
+    missing: Vec<String>,
+    writing_disabled: Option<String>,
+    streams: Option<Streams>,
+    in_flight: Option<InFlight>,
+    pending_save: Option<Proposal>,
+    pending_ask: Option<Proposal>,
+    blocked: BTreeMap<String, BlockReason>,
+    last_write_us: Option<u64>,
+    settling: BTreeMap<String, (f64, f64, u64)>,
+    writes: Vec<WriteRecord>,
+    waiting: Option<WaitReason>,
+    shutting_down: bool,
+    finished: bool,
+    link_losses: u32,
+    reboots: u32,
+    events: u64,
+}
+
+fn autopilot_of(a: MavAutopilot) -> Option<Autopilot> {
+    match a {
+        MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::Ardupilot),
+        MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Autopilot::Px4),
+        _ => None,
+    }
+}
+
+impl Session {
+    /// A session that has seen nothing yet.
+    pub fn new(config: SessionConfig) -> Self {
+        Self {
+            config,
+            vehicle: None,
+            phase: LinkPhase::Searching,
+            last_heartbeat_us: 0,
+            armed: None,
+            last_own_heartbeat_us: None,
+            boot_ms: None,
+            reader: None,
+            params_done: false,
+            params: BTreeMap::new(),
+            missing: Vec::new(),
+            writing_disabled: None,
+            streams: None,
+            in_flight: None,
+            pending_save: None,
+            pending_ask: None,
+            blocked: BTreeMap::new(),
+            last_write_us: None,
+            settling: BTreeMap::new(),
+            writes: Vec::new(),
+            waiting: Some(WaitReason::NoVehicle),
+            shutting_down: false,
+            finished: false,
+            link_losses: 0,
+            reboots: 0,
+            events: 0,
+        }
+    }
+
+    fn emit(&mut self, out: &mut Vec<SessionAction>, event: SessionEvent) {
+        self.events += 1;
+        out.push(SessionAction::Event(event));
+    }
+
+    fn emit_all(&mut self, out: &mut Vec<SessionAction>, events: Vec<SessionEvent>) {
+        for e in events {
+            self.emit(out, e);
+        }
+    }
+
+    fn send_all(out: &mut Vec<SessionAction>, msgs: Vec<MavMessage>) {
+        out.extend(msgs.into_iter().map(SessionAction::Send));
+    }
+
+    fn target(&self) -> Option<(u8, u8)> {
+        self.vehicle.map(|v| (v.system_id, v.component_id))
+    }
+
+    fn from_target(&self, header: &MavHeader) -> bool {
+        self.vehicle
+            .is_some_and(|v| header.system_id == u32::from(v.system_id) && header.component_id == v.component_id)
+    }
+
+    /// One received message (any system; the session picks its target's).
+    pub fn on_message(&mut self, now_us: u64, header: &MavHeader, msg: &MavMessage, out: &mut Vec<SessionAction>) {
+        if header.system_id > 255 {
+            return;
+        }
+        if let MavMessage::HEARTBEAT(hb) = msg {
+            self.on_heartbeat(now_us, header, hb, out);
+        }
+        let Some(vehicle) = self.vehicle else { return };
+        if header.system_id != u32::from(vehicle.system_id) {
+            return;
+        }
+        self.check_reboot(msg, out);
+        if let Some(streams) = &mut self.streams {
+            let (mut msgs, mut events) = (Vec::new(), Vec::new());
+            streams.on_message(now_us, header, msg, &mut msgs, &mut events);
+            Self::send_all(out, msgs);
+            self.emit_all(out, std::mem::take(&mut events));
+        }
+        if !self.from_target(header) {
+            return;
+        }
+        if let Some(fl) = &mut self.in_flight {
+            let is_ours = matches!(msg, MavMessage::PARAM_VALUE(v) if param_name(&v.param_id) == fl.write.name());
+            if let Some(outcome) = fl.write.on_message(header, msg) {
+                self.finish_write(now_us, outcome, out);
+                return;
+            }
+            if is_ours {
+                return;
+            }
+        }
+        if let MavMessage::PARAM_VALUE(v) = msg {
+            if let Some(reader) = &mut self.reader
+                && let Some((name, value)) = reader.on_message(header, msg)
+            {
+                self.params.insert(name.clone(), value);
+                self.emit(out, SessionEvent::ParamRead { name, value });
+                return;
+            }
+            let name = param_name(&v.param_id);
+            let value = param_read::decode_value(vehicle.autopilot, v);
+            self.on_param_value_elsewhere(now_us, name, value, out);
+        }
+    }
+
+    fn on_heartbeat(&mut self, now_us: u64, header: &MavHeader, hb: &HEARTBEAT_DATA, out: &mut Vec<SessionAction>) {
+        let sys = header.system_id as u8;
+        let comp = header.component_id;
+        if self.vehicle.is_none() {
+            let Some(autopilot) = autopilot_of(hb.autopilot) else {
+                return;
+            };
+            if hb.mavtype == MavType::MAV_TYPE_GCS {
+                return;
+            }
+            if let Some(t) = self.config.target
+                && t != (sys, comp)
+            {
+                return;
+            }
+            let v = VehicleInfo {
+                system_id: sys,
+                component_id: comp,
+                autopilot,
+            };
+            self.vehicle = Some(v);
+            self.phase = LinkPhase::Connected;
+            self.last_heartbeat_us = now_us;
+            out.push(SessionAction::Autopilot(autopilot));
+            self.emit(
+                out,
+                SessionEvent::VehicleFound {
+                    system_id: sys,
+                    component_id: comp,
+                    autopilot,
+                },
+            );
+            let mut msgs = Vec::new();
+            let names = param_read::needed_params(autopilot).iter().map(|p| p.name);
+            self.reader = Some(ParamReader::start(
+                now_us,
+                (sys, comp),
+                autopilot,
+                names,
+                self.config.read_retry,
+                &mut msgs,
+            ));
+            Self::send_all(out, msgs);
+        }
+        if !self.from_target(header) {
+            return;
+        }
+        if self.phase == LinkPhase::Lost {
+            let lost_s = now_us.saturating_sub(self.last_heartbeat_us) as f64 * 1e-6;
+            self.phase = LinkPhase::Connected;
+            self.emit(out, SessionEvent::LinkBack { lost_s });
+        }
+        self.last_heartbeat_us = now_us;
+        let armed = hb.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        if self.armed != Some(armed) {
+            self.armed = Some(armed);
+            self.emit(out, SessionEvent::Armed { armed });
+        }
+    }
+
+    fn check_reboot(&mut self, msg: &MavMessage, out: &mut Vec<SessionAction>) {
+        let boot_ms = match msg {
+            MavMessage::SYSTEM_TIME(m) => m.time_boot_ms,
+            MavMessage::ATTITUDE(m) => m.time_boot_ms,
+            MavMessage::ATTITUDE_QUATERNION(m) => m.time_boot_ms,
+            _ => return,
+        };
+        let boot_ms = u64::from(boot_ms);
+        if let Some(before) = self.boot_ms
+            && boot_ms + REBOOT_BACKSTEP_MS < before
+        {
+            self.reboots += 1;
+            self.emit(
+                out,
+                SessionEvent::Reboot {
+                    boot_ms_before: before,
+                    boot_ms_after: boot_ms,
+                },
+            );
+            if let Some(s) = &mut self.streams {
+                s.request_all();
+            }
+            self.boot_ms = Some(boot_ms);
+            return;
+        }
+        self.boot_ms = Some(self.boot_ms.map_or(boot_ms, |b| b.max(boot_ms)));
+    }
+
+    fn on_param_value_elsewhere(&mut self, now_us: u64, name: String, value: f64, out: &mut Vec<SessionAction>) {
+        let Some(&known) = self.params.get(&name) else { return };
+        if same_f32(known, value) {
+            return;
+        }
+        if let Some(&(old, new, until_us)) = self.settling.get(&name)
+            && now_us <= until_us
+            && (same_f32(old, value) || same_f32(new, value))
+        {
+            return;
+        }
+        self.params.insert(name.clone(), value);
+        self.emit(
+            out,
+            SessionEvent::ParamChangedElsewhere {
+                name: name.clone(),
+                expected: known,
+                seen: value,
+            },
+        );
+        if self.config.allow_list.contains(&name) {
+            self.blocked.insert(
+                name,
+                BlockReason::ChangedElsewhere {
+                    expected: known,
+                    seen: value,
+                },
+            );
+        }
+    }
+
+    fn finish_write(&mut self, now_us: u64, outcome: WriteOutcome, out: &mut Vec<SessionAction>) {
+        let Some(InFlight { write, .. }) = self.in_flight.take() else {
+            return;
+        };
+        let (name, old, new, tries) = (write.name().to_string(), write.old(), write.new_value(), write.tries());
+        self.settling.insert(name.clone(), (old, new, now_us + SETTLE_US));
+        match outcome {
+            WriteOutcome::Confirmed { echoed } => {
+                self.params.insert(name.clone(), echoed);
+                self.writes.push(WriteRecord {
+                    name: name.clone(),
+                    old,
+                    new,
+                    tries,
+                    confirmed: true,
+                    why_not: None,
+                });
+                self.emit(out, SessionEvent::WriteConfirmed { name, old, new, tries });
+            }
+            WriteOutcome::Failed(failure) => {
+                if let Some(v) = write.last_echo() {
+                    self.params.insert(name.clone(), v);
+                }
+                self.writes.push(WriteRecord {
+                    name: name.clone(),
+                    old,
+                    new,
+                    tries,
+                    confirmed: false,
+                    why_not: Some(failure.clone()),
+                });
+                self.blocked.insert(
+                    name.clone(),
+                    BlockReason::WriteFailed {
+                        failure: failure.clone(),
+                    },
+                );
+                self.emit(
+                    out,
+                    SessionEvent::WriteRefused {
+                        name,
+                        old,
+                        new,
+                        tries,
+                        why: failure,
+                    },
+                );
+            }
+        }
+        if self.shutting_down {
+            self.finished = true;
+        }
+    }
+
+    /// Time passing (every ~100 ms, and whenever the estimate changes): own HEARTBEAT, link
+    /// liveness, retries, rate checks, and the write decision for `recommendation` (the pipeline
+    /// summary's; `None` = nothing to write).
+    pub fn on_tick(&mut self, now_us: u64, recommendation: Option<&Recommendation>, out: &mut Vec<SessionAction>) {
+        if self
+            .last_own_heartbeat_us
+            .is_none_or(|t| now_us.saturating_sub(t) >= HEARTBEAT_PERIOD_US)
+        {
+            self.last_own_heartbeat_us = Some(now_us);
+            out.push(SessionAction::Send(self.own_heartbeat()));
+        }
+        if self.vehicle.is_none() {
+            self.waiting = Some(WaitReason::NoVehicle);
+            return;
+        }
+        if self.phase == LinkPhase::Connected
+            && now_us.saturating_sub(self.last_heartbeat_us) > self.config.link_timeout_us
+        {
+            self.phase = LinkPhase::Lost;
+            self.link_losses += 1;
+            let silent_s = now_us.saturating_sub(self.last_heartbeat_us) as f64 * 1e-6;
+            out.push(SessionAction::LinkQuiet);
+            self.emit(out, SessionEvent::LinkLost { silent_s });
+        }
+        self.tick_reader(now_us, out);
+        if let Some(streams) = &mut self.streams {
+            let (mut msgs, mut events) = (Vec::new(), Vec::new());
+            streams.on_tick(now_us, self.phase == LinkPhase::Connected, &mut msgs, &mut events);
+            Self::send_all(out, msgs);
+            self.emit_all(out, events);
+        }
+        if let Some(fl) = &mut self.in_flight {
+            let mut msgs = Vec::new();
+            let before = fl.write.tries();
+            let outcome = fl.write.on_tick(now_us, &mut msgs);
+            let (name, old, new, attempt) = (
+                fl.write.name().to_string(),
+                fl.write.old(),
+                fl.write.new_value(),
+                fl.write.tries(),
+            );
+            Self::send_all(out, msgs);
+            if attempt > before {
+                self.emit(
+                    out,
+                    SessionEvent::WriteAttempted {
+                        name,
+                        old,
+                        new,
+                        attempt,
+                    },
+                );
+            }
+            if let Some(o) = outcome {
+                self.finish_write(now_us, o, out);
+            }
+        }
+        match self.decide(now_us, recommendation) {
+            Ok(p) => {
+                self.waiting = None;
+                match self.config.write_mode {
+                    WriteMode::Auto => self.begin_write(now_us, p, out),
+                    WriteMode::Ask => {
+                        self.emit(
+                            out,
+                            SessionEvent::WriteAsked {
+                                name: p.name.clone(),
+                                old: p.old,
+                                new: p.new,
+                            },
+                        );
+                        out.push(SessionAction::Ask {
+                            name: p.name.clone(),
+                            old: p.old,
+                            new: p.new,
+                        });
+                        self.pending_ask = Some(p);
+                        self.waiting = Some(WaitReason::AwaitingAnswer);
+                    }
+                    WriteMode::Off => self.waiting = Some(WaitReason::WriteOff),
+                }
+            }
+            Err(w) => self.waiting = Some(w),
+        }
+    }
+
+    fn tick_reader(&mut self, now_us: u64, out: &mut Vec<SessionAction>) {
+        let Some(vehicle) = self.vehicle else { return };
+        let Some(reader) = &mut self.reader else { return };
+        if self.params_done {
+            return;
+        }
+        let mut msgs = Vec::new();
+        let missing = reader.on_tick(now_us, &mut msgs);
+        let done = reader.is_done();
+        Self::send_all(out, msgs);
+        for name in missing {
+            let required = param_read::needed_params(vehicle.autopilot)
+                .iter()
+                .any(|p| p.required && p.name == name);
+            self.missing.push(name.clone());
+            self.emit(out, SessionEvent::ParamMissing { name, required });
+        }
+        if !done {
+            return;
+        }
+        self.params_done = true;
+        if let Some(why) = writing_blocker(vehicle.autopilot, &self.params, &self.missing) {
+            self.disable_writing(why, out);
+        }
+        let mut events = Vec::new();
+        let mut streams = Streams::new(
+            (vehicle.system_id, vehicle.component_id),
+            vehicle.autopilot,
+            &self.config.stream_rates_hz,
+            &self.params,
+            &mut events,
+        );
+        self.emit_all(out, events);
+        let (mut msgs, mut events) = (Vec::new(), Vec::new());
+        streams.on_tick(now_us, self.phase == LinkPhase::Connected, &mut msgs, &mut events);
+        Self::send_all(out, msgs);
+        self.emit_all(out, events);
+        self.streams = Some(streams);
+    }
+
+    fn disable_writing(&mut self, why: String, out: &mut Vec<SessionAction>) {
+        if self.writing_disabled.is_none() {
+            self.writing_disabled = Some(why.clone());
+            self.emit(out, SessionEvent::WritingDisabled { why });
+        }
+    }
+
+    fn own_heartbeat(&self) -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: self.config.heartbeat_type,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    /// Session-level reasons first, then the pure guard.
+    fn decide(&self, now_us: u64, recommendation: Option<&Recommendation>) -> Result<Proposal, WaitReason> {
+        let vehicle = self.vehicle.ok_or(WaitReason::NoVehicle)?;
+        if self.shutting_down {
+            return Err(WaitReason::ShuttingDown);
+        }
+        if self.phase == LinkPhase::Lost {
+            return Err(WaitReason::LinkLost);
+        }
+        if !self.params_done {
+            return Err(WaitReason::ReadingParams);
+        }
+        if let Some(why) = &self.writing_disabled {
+            return Err(WaitReason::WritingDisabled { why: why.clone() });
+        }
+        if self.in_flight.is_some() {
+            return Err(WaitReason::WriteInProgress);
+        }
+        if self.pending_save.is_some() {
+            return Err(WaitReason::SavingOriginal);
+        }
+        if self.pending_ask.is_some() {
+            return Err(WaitReason::AwaitingAnswer);
+        }
+        let name = recommendation.map(|r| r.name.as_str()).unwrap_or_default();
+        write_guard::decide(
+            &self.config.guard,
+            &GuardInput {
+                recommendation,
+                current: self.params.get(name).copied(),
+                vehicle_dt_s: vehicle_prediction_dt_s(vehicle.autopilot, &self.params),
+                armed: self.armed,
+                allow_armed: self.config.allow_armed,
+                allow_list: &self.config.allow_list,
+                blocked: self.blocked.get(name),
+                last_write_us: self.last_write_us,
+                now_us,
+            },
+        )
+    }
+
+    fn vehicle_key(&self) -> Option<VehicleKey> {
+        self.vehicle.map(|v| VehicleKey {
+            system_id: v.system_id,
+            autopilot: v.autopilot,
+        })
+    }
+
+    /// Saves the original first (unless an earlier run saved it), then writes.
+    fn begin_write(&mut self, now_us: u64, p: Proposal, out: &mut Vec<SessionAction>) {
+        let Some(key) = self.vehicle_key() else { return };
+        if self.config.saved.original(&key, &p.name).is_some() {
+            self.start_write(now_us, p, out);
+        } else {
+            out.push(SessionAction::SaveOriginal {
+                name: p.name.clone(),
+                value: p.old,
+            });
+            self.pending_save = Some(p);
+            self.waiting = Some(WaitReason::SavingOriginal);
+        }
+    }
+
+    fn start_write(&mut self, now_us: u64, p: Proposal, out: &mut Vec<SessionAction>) {
+        let Some(target) = self.target() else { return };
+        let mut msgs = Vec::new();
+        let write = ParamWrite::start(
+            now_us,
+            target,
+            &p.name,
+            p.old,
+            p.new,
+            self.config.write_retry,
+            &mut msgs,
+        );
+        self.last_write_us = Some(now_us);
+        Self::send_all(out, msgs);
+        self.emit(
+            out,
+            SessionEvent::WriteAttempted {
+                name: p.name.clone(),
+                old: p.old,
+                new: write.new_value(),
+                attempt: 1,
+            },
+        );
+        self.in_flight = Some(InFlight { write });
+        self.waiting = Some(WaitReason::WriteInProgress);
+    }
+
+    /// The driver's answer to [`SessionAction::SaveOriginal`]: `Ok` once the state file holds
+    /// the value (the write then starts), `Err(message)` when it could not be written (writing is
+    /// then off for the run: nothing is written without a saved original).
+    pub fn on_save_result(&mut self, now_us: u64, result: Result<(), String>, out: &mut Vec<SessionAction>) {
+        let Some(p) = self.pending_save.take() else { return };
+        match result {
+            Ok(()) => {
+                if let Some(key) = self.vehicle_key() {
+                    self.config.saved.insert(&key, &p.name, p.old);
+                }
+                if self.shutting_down || self.phase != LinkPhase::Connected {
+                    return;
+                }
+                self.start_write(now_us, p, out);
+            }
+            Err(e) => self.disable_writing(
+                format!("the state file could not be written ({e}); nothing is written without the original saved"),
+                out,
+            ),
+        }
+    }
+
+    /// The user's answer to [`SessionAction::Ask`]. A yes starts the write if nothing changed
+    /// meanwhile (link, arming, blocks); a no waits for the write interval before asking again.
+    pub fn on_user_answer(&mut self, now_us: u64, approved: bool, out: &mut Vec<SessionAction>) {
+        let Some(p) = self.pending_ask.take() else { return };
+        if !approved {
+            self.last_write_us = Some(now_us);
+            self.emit(
+                out,
+                SessionEvent::WriteDeclined {
+                    name: p.name,
+                    new: p.new,
+                },
+            );
+            return;
+        }
+        let still_ok = !self.shutting_down
+            && self.phase == LinkPhase::Connected
+            && self.writing_disabled.is_none()
+            && self.in_flight.is_none()
+            && !self.blocked.contains_key(&p.name)
+            && (self.config.allow_armed || self.armed == Some(false))
+            && self.params.get(&p.name).is_some_and(|&v| same_f32(v, p.old));
+        if still_ok {
+            self.begin_write(now_us, p, out);
+        }
+    }
+
+    /// Ctrl-C or the end of `--duration`. The first call stops new writes and drops a pending
+    /// question or save; a write in flight is left to finish (keep feeding messages and ticks until
+    /// [`Session::is_finished`]). A second call abandons it: it is reported as unconfirmed with
+    /// what the vehicle echoed last.
+    pub fn on_shutdown(&mut self, now_us: u64, out: &mut Vec<SessionAction>) {
+        let second = self.shutting_down;
+        self.shutting_down = true;
+        self.pending_ask = None;
+        self.pending_save = None;
+        self.waiting = Some(WaitReason::ShuttingDown);
+        match &self.in_flight {
+            None => self.finished = true,
+            Some(fl) if second => {
+                let outcome = fl.write.abandon();
+                self.finish_write(now_us, outcome, out);
+            }
+            Some(_) => {}
+        }
+    }
+
+    /// True once [`Session::on_shutdown`] was called and no write is in flight.
+    pub fn is_finished(&self) -> bool {
+        self.finished
+    }
+
+    /// Link phase and why the next write waits.
+    pub fn state(&self) -> LinkState {
+        LinkState {
+            phase: self.phase,
+            waiting: self.waiting.clone(),
+        }
+    }
+
+    /// The target vehicle, once found.
+    pub fn vehicle(&self) -> Option<VehicleInfo> {
+        self.vehicle
+    }
+
+    /// The original values known (the state file's content plus what this run saved).
+    pub fn saved(&self) -> &SavedParams {
+        &self.config.saved
+    }
+
+    /// What the session learned and did.
+    pub fn report(&self) -> SessionReport {
+        SessionReport {
+            vehicle: self.vehicle,
+            link: self.state(),
+            armed: self.armed,
+            rates: self.streams.as_ref().map(Streams::status).unwrap_or_default(),
+            vehicle_params: self.params.clone(),
+            missing_params: self.missing.clone(),
+            writing_disabled: self.writing_disabled.clone(),
+            writes: self.writes.clone(),
+            refusals: self
+                .blocked
+                .iter()
+                .map(|(name, why)| Refusal {
+                    name: name.clone(),
+                    why: why.clone(),
+                })
+                .collect(),
+            link_losses: self.link_losses,
+            reboots: self.reboots,
+            events: self.events,
+        }
+    }
+}
