@@ -199,7 +199,7 @@ impl ParamWrite {
         self.last_echo
     }
 
-    fn from_target(&self, header: &MavHeader) -> bool {
+    fn is_from_target(&self, header: &MavHeader) -> bool {
         header.system_id == u32::from(self.target_system)
             && (self.target_component == 0 || header.component_id == self.target_component)
     }
@@ -214,7 +214,7 @@ impl ParamWrite {
 
     /// A received message; `Some` when it ends the write.
     pub fn on_message(&mut self, header: &MavHeader, msg: &MavMessage) -> Option<WriteOutcome> {
-        if !self.from_target(header) {
+        if !self.is_from_target(header) {
             return None;
         }
         match msg {
@@ -237,8 +237,8 @@ impl ParamWrite {
                 let bytes: &[u8; 50] = &s.text;
                 let len = bytes.iter().position(|&b| b == 0).unwrap_or(50);
                 let text = String::from_utf8_lossy(&bytes[..len]).into_owned();
-                (text.contains("[pm]") || text.contains(&self.name))
-                    .then(|| WriteOutcome::Failed(WriteFailure::StatusText { text }))
+                let refusal = text.contains("[pm]") || text.contains(&self.name);
+                refusal.then_some(WriteOutcome::Failed(WriteFailure::StatusText { text }))
             }
             _ => None,
         }

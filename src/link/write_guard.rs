@@ -275,7 +275,7 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
     let name = rec.name.clone();
-    if !input.allow_list.iter().any(|n| *n == rec.name) {
+    if !input.allow_list.contains(&rec.name) {
         return Err(WaitReason::NotAllowed { name });
     }
     if let Some(why) = input.blocked {
@@ -288,7 +288,8 @@ pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, 
         return Err(WaitReason::CurrentUnusable { name, value: old });
     }
     if let Some(vehicle_dt_s) = input.vehicle_dt_s
-        && !((rec.dt_s - vehicle_dt_s).abs() <= config.max_dt_mismatch * vehicle_dt_s)
+        && let mismatch_s = (rec.dt_s - vehicle_dt_s).abs()
+        && (mismatch_s.is_nan() || mismatch_s > config.max_dt_mismatch * vehicle_dt_s)
     {
         return Err(WaitReason::DtMismatch {
             recommendation_dt_s: rec.dt_s,
@@ -296,7 +297,7 @@ pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, 
         });
     }
     let rel_change = (rec.value - old).abs() / old;
-    if !(rel_change > config.min_rel_change) {
+    if rel_change.is_nan() || rel_change <= config.min_rel_change {
         return Err(WaitReason::ChangeTooSmall {
             rel_change,
             min_rel_change: config.min_rel_change,
