@@ -171,14 +171,15 @@ fn assert_sigma_near_the_bound(summary: &Value, tlog: &Path, what: &str) {
     }
 }
 
-/// `params` is √(max S_v / dt) at ArduPilot's 12 ms, clamped to [0.01, 1].
+/// `params` is √(max S_v / dt) at ArduPilot EKF3's dt, clamped to [0.01, 1]: 5 IMU frames at the
+/// default 400 Hz loop = 12.5 ms (not EKF_TARGET_DT's 12 ms).
 fn assert_params_follow(summary: &Value) {
     let s_max = AXES
         .iter()
         .map(|a| summary["s_v"][a].as_f64().unwrap())
         .fold(0.0, f64::max);
     let p = &summary["params"];
-    let unclamped = (s_max / 0.012).sqrt();
+    let unclamped = (s_max / 0.0125).sqrt();
     assert_eq!(p["name"], "EK3_ACC_P_NSE");
     assert!(
         (p["unclamped"].as_f64().unwrap() - unclamped).abs() < 1e-12 * unclamped.max(1.0),
