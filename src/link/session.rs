@@ -12,7 +12,8 @@
 //! - link lost when no HEARTBEAT from the target for `link_timeout_us`: [`SessionAction::LinkQuiet`]
 //!   once (the driver flushes the pipeline), no write starts; it comes back by itself with the
 //!   next HEARTBEAT and keeps everything learned. A write already in flight keeps its tries and
-//!   ends with an outcome like any other;
+//!   ends with an outcome like any other; unanswered parameter reads and stream requests wait
+//!   for the link instead of timing out;
 //! - a reboot (the vehicle's boot time going back by more than [`REBOOT_BACKSTEP_MS`] in
 //!   SYSTEM_TIME / ATTITUDE / ATTITUDE_QUATERNION) is reported and the streams asked for again;
 //! - write-back: [`write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
@@ -42,6 +43,10 @@ pub const REBOOT_BACKSTEP_MS: u64 = 2_000;
 pub const SETTLE_US: u64 = 3_000_000;
 /// Own HEARTBEAT period (µs).
 pub const HEARTBEAT_PERIOD_US: u64 = 1_000_000;
+/// Parameter reads and stream commands count their timeouts only while the target's last
+/// HEARTBEAT is younger than this (µs): a vehicle that went silent has not refused anything, and
+/// the link timeout (seconds) would come too late to tell.
+pub const FRESH_HEARTBEAT_US: u64 = 1_500_000;
 
 /// Whether and how recommendations are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -60,6 +65,7 @@ pub enum WriteMode {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionConfig {
     /// Our system id (default 255). ≤ 255 by type: the crate sets a non-standard flag above.
+    /// The driver sends with [`Session::own_header`].
     pub own_system_id: u8,
     /// Our component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER).
     pub own_component_id: u8,
@@ -745,10 +751,16 @@ impl Session {
             out.push(SessionAction::LinkQuiet);
             self.emit(out, SessionEvent::LinkLost { silent_s });
         }
-        self.tick_reader(now_us, out);
+        // While the vehicle is silent, unanswered reads and commands are not counted as refused:
+        // they resume when it is back.
+        let fresh =
+            self.phase == LinkPhase::Connected && now_us.saturating_sub(self.last_heartbeat_us) < FRESH_HEARTBEAT_US;
+        if fresh {
+            self.tick_reader(now_us, out);
+        }
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
-            streams.on_tick(now_us, self.phase == LinkPhase::Connected, &mut msgs, &mut events);
+            streams.on_tick(now_us, fresh, &mut msgs, &mut events);
             Self::send_all(out, msgs);
             self.emit_all(out, events);
         }
@@ -1037,6 +1049,16 @@ impl Session {
         }
     }
 
+    /// The header the driver sends every message of this session with (own system and component
+    /// ids; the connection fills in the sequence number).
+    pub fn own_header(&self) -> MavHeader {
+        MavHeader {
+            system_id: u32::from(self.config.own_system_id),
+            component_id: self.config.own_component_id,
+            sequence: 0,
+        }
+    }
+
     /// The target vehicle, once found.
     pub fn vehicle(&self) -> Option<VehicleInfo> {
         self.vehicle
@@ -1142,8 +1164,11 @@ mod tests {
             }
         }
 
-        /// The vehicle answers every PARAM_REQUEST_READ in `out[from..]`.
+        /// The vehicle answers every PARAM_REQUEST_READ in `out[from..]` (unless it is silent).
         fn answer_reads(&mut self, from: usize) {
+            if !self.heartbeats {
+                return;
+            }
             let reads: Vec<String> = self.out[from..]
                 .iter()
                 .filter_map(|a| match a {
@@ -1477,6 +1502,33 @@ mod tests {
             .count();
         assert_eq!(reads, 7);
         assert_eq!(rig.s.report().link_losses, 1);
+    }
+
+    #[test]
+    fn link_lost_during_the_parameter_read_does_not_make_them_missing() {
+        let mut rig = Rig::new(auto_config());
+        rig.heartbeats = false;
+        // found, but the vehicle goes silent before any parameter answer
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        rig.run(1200, None);
+        // the first read and at most one retry inside the fresh-heartbeat time, then none
+        let reads = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_REQUEST_READ(r)) if param_name(&r.param_id) == "EK3_ACC_P_NSE"))
+            .count();
+        assert_eq!(reads, 2);
+        assert_eq!(rig.s.state().phase, LinkPhase::Lost);
+        assert!(rig.s.report().missing_params.is_empty());
+        rig.heartbeats = true;
+        rig.run(30, Some(&rec(0.5)));
+        assert!(
+            rig.s.report().missing_params.is_empty(),
+            "{:?}",
+            rig.s.report().missing_params
+        );
+        assert_eq!(rig.s.report().vehicle_params.len(), 7);
+        assert!(!rig.param_sets().is_empty());
     }
 
     #[test]

@@ -214,6 +214,10 @@ pub fn save_atomic(path: &Path, saved: &SavedParams) -> Result<(), StateFileErro
 /// Settings of a revert.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RevertConfig {
+    /// Our system id (default 255); the driver sends with [`RevertSession::own_header`].
+    pub own_system_id: u8,
+    /// Our component id (default 191).
+    pub own_component_id: u8,
     /// Only this (system, component) is the vehicle; `None`: the first autopilot HEARTBEAT.
     pub target: Option<(u8, u8)>,
     /// Our HEARTBEAT's type.
@@ -225,6 +229,8 @@ pub struct RevertConfig {
 impl Default for RevertConfig {
     fn default() -> Self {
         Self {
+            own_system_id: 255,
+            own_component_id: 191,
             target: None,
             heartbeat_type: MavType::MAV_TYPE_GCS,
             write_retry: WriteConfig::default(),
@@ -444,6 +450,15 @@ impl RevertSession {
         });
     }
 
+    /// The header to send with (own ids; the connection fills in the sequence number).
+    pub fn own_header(&self) -> MavHeader {
+        MavHeader {
+            system_id: u32::from(self.config.own_system_id),
+            component_id: self.config.own_component_id,
+            sequence: 0,
+        }
+    }
+
     /// Every saved value restored or failed (or nothing to restore for the vehicle found).
     pub fn is_done(&self) -> bool {
         self.done
@@ -509,6 +524,36 @@ mod tests {
         assert_eq!(names.len(), 1);
         fs::write(&path, "{ not json").unwrap();
         assert!(matches!(load(&path), Err(StateFileError::Parse { .. })));
+    }
+
+    #[test]
+    fn default_path_is_in_the_user_data_directory() {
+        let p = default_path().unwrap();
+        assert!(p.ends_with("vrwcal/state.json"), "{}", p.display());
+        assert_eq!(p.parent().unwrap().parent(), dirs::data_dir().as_deref());
+    }
+
+    #[test]
+    fn nothing_saved_for_the_vehicle_is_done_at_once_and_confirmed() {
+        let mut s = SavedParams::default();
+        s.insert(
+            &VehicleKey {
+                system_id: 2,
+                autopilot: Autopilot::Ardupilot,
+            },
+            "EK3_ACC_P_NSE",
+            0.35,
+        );
+        let mut r = RevertSession::new(RevertConfig::default(), s);
+        let mut out = Vec::new();
+        r.on_message(
+            0,
+            &hdr(1, 1),
+            &heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false),
+            &mut out,
+        );
+        assert!(r.is_done() && r.report().all_confirmed && r.report().restores.is_empty());
+        assert!(sends(&out).is_empty());
     }
 
     fn sends(out: &[SessionAction]) -> Vec<(String, f32)> {

@@ -470,9 +470,14 @@ impl Streams {
     }
 
     /// Time passing: sends the next request, resends an unacknowledged one, and at the end of
-    /// every measurement window checks the rates (only while `link_ok`: during a link loss every
-    /// rate is zero and asking again is pointless).
+    /// every measurement window checks the rates. Nothing happens while not `link_ok`: during a
+    /// link loss every rate is zero and every command unanswered.
     pub fn on_tick(&mut self, now_us: u64, link_ok: bool, out: &mut Vec<MavMessage>, events: &mut Vec<SessionEvent>) {
+        if !link_ok {
+            // Commands sent into a lost link would only use up their tries.
+            self.check_rates(now_us, false, events);
+            return;
+        }
         if let Some(i) = self.in_flight
             && now_us.saturating_sub(self.streams[i].sent_us) >= self.config.ack_timeout_us
         {
