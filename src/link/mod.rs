@@ -14,9 +14,20 @@
 //! - [`write_guard`]: the pure decision whether a recommended value may be written now, and why not.
 //! - [`param_write`]: one confirmed PARAM_SET (matched echo, 3 tries, refusals).
 //! - [`state_file`]: the original values saved before the first write (atomic JSON file) and
-//!   [`RevertSession`](state_file::RevertSession), which restores them.
+//!   [`RevertSession`], which restores them.
 //!
 //! MAVLink types come from `mavlink::dialects::ardupilotmega` (it includes `common.xml`).
+//!
+//! # Driving a session
+//! One task owns `recv`; for every message: `pipeline.push_message(..)` and
+//! [`Session::on_message`]. Every ~100 ms (and when the estimate changes):
+//! [`Session::on_tick`] with `pipeline.summary().recommendation`. Then carry out the actions in
+//! order: `Send` with [`Session::own_header`] (one sender, never raced), `Event` to the log,
+//! `SaveOriginal` → [`state_file::save_atomic`] → [`Session::on_save_result`], `Ask` → the
+//! terminal → [`Session::on_user_answer`], `LinkQuiet` → `pipeline.flush()`, `Autopilot` → the
+//! embedded configuration. At the end: [`Session::on_shutdown`], keep feeding until
+//! [`Session::is_finished`] (at most the write's remaining tries, ~3 s) or call it again to
+//! abandon; then [`Session::report`].
 
 pub mod param_read;
 pub mod param_write;

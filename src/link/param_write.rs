@@ -3,8 +3,8 @@
 //!
 //! The protocol as MAVProxy and QGroundControl run it (domain notes, "Parameter protocol in
 //! practice"):
-//! - PARAM_SET with `param_type` REAL32 always: PX4 refuses a float set with another type ("[pm]
-//!   param types mismatch"); ArduPilot ignores the field.
+//! - PARAM_SET with `param_type` REAL32 always: PX4 refuses a float set with another type
+//!   (`[pm] param types mismatch`); ArduPilot ignores the field.
 //! - The vehicle answers with PARAM_VALUE carrying the value now in force (ArduPilot with
 //!   `param_index` 65535), so the echo is matched by name and value, float32-rounded
 //!   ([`same_f32`]), and only from the target system and component.
@@ -13,7 +13,7 @@
 //! - Up to [`WriteConfig::tries`] PARAM_SETs, [`WriteConfig::retry_interval_us`] apart; after the
 //!   last one has waited its interval, silence or a non-matching echo ends the write.
 //! - PARAM_ERROR (common.xml) or a STATUSTEXT refusal at warning severity or worse that names the
-//!   parameter or comes from PX4's parameter manager ("[pm] ...") ends it at once, without retry.
+//!   parameter or comes from PX4's parameter manager (`[pm] ...`) ends it at once, without retry.
 //!
 //! Whatever the outcome, the session does not write that parameter again in this run.
 

@@ -7,8 +7,8 @@
 //! - takes as target the first HEARTBEAT whose `autopilot` is ArduPilotMega or PX4 (or only the
 //!   configured one) and learns the autopilot from it ([`SessionAction::Autopilot`]); armed is
 //!   base_mode's MAV_MODE_FLAG_SAFETY_ARMED;
-//! - reads the parameters it needs ([`param_read`](crate::link::param_read)), then asks for the
-//!   streams ([`streams`](crate::link::streams));
+//! - reads the parameters it needs ([`param_read`]), then asks for the
+//!   streams ([`streams`](super::streams));
 //! - link lost when no HEARTBEAT from the target for `link_timeout_us`: [`SessionAction::LinkQuiet`]
 //!   once (the driver flushes the pipeline), no write starts; it comes back by itself with the
 //!   next HEARTBEAT and keeps everything learned. A write already in flight keeps its tries and
@@ -19,7 +19,7 @@
 //! - write-back: [`write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
 //!   [`SessionAction::SaveOriginal`] (before the first write of a parameter for this vehicle; the
 //!   driver answers with [`Session::on_save_result`]) and then a confirmed PARAM_SET
-//!   ([`param_write`](crate::link::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
+//!   ([`param_write`](super::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
 //! - a PARAM_VALUE showing a value nobody here wrote stops writing that parameter for the run.
 
 use std::collections::BTreeMap;
@@ -338,6 +338,22 @@ pub struct LinkState {
     pub phase: LinkPhase,
     /// Why the next write waits.
     pub waiting: Option<WaitReason>,
+}
+
+impl std::fmt::Display for LinkState {
+    /// `connected, waiting: armed` / `lost` / `searching` / `connected, ready to write`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let phase = match self.phase {
+            LinkPhase::Searching => "searching",
+            LinkPhase::Connected => "connected",
+            LinkPhase::Lost => "lost",
+        };
+        match (&self.waiting, self.phase) {
+            (_, LinkPhase::Searching | LinkPhase::Lost) => write!(f, "{phase}"),
+            (Some(w), _) => write!(f, "{phase}, {w}"),
+            (None, _) => write!(f, "{phase}, ready to write"),
+        }
+    }
 }
 
 /// The target vehicle.
@@ -901,7 +917,7 @@ impl Session {
         if self.pending_ask.is_some() {
             return Err(WaitReason::AwaitingAnswer);
         }
-        let name = recommendation.map(|r| r.name.as_str()).unwrap_or_default();
+        let name = recommendation.map(|r| r.name).unwrap_or_default();
         write_guard::decide(
             &self.config.guard,
             &GuardInput {
@@ -1705,5 +1721,10 @@ mod tests {
         assert!(v["vehicle_params"]["SCHED_LOOP_RATE"].as_f64() == Some(400.0));
         let e = serde_json::to_value(SessionEvent::LinkLost { silent_s: 3.1 }).unwrap();
         assert_eq!(e["event"], "link_lost");
+        let st = LinkState {
+            phase: LinkPhase::Connected,
+            waiting: Some(WaitReason::Armed),
+        };
+        assert_eq!(st.to_string(), "connected, waiting: armed");
     }
 }

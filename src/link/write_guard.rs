@@ -18,13 +18,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::param_write::WriteFailure;
 
-/// The value the pipeline would write (`crate::report::Recommendation`).
+/// The value the pipeline would write: the same fields as `crate::report::Recommendation`.
 ///
-/// Defined here until `crate::report` lands on main; then this becomes a re-export of it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Defined here until `crate::report` builds on main; then this becomes
+/// `pub use crate::report::Recommendation;` with no other change.
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Recommendation {
     /// Parameter name (EK3_ACC_P_NSE or EKF2_ACC_NOISE).
-    pub name: String,
+    pub name: &'static str,
     /// The value √(S_v / dt) (m/s²), inside the autopilot's range without clamping.
     pub value: f64,
     /// The EKF prediction interval the value was computed for (s).
@@ -274,8 +275,8 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 /// transient, so the reason shown is the one to fix first.
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
-    let name = rec.name.clone();
-    if !input.allow_list.contains(&rec.name) {
+    let name = rec.name.to_string();
+    if !input.allow_list.iter().any(|n| n == rec.name) {
         return Err(WaitReason::NotAllowed { name });
     }
     if let Some(why) = input.blocked {
