@@ -1134,7 +1134,7 @@ mod tests {
 
     fn rec(value: f64) -> Recommendation {
         Recommendation {
-            name: "EK3_ACC_P_NSE".into(),
+            name: "EK3_ACC_P_NSE",
             value,
             dt_s: 0.0125,
             s_v_m2s3: value * value * 0.0125,

@@ -331,7 +331,7 @@ mod tests {
 
     fn rec(value: f64) -> Recommendation {
         Recommendation {
-            name: "EK3_ACC_P_NSE".into(),
+            name: "EK3_ACC_P_NSE",
             value,
             dt_s: 0.0125,
             s_v_m2s3: value * value * 0.0125,
@@ -380,7 +380,7 @@ mod tests {
     #[test]
     fn parameter_off_the_allow_list_is_never_written() {
         let r = Recommendation {
-            name: "EK3_GYRO_P_NSE".into(),
+            name: "EK3_GYRO_P_NSE",
             ..rec(0.5)
         };
         let a = allow();
