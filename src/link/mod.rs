@@ -37,7 +37,8 @@ pub mod streams;
 pub mod write_guard;
 
 pub use session::{
-    LinkPhase, LinkState, Session, SessionAction, SessionConfig, SessionEvent, SessionReport, WriteMode,
+    LinkConfigError, LinkPhase, LinkState, Session, SessionAction, SessionConfig, SessionEvent, SessionReport,
+    WriteMode,
 };
 pub use state_file::{RevertSession, SavedParams};
 pub use streams::StreamRates;

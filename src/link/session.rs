@@ -114,6 +114,78 @@ impl Default for SessionConfig {
     }
 }
 
+/// A session setting that cannot work, found before the link opens.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LinkConfigError {
+    /// A setting is out of range.
+    #[error("{field} {problem}")]
+    Bad {
+        /// The setting.
+        field: &'static str,
+        /// What is wrong and what to give instead.
+        problem: String,
+    },
+}
+
+impl SessionConfig {
+    /// Checks every setting; the error names it and says what to give.
+    pub fn check(&self) -> Result<(), LinkConfigError> {
+        let bad = |field, problem: String| Err(LinkConfigError::Bad { field, problem });
+        if let Err(problem) = self.guard.check() {
+            return bad("guard", problem);
+        }
+        if self.link_timeout_us < 2 * HEARTBEAT_PERIOD_US {
+            return bad(
+                "link_timeout",
+                format!(
+                    "is {} s; give at least 2 s (HEARTBEATs come once a second)",
+                    self.link_timeout_us as f64 * 1e-6
+                ),
+            );
+        }
+        let r = &self.stream_rates_hz;
+        for (field, hz) in [
+            ("stream_rates.imu_hz", r.imu_hz),
+            ("stream_rates.attitude_hz", r.attitude_hz),
+            ("stream_rates.gps_hz", r.gps_hz),
+            ("stream_rates.ext_sys_state_hz", r.ext_sys_state_hz),
+        ] {
+            if !(hz.is_finite() && (0.0..=2000.0).contains(&hz)) {
+                return bad(
+                    field,
+                    format!("is {hz}; give a rate in Hz between 0 (not asked for) and 2000"),
+                );
+            }
+        }
+        if !(r.low_fraction > 0.0 && r.low_fraction <= 1.0) {
+            return bad(
+                "stream_rates.low_fraction",
+                format!("is {}; give a fraction in (0, 1]", r.low_fraction),
+            );
+        }
+        if self.write_retry.tries == 0 || self.read_retry.tries == 0 || r.command_tries == 0 {
+            return bad("tries", "must be at least 1".to_string());
+        }
+        if self.own_system_id == 0 {
+            return bad(
+                "own_system_id",
+                "is 0, the broadcast address; give 1-255 (default 255)".to_string(),
+            );
+        }
+        if self.config_target_is_broadcast() {
+            return bad(
+                "target",
+                "system id 0 is the broadcast address; give the vehicle's id".to_string(),
+            );
+        }
+        Ok(())
+    }
+
+    fn config_target_is_broadcast(&self) -> bool {
+        self.target.is_some_and(|(sys, _)| sys == 0)
+    }
+}
+
 /// What the driver must do.
 #[derive(Debug, Clone, PartialEq)]
 pub enum SessionAction {
@@ -1709,6 +1781,39 @@ mod tests {
         // nothing new after shutdown
         rig.run(100, Some(&rec(0.5)));
         assert_eq!(rig.param_sets().len(), 1);
+    }
+
+    #[test]
+    fn bad_settings_are_refused_before_the_link_opens() {
+        assert_eq!(SessionConfig::default().check(), Ok(()));
+        let short = SessionConfig {
+            link_timeout_us: 500_000,
+            ..SessionConfig::default()
+        };
+        assert!(matches!(
+            short.check(),
+            Err(LinkConfigError::Bad {
+                field: "link_timeout",
+                ..
+            })
+        ));
+        let broadcast = SessionConfig {
+            target: Some((0, 1)),
+            ..SessionConfig::default()
+        };
+        assert!(matches!(
+            broadcast.check(),
+            Err(LinkConfigError::Bad { field: "target", .. })
+        ));
+        let mut rates = SessionConfig::default();
+        rates.stream_rates_hz.imu_hz = f64::NAN;
+        assert!(matches!(
+            rates.check(),
+            Err(LinkConfigError::Bad {
+                field: "stream_rates.imu_hz",
+                ..
+            })
+        ));
     }
 
     #[test]
