@@ -18,21 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::param_write::WriteFailure;
 
-/// The value the pipeline would write: the same fields as `crate::report::Recommendation`.
-///
-/// Defined here until `crate::report` builds on main; then this becomes
-/// `pub use crate::report::Recommendation;` with no other change.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Recommendation {
-    /// Parameter name (EK3_ACC_P_NSE or EKF2_ACC_NOISE).
-    pub name: &'static str,
-    /// The value √(S_v / dt) (m/s²), inside the autopilot's range without clamping.
-    pub value: f64,
-    /// The EKF prediction interval the value was computed for (s).
-    pub dt_s: f64,
-    /// The S_v it stands for (m²/s³).
-    pub s_v_m2s3: f64,
-}
+/// The value the pipeline would write (the summary's `recommendation`).
+pub use crate::report::Recommendation;
 
 /// Thresholds of the write guard.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
