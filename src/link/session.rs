@@ -71,7 +71,8 @@ pub struct SessionConfig {
     pub own_component_id: u8,
     /// Our HEARTBEAT's type (default MAV_TYPE_GCS; MAV_TYPE_ONBOARD_CONTROLLER on a companion).
     pub heartbeat_type: MavType,
-    /// Only this (system, component) is the vehicle; `None`: the first autopilot HEARTBEAT.
+    /// Only this (system, component) is the vehicle (component 0: the system's first autopilot
+    /// HEARTBEAT); `None`: the first autopilot HEARTBEAT.
     pub target: Option<(u8, u8)>,
     /// Off (default), Ask or Auto.
     pub write_mode: WriteMode,
@@ -652,8 +653,9 @@ impl Session {
             if hb.mavtype == MavType::MAV_TYPE_GCS {
                 return;
             }
-            if let Some(t) = self.config.target
-                && t != (sys, comp)
+            // A configured component 0 means any component of that system.
+            if let Some((t_sys, t_comp)) = self.config.target
+                && (t_sys != sys || (t_comp != 0 && t_comp != comp))
             {
                 return;
             }
@@ -1406,6 +1408,74 @@ mod tests {
         assert!(rig.s.vehicle().is_none());
         rig.msg(7, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
         assert_eq!(rig.s.vehicle().unwrap().system_id, 7);
+    }
+
+    #[test]
+    fn configured_component_zero_takes_the_systems_autopilot() {
+        let mut rig = Rig::new(SessionConfig {
+            target: Some((7, 0)),
+            ..SessionConfig::default()
+        });
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        rig.msg(7, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        assert_eq!(rig.s.vehicle().map(|v| (v.system_id, v.component_id)), Some((7, 1)));
+    }
+
+    #[test]
+    fn imu_is_asked_for_at_four_times_the_filter_cutoff() {
+        let mut rig = Rig::new(SessionConfig::default());
+        rig.params[3].1 = 30.0; // INS_ACCEL_FILTER = 30 Hz
+        rig.connect();
+        let first = rig.out.iter().find_map(|a| match a {
+            SessionAction::Send(MavMessage::COMMAND_LONG(c)) => Some(c.clone()),
+            _ => None,
+        });
+        let c = first.unwrap();
+        // RAW_IMU at 120 Hz: 8333 µs
+        assert_eq!((c.param1, c.param2), (27.0, 8333.0));
+        assert_eq!((c.target_system, c.target_component), (1, 1));
+    }
+
+    #[test]
+    fn px4_is_written_as_real32_with_its_bytewise_predict_interval() {
+        let mut rig = Rig::new(auto_config());
+        rig.heartbeats = false;
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, false));
+        let int32 = |name: &str, v: i32| {
+            MavMessage::PARAM_VALUE(mavlink::dialects::ardupilotmega::PARAM_VALUE_DATA {
+                param_value: f32::from_bits(v as u32),
+                param_count: 900,
+                param_index: 10,
+                param_id: crate::link::param_id(name),
+                param_type: mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT32,
+            })
+        };
+        rig.msg(1, 1, int32("EKF2_PREDICT_US", 10_000));
+        for (n, v) in [
+            ("IMU_ACCEL_CUTOFF", 30.0),
+            ("EKF2_ACC_NOISE", 0.35),
+            ("EKF2_GPS_V_NOISE", 0.3),
+            ("EKF2_GPS_P_NOISE", 0.5),
+        ] {
+            rig.msg(1, 1, param_value(n, v));
+        }
+        assert_eq!(rig.s.report().vehicle_params["EKF2_PREDICT_US"], 10_000.0);
+        rig.heartbeats = true;
+        let r = Recommendation {
+            name: "EKF2_ACC_NOISE",
+            value: 0.2,
+            dt_s: 0.01,
+            s_v_m2s3: 0.2 * 0.2 * 0.01,
+        };
+        rig.run(10, Some(&r));
+        let sets = rig.param_sets();
+        assert!(!sets.is_empty(), "{:?}", rig.s.state());
+        assert_eq!(param_name(&sets[0].param_id), "EKF2_ACC_NOISE");
+        assert_eq!(
+            sets[0].param_type,
+            mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32
+        );
+        assert_eq!(sets[0].param_value, 0.2);
     }
 
     #[test]
