@@ -609,12 +609,15 @@ impl Session {
         if header.system_id != u32::from(vehicle.system_id) {
             return;
         }
+        if self.addressed_elsewhere(msg) {
+            return;
+        }
         self.check_reboot(msg, out);
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
             streams.on_message(now_us, header, msg, &mut msgs, &mut events);
             Self::send_all(out, msgs);
-            self.emit_all(out, std::mem::take(&mut events));
+            self.emit_all(out, events);
         }
         if !self.is_from_target(header) {
             return;
@@ -641,6 +644,18 @@ impl Session {
             let value = param_read::decode_value(vehicle.autopilot, v);
             self.on_param_value_elsewhere(now_us, name, value, out);
         }
+    }
+
+    /// A COMMAND_ACK or PARAM_ERROR addressed to another ground station (routers such as MAVProxy
+    /// forward them to every output): not an answer to us. Target 0 counts as ours (broadcast, and
+    /// what senders without the extension fields leave).
+    fn addressed_elsewhere(&self, msg: &MavMessage) -> bool {
+        let (sys, comp) = match msg {
+            MavMessage::COMMAND_ACK(a) => (a.target_system, a.target_component),
+            MavMessage::PARAM_ERROR(e) => (e.target_system, e.target_component),
+            _ => return false,
+        };
+        (sys != 0 && sys != self.config.own_system_id) || (comp != 0 && comp != self.config.own_component_id)
     }
 
     fn on_heartbeat(&mut self, now_us: u64, header: &MavHeader, hb: &HEARTBEAT_DATA, out: &mut Vec<SessionAction>) {
@@ -1591,6 +1606,32 @@ mod tests {
         assert!(rig.s.report().writes.is_empty());
         rig.echo_sets_since(from, |v| v);
         assert!(rig.s.report().writes[0].confirmed);
+    }
+
+    #[test]
+    fn param_error_for_another_ground_station_is_not_ours() {
+        let mut rig = Rig::connected(auto_config());
+        rig.run(1, Some(&rec(0.5)));
+        let err = |target_system| {
+            MavMessage::PARAM_ERROR(mavlink::dialects::ardupilotmega::PARAM_ERROR_DATA {
+                param_index: -1,
+                target_system,
+                target_component: 0,
+                param_id: crate::link::param_id("EK3_ACC_P_NSE"),
+                error: mavlink::dialects::ardupilotmega::MavParamError::MAV_PARAM_ERROR_READ_ONLY,
+            })
+        };
+        rig.msg(1, 1, err(254));
+        assert!(rig.s.report().writes.is_empty());
+        rig.msg(1, 1, err(255));
+        let w = &rig.s.report().writes[0];
+        assert_eq!(
+            w.why_not,
+            Some(WriteFailure::ParamError {
+                error: "read_only".into()
+            })
+        );
+        assert_eq!(w.tries, 1);
     }
 
     #[test]
