@@ -14,6 +14,7 @@
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
+//! - [`link`]: the live MAVLink link, sans-IO: session, parameter read/write, streams, write guard, state file.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
 //! - [`replay`]: a recorded log through the pipeline, with the configuration its autopilot implies.
 //! - [`report`]: the summary `replay` and `run` print, its JSON form and its table.
@@ -29,6 +30,7 @@ pub mod csvio;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;
+pub mod link;
 pub mod model;
 pub mod params;
 pub mod plot;
