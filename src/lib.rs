@@ -13,6 +13,7 @@
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
+//! - [`link`]: the live MAVLink link: connection, session, driver, a fake vehicle.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
 //! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
@@ -24,6 +25,7 @@ pub mod csvio;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;
+pub mod link;
 pub mod model;
 pub mod params;
 pub mod plot;
