@@ -18,6 +18,10 @@ pub mod accuracy;
 pub mod estimate;
 pub mod replay;
 pub mod simulate;
+pub mod run;
+pub mod revert;
+pub mod ports;
+pub mod demo;
 
 use clap::{Parser, Subcommand};
 
@@ -41,6 +45,15 @@ pub enum Command {
     Accuracy(accuracy::Args),
     /// Estimate S_v from recorded telemetry (.tlog) and the EKF parameters it implies.
     Replay(replay::Args),
+    /// Live calibrator: estimate S_v from a vehicle over MAVLink and (optionally) write the EKF
+    /// parameter back, guarded and confirmed.
+    Run(run::Args),
+    /// Restore the parameter values `run` saved before its first write.
+    Revert(revert::Args),
+    /// List serial ports (with USB vendor/product where known).
+    Ports(ports::Args),
+    /// A simulated ArduCopter and the calibrator in one process: watch it converge and write.
+    Demo(demo::Args),
 }
 
 impl Cli {
@@ -51,6 +64,10 @@ impl Cli {
             Command::Estimate(a) => estimate::run(a),
             Command::Accuracy(a) => accuracy::run(a),
             Command::Replay(a) => replay::run(a),
+            Command::Run(a) => run::run(a),
+            Command::Revert(a) => revert::run(a),
+            Command::Ports(a) => ports::run(a),
+            Command::Demo(a) => demo::run(a),
         }
     }
 }
@@ -74,4 +91,27 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     );
     bar.set_message(what.to_string());
     bar
+}
+
+/// An error that carries the process exit code (see [`run::EXIT_CODES_HELP`]); `main` looks for
+/// it in the error chain, other errors exit with 1.
+#[derive(Debug, thiserror::Error)]
+#[error("{error:#}")]
+pub struct Exit {
+    /// The exit code.
+    pub code: u8,
+    /// What went wrong (displayed whole; not a `source`, so it is not printed twice).
+    pub error: anyhow::Error,
+}
+
+impl Exit {
+    /// An error with exit code `code`.
+    pub fn new(code: u8, error: anyhow::Error) -> Self {
+        Self { code, error }
+    }
+}
+
+/// The exit code for an error: the first [`Exit`] in its chain, else 1.
+pub fn exit_code(e: &anyhow::Error) -> u8 {
+    e.chain().find_map(|c| c.downcast_ref::<Exit>()).map_or(1, |x| x.code)
 }

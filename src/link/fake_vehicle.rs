@@ -210,6 +210,11 @@ impl FakeVehicle {
         self.log.lock().expect("vehicle log lock").clone()
     }
 
+    /// The shared log itself, for a caller that watches it from another task.
+    pub fn log_handle(&self) -> Arc<Mutex<VehicleLog>> {
+        self.log.clone()
+    }
+
     /// Stops the vehicle and returns what it saw.
     pub async fn stop(mut self) -> Result<VehicleLog, LinkError> {
         if let Some(stop) = self.stop.take() {

@@ -3,3 +3,4 @@
 
 pub mod connection;
 pub mod fake_vehicle;
+pub mod driver;

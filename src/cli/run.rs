@@ -1,0 +1,530 @@
+//! `vrwcal run`: the live calibrator. Parses and validates the arguments (before any I/O), opens
+//! the link, hands it to [`crate::link::driver::run`] and prints what the run did.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use serde::Serialize;
+
+use crate::cli::Exit;
+use crate::estimators::Method;
+use crate::ingest::assemble::NoiseOverride;
+use crate::ingest::pipeline::PipelineConfig;
+use crate::link::connection::{Address, Link, LinkOptions, Signing, SigningKey};
+use crate::link::driver::{self, Asker, PipelineChoice, RunError, RunOptions, RunReport};
+use crate::link::session::{SessionConfig, WriteMode};
+use crate::link::state_file;
+use crate::plot::{LineStyle, Panel, Series};
+
+/// Exit codes of `run`, `revert` and `demo` (also in `--help`).
+pub const EXIT_CODES_HELP: &str = "\
+Exit codes:
+  0  the run ended normally (also when a write was refused or not confirmed: see the summary)
+  1  another error (event log or figure could not be written, ...)
+  2  bad arguments or configuration
+  3  the link could not be opened (port in use, no such device, connection refused)
+  4  no vehicle within --connect-timeout (no traffic, or no autopilot HEARTBEAT)
+  5  frames arrived but were refused by signing (wrong --signing-key, or unsigned without --allow-unsigned)
+  6  revert: a restore was not confirmed";
+
+/// Exit code: bad arguments or configuration.
+pub const EXIT_BAD_ARGS: u8 = 2;
+/// Exit code: the link could not be opened.
+pub const EXIT_LINK_OPEN: u8 = 3;
+/// Exit code: no vehicle within the connect timeout.
+pub const EXIT_NO_VEHICLE: u8 = 4;
+/// Exit code: traffic refused by signing.
+pub const EXIT_SIGNING_REFUSED: u8 = 5;
+/// Exit code: a revert restore not confirmed.
+pub const EXIT_NOT_RESTORED: u8 = 6;
+
+/// The estimator, as the command line names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// Recursive maximum likelihood, near the Cramér–Rao bound.
+    Ml,
+    /// The published covariance matching.
+    Cm,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Ml => Method::Ml,
+            MethodArg::Cm => Method::Cm,
+        }
+    }
+}
+
+/// Whether the recommended value is written to the vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum WriteArg {
+    /// Only report what would be written.
+    Off,
+    /// Ask on the terminal before each write (refused when stdin is not a terminal).
+    Ask,
+    /// Write by itself when every guard allows it.
+    Auto,
+}
+
+impl From<WriteArg> for WriteMode {
+    fn from(w: WriteArg) -> Self {
+        match w {
+            WriteArg::Off => WriteMode::Off,
+            WriteArg::Ask => WriteMode::Ask,
+            WriteArg::Auto => WriteMode::Auto,
+        }
+    }
+}
+
+/// The link options every live subcommand shares.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LinkArgs {
+    /// Link address: udpin:IP:PORT (listen; SITL and MAVProxy --out send here), udpout:HOST:PORT,
+    /// tcpin:IP:PORT, tcpout:HOST:PORT (SITL's 5760), serial:DEVICE:BAUD (DEVICE may contain ':').
+    #[arg(long, value_name = "ADDR")]
+    pub connect: String,
+    /// Give up when no autopilot HEARTBEAT arrives within this many seconds.
+    #[arg(long, value_name = "S", default_value_t = 30.0)]
+    pub connect_timeout: f64,
+    /// Only this system id is the vehicle (with --target-component); default: the first
+    /// autopilot HEARTBEAT.
+    #[arg(long, value_name = "N", requires = "target_component")]
+    pub target_system: Option<u8>,
+    /// Only this component id is the vehicle (with --target-system).
+    #[arg(long, value_name = "N", requires = "target_system")]
+    pub target_component: Option<u8>,
+    /// Our own MAVLink system id (1-255).
+    #[arg(long, value_name = "N", default_value_t = crate::link::connection::DEFAULT_SYSTEM_ID)]
+    pub system_id: u8,
+    /// Our own MAVLink component id (1-255).
+    #[arg(long, value_name = "N", default_value_t = crate::link::connection::DEFAULT_COMPONENT_ID)]
+    pub component_id: u8,
+    /// MAVLink 2 signing key file (64 hex digits or 32 raw bytes): outgoing frames are signed,
+    /// unsigned or badly signed incoming frames refused.
+    #[arg(long, value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
+    /// With --signing-key, accept unsigned incoming frames too (badly signed ones stay refused).
+    #[arg(long, requires = "signing_key")]
+    pub allow_unsigned: bool,
+    /// State file holding the original parameter values (default: in the user's data directory).
+    #[arg(long, value_name = "FILE")]
+    pub state: Option<PathBuf>,
+}
+
+/// A link configuration checked before any I/O.
+#[derive(Debug, Clone)]
+pub struct CheckedLink {
+    /// The address.
+    pub address: Address,
+    /// Our ids and signing.
+    pub options: LinkOptions,
+    /// Connect timeout.
+    pub connect_timeout: Duration,
+    /// The target, if given.
+    pub target: Option<(u8, u8)>,
+}
+
+/// A bad-arguments error (exit code 2).
+pub fn bad_args(e: anyhow::Error) -> anyhow::Error {
+    Exit::new(EXIT_BAD_ARGS, e).into()
+}
+
+impl LinkArgs {
+    /// Validates addresses, ids, the timeout and reads the signing key (no network I/O).
+    pub fn check(&self) -> anyhow::Result<CheckedLink> {
+        let address: Address = self.connect.parse().map_err(|e| bad_args(anyhow::Error::new(e)))?;
+        if !(self.connect_timeout.is_finite() && self.connect_timeout > 0.0) {
+            return Err(bad_args(anyhow::anyhow!(
+                "--connect-timeout is {}; give a positive number of seconds",
+                self.connect_timeout
+            )));
+        }
+        if self.system_id == 0 || self.component_id == 0 {
+            return Err(bad_args(anyhow::anyhow!(
+                "--system-id and --component-id must be 1-255 (0 is the broadcast id)"
+            )));
+        }
+        let signing = match &self.signing_key {
+            Some(path) => Some(Signing {
+                key: SigningKey::from_file(path).map_err(|e| bad_args(anyhow::Error::new(e)))?,
+                link_id: 0,
+                allow_unsigned: self.allow_unsigned,
+            }),
+            None => None,
+        };
+        Ok(CheckedLink {
+            address,
+            options: LinkOptions { system_id: self.system_id, component_id: self.component_id, signing },
+            connect_timeout: Duration::from_secs_f64(self.connect_timeout),
+            target: self.target_system.zip(self.target_component),
+        })
+    }
+
+    /// The state file: the one given, else the default path.
+    pub fn state_path(&self) -> anyhow::Result<PathBuf> {
+        match &self.state {
+            Some(p) => Ok(p.clone()),
+            None => state_file::default_path()
+                .context("no default state file location; give --state FILE")
+                .map_err(bad_args),
+        }
+    }
+}
+
+/// Arguments of `vrwcal run`.
+#[derive(Debug, clap::Args)]
+#[command(after_help = EXIT_CODES_HELP)]
+pub struct Args {
+    /// The link.
+    #[command(flatten)]
+    pub link: LinkArgs,
+    /// Scenario file (TOML, as config/ardupilot.toml); default: the embedded configuration of the
+    /// autopilot the vehicle's HEARTBEAT names.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Estimation method.
+    #[arg(long, value_enum, default_value_t = MethodArg::Ml)]
+    pub method: MethodArg,
+    /// Write the recommended EKF parameter back: off (report only), ask, auto.
+    #[arg(long, value_enum, default_value_t = WriteArg::Off)]
+    pub write: WriteArg,
+    /// End after this many seconds of wall-clock time (default: until Ctrl-C).
+    #[arg(long, value_name = "S")]
+    pub duration: Option<f64>,
+    /// Write the vehicle even while it is armed.
+    #[arg(long)]
+    pub allow_armed: bool,
+    /// Event log: one JSON line per estimate update and per event.
+    #[arg(long, value_name = "FILE.jsonl")]
+    pub log: Option<PathBuf>,
+    /// Directory for the figure of Ŝ_v ± σ against time with the writes marked (run.png).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Print the final summary as one JSON object on stdout instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Position noise standard deviation (m) for every axis, overriding the source's own accuracy
+    /// and the config.
+    #[arg(long, value_name = "M")]
+    pub pos_std: Option<f64>,
+    /// Velocity noise standard deviation (m/s) for every axis, overriding the source's own
+    /// accuracy and the config.
+    #[arg(long, value_name = "M/S")]
+    pub vel_std: Option<f64>,
+}
+
+/// Everything `run` needs, validated.
+#[derive(Debug)]
+pub struct Checked {
+    /// The link.
+    pub link: CheckedLink,
+    /// The driver's options.
+    pub options: RunOptions,
+    /// Figure directory.
+    pub out: Option<PathBuf>,
+    /// JSON output.
+    pub json: bool,
+}
+
+fn positive(flag: &str, v: Option<f64>) -> anyhow::Result<Option<f64>> {
+    match v {
+        Some(x) if !(x.is_finite() && x > 0.0) => {
+            Err(bad_args(anyhow::anyhow!("--{flag} is {x}; give a positive number")))
+        }
+        other => Ok(other),
+    }
+}
+
+impl Args {
+    /// Validates every argument and reads the files they name (config, key, state), before any
+    /// network I/O.
+    pub fn check(&self) -> anyhow::Result<Checked> {
+        let link = self.link.check()?;
+        let duration = positive("duration", self.duration)?.map(Duration::from_secs_f64);
+        let noise = NoiseOverride {
+            pos_std_m: positive("pos-std", self.pos_std)?,
+            vel_std_mps: positive("vel-std", self.vel_std)?,
+        };
+        let method = Method::from(self.method);
+        let pipeline = match &self.config {
+            Some(path) => {
+                let mut config = PipelineConfig::from_file(path, method)
+                    .with_context(|| format!("config {}", path.display()))
+                    .map_err(bad_args)?;
+                config.noise = noise.clone();
+                PipelineChoice::Given(config)
+            }
+            None => PipelineChoice::Embedded { method, noise },
+        };
+        let write_mode = WriteMode::from(self.write);
+        let stdin_terminal = std::io::IsTerminal::is_terminal(&std::io::stdin());
+        if self.write == WriteArg::Ask && !stdin_terminal {
+            return Err(bad_args(anyhow::anyhow!(
+                "--write ask needs a terminal on stdin to ask on; use --write auto or off"
+            )));
+        }
+        let (state_path, saved) = if write_mode == WriteMode::Off && self.link.state.is_none() {
+            (None, state_file::SavedParams::default())
+        } else {
+            let path = self.link.state_path()?;
+            let saved = if path.exists() {
+                state_file::load(&path)
+                    .with_context(|| format!("state file {}", path.display()))
+                    .map_err(bad_args)?
+            } else {
+                state_file::SavedParams::default()
+            };
+            (Some(path), saved)
+        };
+        if let Some(dir) = &self.out {
+            std::fs::create_dir_all(dir).with_context(|| format!("cannot create --out {}", dir.display()))?;
+        }
+        let session = SessionConfig {
+            own_system_id: link.options.system_id,
+            own_component_id: link.options.component_id,
+            target: link.target,
+            write_mode,
+            allow_armed: self.allow_armed,
+            saved,
+            ..SessionConfig::default()
+        };
+        let asker: Option<Asker> = (write_mode == WriteMode::Ask).then(|| Arc::new(ask_on_terminal) as Asker);
+        let options = RunOptions {
+            session,
+            pipeline,
+            duration,
+            connect_timeout: link.connect_timeout,
+            state_file: state_path,
+            log: self.log.clone(),
+            status_line: crate::cli::stderr_is_terminal(),
+            asker,
+        };
+        Ok(Checked { link, options, out: self.out.clone(), json: self.json })
+    }
+}
+
+/// Asks on the terminal (stderr prompt, stdin answer); anything but y/yes is a no.
+fn ask_on_terminal(name: &str, old: f64, new: f64) -> bool {
+    eprint!("\nwrite {name} = {new:.4} (now {old:.4})? [y/N] ");
+    let mut line = String::new();
+    if std::io::stdin().read_line(&mut line).is_err() {
+        return false;
+    }
+    matches!(line.trim().to_ascii_lowercase().as_str(), "y" | "yes")
+}
+
+/// Opens the link within the connect timeout (a `tcpin` waits for its client).
+pub async fn open_link(link: &CheckedLink) -> anyhow::Result<Link> {
+    match tokio::time::timeout(link.connect_timeout, Link::open(&link.address, link.options.clone())).await {
+        Ok(Ok(l)) => Ok(l),
+        Ok(Err(e)) => Err(Exit::new(EXIT_LINK_OPEN, anyhow::Error::new(e)).into()),
+        Err(_) => Err(Exit::new(
+            EXIT_NO_VEHICLE,
+            anyhow::anyhow!(
+                "{}: nobody connected within {:.0} s",
+                link.address,
+                link.connect_timeout.as_secs_f64()
+            ),
+        )
+        .into()),
+    }
+}
+
+/// Maps a driver error to its exit code.
+pub fn run_error(e: RunError) -> anyhow::Error {
+    let code = match &e {
+        RunError::NoTraffic { .. } | RunError::NoVehicle { .. } => EXIT_NO_VEHICLE,
+        RunError::RefusedBySigning { .. } => EXIT_SIGNING_REFUSED,
+        RunError::Log { .. } | RunError::StateFile { .. } | RunError::Link(_) => 1,
+    };
+    Exit::new(code, anyhow::Error::new(e)).into()
+}
+
+/// A future that resolves on Ctrl-C (never, if the signal handler cannot be installed).
+pub async fn ctrl_c() {
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
+/// Runs `vrwcal run`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let checked = args.check()?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the tokio runtime")?;
+    let report = runtime.block_on(async {
+        let link = Arc::new(open_link(&checked.link).await?);
+        driver::run(link, ctrl_c(), checked.options).await.map_err(run_error)
+    })?;
+    if let Some(dir) = &checked.out {
+        let path = dir.join("run.png");
+        draw_run_figure(&path, &report, None)?;
+    }
+    print_summary(&report, checked.json)
+}
+
+/// The final summary as `--json` prints it.
+#[derive(Debug, Serialize)]
+pub struct RunSummary<'a> {
+    /// The vehicle (system, component, autopilot), once found.
+    pub vehicle: Option<crate::link::session::VehicleInfo>,
+    /// How the run ended.
+    pub ended: driver::RunEnd,
+    /// Wall-clock seconds.
+    pub elapsed_s: f64,
+    /// Requested and measured stream rates.
+    pub rates: &'a [crate::link::streams::StreamStatus],
+    /// Ŝ_v per body axis (m²/s³), once estimated.
+    pub s_v: Option<[f64; 3]>,
+    /// Standard errors (m²/s³).
+    pub s_v_std: Option<[Option<f64>; 3]>,
+    /// What would be written (as `replay` gives it).
+    pub recommendation: &'a Option<crate::link::write_guard::Recommendation>,
+    /// Every write: name, old, new, tries, confirmed or why not.
+    pub writes: &'a [crate::link::session::WriteRecord],
+    /// Parameters not written again in this run, and why.
+    pub refusals: &'a [crate::link::session::Refusal],
+    /// Why writing is off, if it is.
+    pub writing_disabled: &'a Option<String>,
+    /// Parameters the vehicle did not answer for.
+    pub missing_params: &'a [String],
+    /// Vehicle parameters read.
+    pub vehicle_params: &'a std::collections::BTreeMap<String, f64>,
+    /// Link losses and reboots.
+    pub link_losses: u32,
+    /// Reboots seen.
+    pub reboots: u32,
+    /// Link frame counts (accepted, refused by signing, …).
+    pub link: crate::link::connection::LinkCounts,
+    /// The pipeline's own summary.
+    pub estimate: &'a Option<serde_json::Value>,
+}
+
+/// Builds the JSON summary of a report.
+pub fn summary_of(report: &RunReport) -> RunSummary<'_> {
+    let last = report.history.last();
+    RunSummary {
+        vehicle: report.session.vehicle,
+        ended: report.ended,
+        elapsed_s: report.elapsed_s,
+        rates: &report.session.rates,
+        s_v: report.final_s_v.map(|e| e.map(|a| a.0)),
+        s_v_std: report.final_s_v.map(|e| e.map(|a| a.1.is_finite().then_some(a.1))),
+        recommendation: &report.recommendation,
+        writes: &report.session.writes,
+        refusals: &report.session.refusals,
+        writing_disabled: &report.session.writing_disabled,
+        missing_params: &report.session.missing_params,
+        vehicle_params: &report.session.vehicle_params,
+        link_losses: report.session.link_losses,
+        reboots: report.session.reboots,
+        link: report.link,
+        estimate: if last.is_some() { &report.estimate } else { &None },
+    }
+}
+
+fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
+    let s = summary_of(report);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(());
+    }
+    match &s.vehicle {
+        Some(v) => println!("vehicle      system {} component {} ({:?})", v.system_id, v.component_id, v.autopilot),
+        None => println!("vehicle      none found"),
+    }
+    println!("ended        {:?} after {:.1} s", s.ended, s.elapsed_s);
+    for r in s.rates {
+        let measured = r.measured_hz.map_or("-".to_string(), |hz| format!("{hz:.1}"));
+        println!("rate         {:<22} requested {:>6.1} Hz  measured {measured} Hz", r.measured_message, r.requested_hz);
+    }
+    match (s.s_v, s.s_v_std) {
+        (Some(v), Some(sd)) => {
+            for (axis, (value, std)) in ["x", "y", "z"].iter().zip(v.iter().zip(sd.iter())) {
+                let std = std.map_or("-".to_string(), |x| format!("{x:.2e}"));
+                println!("s_v {axis}        {value:.3e} ± {std} m²/s³");
+            }
+        }
+        _ => println!("s_v          no estimate (no usable IMU + feedback interval yet)"),
+    }
+    match s.recommendation {
+        Some(r) => println!("recommend    {} = {:.4} (dt {:.4} s)", r.name, r.value, r.dt_s),
+        None => println!("recommend    nothing yet (estimate not converged, or the value would need clamping)"),
+    }
+    if let Some(why) = s.writing_disabled {
+        println!("writing      off: {why}");
+    }
+    for m in s.missing_params {
+        println!("missing      {m}");
+    }
+    for w in s.writes {
+        let outcome = if w.confirmed { "confirmed".to_string() } else { format!("not confirmed: {:?}", w.why_not) };
+        println!("write        {} {:.4} → {:.4}, {} tries, {outcome}", w.name, w.old, w.new, w.tries);
+    }
+    if s.writes.is_empty() {
+        println!("write        none");
+    }
+    let c = s.link;
+    println!(
+        "link         {} frames accepted, {} refused by signing, {} sent, {} losses, {} reboots",
+        c.frames_accepted,
+        c.frames_refused(),
+        c.frames_sent,
+        s.link_losses,
+        s.reboots
+    );
+    Ok(())
+}
+
+/// Draws Ŝ_v ± σ against time per body axis, the writes as vertical lines (solid: confirmed,
+/// dashed: not), and the truth when known (`vrwcal demo`).
+pub fn draw_run_figure(path: &Path, report: &RunReport, truth: Option<[f64; 3]>) -> anyhow::Result<()> {
+    if report.history.is_empty() {
+        tracing::warn!(path = %path.display(), "no estimate to draw");
+        return Ok(());
+    }
+    let axes = ["x (forward)", "y (right)", "z (down)"];
+    let mut panels = Vec::new();
+    for (i, axis) in axes.iter().enumerate() {
+        let est: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i])).collect();
+        let hi: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i] + p.s_v_std[i])).collect();
+        let lo: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i] - p.s_v_std[i])).collect();
+        let finite = |v: &[(f64, f64)]| v.iter().map(|p| p.1).filter(|y| y.is_finite() && *y > 0.0).collect::<Vec<_>>();
+        let mut ys = finite(&est);
+        ys.extend(finite(&hi));
+        let y_min = ys.iter().copied().fold(f64::INFINITY, f64::min);
+        let y_max = ys.iter().copied().fold(0.0, f64::max);
+        let mut series = vec![
+            Series { label: "Ŝ_v".into(), points: est, style: LineStyle::Solid(0) },
+            Series { label: "± σ".into(), points: hi, style: LineStyle::Dashed(0) },
+            Series { label: "± σ".into(), points: lo, style: LineStyle::Dashed(0) },
+        ];
+        if let Some(t) = truth {
+            let (t0, t1) = (report.history[0].t_s, report.history[report.history.len() - 1].t_s);
+            series.push(Series { label: "truth".into(), points: vec![(t0, t[i]), (t1, t[i])], style: LineStyle::Solid(2) });
+        }
+        if y_min.is_finite() && y_max > 0.0 {
+            for w in &report.write_marks {
+                let style = if w.confirmed { LineStyle::Solid(3) } else { LineStyle::Dashed(3) };
+                let label = if w.confirmed { "write (confirmed)" } else { "write (not confirmed)" };
+                series.push(Series { label: label.into(), points: vec![(w.t_s, y_min), (w.t_s, y_max)], style });
+            }
+        }
+        panels.push(Panel {
+            title: format!("Ŝ_v, body axis {axis}"),
+            x_label: "time since start (s)".into(),
+            y_label: "S_v (m²/s³)".into(),
+            log_y: true,
+            series,
+            legend: i == 0,
+            ..Panel::default()
+        });
+    }
+    crate::plot::draw_png(path, &panels, 1000, 320).with_context(|| format!("cannot draw {}", path.display()))
+}

@@ -1,0 +1,819 @@
+//! The tokio driver of a live run: it owns the clock and the socket, and only feeds the sans-IO
+//! [`Session`] and the library [`Pipeline`].
+//!
+//! ```text
+//!            ┌──────────── one task ────────────┐
+//! Link::recv ─▶ Pipeline::push_message           │      mpsc      ┌ writer task ┐
+//!  (cancel-  │  Session::on_message ─▶ actions ──┼──── Send ─────▶│ Link::send  │
+//!   safe)    │  every tick: Session::on_tick     │                └─────────────┘
+//!            └───────────────────────────────────┘
+//! ```
+//!
+//! One task owns `recv`, which is cancel-safe, so it can sit in `select!` beside the tick, the
+//! shutdown signal and the end of `--duration`; every wait therefore ends within a tick. Sends are
+//! never raced (the crate writes with `write_all`): they go through a channel to a single writer
+//! task, and each send there has its own timeout. The only blocking work, asking the user, runs in
+//! `spawn_blocking` and answers through a channel, so the link keeps being served meanwhile.
+//!
+//! Liveness is the session's business (no HEARTBEAT for its timeout = [`SessionAction::LinkQuiet`]);
+//! the driver adds what only it can see: frames arriving but refused by signing
+//! ([`LinkCounts::frames_refused`]), so a wrong key never looks like a dead link.
+
+use std::future::Future;
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+use serde::Serialize;
+use tokio::sync::mpsc;
+use tracing::{debug, info, warn};
+
+use crate::estimators::Method;
+use crate::ingest::assemble::NoiseOverride;
+use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::link::connection::{Link, LinkCounts, LinkError};
+use crate::link::session::{LinkPhase, Session, SessionAction, SessionConfig, SessionEvent, SessionReport};
+use crate::link::state_file::{self, RevertConfig, RevertReport, RevertSession, SavedParams, VehicleKey};
+use crate::link::write_guard::Recommendation;
+
+/// Period of `Session::on_tick` and of the liveness checks.
+pub const TICK: Duration = Duration::from_millis(100);
+/// Longest wait for one send to leave (a stuck serial port must not stall the writer forever).
+pub const SEND_TIMEOUT: Duration = Duration::from_secs(2);
+/// After a shutdown request, how long a write in flight may take to be confirmed before it is
+/// abandoned (reported unconfirmed). Three tries about a second apart fit.
+pub const SHUTDOWN_GRACE: Duration = Duration::from_secs(4);
+/// Estimate history kept for the figure: one point per this interval.
+pub const HISTORY_INTERVAL: Duration = Duration::from_secs(1);
+/// At most this many history points (a day at one per second); older ones are thinned.
+pub const MAX_HISTORY: usize = 86_400;
+
+/// Which scenario the pipeline runs.
+#[derive(Debug, Clone)]
+pub enum PipelineChoice {
+    /// The embedded configuration of the autopilot the vehicle's HEARTBEAT names (made when the
+    /// session learns it).
+    Embedded {
+        /// Estimator.
+        method: Method,
+        /// Feedback noise overrides (`--pos-std`, `--vel-std`).
+        noise: NoiseOverride,
+    },
+    /// A configuration given by the user (`--config`), used from the first message.
+    Given(PipelineConfig),
+}
+
+/// Answers "write `name` = `new` (now `old`)?"; runs on a blocking thread.
+pub type Asker = Arc<dyn Fn(&str, f64, f64) -> bool + Send + Sync>;
+
+/// Everything a run needs, validated by the caller before any I/O.
+#[derive(Clone)]
+pub struct RunOptions {
+    /// The session's configuration (ids, target, write mode, guard, streams, saved originals).
+    pub session: SessionConfig,
+    /// The pipeline's scenario.
+    pub pipeline: PipelineChoice,
+    /// End after this much wall-clock time.
+    pub duration: Option<Duration>,
+    /// Give up when no vehicle HEARTBEAT arrived within this time.
+    pub connect_timeout: Duration,
+    /// The state file that keeps the originals (required before any write).
+    pub state_file: Option<PathBuf>,
+    /// One JSON line per estimate update and per event.
+    pub log: Option<PathBuf>,
+    /// Draw a status line on stderr (the caller checks that it is a terminal).
+    pub status_line: bool,
+    /// Who answers `--write ask` questions; `None` answers no.
+    pub asker: Option<Asker>,
+}
+
+impl std::fmt::Debug for RunOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunOptions")
+            .field("session", &self.session)
+            .field("pipeline", &self.pipeline)
+            .field("duration", &self.duration)
+            .field("connect_timeout", &self.connect_timeout)
+            .field("state_file", &self.state_file)
+            .field("log", &self.log)
+            .field("status_line", &self.status_line)
+            .field("asker", &self.asker.is_some())
+            .finish()
+    }
+}
+
+/// Why a run failed (a refused or unconfirmed write is not a failure: see [`RunReport`]).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Nothing at all arrived within the connect timeout.
+    #[error(
+        "no MAVLink traffic within {waited_s:.0} s; check the address (udpin listens, udpout sends \
+         first), that the vehicle or SITL is running, and the serial baud rate"
+    )]
+    NoTraffic {
+        /// Seconds waited.
+        waited_s: f64,
+    },
+    /// Frames arrived but every one was refused by signing.
+    #[error(
+        "frames arriving but refused by signing: {bad_signature} with a signature that does not \
+         verify (wrong --signing-key?), {unsigned} unsigned (give --allow-unsigned to accept them), \
+         {accepted} accepted, within {waited_s:.0} s"
+    )]
+    RefusedBySigning {
+        /// Seconds waited.
+        waited_s: f64,
+        /// Frames whose signature did not verify.
+        bad_signature: u64,
+        /// Unsigned frames refused.
+        unsigned: u64,
+        /// Frames accepted (none from an autopilot).
+        accepted: u64,
+    },
+    /// Frames arrived, but none was an autopilot HEARTBEAT (of the requested target).
+    #[error(
+        "{accepted} MAVLink frames but no autopilot HEARTBEAT{target} within {waited_s:.0} s; \
+         check --target-system/--target-component"
+    )]
+    NoVehicle {
+        /// Seconds waited.
+        waited_s: f64,
+        /// Frames accepted.
+        accepted: u64,
+        /// " from system S component C" when a target was given.
+        target: String,
+    },
+    /// The event log could not be created or written.
+    #[error("event log {}: {source}", path.display())]
+    Log {
+        /// The log file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The state file could not be written.
+    #[error("state file {}: {why}", path.display())]
+    StateFile {
+        /// The state file.
+        path: PathBuf,
+        /// The error.
+        why: String,
+    },
+    /// The link failed in a way that ends the run (TCP closed before any vehicle, …).
+    #[error(transparent)]
+    Link(#[from] LinkError),
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunEnd {
+    /// `--duration` passed.
+    Duration,
+    /// The caller's shutdown (Ctrl-C).
+    Shutdown,
+    /// The stream transport closed (TCP peer gone, serial device removed).
+    LinkClosed,
+}
+
+/// One point of the estimate history (for the figure).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EstimatePoint {
+    /// Wall-clock time since the run started, s.
+    pub t_s: f64,
+    /// Ŝ_v per body axis, m²/s³.
+    pub s_v: [f64; 3],
+    /// Standard error per body axis, m²/s³.
+    pub s_v_std: [f64; 3],
+}
+
+/// A write as drawn on the figure.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WriteMark {
+    /// Wall-clock time since the run started, s.
+    pub t_s: f64,
+    /// Parameter.
+    pub name: String,
+    /// Value sent.
+    pub value: f64,
+    /// Confirmed by the vehicle.
+    pub confirmed: bool,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunReport {
+    /// How it ended.
+    pub ended: RunEnd,
+    /// Wall-clock duration, s.
+    pub elapsed_s: f64,
+    /// The session: vehicle, link, rates, parameters, writes.
+    pub session: SessionReport,
+    /// The pipeline's summary (as `replay` prints it), once a pipeline ran.
+    pub estimate: Option<serde_json::Value>,
+    /// The recommendation at the end, if any.
+    pub recommendation: Option<Recommendation>,
+    /// Ŝ_v and its standard error per body axis at the end (m²/s³), once estimated.
+    pub final_s_v: Option<[(f64, f64); 3]>,
+    /// Frame counts of the link.
+    pub link: LinkCounts,
+    /// Ŝ_v ± σ over time.
+    pub history: Vec<EstimatePoint>,
+    /// Writes over time.
+    pub write_marks: Vec<WriteMark>,
+}
+
+/// JSONL event log: one object per line, `t_s` (since start) and `unix_us` on each.
+struct EventLog {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+}
+
+impl EventLog {
+    fn create(path: PathBuf) -> Result<Self, RunError> {
+        let file = std::fs::File::create(&path).map_err(|source| RunError::Log { path: path.clone(), source })?;
+        Ok(Self { path, out: std::io::BufWriter::new(file) })
+    }
+
+    fn line(&mut self, t_s: f64, kind: &str, body: serde_json::Value) -> Result<(), RunError> {
+        let mut obj = serde_json::Map::new();
+        obj.insert("t_s".into(), serde_json::json!((t_s * 1e3).round() / 1e3));
+        obj.insert("unix_us".into(), serde_json::json!(unix_now_us()));
+        obj.insert("kind".into(), serde_json::json!(kind));
+        if let serde_json::Value::Object(fields) = body {
+            obj.extend(fields);
+        }
+        let text = serde_json::Value::Object(obj).to_string();
+        writeln!(self.out, "{text}")
+            .and_then(|()| self.out.flush())
+            .map_err(|source| RunError::Log { path: self.path.clone(), source })
+    }
+}
+
+fn unix_now_us() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+}
+
+/// The driver's state between wake-ups.
+struct Driver {
+    options: RunOptions,
+    session: Session,
+    pipeline: Option<Pipeline>,
+    started: Instant,
+    tx: mpsc::UnboundedSender<MavMessage>,
+    log: Option<EventLog>,
+    history: Vec<EstimatePoint>,
+    last_history: Option<Instant>,
+    last_logged: Option<[(f64, f64); 3]>,
+    write_marks: Vec<WriteMark>,
+    answers_tx: mpsc::UnboundedSender<bool>,
+    refused_at_loss: Option<u64>,
+    status: StatusLine,
+}
+
+impl Driver {
+    fn now_us(&self) -> u64 {
+        self.started.elapsed().as_micros() as u64
+    }
+
+    fn t_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    fn on_message(&mut self, header: &mavlink::MavHeader, msg: &MavMessage) -> Result<(), RunError> {
+        if let Some(p) = &mut self.pipeline {
+            p.push_message(unix_now_us(), header, msg);
+        }
+        let mut actions = Vec::new();
+        self.session.on_message(self.now_us(), header, msg, &mut actions);
+        self.act(actions)
+    }
+
+    fn on_tick(&mut self, link: &Link) -> Result<(), RunError> {
+        let recommendation = self.recommendation();
+        let mut actions = Vec::new();
+        self.session.on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
+        self.act(actions)?;
+        self.drain_notes()?;
+        self.record_estimate()?;
+        self.watch_signing(link)?;
+        if self.options.status_line {
+            self.status.draw(&self.session, self.pipeline.as_ref(), recommendation.as_ref(), link.counts());
+        }
+        Ok(())
+    }
+
+    fn recommendation(&self) -> Option<Recommendation> {
+        let summary = self.pipeline.as_ref()?.summary();
+        summary.recommendation.map(|r| Recommendation {
+            name: r.name.to_string(),
+            value: r.value,
+            dt_s: r.dt_s,
+            s_v_m2s3: r.s_v_m2s3,
+        })
+    }
+
+    fn act(&mut self, actions: Vec<SessionAction>) -> Result<(), RunError> {
+        for action in actions {
+            match action {
+                SessionAction::Send(msg) => {
+                    // The writer task only ends when this sender is dropped.
+                    let _ = self.tx.send(msg);
+                }
+                SessionAction::Event(event) => self.on_event(&event)?,
+                SessionAction::Ask { name, old, new } => self.ask(name, old, new),
+                SessionAction::SaveOriginal { name, value } => {
+                    let result = self.save_original(&name, value);
+                    if let Err(e) = &result {
+                        warn!(param = %name, error = %e, "state file not written; writing off");
+                    }
+                    let mut more = Vec::new();
+                    self.session.on_save_result(self.now_us(), result, &mut more);
+                    self.act(more)?;
+                }
+                SessionAction::LinkQuiet => {
+                    if let Some(p) = &mut self.pipeline {
+                        p.flush();
+                    }
+                }
+                SessionAction::Autopilot(autopilot) => {
+                    if self.pipeline.is_none()
+                        && let PipelineChoice::Embedded { method, noise } = &self.options.pipeline
+                    {
+                        let mut config = PipelineConfig::embedded(autopilot, *method);
+                        config.noise = noise.clone();
+                        info!(autopilot = ?autopilot, "embedded configuration chosen");
+                        self.pipeline = Some(Pipeline::new(config));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the state file with `name` = `value` added for the target, atomically, before the
+    /// write may proceed.
+    fn save_original(&self, name: &str, value: f64) -> Result<(), String> {
+        let path = self.options.state_file.as_ref().ok_or("no state file given (--state)")?;
+        let vehicle = self.session.vehicle().ok_or("no vehicle")?;
+        let mut saved = self.session.saved().clone();
+        saved.insert(&VehicleKey { system_id: vehicle.system_id, autopilot: vehicle.autopilot }, name, value);
+        state_file::save_atomic(path, &saved).map_err(|e| e.to_string())?;
+        info!(param = %name, value, path = %path.display(), "original saved");
+        Ok(())
+    }
+
+    fn ask(&mut self, name: String, old: f64, new: f64) {
+        let answers = self.answers_tx.clone();
+        match self.options.asker.clone() {
+            Some(asker) => {
+                self.status.clear();
+                tokio::task::spawn_blocking(move || {
+                    let _ = answers.send(asker(&name, old, new));
+                });
+            }
+            None => {
+                warn!(param = %name, old, new, "asked to confirm a write but nobody can answer; not written");
+                let _ = answers.send(false);
+            }
+        }
+    }
+
+    fn on_answer(&mut self, approved: bool) -> Result<(), RunError> {
+        let mut actions = Vec::new();
+        self.session.on_user_answer(self.now_us(), approved, &mut actions);
+        self.act(actions)
+    }
+
+    fn on_event(&mut self, event: &SessionEvent) -> Result<(), RunError> {
+        let t_s = self.t_s();
+        match event {
+            SessionEvent::WriteConfirmed { name, new, .. } => {
+                info!(param = %name, value = new, "write confirmed");
+                self.write_marks.push(WriteMark { t_s, name: name.clone(), value: *new, confirmed: true });
+            }
+            SessionEvent::WriteRefused { name, new, why, .. } => {
+                warn!(param = %name, value = new, why = ?why, "write refused or unconfirmed");
+                self.write_marks.push(WriteMark { t_s, name: name.clone(), value: *new, confirmed: false });
+            }
+            SessionEvent::LinkLost { silent_s } => warn!(silent_s, "link lost"),
+            SessionEvent::LinkBack { lost_s } => info!(lost_s, "link back"),
+            other => debug!(event = ?other, "session event"),
+        }
+        if self.options.status_line {
+            self.status.clear();
+            eprintln!("{}", serde_json::to_string(event).unwrap_or_default());
+        }
+        if let Some(log) = &mut self.log {
+            log.line(t_s, "event", serde_json::to_value(event).unwrap_or_default())?;
+        }
+        Ok(())
+    }
+
+    fn drain_notes(&mut self) -> Result<(), RunError> {
+        let Some(p) = &mut self.pipeline else { return Ok(()) };
+        let notes: Vec<serde_json::Value> = p.drain_notes().map(|n| serde_json::json!(format!("{n:?}"))).collect();
+        let t_s = self.started.elapsed().as_secs_f64();
+        for note in notes {
+            debug!(note = %note, "pipeline note");
+            if let Some(log) = &mut self.log {
+                log.line(t_s, "note", serde_json::json!({ "note": note }))?;
+            }
+        }
+        Ok(())
+    }
+
+    fn record_estimate(&mut self) -> Result<(), RunError> {
+        let Some(estimate) = self.pipeline.as_ref().and_then(Pipeline::estimate) else { return Ok(()) };
+        let values = estimate.map(|e| (e.s_v_m2s3, e.std_m2s3));
+        let t_s = self.t_s();
+        if self.last_logged != Some(values) {
+            self.last_logged = Some(values);
+            if let Some(log) = &mut self.log {
+                log.line(
+                    t_s,
+                    "estimate",
+                    serde_json::json!({
+                        "s_v": values.map(|v| v.0),
+                        "s_v_std": values.map(|v| finite_or_null(v.1)),
+                    }),
+                )?;
+            }
+        }
+        let due = self.last_history.is_none_or(|t| t.elapsed() >= HISTORY_INTERVAL);
+        if due {
+            self.last_history = Some(Instant::now());
+            if self.history.len() >= MAX_HISTORY {
+                // Keep every other point: bounded memory, the whole run still drawn.
+                let mut keep = false;
+                self.history.retain(|_| {
+                    keep = !keep;
+                    keep
+                });
+            }
+            self.history.push(EstimatePoint { t_s, s_v: values.map(|v| v.0), s_v_std: values.map(|v| v.1) });
+        }
+        Ok(())
+    }
+
+    /// While the link is lost, frames refused by signing mean "wrong key", not "dead link": say
+    /// so once per loss.
+    fn watch_signing(&mut self, link: &Link) -> Result<(), RunError> {
+        let refused = link.counts().frames_refused();
+        if self.session.state().phase != LinkPhase::Lost {
+            self.refused_at_loss = None;
+            return Ok(());
+        }
+        match self.refused_at_loss {
+            None => self.refused_at_loss = Some(refused),
+            Some(at) if at != u64::MAX && refused > at => {
+                warn!(refused = refused - at, "frames arriving but refused by signing while the link is lost");
+                if let Some(log) = &mut self.log {
+                    log.line(
+                        self.started.elapsed().as_secs_f64(),
+                        "event",
+                        serde_json::json!({ "event": "frames_refused_by_signing", "refused": refused - at }),
+                    )?;
+                }
+                self.refused_at_loss = Some(u64::MAX); // said once for this loss
+            }
+            Some(_) => {}
+        }
+        Ok(())
+    }
+
+    fn connect_failure(&self, link: &Link) -> RunError {
+        let waited_s = self.t_s();
+        let c = link.counts();
+        if c.frames_refused() > 0 {
+            RunError::RefusedBySigning {
+                waited_s,
+                bad_signature: c.frames_refused_bad_signature,
+                unsigned: c.frames_refused_unsigned,
+                accepted: c.frames_accepted,
+            }
+        } else if c.frames_accepted > 0 {
+            let target = self
+                .options
+                .session
+                .target
+                .map(|(s, c)| format!(" from system {s} component {c}"))
+                .unwrap_or_default();
+            RunError::NoVehicle { waited_s, accepted: c.frames_accepted, target }
+        } else {
+            RunError::NoTraffic { waited_s }
+        }
+    }
+}
+
+fn finite_or_null(x: f64) -> serde_json::Value {
+    if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null }
+}
+
+/// Runs the calibrator on `link` until `shutdown` resolves, `--duration` passes or a stream
+/// transport closes; see the module doc. Errors are for a run that never found its vehicle or
+/// could not log; refused writes are outcomes in the report.
+pub async fn run(link: Arc<Link>, shutdown: impl Future<Output = ()>, options: RunOptions) -> Result<RunReport, RunError> {
+    let log = options.log.clone().map(EventLog::create).transpose()?;
+    let pipeline = match &options.pipeline {
+        PipelineChoice::Given(config) => Some(Pipeline::new(config.clone())),
+        PipelineChoice::Embedded { .. } => None,
+    };
+    let (tx, mut rx) = mpsc::unbounded_channel::<MavMessage>();
+    let writer_link = link.clone();
+    let writer = tokio::spawn(async move {
+        while let Some(msg) = rx.recv().await {
+            match tokio::time::timeout(SEND_TIMEOUT, writer_link.send(&msg)).await {
+                Ok(Ok(())) => {}
+                Ok(Err(e)) => warn!(error = %e, "send failed"),
+                Err(_) => warn!(timeout_s = SEND_TIMEOUT.as_secs_f64(), "send timed out"),
+            }
+        }
+    });
+    let (answers_tx, mut answers_rx) = mpsc::unbounded_channel::<bool>();
+    let mut d = Driver {
+        session: Session::new(options.session.clone()),
+        pipeline,
+        started: Instant::now(),
+        tx,
+        log,
+        history: Vec::new(),
+        last_history: None,
+        last_logged: None,
+        write_marks: Vec::new(),
+        answers_tx,
+        refused_at_loss: None,
+        status: StatusLine::default(),
+        options,
+    };
+    let mut ticker = tokio::time::interval(TICK);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let deadline = d.options.duration.map(|dur| tokio::time::Instant::now() + dur);
+    let end_of_duration = async move {
+        match deadline {
+            Some(at) => tokio::time::sleep_until(at).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::pin!(shutdown, end_of_duration);
+    let mut ended: Option<(RunEnd, Instant)> = None;
+    let mut abandoned = false;
+    let result = loop {
+        if let Some((_, at)) = ended {
+            if d.session.is_finished() {
+                break Ok(());
+            }
+            if !abandoned && at.elapsed() >= SHUTDOWN_GRACE {
+                // A second shutdown abandons the write in flight (reported unconfirmed).
+                abandoned = true;
+                let mut actions = Vec::new();
+                d.session.on_shutdown(d.now_us(), &mut actions);
+                if let Err(e) = d.act(actions) {
+                    break Err(e);
+                }
+                if d.session.is_finished() {
+                    break Ok(());
+                }
+            }
+            if at.elapsed() >= 2 * SHUTDOWN_GRACE {
+                break Ok(());
+            }
+        }
+        let step = tokio::select! {
+            received = link.recv() => match received {
+                Ok((header, msg)) => d.on_message(&header, &msg),
+                Err(e) => {
+                    warn!(error = %e, "link closed");
+                    if d.session.vehicle().is_none() {
+                        break Err(RunError::Link(e));
+                    }
+                    if ended.is_none() {
+                        ended = Some((RunEnd::LinkClosed, Instant::now()));
+                    }
+                    // Nothing more can arrive: finish now.
+                    let mut actions = Vec::new();
+                    d.session.on_shutdown(d.now_us(), &mut actions);
+                    d.session.on_shutdown(d.now_us(), &mut actions);
+                    let r = d.act(actions);
+                    if let Err(e) = r {
+                        break Err(e);
+                    }
+                    break Ok(());
+                }
+            },
+            _ = ticker.tick() => {
+                let r = d.on_tick(&link);
+                if r.is_ok() && ended.is_none() && d.session.vehicle().is_none() && d.started.elapsed() >= d.options.connect_timeout {
+                    break Err(d.connect_failure(&link));
+                }
+                r
+            }
+            Some(approved) = answers_rx.recv() => d.on_answer(approved),
+            () = &mut shutdown, if ended.is_none() => {
+                info!("shutdown requested");
+                ended = Some((RunEnd::Shutdown, Instant::now()));
+                let mut actions = Vec::new();
+                d.session.on_shutdown(d.now_us(), &mut actions);
+                d.act(actions)
+            }
+            () = &mut end_of_duration, if ended.is_none() => {
+                info!("duration reached");
+                ended = Some((RunEnd::Duration, Instant::now()));
+                let mut actions = Vec::new();
+                d.session.on_shutdown(d.now_us(), &mut actions);
+                d.act(actions)
+            }
+        };
+        if let Err(e) = step {
+            break Err(e);
+        }
+    };
+    d.status.clear();
+    let report = result.map(|()| {
+        if let Some(p) = &mut d.pipeline {
+            p.finish();
+        }
+        let estimate = d.pipeline.as_ref().map(|p| serde_json::to_value(p.summary()).unwrap_or_default());
+        let recommendation = d.recommendation();
+        let final_s_v = d.pipeline.as_ref().and_then(Pipeline::estimate).map(|e| e.map(|a| (a.s_v_m2s3, a.std_m2s3)));
+        RunReport {
+            ended: ended.map_or(RunEnd::LinkClosed, |(e, _)| e),
+            elapsed_s: d.t_s(),
+            session: d.session.report(),
+            estimate,
+            recommendation,
+            final_s_v,
+            link: link.counts(),
+            history: std::mem::take(&mut d.history),
+            write_marks: std::mem::take(&mut d.write_marks),
+        }
+    });
+    // Dropping the driver drops the writer's sender: the writer sends what is queued (the last
+    // PARAM_SET, …) and ends.
+    drop(d);
+    if tokio::time::timeout(SEND_TIMEOUT, writer).await.is_err() {
+        warn!("writer did not finish within the send timeout");
+    }
+    report
+}
+
+/// The one-line status on stderr (only when it is a terminal; the caller decides).
+#[derive(Debug, Default)]
+struct StatusLine {
+    drawn: bool,
+    last: Option<Instant>,
+}
+
+impl StatusLine {
+    fn clear(&mut self) {
+        if self.drawn {
+            eprint!("\r\x1b[2K");
+            self.drawn = false;
+        }
+    }
+
+    fn draw(
+        &mut self,
+        session: &Session,
+        pipeline: Option<&Pipeline>,
+        recommendation: Option<&Recommendation>,
+        counts: LinkCounts,
+    ) {
+        if self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
+            return;
+        }
+        self.last = Some(Instant::now());
+        let state = session.state();
+        let report = session.report();
+        let rates: Vec<String> = report
+            .rates
+            .iter()
+            .map(|r| match r.measured_hz {
+                Some(hz) => format!("{} {hz:.0}/{:.0} Hz", r.measured_message, r.requested_hz),
+                None => format!("{} -/{:.0} Hz", r.measured_message, r.requested_hz),
+            })
+            .collect();
+        let estimate = pipeline.and_then(Pipeline::estimate).map_or_else(
+            || "Ŝ_v: -".to_string(),
+            |e| {
+                let axes = ["x", "y", "z"];
+                let parts: Vec<String> = e
+                    .iter()
+                    .zip(axes)
+                    .map(|(a, name)| format!("{name} {:.2e}±{:.0e}", a.s_v_m2s3, a.std_m2s3))
+                    .collect();
+                format!("Ŝ_v {}", parts.join(" "))
+            },
+        );
+        let target = match (recommendation, &state.waiting) {
+            (Some(r), Some(why)) => format!("{} → {:.3} (waits: {why})", r.name, r.value),
+            (Some(r), None) => format!("{} → {:.3}", r.name, r.value),
+            (None, Some(why)) => format!("no value yet ({why})"),
+            (None, None) => "no value yet".to_string(),
+        };
+        let phase = match state.phase {
+            LinkPhase::Searching => "searching",
+            LinkPhase::Connected => "connected",
+            LinkPhase::Lost if counts.frames_refused() > 0 => "lost (frames refused by signing)",
+            LinkPhase::Lost => "lost",
+        };
+        eprint!("\r\x1b[2K{phase} | {} frames | {} | {estimate} | {target}", counts.frames_accepted, rates.join(", "));
+        self.drawn = true;
+    }
+}
+
+/// Everything `vrwcal revert` needs.
+#[derive(Debug, Clone)]
+pub struct RevertOptions {
+    /// Target, heartbeat type, write retries.
+    pub config: RevertConfig,
+    /// The saved originals (the state file's content).
+    pub saved: SavedParams,
+    /// The state file; restored values are removed from it, atomically.
+    pub state_file: PathBuf,
+    /// Give up when no vehicle HEARTBEAT arrived within this time.
+    pub connect_timeout: Duration,
+}
+
+/// Restores every saved original on `link` (the pure [`RevertSession`] does the protocol), then
+/// rewrites the state file without the values restored and confirmed.
+pub async fn revert(
+    link: Arc<Link>,
+    shutdown: impl Future<Output = ()>,
+    options: RevertOptions,
+) -> Result<RevertReport, RunError> {
+    let (tx, mut rx) = mpsc::unbounded_channel::<MavMessage>();
+    let writer_link = link.clone();
+    let writer = tokio::spawn(async move {
+        while let Some(msg) = rx.recv().await {
+            if let Ok(Err(e)) = tokio::time::timeout(SEND_TIMEOUT, writer_link.send(&msg)).await {
+                warn!(error = %e, "send failed");
+            }
+        }
+    });
+    let started = Instant::now();
+    let now_us = || started.elapsed().as_micros() as u64;
+    let mut session = RevertSession::new(options.config.clone(), options.saved.clone());
+    let mut ticker = tokio::time::interval(TICK);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tokio::pin!(shutdown);
+    let mut actions = Vec::new();
+    let mut found = false;
+    let result = loop {
+        for action in actions.drain(..) {
+            match action {
+                SessionAction::Send(msg) => {
+                    let _ = tx.send(msg);
+                }
+                SessionAction::Event(event) => {
+                    if matches!(event, SessionEvent::VehicleFound { .. }) {
+                        found = true;
+                    }
+                    info!(event = ?event, "revert");
+                }
+                _ => {}
+            }
+        }
+        if session.is_done() {
+            break Ok(());
+        }
+        tokio::select! {
+            received = link.recv() => match received {
+                Ok((header, msg)) => session.on_message(now_us(), &header, &msg, &mut actions),
+                Err(e) => {
+                    session.on_shutdown(&mut actions);
+                    if !found {
+                        break Err(RunError::Link(e));
+                    }
+                }
+            },
+            _ = ticker.tick() => {
+                session.on_tick(now_us(), &mut actions);
+                if !found && started.elapsed() >= options.connect_timeout {
+                    let c = link.counts();
+                    let waited_s = started.elapsed().as_secs_f64();
+                    break Err(if c.frames_refused() > 0 {
+                        RunError::RefusedBySigning { waited_s, bad_signature: c.frames_refused_bad_signature, unsigned: c.frames_refused_unsigned, accepted: c.frames_accepted }
+                    } else if c.frames_accepted > 0 {
+                        RunError::NoVehicle { waited_s, accepted: c.frames_accepted, target: String::new() }
+                    } else {
+                        RunError::NoTraffic { waited_s }
+                    });
+                }
+            }
+            () = &mut shutdown => session.on_shutdown(&mut actions),
+        }
+    };
+    drop(tx);
+    if tokio::time::timeout(SEND_TIMEOUT, writer).await.is_err() {
+        warn!("writer did not finish within the send timeout");
+    }
+    result?;
+    if session.remaining() != &options.saved {
+        state_file::save_atomic(&options.state_file, session.remaining())
+            .map_err(|e| RunError::StateFile { path: options.state_file.clone(), why: e.to_string() })?;
+    }
+    Ok(session.report())
+}
