@@ -571,6 +571,34 @@ impl Sim {
     }
 }
 
+/// The messages the vehicle would stream over `duration_s` of simulated time with RAW_IMU and
+/// ATTITUDE_QUATERNION at `imu_rate_hz` and GPS at the configured rate, without a link (for
+/// benches and recordings), each with the simulated boot time (µs) of the 5 ms step that sent it.
+pub fn generate(config: &FakeVehicleConfig, imu_rate_hz: f64, duration_s: f64) -> Vec<(u64, MavMessage)> {
+    let boot0_us = (config.boot_offset_s * 1e6) as u64;
+    let mut sim = Sim {
+        rng: StdRng::seed_from_u64(config.seed),
+        armed: config.armed,
+        param_types: BTreeMap::new(),
+        imu: Stream::at_rate(imu_rate_hz, boot0_us),
+        attitude: Stream::at_rate(imu_rate_hz, boot0_us),
+        gps: Stream::at_rate(config.gps_rate_hz, boot0_us),
+        heartbeat: Stream::at_rate(1.0, boot0_us),
+        max_imu_rate_hz: imu_rate_hz,
+        config: config.clone(),
+    };
+    let mut out = Vec::new();
+    let mut step = Vec::new();
+    let end_us = boot0_us + (duration_s * 1e6) as u64;
+    let mut now_us = boot0_us;
+    while now_us <= end_us {
+        emit_due(&mut sim, now_us, false, &mut step);
+        out.extend(step.drain(..).map(|m| (now_us, m)));
+        now_us += 5_000;
+    }
+    out
+}
+
 /// Wall-clock step of the simulation loop.
 const STEP: Duration = Duration::from_millis(5);
 
