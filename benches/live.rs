@@ -33,7 +33,11 @@ fn recorded_stream(duration_s: f64) -> (Vec<u8>, usize) {
     let messages = generate(&FakeVehicleConfig::default(), 400.0, duration_s);
     let mut bytes = Vec::new();
     for (i, (_, msg)) in messages.iter().enumerate() {
-        let header = MavHeader { system_id: 1, component_id: 1, sequence: i as u8 };
+        let header = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: i as u8,
+        };
         let mut raw = MAVLinkV2MessageRaw::new();
         raw.serialize_message(header, msg);
         bytes.extend_from_slice(raw.raw_bytes());
@@ -72,7 +76,10 @@ fn live_per_message(c: &mut Criterion) {
         count += 1;
     }
     let per = t.elapsed().as_secs_f64() / count as f64;
-    println!("live per-message path: {count} messages, {:.3} µs per message", per * 1e6);
+    println!(
+        "live per-message path: {count} messages, {:.3} µs per message",
+        per * 1e6
+    );
 }
 
 /// utime + stime of the calling thread, s (clock ticks of 10 ms).
@@ -89,32 +96,54 @@ fn cpu_of_a_live_run(seconds: f64) {
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     let addr = socket.local_addr().unwrap();
     let vehicle_thread = std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
         rt.block_on(async move {
             let link = Link::udp_in_from_socket(
                 socket,
-                LinkOptions { system_id: VEHICLE_SYSTEM_ID, component_id: VEHICLE_COMPONENT_ID, signing: None },
+                LinkOptions {
+                    system_id: VEHICLE_SYSTEM_ID,
+                    component_id: VEHICLE_COMPONENT_ID,
+                    signing: None,
+                },
             )
             .await
             .unwrap();
             // 400 Hz from the start, and the session's request (100 Hz) is raised back below.
-            let v = FakeVehicle::spawn(link, FakeVehicleConfig { initial_imu_rate_hz: 400.0, ..FakeVehicleConfig::default() });
+            let v = FakeVehicle::spawn(
+                link,
+                FakeVehicleConfig {
+                    initial_imu_rate_hz: 400.0,
+                    ..FakeVehicleConfig::default()
+                },
+            );
             tokio::time::sleep(Duration::from_secs_f64(seconds + 5.0)).await;
             v.stop().await.unwrap()
         })
     });
     let calibrator_thread = std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
         rt.block_on(async move {
             let s = UdpSocket::bind("127.0.0.1:0").unwrap();
             s.connect(addr).unwrap();
             let link = Arc::new(Link::udp_out_from_socket(s, LinkOptions::default()).await.unwrap());
-            let mut session = SessionConfig { write_mode: WriteMode::Off, ..SessionConfig::default() };
+            let mut session = SessionConfig {
+                write_mode: WriteMode::Off,
+                ..SessionConfig::default()
+            };
             session.stream_rates_hz.imu_hz = 400.0;
             session.stream_rates_hz.attitude_hz = 400.0;
             let options = RunOptions {
                 session,
-                pipeline: PipelineChoice::Embedded { method: Method::Ml, noise: NoiseOverride::default() },
+                pipeline: PipelineChoice::Embedded {
+                    method: Method::Ml,
+                    noise: NoiseOverride::default(),
+                },
                 duration: Some(Duration::from_secs_f64(seconds)),
                 connect_timeout: Duration::from_secs(10),
                 state_file: None,
@@ -151,7 +180,10 @@ criterion_group!(benches, live_per_message);
 
 fn main() {
     benches();
-    if let Some(s) = std::env::var("VRWCAL_BENCH_CPU_S").ok().and_then(|s| s.parse::<f64>().ok()) {
+    if let Some(s) = std::env::var("VRWCAL_BENCH_CPU_S")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+    {
         cpu_of_a_live_run(s);
     }
     Criterion::default().configure_from_args().final_summary();

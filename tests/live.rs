@@ -30,7 +30,11 @@ async fn vehicle(config: FakeVehicleConfig, signing: Option<Signing>) -> (FakeVe
     let addr = socket.local_addr().unwrap();
     let link = Link::udp_in_from_socket(
         socket,
-        LinkOptions { system_id: VEHICLE_SYSTEM_ID, component_id: VEHICLE_COMPONENT_ID, signing },
+        LinkOptions {
+            system_id: VEHICLE_SYSTEM_ID,
+            component_id: VEHICLE_COMPONENT_ID,
+            signing,
+        },
     )
     .await
     .unwrap();
@@ -40,13 +44,29 @@ async fn vehicle(config: FakeVehicleConfig, signing: Option<Signing>) -> (FakeVe
 async fn calibrator(vehicle: SocketAddr, signing: Option<Signing>) -> Arc<Link> {
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     socket.connect(vehicle).unwrap();
-    Arc::new(Link::udp_out_from_socket(socket, LinkOptions { signing, ..LinkOptions::default() }).await.unwrap())
+    Arc::new(
+        Link::udp_out_from_socket(
+            socket,
+            LinkOptions {
+                signing,
+                ..LinkOptions::default()
+            },
+        )
+        .await
+        .unwrap(),
+    )
 }
 
 fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {
     RunOptions {
-        session: SessionConfig { write_mode, ..SessionConfig::default() },
-        pipeline: PipelineChoice::Embedded { method: Method::Ml, noise: NoiseOverride::default() },
+        session: SessionConfig {
+            write_mode,
+            ..SessionConfig::default()
+        },
+        pipeline: PipelineChoice::Embedded {
+            method: Method::Ml,
+            noise: NoiseOverride::default(),
+        },
         duration: Some(Duration::from_secs_f64(duration_s)),
         connect_timeout: Duration::from_secs(5),
         state_file: Some(state.to_path_buf()),
@@ -56,8 +76,14 @@ fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {
     }
 }
 
-async fn run_until(link: Arc<Link>, stop: impl Future<Output = ()>, options: RunOptions) -> Result<RunReport, RunError> {
-    tokio::time::timeout(RUN_LIMIT, driver::run(link, stop, options)).await.expect("run ended within its limit")
+async fn run_until(
+    link: Arc<Link>,
+    stop: impl Future<Output = ()>,
+    options: RunOptions,
+) -> Result<RunReport, RunError> {
+    tokio::time::timeout(RUN_LIMIT, driver::run(link, stop, options))
+        .await
+        .expect("run ended within its limit")
 }
 
 /// Resolves once the vehicle took a PARAM_SET, plus `settle` for the echo to be confirmed.
@@ -89,7 +115,11 @@ fn after_any_set(v: &FakeVehicle, settle: Duration) -> impl Future<Output = ()> 
 }
 
 fn fast(config: FakeVehicleConfig) -> FakeVehicleConfig {
-    FakeVehicleConfig { speed: FAST, seed: 7, ..config }
+    FakeVehicleConfig {
+        speed: FAST,
+        seed: 7,
+        ..config
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -97,18 +127,30 @@ async fn discovers_the_vehicle_and_reads_its_parameters() {
     let dir = tempfile::tempdir().unwrap();
     let (v, addr) = vehicle(FakeVehicleConfig::default(), None).await;
     let link = calibrator(addr, None).await;
-    let report = run_until(link, std::future::pending(), options(WriteMode::Off, 6.0, &dir.path().join("s.json")))
-        .await
-        .unwrap();
+    let report = run_until(
+        link,
+        std::future::pending(),
+        options(WriteMode::Off, 6.0, &dir.path().join("s.json")),
+    )
+    .await
+    .unwrap();
     let found = report.session.vehicle.expect("vehicle found");
-    assert_eq!((found.system_id, found.component_id), (VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID));
+    assert_eq!(
+        (found.system_id, found.component_id),
+        (VEHICLE_SYSTEM_ID, VEHICLE_COMPONENT_ID)
+    );
     assert_eq!(found.autopilot, vrwcal::params::Autopilot::Ardupilot);
     let p = &report.session.vehicle_params;
     assert_eq!(p.get("SCHED_LOOP_RATE"), Some(&400.0));
     assert!((p["EK3_ACC_P_NSE"] - 0.35).abs() < 1e-6, "{p:?}");
     assert_eq!(report.link.frames_refused(), 0);
     // The IMU stream was asked for and arrives at (about) the rate asked for.
-    let imu = report.session.rates.iter().find(|r| r.message == "RAW_IMU").expect("RAW_IMU requested");
+    let imu = report
+        .session
+        .rates
+        .iter()
+        .find(|r| r.message == "RAW_IMU")
+        .expect("RAW_IMU requested");
     assert!(imu.requested_hz >= 80.0, "{imu:?}");
     assert!(v.stop().await.unwrap().param_sets.is_empty());
 }
@@ -121,7 +163,9 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
     let truth = v.truth().clone();
     let link = calibrator(addr, None).await;
     let stop = after_applied_write(&v, Duration::from_secs(2));
-    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &state)).await.unwrap();
+    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &state))
+        .await
+        .unwrap();
 
     let log = v.log();
     assert_eq!(log.param_sets.len(), 1, "one PARAM_SET: {:?}", log.param_sets);
@@ -129,11 +173,19 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
     let w = &report.session.writes[0];
     assert!(w.confirmed, "{w:?}");
     assert_eq!(w.name, "EK3_ACC_P_NSE");
-    assert_eq!(log.params["EK3_ACC_P_NSE"], w.new as f32, "the vehicle holds what was confirmed");
+    assert_eq!(
+        log.params["EK3_ACC_P_NSE"], w.new as f32,
+        "the vehicle holds what was confirmed"
+    );
     // Accuracy: param = √(S_max/dt), so σ_param = param·σ_S/(2·S) for the axis that sets it, from
     // the estimate the write was computed from (the last history point before the write).
     let mark = &report.write_marks[0];
-    let at = report.history.iter().rev().find(|p| p.t_s <= mark.t_s).expect("an estimate before the write");
+    let at = report
+        .history
+        .iter()
+        .rev()
+        .find(|p| p.t_s <= mark.t_s)
+        .expect("an estimate before the write");
     let axis = (0..3).max_by(|&a, &b| at.s_v[a].total_cmp(&at.s_v[b])).unwrap();
     let sigma_param = w.new * at.s_v_std[axis] / (2.0 * at.s_v[axis]);
     assert!(
@@ -145,7 +197,10 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
     );
     // The original was saved before the write.
     let saved = state_file::load(&state).unwrap();
-    assert_eq!(saved.vehicles.values().next().and_then(|m| m.get("EK3_ACC_P_NSE")), Some(&f64::from(0.35f32)));
+    assert_eq!(
+        saved.vehicles.values().next().and_then(|m| m.get("EK3_ACC_P_NSE")),
+        Some(&f64::from(0.35f32))
+    );
 
     // Revert from a second calibrator.
     let link = calibrator(addr, None).await;
@@ -155,41 +210,83 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
         state_file: state.clone(),
         connect_timeout: Duration::from_secs(5),
     };
-    let r = tokio::time::timeout(Duration::from_secs(30), driver::revert(link, std::future::pending(), revert))
-        .await
-        .expect("revert ends")
-        .unwrap();
+    let r = tokio::time::timeout(
+        Duration::from_secs(30),
+        driver::revert(link, std::future::pending(), revert),
+    )
+    .await
+    .expect("revert ends")
+    .unwrap();
     assert!(r.all_confirmed, "{r:?}");
     let log = v.stop().await.unwrap();
     assert_eq!(log.params["EK3_ACC_P_NSE"], 0.35f32);
-    assert!(state_file::load(&state).unwrap().vehicles.values().all(|m| m.is_empty()));
+    assert!(
+        state_file::load(&state)
+            .unwrap()
+            .vehicles
+            .values()
+            .all(|m| m.is_empty())
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn write_off_and_armed_never_write_even_with_a_recommendation() {
     let dir = tempfile::tempdir().unwrap();
-    for (armed, mode) in [(false, WriteMode::Off), (true, WriteMode::Auto)] {
-        let (v, addr) = vehicle(fast(FakeVehicleConfig { armed, ..FakeVehicleConfig::default() }), None).await;
+    // Both cases side by side; each runs long enough for a recommendation to exist (the auto-write
+    // test converges in well under half of it) and then for many write-guard ticks.
+    let case = |armed: bool, mode: WriteMode, state: std::path::PathBuf| async move {
+        let (v, addr) = vehicle(
+            fast(FakeVehicleConfig {
+                armed,
+                ..FakeVehicleConfig::default()
+            }),
+            None,
+        )
+        .await;
         let link = calibrator(addr, None).await;
-        // Run until a recommendation exists, then 10 s more (≥ 3 write-guard ticks of any kind).
-        let report = run_until(link, std::future::pending(), options(mode, 90.0, &dir.path().join("s.json"))).await.unwrap();
-        assert!(report.recommendation.is_some(), "armed={armed}: the estimate converged: {:?}", report.final_s_v);
-        let log = v.stop().await.unwrap();
-        assert!(log.param_sets.is_empty(), "armed={armed} mode={mode:?}: {:?}", log.param_sets);
-        assert!(report.session.writes.is_empty());
-        assert!(!dir.path().join("s.json").exists(), "nothing saved when nothing is written");
+        let report = run_until(link, std::future::pending(), options(mode, 60.0, &state))
+            .await
+            .unwrap();
+        (report, v.stop().await.unwrap(), state)
+    };
+    let (off, armed) = tokio::join!(
+        case(false, WriteMode::Off, dir.path().join("off.json")),
+        case(true, WriteMode::Auto, dir.path().join("armed.json"))
+    );
+    for (name, (report, log, state)) in [("write off", off), ("armed", armed)] {
+        assert!(
+            report.recommendation.is_some(),
+            "{name}: the estimate converged: {:?}",
+            report.final_s_v
+        );
+        assert!(log.param_sets.is_empty(), "{name}: {:?}", log.param_sets);
+        assert!(report.session.writes.is_empty(), "{name}");
+        assert!(!state.exists(), "{name}: nothing saved when nothing is written");
     }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_vehicle_that_never_echoes_gets_at_most_three_tries() {
     let dir = tempfile::tempdir().unwrap();
-    let (v, addr) = vehicle(fast(FakeVehicleConfig { ignore_param_set: true, ..FakeVehicleConfig::default() }), None).await;
+    let (v, addr) = vehicle(
+        fast(FakeVehicleConfig {
+            ignore_param_set: true,
+            ..FakeVehicleConfig::default()
+        }),
+        None,
+    )
+    .await;
     let link = calibrator(addr, None).await;
     let stop = after_any_set(&v, Duration::from_secs(8));
-    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json"))).await.unwrap();
+    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
+        .await
+        .unwrap();
     let log = v.stop().await.unwrap();
-    assert!(!log.param_sets.is_empty() && log.param_sets.len() <= 3, "{:?}", log.param_sets);
+    assert!(
+        !log.param_sets.is_empty() && log.param_sets.len() <= 3,
+        "{:?}",
+        log.param_sets
+    );
     assert_eq!(report.session.writes.len(), 1);
     let w = &report.session.writes[0];
     assert!(!w.confirmed && w.tries <= 3, "{w:?}");
@@ -199,15 +296,25 @@ async fn a_vehicle_that_never_echoes_gets_at_most_three_tries() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rejected_value_is_not_retried() {
     let dir = tempfile::tempdir().unwrap();
-    let config = FakeVehicleConfig { reject_param: Some("EK3_ACC_P_NSE".into()), ..FakeVehicleConfig::default() };
+    let config = FakeVehicleConfig {
+        reject_param: Some("EK3_ACC_P_NSE".into()),
+        ..FakeVehicleConfig::default()
+    };
     let (v, addr) = vehicle(fast(config), None).await;
     let link = calibrator(addr, None).await;
     let stop = after_any_set(&v, Duration::from_secs(8));
-    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json"))).await.unwrap();
+    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
+        .await
+        .unwrap();
     let log = v.stop().await.unwrap();
     assert!(log.param_sets.len() <= 3, "{:?}", log.param_sets);
     assert_eq!(log.params["EK3_ACC_P_NSE"], 0.35f32);
-    assert_eq!(report.session.writes.len(), 1, "not written again: {:?}", report.session.writes);
+    assert_eq!(
+        report.session.writes.len(),
+        1,
+        "not written again: {:?}",
+        report.session.writes
+    );
     assert!(!report.session.writes[0].confirmed);
 }
 
@@ -215,20 +322,37 @@ async fn a_rejected_value_is_not_retried() {
 async fn a_link_cut_pauses_writing_and_the_write_comes_after() {
     let dir = tempfile::tempdir().unwrap();
     // A 2-minute cut (simulated) starting 20 s in, before the estimate converges.
-    let config = FakeVehicleConfig { link_cut_s: Some((20.0, 140.0)), ..FakeVehicleConfig::default() };
+    let config = FakeVehicleConfig {
+        link_cut_s: Some((20.0, 140.0)),
+        ..FakeVehicleConfig::default()
+    };
     let (v, addr) = vehicle(fast(config), None).await;
     let link = calibrator(addr, None).await;
     let stop = after_applied_write(&v, Duration::from_secs(2));
-    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json"))).await.unwrap();
+    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
+        .await
+        .unwrap();
     let log = v.stop().await.unwrap();
     assert!(report.session.link_losses >= 1, "the cut was seen as a lost link");
-    assert!(log.param_sets.iter().all(|s| !(20.0..140.0).contains(&s.sim_time_s)), "{:?}", log.param_sets);
-    assert!(log.param_sets.iter().any(|s| s.applied && s.sim_time_s >= 140.0), "{:?}", log.param_sets);
+    assert!(
+        log.param_sets.iter().all(|s| !(20.0..140.0).contains(&s.sim_time_s)),
+        "{:?}",
+        log.param_sets
+    );
+    assert!(
+        log.param_sets.iter().any(|s| s.applied && s.sim_time_s >= 140.0),
+        "{:?}",
+        log.param_sets
+    );
     assert!(report.session.writes.iter().any(|w| w.confirmed));
 }
 
 fn key(byte: u8) -> Signing {
-    Signing { key: SigningKey([byte; 32]), link_id: 1, allow_unsigned: false }
+    Signing {
+        key: SigningKey([byte; 32]),
+        link_id: 1,
+        allow_unsigned: false,
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -236,12 +360,19 @@ async fn signing_with_the_right_key_is_accepted() {
     let dir = tempfile::tempdir().unwrap();
     let (v, addr) = vehicle(FakeVehicleConfig::default(), Some(key(7))).await;
     let link = calibrator(addr, Some(key(7))).await;
-    let report = run_until(link, std::future::pending(), options(WriteMode::Off, 4.0, &dir.path().join("s.json")))
-        .await
-        .unwrap();
+    let report = run_until(
+        link,
+        std::future::pending(),
+        options(WriteMode::Off, 4.0, &dir.path().join("s.json")),
+    )
+    .await
+    .unwrap();
     assert!(report.session.vehicle.is_some());
     assert_eq!(report.link.frames_refused(), 0);
-    assert!(report.session.vehicle_params.contains_key("EK3_ACC_P_NSE"), "the vehicle verified our frames too");
+    assert!(
+        report.session.vehicle_params.contains_key("EK3_ACC_P_NSE"),
+        "the vehicle verified our frames too"
+    );
     v.stop().await.unwrap();
 }
 
@@ -249,12 +380,22 @@ async fn signing_with_the_right_key_is_accepted() {
 async fn a_wrong_signing_key_says_frames_are_refused_not_that_the_link_is_dead() {
     let dir = tempfile::tempdir().unwrap();
     // The vehicle signs with key 7 and accepts unsigned frames (so it talks to us at all).
-    let (v, addr) = vehicle(FakeVehicleConfig::default(), Some(Signing { allow_unsigned: true, ..key(7) })).await;
+    let (v, addr) = vehicle(
+        FakeVehicleConfig::default(),
+        Some(Signing {
+            allow_unsigned: true,
+            ..key(7)
+        }),
+    )
+    .await;
     let link = calibrator(addr, Some(key(9))).await;
     let mut opts = options(WriteMode::Off, 30.0, &dir.path().join("s.json"));
     opts.connect_timeout = Duration::from_secs(3);
     let err = run_until(link, std::future::pending(), opts).await.unwrap_err();
-    assert!(matches!(err, RunError::RefusedBySigning { bad_signature, .. } if bad_signature > 0), "{err:?}");
+    assert!(
+        matches!(err, RunError::RefusedBySigning { bad_signature, .. } if bad_signature > 0),
+        "{err:?}"
+    );
     assert!(err.to_string().contains("refused by signing"), "{err}");
     // And an unsigned vehicle against a key: refused as unsigned.
     v.stop().await.unwrap();
@@ -263,7 +404,10 @@ async fn a_wrong_signing_key_says_frames_are_refused_not_that_the_link_is_dead()
     let mut opts = options(WriteMode::Off, 30.0, &dir.path().join("s.json"));
     opts.connect_timeout = Duration::from_secs(3);
     let err = run_until(link, std::future::pending(), opts).await.unwrap_err();
-    assert!(matches!(err, RunError::RefusedBySigning { unsigned, .. } if unsigned > 0), "{err:?}");
+    assert!(
+        matches!(err, RunError::RefusedBySigning { unsigned, .. } if unsigned > 0),
+        "{err:?}"
+    );
     v.stop().await.unwrap();
 }
 
