@@ -68,10 +68,16 @@ pub struct DemoSummary<'a> {
 /// Runs `vrwcal demo`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if !(args.speed.is_finite() && args.speed > 0.0 && args.speed <= 100.0) {
-        return Err(bad_args(anyhow::anyhow!("--speed is {}; give a factor in (0, 100]", args.speed)));
+        return Err(bad_args(anyhow::anyhow!(
+            "--speed is {}; give a factor in (0, 100]",
+            args.speed
+        )));
     }
     if !(args.max_duration.is_finite() && args.max_duration > 0.0) {
-        return Err(bad_args(anyhow::anyhow!("--max-duration is {}; give positive seconds", args.max_duration)));
+        return Err(bad_args(anyhow::anyhow!(
+            "--max-duration is {}; give positive seconds",
+            args.max_duration
+        )));
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let state = args.out.join("state.json");
@@ -82,7 +88,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("cannot start the tokio runtime")?;
-    let vehicle_config = FakeVehicleConfig { seed: args.seed, speed: args.speed, ..FakeVehicleConfig::default() };
+    let vehicle_config = FakeVehicleConfig {
+        seed: args.seed,
+        speed: args.speed,
+        ..FakeVehicleConfig::default()
+    };
     let (report, truth, vehicle_log) = runtime.block_on(async {
         // The calibrator listens (udpin) on a free loopback port; the vehicle sends to it, as
         // ArduPilot SITL sends to a ground station's 14550.
@@ -93,14 +103,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vehicle_socket.connect(("127.0.0.1", port))?;
         let vehicle_link = Link::udp_out_from_socket(
             vehicle_socket,
-            LinkOptions { system_id: VEHICLE_SYSTEM_ID, component_id: VEHICLE_COMPONENT_ID, signing: None },
+            LinkOptions {
+                system_id: VEHICLE_SYSTEM_ID,
+                component_id: VEHICLE_COMPONENT_ID,
+                signing: None,
+            },
         )
         .await?;
         let vehicle = FakeVehicle::spawn(vehicle_link, vehicle_config);
         let truth = vehicle.truth().clone();
         let options = RunOptions {
-            session: SessionConfig { write_mode: WriteMode::Auto, ..SessionConfig::default() },
-            pipeline: PipelineChoice::Embedded { method: Method::Ml, noise: NoiseOverride::default() },
+            session: SessionConfig {
+                write_mode: WriteMode::Auto,
+                ..SessionConfig::default()
+            },
+            pipeline: PipelineChoice::Embedded {
+                method: Method::Ml,
+                noise: NoiseOverride::default(),
+            },
             duration: Some(Duration::from_secs_f64(args.max_duration)),
             connect_timeout: Duration::from_secs(10),
             state_file: Some(state.clone()),
@@ -114,7 +134,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let done = async move {
             loop {
                 tokio::time::sleep(Duration::from_millis(200)).await;
-                if log.lock().expect("vehicle log lock").param_sets.iter().any(|s| s.applied) {
+                if log
+                    .lock()
+                    .expect("vehicle log lock")
+                    .param_sets
+                    .iter()
+                    .any(|s| s.applied)
+                {
                     tokio::time::sleep(Duration::from_secs(2)).await;
                     return;
                 }
@@ -126,7 +152,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 () = crate::cli::run::ctrl_c() => {}
             }
         };
-        let report = driver::run(Arc::new(calibrator), shutdown, options).await.map_err(crate::cli::run::run_error)?;
+        let report = driver::run(Arc::new(calibrator), shutdown, options)
+            .await
+            .map_err(crate::cli::run::run_error)?;
         let vehicle_log = vehicle.stop().await?;
         anyhow::Ok((report, truth, vehicle_log))
     })?;
@@ -145,7 +173,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vehicle_value: vehicle_log.params.get(&w.name).map(|v| f64::from(*v)),
         error_rel: (w.new - truth.param) / truth.param,
     });
-    let summary = DemoSummary { truth: &truth, written, run: summary_of(&report) };
+    let summary = DemoSummary {
+        truth: &truth,
+        written,
+        run: summary_of(&report),
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -169,7 +201,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(w) if w.confirmed => Ok(()),
         _ => Err(Exit::new(
             1,
-            anyhow::anyhow!("no confirmed write within {:.0} s (see {})", args.max_duration, args.out.join("demo.jsonl").display()),
+            anyhow::anyhow!(
+                "no confirmed write within {:.0} s (see {})",
+                args.max_duration,
+                args.out.join("demo.jsonl").display()
+            ),
         )
         .into()),
     }

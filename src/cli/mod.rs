@@ -15,13 +15,13 @@ macro_rules! for_axis_count {
 }
 
 pub mod accuracy;
-pub mod estimate;
-pub mod replay;
-pub mod simulate;
-pub mod run;
-pub mod revert;
-pub mod ports;
 pub mod demo;
+pub mod estimate;
+pub mod ports;
+pub mod replay;
+pub mod revert;
+pub mod run;
+pub mod simulate;
 
 use clap::{Parser, Subcommand};
 

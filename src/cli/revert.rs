@@ -26,9 +26,14 @@ pub struct Args {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let link = args.link.check()?;
     let path = args.link.state_path()?;
-    let saved = state_file::load(&path).with_context(|| format!("state file {}", path.display())).map_err(bad_args)?;
+    let saved = state_file::load(&path)
+        .with_context(|| format!("state file {}", path.display()))
+        .map_err(bad_args)?;
     let options = RevertOptions {
-        config: RevertConfig { target: link.target, ..RevertConfig::default() },
+        config: RevertConfig {
+            target: link.target,
+            ..RevertConfig::default()
+        },
         saved,
         state_file: path,
         connect_timeout: link.connect_timeout,
@@ -49,13 +54,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("nothing saved for this vehicle");
         }
         for r in &report.restores {
-            let outcome = if r.confirmed { "confirmed".to_string() } else { format!("NOT confirmed: {:?}", r.why_not) };
+            let outcome = if r.confirmed {
+                "confirmed".to_string()
+            } else {
+                format!("NOT confirmed: {:?}", r.why_not)
+            };
             println!("restore  {} = {:.4}, {} tries, {outcome}", r.name, r.new, r.tries);
         }
     }
     if report.all_confirmed {
         Ok(())
     } else {
-        Err(Exit::new(EXIT_NOT_RESTORED, anyhow::anyhow!("not every saved value was restored and confirmed")).into())
+        Err(Exit::new(
+            EXIT_NOT_RESTORED,
+            anyhow::anyhow!("not every saved value was restored and confirmed"),
+        )
+        .into())
     }
 }

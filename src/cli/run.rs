@@ -157,7 +157,11 @@ impl LinkArgs {
         };
         Ok(CheckedLink {
             address,
-            options: LinkOptions { system_id: self.system_id, component_id: self.component_id, signing },
+            options: LinkOptions {
+                system_id: self.system_id,
+                component_id: self.component_id,
+                signing,
+            },
             connect_timeout: Duration::from_secs_f64(self.connect_timeout),
             target: self.target_system.zip(self.target_component),
         })
@@ -254,8 +258,8 @@ impl Args {
                 let mut config = PipelineConfig::from_file(path, method)
                     .with_context(|| format!("config {}", path.display()))
                     .map_err(bad_args)?;
-                config.noise = noise.clone();
-                PipelineChoice::Given(config)
+                config.noise = noise;
+                PipelineChoice::Given(Box::new(config))
             }
             None => PipelineChoice::Embedded { method, noise },
         };
@@ -302,7 +306,12 @@ impl Args {
             status_line: crate::cli::stderr_is_terminal(),
             asker,
         };
-        Ok(Checked { link, options, out: self.out.clone(), json: self.json })
+        Ok(Checked {
+            link,
+            options,
+            out: self.out.clone(),
+            json: self.json,
+        })
     }
 }
 
@@ -436,13 +445,19 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
         return Ok(());
     }
     match &s.vehicle {
-        Some(v) => println!("vehicle      system {} component {} ({:?})", v.system_id, v.component_id, v.autopilot),
+        Some(v) => println!(
+            "vehicle      system {} component {} ({:?})",
+            v.system_id, v.component_id, v.autopilot
+        ),
         None => println!("vehicle      none found"),
     }
     println!("ended        {:?} after {:.1} s", s.ended, s.elapsed_s);
     for r in s.rates {
         let measured = r.measured_hz.map_or("-".to_string(), |hz| format!("{hz:.1}"));
-        println!("rate         {:<22} requested {:>6.1} Hz  measured {measured} Hz", r.measured_message, r.requested_hz);
+        println!(
+            "rate         {:<22} requested {:>6.1} Hz  measured {measured} Hz",
+            r.measured_message, r.requested_hz
+        );
     }
     match (s.s_v, s.s_v_std) {
         (Some(v), Some(sd)) => {
@@ -464,8 +479,15 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
         println!("missing      {m}");
     }
     for w in s.writes {
-        let outcome = if w.confirmed { "confirmed".to_string() } else { format!("not confirmed: {:?}", w.why_not) };
-        println!("write        {} {:.4} → {:.4}, {} tries, {outcome}", w.name, w.old, w.new, w.tries);
+        let outcome = if w.confirmed {
+            "confirmed".to_string()
+        } else {
+            format!("not confirmed: {:?}", w.why_not)
+        };
+        println!(
+            "write        {} {:.4} → {:.4}, {} tries, {outcome}",
+            w.name, w.old, w.new, w.tries
+        );
     }
     if s.writes.is_empty() {
         println!("write        none");
@@ -493,27 +515,68 @@ pub fn draw_run_figure(path: &Path, report: &RunReport, truth: Option<[f64; 3]>)
     let mut panels = Vec::new();
     for (i, axis) in axes.iter().enumerate() {
         let est: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i])).collect();
-        let hi: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i] + p.s_v_std[i])).collect();
-        let lo: Vec<(f64, f64)> = report.history.iter().map(|p| (p.t_s, p.s_v[i] - p.s_v_std[i])).collect();
-        let finite = |v: &[(f64, f64)]| v.iter().map(|p| p.1).filter(|y| y.is_finite() && *y > 0.0).collect::<Vec<_>>();
+        let hi: Vec<(f64, f64)> = report
+            .history
+            .iter()
+            .map(|p| (p.t_s, p.s_v[i] + p.s_v_std[i]))
+            .collect();
+        let lo: Vec<(f64, f64)> = report
+            .history
+            .iter()
+            .map(|p| (p.t_s, p.s_v[i] - p.s_v_std[i]))
+            .collect();
+        let finite = |v: &[(f64, f64)]| {
+            v.iter()
+                .map(|p| p.1)
+                .filter(|y| y.is_finite() && *y > 0.0)
+                .collect::<Vec<_>>()
+        };
         let mut ys = finite(&est);
         ys.extend(finite(&hi));
         let y_min = ys.iter().copied().fold(f64::INFINITY, f64::min);
         let y_max = ys.iter().copied().fold(0.0, f64::max);
         let mut series = vec![
-            Series { label: "Ŝ_v".into(), points: est, style: LineStyle::Solid(0) },
-            Series { label: "± σ".into(), points: hi, style: LineStyle::Dashed(0) },
-            Series { label: "± σ".into(), points: lo, style: LineStyle::Dashed(0) },
+            Series {
+                label: "Ŝ_v".into(),
+                points: est,
+                style: LineStyle::Solid(0),
+            },
+            Series {
+                label: "± σ".into(),
+                points: hi,
+                style: LineStyle::Dashed(0),
+            },
+            Series {
+                label: "± σ".into(),
+                points: lo,
+                style: LineStyle::Dashed(0),
+            },
         ];
         if let Some(t) = truth {
             let (t0, t1) = (report.history[0].t_s, report.history[report.history.len() - 1].t_s);
-            series.push(Series { label: "truth".into(), points: vec![(t0, t[i]), (t1, t[i])], style: LineStyle::Solid(2) });
+            series.push(Series {
+                label: "truth".into(),
+                points: vec![(t0, t[i]), (t1, t[i])],
+                style: LineStyle::Solid(2),
+            });
         }
         if y_min.is_finite() && y_max > 0.0 {
             for w in &report.write_marks {
-                let style = if w.confirmed { LineStyle::Solid(3) } else { LineStyle::Dashed(3) };
-                let label = if w.confirmed { "write (confirmed)" } else { "write (not confirmed)" };
-                series.push(Series { label: label.into(), points: vec![(w.t_s, y_min), (w.t_s, y_max)], style });
+                let style = if w.confirmed {
+                    LineStyle::Solid(3)
+                } else {
+                    LineStyle::Dashed(3)
+                };
+                let label = if w.confirmed {
+                    "write (confirmed)"
+                } else {
+                    "write (not confirmed)"
+                };
+                series.push(Series {
+                    label: label.into(),
+                    points: vec![(w.t_s, y_min), (w.t_s, y_max)],
+                    style,
+                });
             }
         }
         panels.push(Panel {

@@ -62,7 +62,7 @@ pub enum PipelineChoice {
         noise: NoiseOverride,
     },
     /// A configuration given by the user (`--config`), used from the first message.
-    Given(PipelineConfig),
+    Given(Box<PipelineConfig>),
 }
 
 /// Answers "write `name` = `new` (now `old`)?"; runs on a blocking thread.
@@ -233,8 +233,14 @@ struct EventLog {
 
 impl EventLog {
     fn create(path: PathBuf) -> Result<Self, RunError> {
-        let file = std::fs::File::create(&path).map_err(|source| RunError::Log { path: path.clone(), source })?;
-        Ok(Self { path, out: std::io::BufWriter::new(file) })
+        let file = std::fs::File::create(&path).map_err(|source| RunError::Log {
+            path: path.clone(),
+            source,
+        })?;
+        Ok(Self {
+            path,
+            out: std::io::BufWriter::new(file),
+        })
     }
 
     fn line(&mut self, t_s: f64, kind: &str, body: serde_json::Value) -> Result<(), RunError> {
@@ -248,12 +254,17 @@ impl EventLog {
         let text = serde_json::Value::Object(obj).to_string();
         writeln!(self.out, "{text}")
             .and_then(|()| self.out.flush())
-            .map_err(|source| RunError::Log { path: self.path.clone(), source })
+            .map_err(|source| RunError::Log {
+                path: self.path.clone(),
+                source,
+            })
     }
 }
 
 fn unix_now_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as u64)
 }
 
 /// The driver's state between wake-ups.
@@ -294,13 +305,19 @@ impl Driver {
     fn on_tick(&mut self, link: &Link) -> Result<(), RunError> {
         let recommendation = self.recommendation();
         let mut actions = Vec::new();
-        self.session.on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
+        self.session
+            .on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
         self.act(actions)?;
         self.drain_notes()?;
         self.record_estimate()?;
         self.watch_signing(link)?;
         if self.options.status_line {
-            self.status.draw(&self.session, self.pipeline.as_ref(), recommendation.as_ref(), link.counts());
+            self.status.draw(
+                &self.session,
+                self.pipeline.as_ref(),
+                recommendation.as_ref(),
+                link.counts(),
+            );
         }
         Ok(())
     }
@@ -343,7 +360,7 @@ impl Driver {
                         && let PipelineChoice::Embedded { method, noise } = &self.options.pipeline
                     {
                         let mut config = PipelineConfig::embedded(autopilot, *method);
-                        config.noise = noise.clone();
+                        config.noise = *noise;
                         info!(autopilot = ?autopilot, "embedded configuration chosen");
                         self.pipeline = Some(Pipeline::new(config));
                     }
@@ -356,10 +373,21 @@ impl Driver {
     /// Writes the state file with `name` = `value` added for the target, atomically, before the
     /// write may proceed.
     fn save_original(&self, name: &str, value: f64) -> Result<(), String> {
-        let path = self.options.state_file.as_ref().ok_or("no state file given (--state)")?;
+        let path = self
+            .options
+            .state_file
+            .as_ref()
+            .ok_or("no state file given (--state)")?;
         let vehicle = self.session.vehicle().ok_or("no vehicle")?;
         let mut saved = self.session.saved().clone();
-        saved.insert(&VehicleKey { system_id: vehicle.system_id, autopilot: vehicle.autopilot }, name, value);
+        saved.insert(
+            &VehicleKey {
+                system_id: vehicle.system_id,
+                autopilot: vehicle.autopilot,
+            },
+            name,
+            value,
+        );
         state_file::save_atomic(path, &saved).map_err(|e| e.to_string())?;
         info!(param = %name, value, path = %path.display(), "original saved");
         Ok(())
@@ -392,11 +420,21 @@ impl Driver {
         match event {
             SessionEvent::WriteConfirmed { name, new, .. } => {
                 info!(param = %name, value = new, "write confirmed");
-                self.write_marks.push(WriteMark { t_s, name: name.clone(), value: *new, confirmed: true });
+                self.write_marks.push(WriteMark {
+                    t_s,
+                    name: name.clone(),
+                    value: *new,
+                    confirmed: true,
+                });
             }
             SessionEvent::WriteRefused { name, new, why, .. } => {
                 warn!(param = %name, value = new, why = ?why, "write refused or unconfirmed");
-                self.write_marks.push(WriteMark { t_s, name: name.clone(), value: *new, confirmed: false });
+                self.write_marks.push(WriteMark {
+                    t_s,
+                    name: name.clone(),
+                    value: *new,
+                    confirmed: false,
+                });
             }
             SessionEvent::LinkLost { silent_s } => warn!(silent_s, "link lost"),
             SessionEvent::LinkBack { lost_s } => info!(lost_s, "link back"),
@@ -426,7 +464,9 @@ impl Driver {
     }
 
     fn record_estimate(&mut self) -> Result<(), RunError> {
-        let Some(estimate) = self.pipeline.as_ref().and_then(Pipeline::estimate) else { return Ok(()) };
+        let Some(estimate) = self.pipeline.as_ref().and_then(Pipeline::estimate) else {
+            return Ok(());
+        };
         let values = estimate.map(|e| (e.s_v_m2s3, e.std_m2s3));
         let t_s = self.t_s();
         if self.last_logged != Some(values) {
@@ -453,7 +493,11 @@ impl Driver {
                     keep
                 });
             }
-            self.history.push(EstimatePoint { t_s, s_v: values.map(|v| v.0), s_v_std: values.map(|v| v.1) });
+            self.history.push(EstimatePoint {
+                t_s,
+                s_v: values.map(|v| v.0),
+                s_v_std: values.map(|v| v.1),
+            });
         }
         Ok(())
     }
@@ -469,7 +513,10 @@ impl Driver {
         match self.refused_at_loss {
             None => self.refused_at_loss = Some(refused),
             Some(at) if at != u64::MAX && refused > at => {
-                warn!(refused = refused - at, "frames arriving but refused by signing while the link is lost");
+                warn!(
+                    refused = refused - at,
+                    "frames arriving but refused by signing while the link is lost"
+                );
                 if let Some(log) = &mut self.log {
                     log.line(
                         self.started.elapsed().as_secs_f64(),
@@ -501,7 +548,11 @@ impl Driver {
                 .target
                 .map(|(s, c)| format!(" from system {s} component {c}"))
                 .unwrap_or_default();
-            RunError::NoVehicle { waited_s, accepted: c.frames_accepted, target }
+            RunError::NoVehicle {
+                waited_s,
+                accepted: c.frames_accepted,
+                target,
+            }
         } else {
             RunError::NoTraffic { waited_s }
         }
@@ -509,16 +560,24 @@ impl Driver {
 }
 
 fn finite_or_null(x: f64) -> serde_json::Value {
-    if x.is_finite() { serde_json::json!(x) } else { serde_json::Value::Null }
+    if x.is_finite() {
+        serde_json::json!(x)
+    } else {
+        serde_json::Value::Null
+    }
 }
 
 /// Runs the calibrator on `link` until `shutdown` resolves, `--duration` passes or a stream
 /// transport closes; see the module doc. Errors are for a run that never found its vehicle or
 /// could not log; refused writes are outcomes in the report.
-pub async fn run(link: Arc<Link>, shutdown: impl Future<Output = ()>, options: RunOptions) -> Result<RunReport, RunError> {
+pub async fn run(
+    link: Arc<Link>,
+    shutdown: impl Future<Output = ()>,
+    options: RunOptions,
+) -> Result<RunReport, RunError> {
     let log = options.log.clone().map(EventLog::create).transpose()?;
     let pipeline = match &options.pipeline {
-        PipelineChoice::Given(config) => Some(Pipeline::new(config.clone())),
+        PipelineChoice::Given(config) => Some(Pipeline::new((**config).clone())),
         PipelineChoice::Embedded { .. } => None,
     };
     let (tx, mut rx) = mpsc::unbounded_channel::<MavMessage>();
@@ -635,9 +694,16 @@ pub async fn run(link: Arc<Link>, shutdown: impl Future<Output = ()>, options: R
         if let Some(p) = &mut d.pipeline {
             p.finish();
         }
-        let estimate = d.pipeline.as_ref().map(|p| serde_json::to_value(p.summary()).unwrap_or_default());
+        let estimate = d
+            .pipeline
+            .as_ref()
+            .map(|p| serde_json::to_value(p.summary()).unwrap_or_default());
         let recommendation = d.recommendation();
-        let final_s_v = d.pipeline.as_ref().and_then(Pipeline::estimate).map(|e| e.map(|a| (a.s_v_m2s3, a.std_m2s3)));
+        let final_s_v = d
+            .pipeline
+            .as_ref()
+            .and_then(Pipeline::estimate)
+            .map(|e| e.map(|a| (a.s_v_m2s3, a.std_m2s3)));
         RunReport {
             ended: ended.map_or(RunEnd::LinkClosed, |(e, _)| e),
             elapsed_s: d.t_s(),
@@ -719,7 +785,11 @@ impl StatusLine {
             LinkPhase::Lost if counts.frames_refused() > 0 => "lost (frames refused by signing)",
             LinkPhase::Lost => "lost",
         };
-        eprint!("\r\x1b[2K{phase} | {} frames | {} | {estimate} | {target}", counts.frames_accepted, rates.join(", "));
+        eprint!(
+            "\r\x1b[2K{phase} | {} frames | {} | {estimate} | {target}",
+            counts.frames_accepted,
+            rates.join(", ")
+        );
         self.drawn = true;
     }
 }
@@ -812,8 +882,10 @@ pub async fn revert(
     }
     result?;
     if session.remaining() != &options.saved {
-        state_file::save_atomic(&options.state_file, session.remaining())
-            .map_err(|e| RunError::StateFile { path: options.state_file.clone(), why: e.to_string() })?;
+        state_file::save_atomic(&options.state_file, session.remaining()).map_err(|e| RunError::StateFile {
+            path: options.state_file.clone(),
+            why: e.to_string(),
+        })?;
     }
     Ok(session.report())
 }

@@ -775,10 +775,10 @@ mod tests {
                 sum_sq[axis] += e * e;
             }
         }
-        for axis in 0..3 {
+        for (axis, sum) in sum_sq.iter().enumerate() {
             // Quantisation to 1 mg adds (9.80665e-3)²/12 of variance.
             let expected = sim.config.s_v_m2s3[axis] * 400.0 + (GRAVITY_MSS / 1000.0).powi(2) / 12.0;
-            let got = sum_sq[axis] / n as f64;
+            let got = sum / n as f64;
             let tol = 5.0 * (2.0 / n as f64).sqrt() * expected;
             assert!((got - expected).abs() < tol, "axis {axis}: {got} vs {expected} ± {tol}");
         }
