@@ -52,7 +52,7 @@ fn live_per_message(c: &mut Criterion) {
     group.sample_size(10);
     group.bench_function("per_message_400hz_60s", |b| {
         b.iter(|| {
-            let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml));
+            let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "recorded");
             let mut reader = MavlinkReader::new(&bytes[..]);
             let mut rx_us = 1_700_000_000_000_000u64;
             let mut last = None;
@@ -67,7 +67,7 @@ fn live_per_message(c: &mut Criterion) {
     group.finish();
     // One timed pass for a plain number.
     let t = Instant::now();
-    let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml));
+    let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "recorded");
     let mut reader = MavlinkReader::new(&bytes[..]);
     let mut count = 0u64;
     while let Ok((header, msg)) = reader.read_any_message::<MavMessage>() {
@@ -139,6 +139,7 @@ fn cpu_of_a_live_run(seconds: f64) {
             session.stream_rates_hz.imu_hz = 400.0;
             session.stream_rates_hz.attitude_hz = 400.0;
             let options = RunOptions {
+                input: "loopback".to_string(),
                 session,
                 pipeline: PipelineChoice::Embedded {
                     method: Method::Ml,

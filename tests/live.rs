@@ -59,6 +59,7 @@ async fn calibrator(vehicle: SocketAddr, signing: Option<Signing>) -> Arc<Link> 
 
 fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {
     RunOptions {
+        input: "loopback".to_string(),
         session: SessionConfig {
             write_mode,
             ..SessionConfig::default()

@@ -113,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let vehicle = FakeVehicle::spawn(vehicle_link, vehicle_config);
         let truth = vehicle.truth().clone();
         let options = RunOptions {
+            input: "loopback".to_string(),
             session: SessionConfig {
                 write_mode: WriteMode::Auto,
                 ..SessionConfig::default()

@@ -255,10 +255,10 @@ impl Args {
         let method = Method::from(self.method);
         let pipeline = match &self.config {
             Some(path) => {
-                let mut config = PipelineConfig::from_file(path, method)
+                let config = PipelineConfig::from_file(path, method)
                     .with_context(|| format!("config {}", path.display()))
-                    .map_err(bad_args)?;
-                config.noise = noise;
+                    .map_err(bad_args)?
+                    .with_noise(noise);
                 PipelineChoice::Given(Box::new(config))
             }
             None => PipelineChoice::Embedded { method, noise },
@@ -297,6 +297,7 @@ impl Args {
         };
         let asker: Option<Asker> = (write_mode == WriteMode::Ask).then(|| Arc::new(ask_on_terminal) as Asker);
         let options = RunOptions {
+            input: link.address.to_string(),
             session,
             pipeline,
             duration,

@@ -71,6 +71,8 @@ pub type Asker = Arc<dyn Fn(&str, f64, f64) -> bool + Send + Sync>;
 /// Everything a run needs, validated by the caller before any I/O.
 #[derive(Clone)]
 pub struct RunOptions {
+    /// What the link is (its address), as the summary names the input.
+    pub input: String,
     /// The session's configuration (ids, target, write mode, guard, streams, saved originals).
     pub session: SessionConfig,
     /// The pipeline's scenario.
@@ -92,6 +94,7 @@ pub struct RunOptions {
 impl std::fmt::Debug for RunOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RunOptions")
+            .field("input", &self.input)
             .field("session", &self.session)
             .field("pipeline", &self.pipeline)
             .field("duration", &self.duration)
@@ -359,10 +362,9 @@ impl Driver {
                     if self.pipeline.is_none()
                         && let PipelineChoice::Embedded { method, noise } = &self.options.pipeline
                     {
-                        let mut config = PipelineConfig::embedded(autopilot, *method);
-                        config.noise = *noise;
+                        let config = PipelineConfig::embedded(autopilot, *method).with_noise(*noise);
                         info!(autopilot = ?autopilot, "embedded configuration chosen");
-                        self.pipeline = Some(Pipeline::new(config));
+                        self.pipeline = Some(Pipeline::new(config, self.options.input.clone()));
                     }
                 }
             }
@@ -577,7 +579,7 @@ pub async fn run(
 ) -> Result<RunReport, RunError> {
     let log = options.log.clone().map(EventLog::create).transpose()?;
     let pipeline = match &options.pipeline {
-        PipelineChoice::Given(config) => Some(Pipeline::new((**config).clone())),
+        PipelineChoice::Given(config) => Some(Pipeline::new((**config).clone(), options.input.clone())),
         PipelineChoice::Embedded { .. } => None,
     };
     let (tx, mut rx) = mpsc::unbounded_channel::<MavMessage>();

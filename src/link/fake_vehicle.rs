@@ -736,7 +736,7 @@ mod tests {
     #[test]
     fn quaternion_matches_rotation() {
         let (r, q) = attitude(7.3);
-        let rq = crate::ingest::strapdown::rotation_from_quaternion(q);
+        let rq = crate::ingest::quaternion::rotation_from_quaternion(q);
         assert!((r - rq).abs().max() < 1e-12);
     }
 
