@@ -13,7 +13,7 @@
 //! as ArduCopter with the armed flag in base_mode; RAW_IMU in milli-g; PARAM_REQUEST_READ by name
 //! answered with the real index, an unknown name not answered; PARAM_SET echoed with param_index
 //! 65535; SET_MESSAGE_INTERVAL answered with COMMAND_ACK and the interval in force (capped at the
-//! loop rate); REQUEST_DATA_STREAM sets whole groups. Options: armed, ignore PARAM_SET, reject one
+//! loop rate); EXTENDED_SYS_STATE on request; REQUEST_DATA_STREAM sets whole groups. Options: armed, ignore PARAM_SET, reject one
 //! parameter (echo of the old value plus a STATUSTEXT), a link cut (both directions).
 //!
 //! Time: simulated time runs `speed` times the wall clock; message timestamps are simulated boot
@@ -27,9 +27,9 @@ use std::time::Duration;
 // Planner still sends it), so the vehicle must too.
 #[allow(deprecated)]
 use mavlink::dialects::ardupilotmega::{
-    ATTITUDE_QUATERNION_DATA, COMMAND_ACK_DATA, GPS_RAW_INT_DATA, GpsFixType, HEARTBEAT_DATA, MavAutopilot, MavCmd,
-    MavDataStream, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity, MavState, MavType, PARAM_VALUE_DATA,
-    RAW_IMU_DATA, STATUSTEXT_DATA,
+    ATTITUDE_QUATERNION_DATA, COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, GPS_RAW_INT_DATA, GpsFixType, HEARTBEAT_DATA,
+    MavAutopilot, MavCmd, MavDataStream, MavLandedState, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity,
+    MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA,
 };
 use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
@@ -55,6 +55,7 @@ const ID_RAW_IMU: u32 = 27;
 const ID_ATTITUDE_QUATERNION: u32 = 31;
 const ID_GPS_RAW_INT: u32 = 24;
 const ID_HEARTBEAT: u32 = 0;
+const ID_EXTENDED_SYS_STATE: u32 = 245;
 
 /// What the fake vehicle simulates and how it behaves.
 #[derive(Debug, Clone)]
@@ -127,6 +128,7 @@ pub fn ardupilot_default_params() -> Vec<(String, f32, MavParamType)> {
         ("INS_ACCEL_FILTER", 20.0, MavParamType::MAV_PARAM_TYPE_INT16),
         ("EK3_ACC_P_NSE", 0.35, MavParamType::MAV_PARAM_TYPE_REAL32),
         ("EK3_VELNE_M_NSE", 0.5, MavParamType::MAV_PARAM_TYPE_REAL32),
+        ("EK3_POSNE_M_NSE", 0.5, MavParamType::MAV_PARAM_TYPE_REAL32),
     ]
     .into_iter()
     .map(|(n, v, t)| (n.to_string(), v, t))
@@ -327,6 +329,7 @@ struct Sim {
     attitude: Stream,
     gps: Stream,
     heartbeat: Stream,
+    ext_state: Stream,
     max_imu_rate_hz: f64,
 }
 
@@ -352,6 +355,19 @@ impl Sim {
                 MavState::MAV_STATE_STANDBY
             },
             mavlink_version: 3,
+        })
+    }
+
+    /// EXTENDED_SYS_STATE: in the air while armed, on the ground otherwise (the armed flag is the
+    /// write guard's knob; the trajectory is flown either way).
+    fn extended_sys_state(&self) -> MavMessage {
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+            landed_state: if self.armed {
+                MavLandedState::MAV_LANDED_STATE_IN_AIR
+            } else {
+                MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            },
         })
     }
 
@@ -544,6 +560,7 @@ impl Sim {
         } else if interval_us == 0.0 {
             match id {
                 ID_GPS_RAW_INT => self.config.gps_rate_hz,
+                ID_EXTENDED_SYS_STATE => 1.0,
                 _ => self.config.initial_imu_rate_hz,
             }
         } else {
@@ -565,6 +582,10 @@ impl Sim {
                 self.gps = Stream::at_rate(requested_hz.min(self.config.gps_rate_hz), now_us);
                 MavResult::MAV_RESULT_ACCEPTED
             }
+            ID_EXTENDED_SYS_STATE => {
+                self.ext_state = Stream::at_rate(requested_hz.min(50.0), now_us);
+                MavResult::MAV_RESULT_ACCEPTED
+            }
             ID_HEARTBEAT => MavResult::MAV_RESULT_ACCEPTED,
             _ => MavResult::MAV_RESULT_DENIED,
         }
@@ -584,6 +605,7 @@ pub fn generate(config: &FakeVehicleConfig, imu_rate_hz: f64, duration_s: f64) -
         attitude: Stream::at_rate(imu_rate_hz, boot0_us),
         gps: Stream::at_rate(config.gps_rate_hz, boot0_us),
         heartbeat: Stream::at_rate(1.0, boot0_us),
+        ext_state: Stream::at_rate(0.0, boot0_us),
         max_imu_rate_hz: imu_rate_hz,
         config: config.clone(),
     };
@@ -622,6 +644,7 @@ async fn run_vehicle(
         attitude: Stream::at_rate(config.initial_imu_rate_hz, boot0_us),
         gps: Stream::at_rate(config.gps_rate_hz, boot0_us),
         heartbeat: Stream::at_rate(1.0, boot0_us),
+        ext_state: Stream::at_rate(0.0, boot0_us),
         max_imu_rate_hz,
         config,
     };
@@ -676,6 +699,10 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
     while sim.heartbeat.interval_us > 0 && sim.heartbeat.next_us <= now_us {
         out.push(sim.heartbeat());
         sim.heartbeat.next_us += sim.heartbeat.interval_us;
+    }
+    while sim.ext_state.interval_us > 0 && sim.ext_state.next_us <= now_us {
+        out.push(sim.extended_sys_state());
+        sim.ext_state.next_us += sim.ext_state.interval_us;
     }
     // IMU, attitude and GPS in time order within this step.
     loop {
@@ -756,6 +783,7 @@ mod tests {
             attitude: Stream::at_rate(0.0, 0),
             gps: Stream::at_rate(0.0, 0),
             heartbeat: Stream::at_rate(0.0, 0),
+            ext_state: Stream::at_rate(0.0, 0),
             max_imu_rate_hz: 400.0,
             config,
         };
