@@ -19,7 +19,8 @@
 //! - [`replay`]: a recorded log through the pipeline, with the configuration its autopilot implies.
 //! - [`report`]: the summary `replay` and `run` print, its JSON form and its table.
 //! - [`units`]: physical constants and unit conversions (S_v, VRW, datasheet densities).
-//! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
+//! - [`plot`]: PNG figures (lines, bands, vertical markers, log axes) drawn by plotters, text by
+//!   `ab_glyph` with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
 pub mod cli;
