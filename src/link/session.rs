@@ -7,18 +7,19 @@
 //! - takes as target the first HEARTBEAT whose `autopilot` is ArduPilotMega or PX4 (or only the
 //!   configured one) and learns the autopilot from it ([`SessionAction::Autopilot`]); armed is
 //!   base_mode's MAV_MODE_FLAG_SAFETY_ARMED;
-//! - reads the parameters it needs ([`param_read`](crate::link::param_read)), then asks for the
-//!   streams ([`streams`](crate::link::streams));
+//! - reads the parameters it needs ([`param_read`]), then asks for the
+//!   streams ([`streams`](super::streams));
 //! - link lost when no HEARTBEAT from the target for `link_timeout_us`: [`SessionAction::LinkQuiet`]
 //!   once (the driver flushes the pipeline), no write starts; it comes back by itself with the
 //!   next HEARTBEAT and keeps everything learned. A write already in flight keeps its tries and
-//!   ends with an outcome like any other;
+//!   ends with an outcome like any other; unanswered parameter reads and stream requests wait
+//!   for the link instead of timing out;
 //! - a reboot (the vehicle's boot time going back by more than [`REBOOT_BACKSTEP_MS`] in
 //!   SYSTEM_TIME / ATTITUDE / ATTITUDE_QUATERNION) is reported and the streams asked for again;
 //! - write-back: [`write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
 //!   [`SessionAction::SaveOriginal`] (before the first write of a parameter for this vehicle; the
 //!   driver answers with [`Session::on_save_result`]) and then a confirmed PARAM_SET
-//!   ([`param_write`](crate::link::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
+//!   ([`param_write`](super::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
 //! - a PARAM_VALUE showing a value nobody here wrote stops writing that parameter for the run.
 
 use std::collections::BTreeMap;
@@ -42,6 +43,10 @@ pub const REBOOT_BACKSTEP_MS: u64 = 2_000;
 pub const SETTLE_US: u64 = 3_000_000;
 /// Own HEARTBEAT period (µs).
 pub const HEARTBEAT_PERIOD_US: u64 = 1_000_000;
+/// Parameter reads and stream commands count their timeouts only while the target's last
+/// HEARTBEAT is younger than this (µs): a vehicle that went silent has not refused anything, and
+/// the link timeout (seconds) would come too late to tell.
+pub const FRESH_HEARTBEAT_US: u64 = 1_500_000;
 
 /// Whether and how recommendations are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -60,12 +65,14 @@ pub enum WriteMode {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionConfig {
     /// Our system id (default 255). ≤ 255 by type: the crate sets a non-standard flag above.
+    /// The driver sends with [`Session::own_header`].
     pub own_system_id: u8,
     /// Our component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER).
     pub own_component_id: u8,
     /// Our HEARTBEAT's type (default MAV_TYPE_GCS; MAV_TYPE_ONBOARD_CONTROLLER on a companion).
     pub heartbeat_type: MavType,
-    /// Only this (system, component) is the vehicle; `None`: the first autopilot HEARTBEAT.
+    /// Only this (system, component) is the vehicle (component 0: the system's first autopilot
+    /// HEARTBEAT); `None`: the first autopilot HEARTBEAT.
     pub target: Option<(u8, u8)>,
     /// Off (default), Ask or Auto.
     pub write_mode: WriteMode,
@@ -105,6 +112,78 @@ impl Default for SessionConfig {
             write_retry: WriteConfig::default(),
             saved: SavedParams::default(),
         }
+    }
+}
+
+/// A session setting that cannot work, found before the link opens.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LinkConfigError {
+    /// A setting is out of range.
+    #[error("{field} {problem}")]
+    Bad {
+        /// The setting.
+        field: &'static str,
+        /// What is wrong and what to give instead.
+        problem: String,
+    },
+}
+
+impl SessionConfig {
+    /// Checks every setting; the error names it and says what to give.
+    pub fn check(&self) -> Result<(), LinkConfigError> {
+        let bad = |field, problem: String| Err(LinkConfigError::Bad { field, problem });
+        if let Err(problem) = self.guard.check() {
+            return bad("guard", problem);
+        }
+        if self.link_timeout_us < 2 * HEARTBEAT_PERIOD_US {
+            return bad(
+                "link_timeout",
+                format!(
+                    "is {} s; give at least 2 s (HEARTBEATs come once a second)",
+                    self.link_timeout_us as f64 * 1e-6
+                ),
+            );
+        }
+        let r = &self.stream_rates_hz;
+        for (field, hz) in [
+            ("stream_rates.imu_hz", r.imu_hz),
+            ("stream_rates.attitude_hz", r.attitude_hz),
+            ("stream_rates.gps_hz", r.gps_hz),
+            ("stream_rates.ext_sys_state_hz", r.ext_sys_state_hz),
+        ] {
+            if !(hz.is_finite() && (0.0..=2000.0).contains(&hz)) {
+                return bad(
+                    field,
+                    format!("is {hz}; give a rate in Hz between 0 (not asked for) and 2000"),
+                );
+            }
+        }
+        if !(r.low_fraction > 0.0 && r.low_fraction <= 1.0) {
+            return bad(
+                "stream_rates.low_fraction",
+                format!("is {}; give a fraction in (0, 1]", r.low_fraction),
+            );
+        }
+        if self.write_retry.tries == 0 || self.read_retry.tries == 0 || r.command_tries == 0 {
+            return bad("tries", "must be at least 1".to_string());
+        }
+        if self.own_system_id == 0 {
+            return bad(
+                "own_system_id",
+                "is 0, the broadcast address; give 1-255 (default 255)".to_string(),
+            );
+        }
+        if self.config_target_is_broadcast() {
+            return bad(
+                "target",
+                "system id 0 is the broadcast address; give the vehicle's id".to_string(),
+            );
+        }
+        Ok(())
+    }
+
+    fn config_target_is_broadcast(&self) -> bool {
+        self.target.is_some_and(|(sys, _)| sys == 0)
     }
 }
 
@@ -334,6 +413,22 @@ pub struct LinkState {
     pub waiting: Option<WaitReason>,
 }
 
+impl std::fmt::Display for LinkState {
+    /// `connected, waiting: armed` / `lost` / `searching` / `connected, ready to write`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let phase = match self.phase {
+            LinkPhase::Searching => "searching",
+            LinkPhase::Connected => "connected",
+            LinkPhase::Lost => "lost",
+        };
+        match (&self.waiting, self.phase) {
+            (_, LinkPhase::Searching | LinkPhase::Lost) => write!(f, "{phase}"),
+            (Some(w), _) => write!(f, "{phase}, {w}"),
+            (None, _) => write!(f, "{phase}, ready to write"),
+        }
+    }
+}
+
 /// The target vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct VehicleInfo {
@@ -497,7 +592,7 @@ impl Session {
         self.vehicle.map(|v| (v.system_id, v.component_id))
     }
 
-    fn from_target(&self, header: &MavHeader) -> bool {
+    fn is_from_target(&self, header: &MavHeader) -> bool {
         self.vehicle
             .is_some_and(|v| header.system_id == u32::from(v.system_id) && header.component_id == v.component_id)
     }
@@ -514,14 +609,17 @@ impl Session {
         if header.system_id != u32::from(vehicle.system_id) {
             return;
         }
+        if self.addressed_elsewhere(msg) {
+            return;
+        }
         self.check_reboot(msg, out);
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
             streams.on_message(now_us, header, msg, &mut msgs, &mut events);
             Self::send_all(out, msgs);
-            self.emit_all(out, std::mem::take(&mut events));
+            self.emit_all(out, events);
         }
-        if !self.from_target(header) {
+        if !self.is_from_target(header) {
             return;
         }
         if let Some(fl) = &mut self.in_flight {
@@ -548,6 +646,18 @@ impl Session {
         }
     }
 
+    /// A COMMAND_ACK or PARAM_ERROR addressed to another ground station (routers such as MAVProxy
+    /// forward them to every output): not an answer to us. Target 0 counts as ours (broadcast, and
+    /// what senders without the extension fields leave).
+    fn addressed_elsewhere(&self, msg: &MavMessage) -> bool {
+        let (sys, comp) = match msg {
+            MavMessage::COMMAND_ACK(a) => (a.target_system, a.target_component),
+            MavMessage::PARAM_ERROR(e) => (e.target_system, e.target_component),
+            _ => return false,
+        };
+        (sys != 0 && sys != self.config.own_system_id) || (comp != 0 && comp != self.config.own_component_id)
+    }
+
     fn on_heartbeat(&mut self, now_us: u64, header: &MavHeader, hb: &HEARTBEAT_DATA, out: &mut Vec<SessionAction>) {
         let sys = header.system_id as u8;
         let comp = header.component_id;
@@ -558,8 +668,9 @@ impl Session {
             if hb.mavtype == MavType::MAV_TYPE_GCS {
                 return;
             }
-            if let Some(t) = self.config.target
-                && t != (sys, comp)
+            // A configured component 0 means any component of that system.
+            if let Some((t_sys, t_comp)) = self.config.target
+                && (t_sys != sys || (t_comp != 0 && t_comp != comp))
             {
                 return;
             }
@@ -592,7 +703,7 @@ impl Session {
             ));
             Self::send_all(out, msgs);
         }
-        if !self.from_target(header) {
+        if !self.is_from_target(header) {
             return;
         }
         if self.phase == LinkPhase::Lost {
@@ -745,10 +856,16 @@ impl Session {
             out.push(SessionAction::LinkQuiet);
             self.emit(out, SessionEvent::LinkLost { silent_s });
         }
-        self.tick_reader(now_us, out);
+        // While the vehicle is silent, unanswered reads and commands are not counted as refused:
+        // they resume when it is back.
+        let fresh =
+            self.phase == LinkPhase::Connected && now_us.saturating_sub(self.last_heartbeat_us) < FRESH_HEARTBEAT_US;
+        if fresh {
+            self.tick_reader(now_us, out);
+        }
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
-            streams.on_tick(now_us, self.phase == LinkPhase::Connected, &mut msgs, &mut events);
+            streams.on_tick(now_us, fresh, &mut msgs, &mut events);
             Self::send_all(out, msgs);
             self.emit_all(out, events);
         }
@@ -889,7 +1006,7 @@ impl Session {
         if self.pending_ask.is_some() {
             return Err(WaitReason::AwaitingAnswer);
         }
-        let name = recommendation.map(|r| r.name.as_str()).unwrap_or_default();
+        let name = recommendation.map(|r| r.name).unwrap_or_default();
         write_guard::decide(
             &self.config.guard,
             &GuardInput {
@@ -1037,6 +1154,16 @@ impl Session {
         }
     }
 
+    /// The header the driver sends every message of this session with (own system and component
+    /// ids; the connection fills in the sequence number).
+    pub fn own_header(&self) -> MavHeader {
+        MavHeader {
+            system_id: u32::from(self.config.own_system_id),
+            component_id: self.config.own_component_id,
+            sequence: 0,
+        }
+    }
+
     /// The target vehicle, once found.
     pub fn vehicle(&self) -> Option<VehicleInfo> {
         self.vehicle
@@ -1070,5 +1197,750 @@ impl Session {
             reboots: self.reboots,
             events: self.events,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::test_support::{hdr, heartbeat, param_value};
+    use mavlink::dialects::ardupilotmega::{ATTITUDE_DATA, PARAM_SET_DATA};
+
+    const S: u64 = 1_000_000;
+    const TICK: u64 = 100_000;
+
+    fn ardupilot_params() -> Vec<(&'static str, f32)> {
+        vec![
+            ("AHRS_EKF_TYPE", 3.0),
+            ("EK3_ENABLE", 1.0),
+            ("SCHED_LOOP_RATE", 400.0),
+            ("INS_ACCEL_FILTER", 20.0),
+            ("EK3_ACC_P_NSE", 0.35),
+            ("EK3_VELNE_M_NSE", 0.5),
+            ("EK3_POSNE_M_NSE", 0.5),
+        ]
+    }
+
+    fn rec(value: f64) -> Recommendation {
+        Recommendation {
+            name: "EK3_ACC_P_NSE",
+            value,
+            dt_s: 0.0125,
+            s_v_m2s3: value * value * 0.0125,
+        }
+    }
+
+    /// A scripted ArduPilot vehicle (system 1, component 1) and a session, advanced in 100 ms ticks.
+    struct Rig {
+        s: Session,
+        t: u64,
+        out: Vec<SessionAction>,
+        armed: bool,
+        params: Vec<(&'static str, f32)>,
+        heartbeats: bool,
+    }
+
+    impl Rig {
+        fn new(config: SessionConfig) -> Self {
+            Self {
+                s: Session::new(config),
+                t: 0,
+                out: Vec::new(),
+                armed: false,
+                params: ardupilot_params(),
+                heartbeats: true,
+            }
+        }
+
+        fn msg(&mut self, sys: u32, comp: u8, m: MavMessage) {
+            let mut out = Vec::new();
+            self.s.on_message(self.t, &hdr(sys, comp), &m, &mut out);
+            self.react(out);
+        }
+
+        /// The driver's part: a SaveOriginal is saved at once.
+        fn react(&mut self, out: Vec<SessionAction>) {
+            let save = out.iter().any(|a| matches!(a, SessionAction::SaveOriginal { .. }));
+            self.out.extend(out);
+            if save {
+                let mut more = Vec::new();
+                self.s.on_save_result(self.t, Ok(()), &mut more);
+                self.out.extend(more);
+            }
+        }
+
+        /// The vehicle answers every PARAM_REQUEST_READ in `out[from..]` (unless it is silent).
+        fn answer_reads(&mut self, from: usize) {
+            if !self.heartbeats {
+                return;
+            }
+            let reads: Vec<String> = self.out[from..]
+                .iter()
+                .filter_map(|a| match a {
+                    SessionAction::Send(MavMessage::PARAM_REQUEST_READ(r)) => Some(param_name(&r.param_id)),
+                    _ => None,
+                })
+                .collect();
+            for name in reads {
+                if let Some(&(n, v)) = self.params.iter().find(|(n, _)| *n == name) {
+                    self.msg(1, 1, param_value(n, v));
+                }
+            }
+        }
+
+        /// `n` ticks of 100 ms with `rec`, a vehicle HEARTBEAT every second (when on).
+        fn run(&mut self, n: u64, rec: Option<&Recommendation>) {
+            for _ in 0..n {
+                self.t += TICK;
+                if self.heartbeats && self.t.is_multiple_of(S) {
+                    let armed = self.armed;
+                    self.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, armed));
+                }
+                let from = self.out.len();
+                let mut out = Vec::new();
+                self.s.on_tick(self.t, rec, &mut out);
+                self.react(out);
+                self.answer_reads(from);
+            }
+        }
+
+        /// Found, parameters read, streams asked for.
+        fn connected(config: SessionConfig) -> Self {
+            let mut rig = Self::new(config);
+            rig.connect();
+            rig
+        }
+
+        fn connect(&mut self) {
+            let from = self.out.len();
+            let armed = self.armed;
+            self.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, armed));
+            self.answer_reads(from);
+            self.run(1, None);
+        }
+
+        fn param_sets(&self) -> Vec<PARAM_SET_DATA> {
+            self.out
+                .iter()
+                .filter_map(|a| match a {
+                    SessionAction::Send(MavMessage::PARAM_SET(p)) => Some(p.clone()),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        fn events(&self) -> Vec<&SessionEvent> {
+            self.out
+                .iter()
+                .filter_map(|a| match a {
+                    SessionAction::Event(e) => Some(e),
+                    _ => None,
+                })
+                .collect()
+        }
+
+        /// The vehicle echoes every PARAM_SET sent since `from` with `value`.
+        fn echo_sets_since(&mut self, from: usize, value: impl Fn(f32) -> f32) {
+            let sets: Vec<(String, f32)> = self.out[from..]
+                .iter()
+                .filter_map(|a| match a {
+                    SessionAction::Send(MavMessage::PARAM_SET(p)) => Some((param_name(&p.param_id), p.param_value)),
+                    _ => None,
+                })
+                .collect();
+            for (n, v) in sets {
+                self.msg(1, 1, param_value(&n, value(v)));
+            }
+        }
+    }
+
+    fn auto_config() -> SessionConfig {
+        SessionConfig {
+            write_mode: WriteMode::Auto,
+            ..SessionConfig::default()
+        }
+    }
+
+    #[test]
+    fn own_heartbeat_at_1_hz_from_gcs() {
+        let mut rig = Rig::new(SessionConfig::default());
+        rig.heartbeats = false;
+        rig.run(50, None);
+        let hbs: Vec<&HEARTBEAT_DATA> = rig
+            .out
+            .iter()
+            .filter_map(|a| match a {
+                SessionAction::Send(MavMessage::HEARTBEAT(h)) => Some(h),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(hbs.len(), 5);
+        assert_eq!(hbs[0].mavtype, MavType::MAV_TYPE_GCS);
+        assert_eq!(hbs[0].autopilot, MavAutopilot::MAV_AUTOPILOT_INVALID);
+        assert_eq!(rig.s.state().phase, LinkPhase::Searching);
+    }
+
+    #[test]
+    fn target_is_the_first_autopilot_heartbeat_and_names_the_autopilot() {
+        let mut rig = Rig::new(SessionConfig::default());
+        // a ground station and a camera (autopilot INVALID) first
+        let mut gcs = heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false);
+        if let MavMessage::HEARTBEAT(h) = &mut gcs {
+            h.mavtype = MavType::MAV_TYPE_GCS;
+        }
+        rig.msg(200, 190, gcs);
+        rig.msg(1, 100, heartbeat(MavAutopilot::MAV_AUTOPILOT_INVALID, false));
+        assert!(rig.s.vehicle().is_none());
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, false));
+        assert_eq!(
+            rig.s.vehicle(),
+            Some(VehicleInfo {
+                system_id: 1,
+                component_id: 1,
+                autopilot: Autopilot::Px4
+            })
+        );
+        assert!(rig.out.contains(&SessionAction::Autopilot(Autopilot::Px4)));
+        // PX4's parameters are read
+        let reads = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_REQUEST_READ(_))))
+            .count();
+        assert_eq!(reads, 5);
+        // a second autopilot does not take over
+        rig.msg(2, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        assert_eq!(rig.s.vehicle().unwrap().system_id, 1);
+    }
+
+    #[test]
+    fn configured_target_is_the_only_one_taken() {
+        let mut rig = Rig::new(SessionConfig {
+            target: Some((7, 1)),
+            ..SessionConfig::default()
+        });
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        assert!(rig.s.vehicle().is_none());
+        rig.msg(7, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        assert_eq!(rig.s.vehicle().unwrap().system_id, 7);
+    }
+
+    #[test]
+    fn configured_component_zero_takes_the_systems_autopilot() {
+        let mut rig = Rig::new(SessionConfig {
+            target: Some((7, 0)),
+            ..SessionConfig::default()
+        });
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        rig.msg(7, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        assert_eq!(rig.s.vehicle().map(|v| (v.system_id, v.component_id)), Some((7, 1)));
+    }
+
+    #[test]
+    fn imu_is_asked_for_at_four_times_the_filter_cutoff() {
+        let mut rig = Rig::new(SessionConfig::default());
+        rig.params[3].1 = 30.0; // INS_ACCEL_FILTER = 30 Hz
+        rig.connect();
+        let first = rig.out.iter().find_map(|a| match a {
+            SessionAction::Send(MavMessage::COMMAND_LONG(c)) => Some(c.clone()),
+            _ => None,
+        });
+        let c = first.unwrap();
+        // RAW_IMU at 120 Hz: 8333 µs
+        assert_eq!((c.param1, c.param2), (27.0, 8333.0));
+        assert_eq!((c.target_system, c.target_component), (1, 1));
+    }
+
+    #[test]
+    fn px4_is_written_as_real32_with_its_bytewise_predict_interval() {
+        let mut rig = Rig::new(auto_config());
+        rig.heartbeats = false;
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_PX4, false));
+        let int32 = |name: &str, v: i32| {
+            MavMessage::PARAM_VALUE(mavlink::dialects::ardupilotmega::PARAM_VALUE_DATA {
+                param_value: f32::from_bits(v as u32),
+                param_count: 900,
+                param_index: 10,
+                param_id: crate::link::param_id(name),
+                param_type: mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT32,
+            })
+        };
+        rig.msg(1, 1, int32("EKF2_PREDICT_US", 10_000));
+        for (n, v) in [
+            ("IMU_ACCEL_CUTOFF", 30.0),
+            ("EKF2_ACC_NOISE", 0.35),
+            ("EKF2_GPS_V_NOISE", 0.3),
+            ("EKF2_GPS_P_NOISE", 0.5),
+        ] {
+            rig.msg(1, 1, param_value(n, v));
+        }
+        assert_eq!(rig.s.report().vehicle_params["EKF2_PREDICT_US"], 10_000.0);
+        rig.heartbeats = true;
+        let r = Recommendation {
+            name: "EKF2_ACC_NOISE",
+            value: 0.2,
+            dt_s: 0.01,
+            s_v_m2s3: 0.2 * 0.2 * 0.01,
+        };
+        rig.run(10, Some(&r));
+        let sets = rig.param_sets();
+        assert!(!sets.is_empty(), "{:?}", rig.s.state());
+        assert_eq!(param_name(&sets[0].param_id), "EKF2_ACC_NOISE");
+        assert_eq!(
+            sets[0].param_type,
+            mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32
+        );
+        assert_eq!(sets[0].param_value, 0.2);
+    }
+
+    #[test]
+    fn converged_recommendation_is_saved_then_written_and_confirmed() {
+        let mut rig = Rig::connected(auto_config());
+        let r = rec(0.5);
+        let from = rig.out.len();
+        rig.run(1, Some(&r));
+        // SaveOriginal comes before the PARAM_SET
+        let save = rig.out[from..]
+            .iter()
+            .position(|a| matches!(a, SessionAction::SaveOriginal { name, value } if name == "EK3_ACC_P_NSE" && (*value - 0.35).abs() < 1e-6));
+        let set = rig.out[from..]
+            .iter()
+            .position(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_SET(_))));
+        assert!(save.unwrap() < set.unwrap());
+        rig.echo_sets_since(from, |v| v);
+        rig.run(5, Some(&r));
+        let rep = rig.s.report();
+        assert_eq!(rep.writes.len(), 1);
+        let w = &rep.writes[0];
+        assert!(w.confirmed && w.tries == 1 && (w.new - 0.5).abs() < 1e-6 && (w.old - 0.35).abs() < 1e-6);
+        assert_eq!(rig.param_sets().len(), 1);
+        assert!(rig.s.saved().vehicles["ardupilot-sys1"].contains_key("EK3_ACC_P_NSE"));
+        // the value is where the recommendation is: no second write
+        rig.run(400, Some(&r));
+        assert_eq!(rig.param_sets().len(), 1);
+        assert!(matches!(rig.s.state().waiting, Some(WaitReason::ChangeTooSmall { .. })));
+    }
+
+    #[test]
+    fn write_mode_off_only_reports() {
+        let mut rig = Rig::connected(SessionConfig::default());
+        rig.run(10, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert_eq!(rig.s.state().waiting, Some(WaitReason::WriteOff));
+    }
+
+    #[test]
+    fn armed_vehicle_gets_no_write() {
+        let mut rig = Rig::new(auto_config());
+        rig.armed = true;
+        rig.connect();
+        rig.run(100, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert_eq!(rig.s.state().waiting, Some(WaitReason::Armed));
+        // disarming lets it through
+        rig.armed = false;
+        rig.run(20, Some(&rec(0.5)));
+        assert!(!rig.param_sets().is_empty());
+        assert_eq!(rig.param_sets()[0].param_value, 0.5);
+    }
+
+    #[test]
+    fn big_change_goes_in_bounded_steps_an_interval_apart() {
+        let mut rig = Rig::connected(auto_config());
+        let r = rec(0.9);
+        let mut confirmed_at = Vec::new();
+        for _ in 0..1000 {
+            let from = rig.out.len();
+            rig.run(1, Some(&r));
+            rig.echo_sets_since(from, |v| v);
+            if rig.out[from..]
+                .iter()
+                .any(|a| matches!(a, SessionAction::Event(SessionEvent::WriteConfirmed { .. })))
+            {
+                confirmed_at.push(rig.t);
+            }
+        }
+        let values: Vec<f32> = rig.param_sets().iter().map(|p| p.param_value).collect();
+        // 0.35 → 0.7 (2×), then 0.9
+        assert_eq!(values, [0.7_f32, 0.9_f32]);
+        assert!(confirmed_at[1] - confirmed_at[0] >= 30 * S);
+    }
+
+    #[test]
+    fn vehicle_that_never_echoes_gets_three_tries_and_no_more() {
+        let mut rig = Rig::connected(auto_config());
+        rig.run(600, Some(&rec(0.5)));
+        assert_eq!(rig.param_sets().len(), 3);
+        let rep = rig.s.report();
+        assert_eq!(rep.writes.len(), 1);
+        assert_eq!(rep.writes[0].why_not, Some(WriteFailure::NoEcho));
+        assert_eq!(rep.writes[0].tries, 3);
+        assert!(matches!(rig.s.state().waiting, Some(WaitReason::Blocked { .. })));
+        assert_eq!(rep.refusals.len(), 1);
+    }
+
+    #[test]
+    fn vehicle_that_rejects_is_not_retried() {
+        let mut rig = Rig::connected(auto_config());
+        for _ in 0..600 {
+            let from = rig.out.len();
+            rig.run(1, Some(&rec(0.5)));
+            // the vehicle keeps its old value
+            rig.echo_sets_since(from, |_| 0.35);
+        }
+        // The first echo of the old value may be a stale one queued before the PARAM_SET, so one
+        // more try goes out; its echo with the old value again is the refusal. Never a third.
+        assert_eq!(rig.param_sets().len(), 2);
+        let rep = rig.s.report();
+        assert_eq!(rep.writes.len(), 1);
+        assert!(matches!(rep.writes[0].why_not, Some(WriteFailure::EchoedOld { .. })));
+    }
+
+    #[test]
+    fn echoes_from_another_system_do_not_confirm() {
+        let mut rig = Rig::connected(auto_config());
+        let from = rig.out.len();
+        rig.run(1, Some(&rec(0.5)));
+        rig.msg(2, 1, param_value("EK3_ACC_P_NSE", 0.5));
+        rig.run(1, Some(&rec(0.5)));
+        assert!(rig.s.report().writes.is_empty());
+        rig.echo_sets_since(from, |v| v);
+        assert!(rig.s.report().writes[0].confirmed);
+    }
+
+    #[test]
+    fn param_error_for_another_ground_station_is_not_ours() {
+        let mut rig = Rig::connected(auto_config());
+        rig.run(1, Some(&rec(0.5)));
+        let err = |target_system| {
+            MavMessage::PARAM_ERROR(mavlink::dialects::ardupilotmega::PARAM_ERROR_DATA {
+                param_index: -1,
+                target_system,
+                target_component: 0,
+                param_id: crate::link::param_id("EK3_ACC_P_NSE"),
+                error: mavlink::dialects::ardupilotmega::MavParamError::MAV_PARAM_ERROR_READ_ONLY,
+            })
+        };
+        rig.msg(1, 1, err(254));
+        assert!(rig.s.report().writes.is_empty());
+        rig.msg(1, 1, err(255));
+        let w = &rig.s.report().writes[0];
+        assert_eq!(
+            w.why_not,
+            Some(WriteFailure::ParamError {
+                error: "read_only".into()
+            })
+        );
+        assert_eq!(w.tries, 1);
+    }
+
+    #[test]
+    fn parameter_changed_elsewhere_stops_writing_it() {
+        let mut rig = Rig::connected(auto_config());
+        // another ground station sets 0.2 before vrwcal writes
+        rig.msg(1, 1, param_value("EK3_ACC_P_NSE", 0.2));
+        rig.run(600, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert!(
+            rig.events()
+                .iter()
+                .any(|e| matches!(e, SessionEvent::ParamChangedElsewhere { name, .. } if name == "EK3_ACC_P_NSE"))
+        );
+        assert!(matches!(
+            rig.s.state().waiting,
+            Some(WaitReason::Blocked {
+                why: BlockReason::ChangedElsewhere { .. },
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn changed_elsewhere_after_our_write_stops_writing_but_late_echoes_do_not() {
+        let mut rig = Rig::connected(auto_config());
+        let from = rig.out.len();
+        rig.run(1, Some(&rec(0.5)));
+        rig.echo_sets_since(from, |v| v);
+        // a late duplicate echo of the old value inside the settle time is not someone else
+        rig.msg(1, 1, param_value("EK3_ACC_P_NSE", 0.35));
+        assert!(rig.s.report().refusals.is_empty());
+        rig.run(100, Some(&rec(0.5)));
+        rig.msg(1, 1, param_value("EK3_ACC_P_NSE", 0.3));
+        rig.run(400, Some(&rec(0.8)));
+        assert_eq!(rig.param_sets().len(), 1);
+        assert_eq!(rig.s.report().refusals.len(), 1);
+    }
+
+    #[test]
+    fn link_lost_means_no_write_until_heartbeats_are_back() {
+        let mut rig = Rig::connected(auto_config());
+        rig.heartbeats = false;
+        rig.run(1200, None);
+        let quiet = rig.out.iter().filter(|a| matches!(a, SessionAction::LinkQuiet)).count();
+        assert_eq!(quiet, 1);
+        assert_eq!(rig.s.state().phase, LinkPhase::Lost);
+        // converged during the cut: still nothing written
+        rig.run(300, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert_eq!(rig.s.state().waiting, Some(WaitReason::LinkLost));
+        rig.heartbeats = true;
+        let from = rig.out.len();
+        rig.run(20, Some(&rec(0.5)));
+        let back = rig.out[from..]
+            .iter()
+            .position(|a| matches!(a, SessionAction::Event(SessionEvent::LinkBack { .. })));
+        let set = rig.out[from..]
+            .iter()
+            .position(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_SET(_))));
+        assert!(back.unwrap() < set.unwrap());
+        // what was learned is kept: no second parameter read
+        let reads = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_REQUEST_READ(_))))
+            .count();
+        assert_eq!(reads, 7);
+        assert_eq!(rig.s.report().link_losses, 1);
+    }
+
+    #[test]
+    fn link_lost_during_the_parameter_read_does_not_make_them_missing() {
+        let mut rig = Rig::new(auto_config());
+        rig.heartbeats = false;
+        // found, but the vehicle goes silent before any parameter answer
+        rig.msg(1, 1, heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, false));
+        rig.run(1200, None);
+        // the first read and at most one retry inside the fresh-heartbeat time, then none
+        let reads = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_REQUEST_READ(r)) if param_name(&r.param_id) == "EK3_ACC_P_NSE"))
+            .count();
+        assert_eq!(reads, 2);
+        assert_eq!(rig.s.state().phase, LinkPhase::Lost);
+        assert!(rig.s.report().missing_params.is_empty());
+        rig.heartbeats = true;
+        rig.run(30, Some(&rec(0.5)));
+        assert!(
+            rig.s.report().missing_params.is_empty(),
+            "{:?}",
+            rig.s.report().missing_params
+        );
+        assert_eq!(rig.s.report().vehicle_params.len(), 7);
+        assert!(!rig.param_sets().is_empty());
+    }
+
+    #[test]
+    fn ekf3_disabled_turns_writing_off_but_the_run_goes_on() {
+        let mut rig = Rig::new(auto_config());
+        rig.params[0].1 = 2.0; // AHRS_EKF_TYPE = 2
+        rig.connect();
+        rig.run(100, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert!(
+            matches!(rig.s.state().waiting, Some(WaitReason::WritingDisabled { why }) if why.contains("AHRS_EKF_TYPE"))
+        );
+        // streams are still asked for
+        assert!(
+            rig.out
+                .iter()
+                .any(|a| matches!(a, SessionAction::Send(MavMessage::COMMAND_LONG(_))))
+        );
+    }
+
+    #[test]
+    fn unanswered_parameter_is_missing_and_disables_writing() {
+        let mut rig = Rig::new(auto_config());
+        rig.params.retain(|(n, _)| *n != "EK3_ACC_P_NSE");
+        rig.connect();
+        rig.run(60, Some(&rec(0.5)));
+        assert!(
+            rig.events()
+                .iter()
+                .any(|e| matches!(e, SessionEvent::ParamMissing { name, required: true } if name == "EK3_ACC_P_NSE"))
+        );
+        let reads = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Send(MavMessage::PARAM_REQUEST_READ(r)) if param_name(&r.param_id) == "EK3_ACC_P_NSE"))
+            .count();
+        assert_eq!(reads, 3);
+        assert!(rig.param_sets().is_empty());
+        assert_eq!(rig.s.report().missing_params, ["EK3_ACC_P_NSE".to_string()]);
+    }
+
+    #[test]
+    fn reboot_is_reported_and_streams_asked_for_again() {
+        let mut rig = Rig::connected(SessionConfig::default());
+        let att = |ms| {
+            MavMessage::ATTITUDE(ATTITUDE_DATA {
+                time_boot_ms: ms,
+                ..ATTITUDE_DATA::default()
+            })
+        };
+        rig.msg(1, 1, att(600_000));
+        rig.msg(1, 1, att(600_020));
+        rig.msg(1, 1, att(599_990)); // reordering, not a reboot
+        assert_eq!(rig.s.report().reboots, 0);
+        let from = rig.out.len();
+        rig.msg(1, 1, att(1_500));
+        rig.run(1, None);
+        assert_eq!(rig.s.report().reboots, 1);
+        assert!(rig.out[from..].iter().any(|a| matches!(
+            a,
+            SessionAction::Event(SessionEvent::Reboot {
+                boot_ms_before: 600_020,
+                boot_ms_after: 1_500
+            })
+        )));
+        assert!(
+            rig.out[from..]
+                .iter()
+                .any(|a| matches!(a, SessionAction::Send(MavMessage::COMMAND_LONG(_))))
+        );
+    }
+
+    #[test]
+    fn ask_mode_writes_only_after_yes() {
+        let mut rig = Rig::connected(SessionConfig {
+            write_mode: WriteMode::Ask,
+            ..SessionConfig::default()
+        });
+        rig.run(5, Some(&rec(0.5)));
+        let asks = rig
+            .out
+            .iter()
+            .filter(|a| matches!(a, SessionAction::Ask { .. }))
+            .count();
+        assert_eq!(asks, 1);
+        assert!(rig.param_sets().is_empty());
+        let mut out = Vec::new();
+        rig.s.on_user_answer(rig.t, false, &mut out);
+        rig.out.extend(out);
+        rig.run(100, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        // asked again after the interval; yes this time
+        rig.run(250, Some(&rec(0.5)));
+        assert_eq!(
+            rig.out
+                .iter()
+                .filter(|a| matches!(a, SessionAction::Ask { .. }))
+                .count(),
+            2
+        );
+        let mut out = Vec::new();
+        rig.s.on_user_answer(rig.t, true, &mut out);
+        rig.react(out);
+        assert_eq!(rig.param_sets().len(), 1);
+    }
+
+    #[test]
+    fn failed_state_file_write_means_no_write() {
+        let mut rig = Rig::connected(auto_config());
+        let mut out = Vec::new();
+        rig.t += TICK;
+        rig.s.on_tick(rig.t, Some(&rec(0.5)), &mut out);
+        assert!(out.iter().any(|a| matches!(a, SessionAction::SaveOriginal { .. })));
+        rig.s.on_save_result(rig.t, Err("disk full".into()), &mut out);
+        rig.out.extend(out);
+        rig.run(100, Some(&rec(0.5)));
+        assert!(rig.param_sets().is_empty());
+        assert!(
+            matches!(rig.s.state().waiting, Some(WaitReason::WritingDisabled { why }) if why.contains("disk full"))
+        );
+    }
+
+    #[test]
+    fn original_saved_by_an_earlier_run_is_not_saved_again() {
+        let mut saved = SavedParams::default();
+        let key = VehicleKey {
+            system_id: 1,
+            autopilot: Autopilot::Ardupilot,
+        };
+        saved.insert(&key, "EK3_ACC_P_NSE", 0.3);
+        let mut rig = Rig::connected(SessionConfig { saved, ..auto_config() });
+        rig.run(1, Some(&rec(0.5)));
+        assert!(!rig.out.iter().any(|a| matches!(a, SessionAction::SaveOriginal { .. })));
+        assert_eq!(rig.param_sets().len(), 1);
+        assert_eq!(rig.s.saved().original(&key, "EK3_ACC_P_NSE"), Some(0.3));
+    }
+
+    #[test]
+    fn shutdown_lets_a_write_finish_or_reports_it_unconfirmed() {
+        // finishes: the echo comes after the shutdown request
+        let mut rig = Rig::connected(auto_config());
+        let from = rig.out.len();
+        rig.run(1, Some(&rec(0.5)));
+        let mut out = Vec::new();
+        rig.s.on_shutdown(rig.t, &mut out);
+        assert!(!rig.s.is_finished());
+        rig.echo_sets_since(from, |v| v);
+        assert!(rig.s.is_finished());
+        assert!(rig.s.report().writes[0].confirmed);
+
+        // abandoned: a second shutdown call with the write still unconfirmed
+        let mut rig = Rig::connected(auto_config());
+        rig.run(1, Some(&rec(0.5)));
+        rig.msg(1, 1, param_value("EK3_ACC_P_NSE", 0.35));
+        let mut out = Vec::new();
+        rig.s.on_shutdown(rig.t, &mut out);
+        rig.s.on_shutdown(rig.t, &mut out);
+        assert!(rig.s.is_finished());
+        let w = &rig.s.report().writes[0];
+        assert!(!w.confirmed);
+        assert!(matches!(w.why_not, Some(WriteFailure::Unconfirmed { last_echo: Some(v) }) if (v - 0.35).abs() < 1e-6));
+        // nothing new after shutdown
+        rig.run(100, Some(&rec(0.5)));
+        assert_eq!(rig.param_sets().len(), 1);
+    }
+
+    #[test]
+    fn bad_settings_are_refused_before_the_link_opens() {
+        assert_eq!(SessionConfig::default().check(), Ok(()));
+        let short = SessionConfig {
+            link_timeout_us: 500_000,
+            ..SessionConfig::default()
+        };
+        assert!(matches!(
+            short.check(),
+            Err(LinkConfigError::Bad {
+                field: "link_timeout",
+                ..
+            })
+        ));
+        let broadcast = SessionConfig {
+            target: Some((0, 1)),
+            ..SessionConfig::default()
+        };
+        assert!(matches!(
+            broadcast.check(),
+            Err(LinkConfigError::Bad { field: "target", .. })
+        ));
+        let mut rates = SessionConfig::default();
+        rates.stream_rates_hz.imu_hz = f64::NAN;
+        assert!(matches!(
+            rates.check(),
+            Err(LinkConfigError::Bad {
+                field: "stream_rates.imu_hz",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn report_and_events_serialize() {
+        let mut rig = Rig::connected(auto_config());
+        rig.run(1, Some(&rec(0.5)));
+        let v = serde_json::to_value(rig.s.report()).unwrap();
+        assert_eq!(v["vehicle"]["autopilot"], "ardupilot");
+        assert_eq!(v["link"]["phase"], "connected");
+        assert!(v["vehicle_params"]["SCHED_LOOP_RATE"].as_f64() == Some(400.0));
+        let e = serde_json::to_value(SessionEvent::LinkLost { silent_s: 3.1 }).unwrap();
+        assert_eq!(e["event"], "link_lost");
+        let st = LinkState {
+            phase: LinkPhase::Connected,
+            waiting: Some(WaitReason::Armed),
+        };
+        assert_eq!(st.to_string(), "connected, waiting: armed");
     }
 }
