@@ -8,7 +8,7 @@ use std::time::Duration;
 use anyhow::Context;
 use serde::Serialize;
 
-use crate::cli::Exit;
+use crate::cli::{Exit, MethodArg};
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::PipelineConfig;
@@ -39,24 +39,6 @@ pub const EXIT_NO_VEHICLE: u8 = 4;
 pub const EXIT_SIGNING_REFUSED: u8 = 5;
 /// Exit code: a revert restore not confirmed.
 pub const EXIT_NOT_RESTORED: u8 = 6;
-
-/// The estimator, as the command line names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum MethodArg {
-    /// Recursive maximum likelihood, near the Cramér–Rao bound.
-    Ml,
-    /// The published covariance matching.
-    Cm,
-}
-
-impl From<MethodArg> for Method {
-    fn from(m: MethodArg) -> Self {
-        match m {
-            MethodArg::Ml => Method::Ml,
-            MethodArg::Cm => Method::Cm,
-        }
-    }
-}
 
 /// Whether the recommended value is written to the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
