@@ -326,13 +326,7 @@ impl Driver {
     }
 
     fn recommendation(&self) -> Option<Recommendation> {
-        let summary = self.pipeline.as_ref()?.summary();
-        summary.recommendation.map(|r| Recommendation {
-            name: r.name.to_string(),
-            value: r.value,
-            dt_s: r.dt_s,
-            s_v_m2s3: r.s_v_m2s3,
-        })
+        self.pipeline.as_ref()?.summary().recommendation
     }
 
     fn act(&mut self, actions: Vec<SessionAction>) -> Result<(), RunError> {
