@@ -14,7 +14,8 @@
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
-//! - [`link`]: the live MAVLink link, sans-IO: session, parameter read/write, streams, write guard, state file.
+//! - [`link`]: the live MAVLink link, sans-IO: session, parameter read/write, streams, write guard, state file;
+//!   and its I/O edge: connection, tokio driver, a fake vehicle.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
 //! - [`replay`]: a recorded log through the pipeline, with the configuration its autopilot implies.
 //! - [`report`]: the summary `replay` and `run` print, its JSON form and its table.

@@ -16,6 +16,10 @@
 //! - [`state_file`]: the original values saved before the first write (atomic JSON file) and
 //!   [`RevertSession`], which restores them.
 //!
+//! - [`connection`]: opening a link (address forms, our ids, signing checked and counted).
+//! - [`driver`]: the tokio driver of `run` and `revert` (the only async code).
+//! - [`fake_vehicle`]: a simulated ArduCopter for tests and `vrwcal demo`.
+//!
 //! MAVLink types come from `mavlink::dialects::ardupilotmega` (it includes `common.xml`).
 //!
 //! # Driving a session
@@ -29,6 +33,9 @@
 //! [`Session::is_finished`] (at most the write's remaining tries, ~3 s) or call it again to
 //! abandon; then [`Session::report`].
 
+pub mod connection;
+pub mod driver;
+pub mod fake_vehicle;
 pub mod param_read;
 pub mod param_write;
 pub mod session;
