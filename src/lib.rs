@@ -12,6 +12,7 @@
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
+//! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
 //! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
@@ -24,6 +25,7 @@ pub mod csvio;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;
+pub mod logs;
 pub mod model;
 pub mod params;
 pub mod plot;

@@ -1,0 +1,284 @@
+#!/usr/bin/env python3
+"""Simulated ArduPilot vehicle that writes an onboard DataFlash log (.bin) with known truth.
+
+Independent of the Rust code (numpy + stdlib struct only; the physics is sitl/make_tlog.py's),
+so it serves as an outside oracle for vrwcal's DataFlash reader and its at-rest calibration.
+
+Log layout, as ArduPilot writes it:
+  --style current (ArduPilot 4.x): FMT, UNIT, MULT, FMTU, PARM (QNff), MSG, EV, MODE, and
+      IMU (TimeUS, I instance), ATT (centidegree 'c'/'C'), GPS (TimeUS, I, Status, GMS, GWk, ...)
+      followed by GPA (HAcc, VAcc, SAcc).
+  --style 2014 (ArduCopter 3.1): FMT only; IMU / IMU2 (TimeMS), ATT (TimeMS), GPS whose TimeMS is
+      GPS time of week and whose T is boot time (ms), PARM (Nf), EV with no time.
+
+Physics (SI; NED world, FRD body):
+  - flight: still on the ground for --still-s seconds (landed, EV LAND_COMPLETE), then armed,
+    NOT_LANDED and the make_tlog trajectory faded in over 5 s (smoothstep window), so position,
+    velocity and acceleration stay consistent;
+  - attitude: fixed small tilt while still, make_tlog's attitude in flight;
+  - accelerometer f_meas = R_nb^T (a - g) + b + n, n white with per-sample std sqrt(S_j * rate),
+    two-sided PSD S_j (m^2/s^3) per body axis, independent per IMU instance;
+  - gyro: white, 2e-3 rad/s per sample (not integrated by vrwcal);
+  - GPS at --gps-rate-hz: position + white noise (--pos-std), velocity + white noise (--vel-std),
+    Status 3 (3-D fix), arriving --gps-delay-s after its measurement time.
+
+Prints nothing; writes the log and, with --truth-out, a JSON of what was simulated.
+"""
+
+import argparse
+import json
+import math
+import os
+import struct
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+from make_tlog import (GRAVITY_MSS, attitude, ned_to_geodetic,  # noqa: E402
+                       rotation_body_to_ned, trajectory)
+
+MAGIC = b"\xa3\x95"
+
+# Field sizes of the DataFlash format characters (AP_Logger/LogStructure.h).
+SIZES = {"a": 64, "b": 1, "B": 1, "h": 2, "H": 2, "i": 4, "I": 4, "f": 4, "n": 4, "N": 16, "Z": 64,
+         "c": 2, "C": 2, "e": 4, "E": 4, "L": 4, "d": 8, "M": 1, "q": 8, "Q": 8}
+STRUCT = {"b": "b", "B": "B", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "n": "4s", "N": "16s",
+          "Z": "64s", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i", "d": "d", "M": "B", "q": "q",
+          "Q": "Q"}
+SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
+
+# ArduPilot LogEvent ids (AP_Logger/AP_Logger.h).
+EV_ARMED, EV_DISARMED, EV_LAND_COMPLETE, EV_NOT_LANDED = 10, 11, 18, 28
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--truth-out")
+    p.add_argument("--style", choices=["current", "2014"], default="current")
+    p.add_argument("--duration-s", type=float, default=60.0)
+    p.add_argument("--still-s", type=float, default=None,
+                   help="seconds on the ground before take-off (default: the whole log)")
+    p.add_argument("--imu-rate-hz", type=float, default=400.0)
+    p.add_argument("--imus", type=int, default=2, choices=[1, 2, 3])
+    p.add_argument("--gps-rate-hz", type=float, default=5.0)
+    p.add_argument("--gps-delay-s", type=float, default=0.0)
+    p.add_argument("--att-rate-hz", type=float, default=50.0)
+    p.add_argument("--s-v", type=float, nargs=3, default=[1e-3, 1e-3, 2e-3])
+    p.add_argument("--bias", type=float, nargs=3, default=[0.02, -0.015, 0.03])
+    p.add_argument("--pos-std", type=float, default=0.3)
+    p.add_argument("--vel-std", type=float, default=0.05)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--boot-offset-s", type=float, default=10.0)
+    p.add_argument("--origin", type=float, nargs=3, default=[30.2672, -97.7431, 150.0])
+    p.add_argument("--sched-loop-rate", type=int, default=400)
+    return p.parse_args(argv)
+
+
+class Writer:
+    """DataFlash records: FMT first, then data by name."""
+
+    def __init__(self, f):
+        self.f = f
+        self.types = {}
+        self.next_type = 129
+        fmt = self._define(128, "FMT", "BBnNZ", "Type,Length,Name,Format,Labels")
+        self.fmt_fmt = fmt
+
+    def _define(self, type_id, name, fmt, labels):
+        length = 3 + sum(SIZES[c] for c in fmt)
+        packer = struct.Struct("<" + "".join(STRUCT[c] for c in fmt))
+        scales = [SCALE.get(c) for c in fmt]
+        self.types[name] = (type_id, packer, scales, fmt)
+        body = struct.pack("<BB4s16s64s", type_id, length, name.encode(), fmt.encode(), labels.encode())
+        self.f.write(MAGIC + bytes([128]) + body)
+        return type_id
+
+    def define(self, name, fmt, labels):
+        t = self.next_type
+        self.next_type += 1
+        self._define(t, name, fmt, labels)
+
+    def write(self, name, *values):
+        type_id, packer, scales, fmt = self.types[name]
+        vals = []
+        for v, s, c in zip(values, scales, fmt):
+            if isinstance(v, str):
+                v = v.encode()
+            elif s is not None:
+                v = int(round(v * s))
+            elif c in "bBhHiIqQM":
+                v = int(v)
+            vals.append(v)
+        self.f.write(MAGIC + bytes([type_id]) + packer.pack(*vals))
+
+
+def smoothstep(t, t0, width):
+    """Window w(t) rising 0 -> 1 over [t0, t0 + width], with w' and w'' (C1 smoothstep 3x^2-2x^3)."""
+    import numpy as np
+
+    x = np.clip((t - t0) / width, 0.0, 1.0)
+    inside = (x > 0.0) & (x < 1.0)
+    w = 3 * x ** 2 - 2 * x ** 3
+    dw = np.where(inside, (6 * x - 6 * x ** 2) / width, 0.0)
+    ddw = np.where(inside, (6 - 12 * x) / width ** 2, 0.0)
+    return w, dw, ddw
+
+
+def motion(t, still_s, a):
+    """NED position, velocity, acceleration and ZYX Euler angles at boot times t."""
+    import numpy as np
+
+    t_rel = t - a.boot_offset_s
+    w, dw, ddw = smoothstep(t_rel, still_s, 5.0)
+    tf = t_rel - still_s
+    p, v, acc = trajectory(tf)
+    # The trajectory relative to its value at take-off, so the vehicle does not jump.
+    p0, v0, a0 = trajectory(np.zeros(1))
+    p = p - p0
+    pos = w[:, None] * p
+    vel = dw[:, None] * p + w[:, None] * v
+    accel = ddw[:, None] * p + 2 * dw[:, None] * v + w[:, None] * acc
+    roll_f, pitch_f, yaw_f, _ = attitude(tf, 3.0, 10.0)
+    # On the ground: 1.5 deg of roll, -2 deg of pitch, yaw 20 deg; in flight the make_tlog attitude.
+    roll = (1 - w) * math.radians(1.5) + w * roll_f
+    pitch = (1 - w) * math.radians(-2.0) + w * pitch_f
+    yaw = (1 - w) * math.radians(20.0) + w * yaw_f
+    return pos, vel, accel, roll, pitch, yaw
+
+
+def main(argv=None):
+    a = parse_args(sys.argv[1:] if argv is None else argv)
+    import numpy as np
+
+    rng = np.random.default_rng(a.seed)
+    still_s = a.duration_s if a.still_s is None else a.still_s
+    current = a.style == "current"
+
+    n_imu = int(math.floor(a.duration_s * a.imu_rate_hz))
+    t_imu = a.boot_offset_s + np.arange(n_imu) / a.imu_rate_hz
+    _, _, acc_ned, roll, pitch, yaw = motion(t_imu, still_s, a)
+    r_nb = rotation_body_to_ned(roll, pitch, yaw)
+    g_ned = np.array([0.0, 0.0, GRAVITY_MSS])
+    f_body = np.einsum("nji,nj->ni", r_nb, acc_ned - g_ned)
+    sample_std = np.sqrt(np.array(a.s_v) * a.imu_rate_hz)
+    f_meas = [f_body + np.array(a.bias) + rng.standard_normal((n_imu, 3)) * sample_std
+              for _ in range(a.imus)]
+    gyro = [rng.standard_normal((n_imu, 3)) * 2e-3 for _ in range(a.imus)]
+
+    att_every = max(1, int(round(a.imu_rate_hz / a.att_rate_hz)))
+    gps_every = max(1, int(round(a.imu_rate_hz / a.gps_rate_hz)))
+    gps_idx = np.arange(0, n_imu, gps_every)
+    t_gps = t_imu[gps_idx]
+    pos, vel, _, _, _, _ = motion(t_gps, still_s, a)
+    pos_meas = pos + rng.standard_normal(pos.shape) * a.pos_std
+    vel_meas = vel + rng.standard_normal(vel.shape) * a.vel_std
+    lat, lon, h = ned_to_geodetic(pos_meas, a.origin)
+    # GPS time: week 2300, time of week such that boot time 0 is 100 000 s into the week.
+    tow_ms = np.rint((t_gps + 100_000.0) * 1000.0).astype(np.int64)
+    arrival_us = np.rint((t_gps + a.gps_delay_s) * 1e6).astype(np.int64)
+    gps_at = {int(i): k for k, i in enumerate(gps_idx)}
+    takeoff_idx = int(math.ceil(still_s * a.imu_rate_hz)) if still_s < a.duration_s else None
+
+    params = {"SCHED_LOOP_RATE": float(a.sched_loop_rate), "INS_ACCEL_FILTER": 20.0,
+              "EK3_ACC_P_NSE": 0.35, "EK3_VELNE_M_NSE": 0.5, "AHRS_EKF_TYPE": 3.0}
+
+    with open(a.out, "wb") as f:
+        w = Writer(f)
+        if current:
+            w.define("UNIT", "QbZ", "TimeUS,Id,Label")
+            w.define("MULT", "Qbd", "TimeUS,Id,Mult")
+            w.define("FMTU", "QBNN", "TimeUS,FmtType,UnitIds,MultIds")
+            w.define("PARM", "QNff", "TimeUS,Name,Value,Default")
+            w.define("MSG", "QZ", "TimeUS,Message")
+            w.define("EV", "QB", "TimeUS,Id")
+            w.define("MODE", "QMBB", "TimeUS,Mode,ModeNum,Rsn")
+            w.define("IMU", "QBffffffIIfBBHH",
+                     "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ,EG,EA,T,GH,AH,GHz,AHz")
+            w.define("ATT", "QccccCCCCB", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw,AEKF")
+            w.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
+            w.define("GPA", "QBCCCCfBIH", "TimeUS,I,VDop,HAcc,VAcc,SAcc,YAcc,VV,SMS,Delta")
+            for uid, label in [(ord("s"), "s"), (ord("o"), "m/s/s"), (ord("E"), "rad/s"), (ord("d"), "deg"),
+                               (ord("m"), "m"), (ord("n"), "m/s"), (ord("D"), "deglatitude"),
+                               (ord("U"), "deglongitude"), (ord("-"), "")]:
+                w.write("UNIT", 0, uid, label)
+            for mid, mult in [(ord("F"), 1e-6), (ord("0"), 1.0), (ord("B"), 1e-2), (ord("C"), 1e-3),
+                              (ord("G"), 1e-7), (ord("-"), 0.0)]:
+                w.write("MULT", 0, mid, mult)
+            imu_type = w.types["IMU"][0]
+            w.write("FMTU", 0, imu_type, "s#EEEooo-------", "F--------------")
+            w.write("FMTU", 0, w.types["GPS"][0], "s#-s-S-DUmnhnh-", "F--C-0BGGB000--")
+            w.write("MSG", 0, "ArduCopter V4.5.7 (simulated by sitl/parity/make_bin.py)")
+            for name, value in params.items():
+                w.write("PARM", 0, name, value, value)
+            w.write("EV", int(t_imu[0] * 1e6), EV_LAND_COMPLETE)
+            w.write("MODE", int(t_imu[0] * 1e6), 0, 0, 0)
+        else:
+            w.define("PARM", "Nf", "Name,Value")
+            w.define("MSG", "Z", "Message")
+            w.define("EV", "B", "Id")
+            w.define("MODE", "Mh", "Mode,ThrCrs")
+            w.define("IMU", "Iffffff", "TimeMS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
+            w.define("IMU2", "Iffffff", "TimeMS,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
+            w.define("ATT", "IccccCC", "TimeMS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw")
+            w.define("GPS", "BIHBcLLeeEefI", "Status,TimeMS,Week,NSats,HDop,Lat,Lng,RelAlt,Alt,Spd,GCrs,VZ,T")
+            w.write("MSG", "ArduCopter V3.1.3 (simulated by sitl/parity/make_bin.py)")
+            for name, value in params.items():
+                w.write("PARM", name, value)
+            w.write("EV", EV_LAND_COMPLETE)
+            w.write("MODE", 0, 0)
+
+        pending_gps = []  # (arrival_us, k)
+        n_gps_written = 0
+        for i in range(n_imu):
+            t_us = int(round(t_imu[i] * 1e6))
+            t_ms = int(round(t_imu[i] * 1e3))
+            if takeoff_idx is not None and i == takeoff_idx:
+                if current:
+                    w.write("EV", t_us, EV_ARMED)
+                    w.write("EV", t_us, EV_NOT_LANDED)
+                else:
+                    w.write("EV", EV_ARMED)
+                    w.write("EV", EV_NOT_LANDED)
+            for k in range(a.imus):
+                fm, gm = f_meas[k][i], gyro[k][i]
+                if current:
+                    w.write("IMU", t_us, k, gm[0], gm[1], gm[2], fm[0], fm[1], fm[2], 0, 0, 25.0, 1, 1,
+                            int(a.imu_rate_hz), int(a.imu_rate_hz))
+                else:
+                    w.write("IMU" if k == 0 else "IMU2", t_ms, gm[0], gm[1], gm[2], fm[0], fm[1], fm[2])
+            if i % att_every == 0:
+                rd, pd, yd = math.degrees(roll[i]), math.degrees(pitch[i]), math.degrees(yaw[i]) % 360.0
+                if current:
+                    w.write("ATT", t_us, rd, rd, pd, pd, yd, yd, 0.0, 0.0, 3)
+                else:
+                    w.write("ATT", t_ms, rd, rd, pd, pd, yd, yd)
+            if i in gps_at:
+                pending_gps.append((int(arrival_us[gps_at[i]]), gps_at[i]))
+            while pending_gps and pending_gps[0][0] <= t_us:
+                arr, k = pending_gps.pop(0)
+                n_gps_written += 1
+                vn, ve, vd = vel_meas[k]
+                spd = math.hypot(vn, ve)
+                crs = math.degrees(math.atan2(ve, vn)) % 360.0
+                week_ms = int(tow_ms[k]) % (7 * 86_400_000)
+                if current:
+                    w.write("GPS", arr, 0, 3, week_ms, 2300, 14, 0.8, lat[k], lon[k], h[k], spd, crs, vd, 0.0, 1)
+                    w.write("GPA", arr, 0, 1.2, a.pos_std, a.pos_std * 1.5, a.vel_std, 0.0, 1,
+                            week_ms & 0xFFFFFFFF, 200)
+                else:
+                    w.write("GPS", 3, week_ms, 2300, 14, 0.8, lat[k], lon[k], -pos_meas[k][2], h[k], spd, crs,
+                            vd, arr // 1000)
+
+    if a.truth_out:
+        truth = {
+            "style": a.style, "s_v": a.s_v, "bias": a.bias, "imu_rate_hz": a.imu_rate_hz, "imus": a.imus,
+            "n_imu": n_imu, "n_att": (n_imu + att_every - 1) // att_every, "n_gps": n_gps_written,
+            "still_s": still_s, "duration_s": a.duration_s, "pos_std": a.pos_std, "vel_std": a.vel_std,
+            "gps_delay_s": a.gps_delay_s, "seed": a.seed, "params": params,
+        }
+        with open(a.truth_out, "w") as f:
+            json.dump(truth, f, indent=1, sort_keys=True)
+
+
+if __name__ == "__main__":
+    main()

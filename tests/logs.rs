@@ -1,0 +1,297 @@
+//! Onboard logs: the DataFlash and ULog readers against the reference readers (pymavlink's
+//! DFReader and pyulog) on the same files, and the conversion to ingestion events.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+use vrwcal::logs::dataflash::{DataflashReader, Item, Value as DfValue};
+use vrwcal::logs::ulog::{self, UlogMsg};
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Fails with the install line when python3 lacks the oracle packages.
+fn require_python(modules: &str) {
+    let ok = Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    assert!(
+        ok,
+        "python3 with {modules} is required by these tests: run `python3 -m pip install -r sitl/requirements.txt`"
+    );
+}
+
+/// Runs a Python script of sitl/parity and parses its JSON output.
+fn python_json(script: &str, args: &[&Path]) -> Value {
+    let out = Command::new("python3")
+        .arg(repo().join("sitl/parity").join(script))
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "{script} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("the script prints JSON")
+}
+
+/// Writes a simulated .bin with sitl/parity/make_bin.py; returns it and its truth JSON.
+fn make_bin(dir: &Path, name: &str, args: &[&str]) -> (PathBuf, Value) {
+    let bin = dir.join(format!("{name}.bin"));
+    let truth = dir.join(format!("{name}.json"));
+    let status = Command::new("python3")
+        .arg(repo().join("sitl/parity/make_bin.py"))
+        .arg("--out")
+        .arg(&bin)
+        .arg("--truth-out")
+        .arg(&truth)
+        .args(args)
+        .status()
+        .expect("python3 runs");
+    assert!(status.success(), "make_bin.py failed");
+    let truth = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
+    (bin, truth)
+}
+
+/// Per-field running sum, first and last (numbers) or first string.
+#[derive(Default)]
+struct FieldSummary {
+    sum: f64,
+    first: Option<f64>,
+    last: f64,
+    first_str: Option<String>,
+}
+
+/// What the Rust DataFlash reader reads: counts per type and per-field summaries, as the
+/// DFReader script computes them.
+fn rust_df_summary(path: &Path) -> (BTreeMap<String, u64>, BTreeMap<(String, String), FieldSummary>) {
+    let mut r = DataflashReader::new(std::fs::File::open(path).unwrap());
+    let mut counts = BTreeMap::new();
+    let mut fields: BTreeMap<(String, String), FieldSummary> = BTreeMap::new();
+    while let Some(item) = r.next_item().unwrap() {
+        let Item::Record(rec) = item else { continue };
+        *counts.entry(rec.format.name.clone()).or_insert(0) += 1;
+        for (i, f) in rec.format.fields.iter().enumerate() {
+            let e = fields.entry((rec.format.name.clone(), f.label.clone())).or_default();
+            match rec.value(i).unwrap() {
+                DfValue::Str(s) => {
+                    if e.first_str.is_none() {
+                        e.first_str = Some(String::from_utf8_lossy(s).into_owned());
+                    }
+                }
+                DfValue::Array(_) => {}
+                v => {
+                    let x = v.as_f64().unwrap();
+                    e.sum += x;
+                    e.first.get_or_insert(x);
+                    e.last = x;
+                }
+            }
+        }
+    }
+    assert_eq!(r.bytes_consumed(), std::fs::metadata(path).unwrap().len());
+    (counts, fields)
+}
+
+/// Relative-or-absolute closeness for sums of many scaled values.
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() <= 1e-9 * a.abs().max(b.abs()).max(1.0)
+}
+
+fn assert_df_parity(path: &Path, py: &Value) {
+    let (counts, fields) = rust_df_summary(path);
+    let py_counts: BTreeMap<String, u64> = py["counts"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_u64().unwrap()))
+        .collect();
+    assert_eq!(counts, py_counts, "{}: record counts per type", path.display());
+    let mut compared = 0;
+    for (ty, per) in py["fields"].as_object().unwrap() {
+        for (label, s) in per.as_object().unwrap() {
+            let ours = fields
+                .get(&(ty.clone(), label.clone()))
+                .unwrap_or_else(|| panic!("{ty}.{label} missing"));
+            if let Some(first) = s.get("first_str") {
+                // DFReader decodes strings as UTF-8 with replacement, as we do.
+                assert_eq!(ours.first_str.as_deref(), first.as_str(), "{ty}.{label}");
+                continue;
+            }
+            let (sum, first, last) = (
+                s["sum"].as_f64().unwrap(),
+                s["first"].as_f64().unwrap(),
+                s["last"].as_f64().unwrap(),
+            );
+            assert!(close(ours.sum, sum), "{ty}.{label}: sum {} vs DFReader {sum}", ours.sum);
+            assert!(
+                close(ours.first.unwrap(), first),
+                "{ty}.{label}: first {:?} vs {first}",
+                ours.first
+            );
+            assert!(close(ours.last, last), "{ty}.{label}: last {} vs {last}", ours.last);
+            compared += 1;
+        }
+    }
+    assert!(compared > 20, "only {compared} fields compared");
+}
+
+#[test]
+fn dataflash_reader_matches_pymavlink_dfreader_on_current_and_2014_logs() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let (current, _) = make_bin(
+        dir.path(),
+        "current",
+        &[
+            "--duration-s",
+            "6",
+            "--still-s",
+            "3",
+            "--imus",
+            "3",
+            "--imu-rate-hz",
+            "200",
+        ],
+    );
+    let (old, _) = make_bin(
+        dir.path(),
+        "old",
+        &[
+            "--style",
+            "2014",
+            "--duration-s",
+            "10",
+            "--still-s",
+            "4",
+            "--imu-rate-hz",
+            "50",
+        ],
+    );
+    let mut files = vec![current, old];
+    // Real logs for measurement (never committed): VRWCAL_PARITY_LOGS=a.bin:b.bin.
+    if let Some(extra) = std::env::var_os("VRWCAL_PARITY_LOGS") {
+        files.extend(std::env::split_paths(&extra).filter(|p| p.extension().is_some_and(|e| e == "bin")));
+    }
+    let refs: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    let py = python_json("df_parity.py", &refs);
+    for (path, summary) in files.iter().zip(py.as_array().unwrap()) {
+        assert_df_parity(path, summary);
+    }
+}
+
+/// Per topic/multi-id counts and per-field sums from the Rust ULog visitor.
+fn rust_ulog_summary(path: &Path) -> (BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)>, u64, f64) {
+    const FIELDS: [&str; 26] = [
+        "timestamp",
+        "timestamp_sample",
+        "accelerometer_timestamp_relative",
+        "accelerometer_m_s2[0]",
+        "accelerometer_m_s2[1]",
+        "accelerometer_m_s2[2]",
+        "accelerometer_integral_dt",
+        "q[0]",
+        "q[1]",
+        "q[2]",
+        "q[3]",
+        "lat",
+        "lon",
+        "alt",
+        "latitude_deg",
+        "longitude_deg",
+        "altitude_msl_m",
+        "vel_n_m_s",
+        "vel_e_m_s",
+        "vel_d_m_s",
+        "eph",
+        "epv",
+        "s_variance_m_s",
+        "fix_type",
+        "landed",
+        "arming_state",
+    ];
+    let topics = [
+        "sensor_combined",
+        "vehicle_attitude",
+        "vehicle_gps_position",
+        "sensor_gps",
+        "vehicle_land_detected",
+        "vehicle_status",
+    ];
+    let mut out: BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)> = BTreeMap::new();
+    let mut params: BTreeMap<String, f64> = BTreeMap::new();
+    let end = ulog::visit(std::fs::File::open(path).unwrap(), &mut |m| match m {
+        UlogMsg::Data(d) => {
+            let name = d.flattened_format.message_name();
+            if !topics.contains(&name) {
+                return;
+            }
+            let e = out.entry(format!("{name}/{}", d.multi_id.value())).or_default();
+            e.0 += 1;
+            for f in FIELDS {
+                if let Some(v) = ulog::field_f64(d, f) {
+                    let s = e.1.entry(f.to_string()).or_insert((0.0, v, v));
+                    s.0 += v;
+                    s.2 = v;
+                }
+            }
+        }
+        UlogMsg::Param { name, value } => {
+            // pyulog's initial_parameters: the first value of each name.
+            params.entry(name.to_string()).or_insert(value);
+        }
+        _ => {}
+    })
+    .unwrap();
+    assert_eq!(end, ulog::UlogEnd::Complete);
+    let n = params.len() as u64;
+    (out, n, params.values().sum())
+}
+
+#[test]
+fn ulog_reader_matches_pyulog_on_its_sample_log() {
+    require_python("numpy, pyulog");
+    let path = repo().join("tests/fixtures/logs/px4-sample-log-small.ulg");
+    let mut files = vec![path];
+    if let Some(extra) = std::env::var_os("VRWCAL_PARITY_LOGS") {
+        files.extend(std::env::split_paths(&extra).filter(|p| p.extension().is_some_and(|e| e == "ulg")));
+    }
+    let refs: Vec<&Path> = files.iter().map(PathBuf::as_path).collect();
+    let py = python_json("ulog_parity.py", &refs);
+    for (path, py) in files.iter().zip(py.as_array().unwrap()) {
+        let (topics, n_params, param_sum) = rust_ulog_summary(path);
+        let py_topics = py["topics"].as_object().unwrap();
+        assert_eq!(
+            topics.keys().collect::<Vec<_>>(),
+            py_topics.keys().collect::<Vec<_>>(),
+            "{}: topics",
+            path.display()
+        );
+        let mut compared = 0;
+        for (k, (count, fields)) in &topics {
+            assert_eq!(*count, py_topics[k]["count"].as_u64().unwrap(), "{k}: sample count");
+            let py_fields = py_topics[k]["fields"].as_object().unwrap();
+            assert_eq!(fields.len(), py_fields.len(), "{k}: fields found");
+            for (f, (sum, first, last)) in fields {
+                let p = &py_fields[f];
+                assert!(
+                    close(*sum, p["sum"].as_f64().unwrap()),
+                    "{k}.{f}: sum {sum} vs {}",
+                    p["sum"]
+                );
+                assert!(close(*first, p["first"].as_f64().unwrap()), "{k}.{f}: first");
+                assert!(close(*last, p["last"].as_f64().unwrap()), "{k}.{f}: last");
+                compared += 1;
+            }
+        }
+        assert!(compared > 10, "only {compared} fields compared");
+        assert_eq!(n_params, py["n_params"].as_u64().unwrap(), "parameter count");
+        assert!(close(param_sum, py["param_sum"].as_f64().unwrap()), "parameter values");
+    }
+}
