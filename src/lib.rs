@@ -11,6 +11,7 @@
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
+//! - [`allan`]: overlapping Allan deviation and the velocity random walk read at τ = 1 s.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
@@ -18,6 +19,7 @@
 //! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
+pub mod allan;
 pub mod cli;
 pub mod config;
 pub mod crlb;

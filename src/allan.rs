@@ -1,0 +1,303 @@
+//! Overlapping Allan deviation of a rate series (accelerometer samples at rest) and the
+//! velocity random walk read from it, the field's standard cross-check of an S_v estimate.
+//!
+//! For samples y_k (m/s²) taken every τ₀ seconds, the velocity x_j = τ₀ Σ_{k<j} y_k
+//! (j = 0..N) and, for an averaging factor m (τ = m τ₀), the overlapping Allan variance is
+//! (IEEE Std 952-1997, annex C; Riley, NIST SP 1065, eq. 11)
+//!
+//! ```text
+//! σ²(τ) = 1 / (2 τ² (N − 2m + 1)) · Σ_{j=0}^{N−2m} (x_{j+2m} − 2 x_{j+m} + x_j)²
+//! ```
+//!
+//! White accelerometer noise of two-sided PSD S_v (m²/s³), sampled so that each sample has
+//! variance S_v/τ₀, gives σ²(τ) = S_v/τ: a line of slope −1/2 on a log-log plot whose value at
+//! τ = 1 s is N = √S_v (m/s/√s, Kalibr's "noise density"). With one-sided h₀ = 2 S_v this is
+//! the textbook σ² = h₀/(2τ). The conversions to the units people quote:
+//! VRW (m/s/√h) = 60 √S_v, and a datasheet's one-sided density (µg/√Hz) = √(2 S_v) / 9.80665e-6.
+
+/// Standard gravity (m/s²), for µg.
+pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
+
+/// Errors of the Allan analysis.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AllanError {
+    /// Too few samples for even one τ.
+    #[error("{samples} samples are too few for an Allan deviation (at least 8 are needed)")]
+    TooFewSamples {
+        /// Samples given.
+        samples: usize,
+    },
+    /// The sample rate is not a positive finite number.
+    #[error("sample rate {rate_hz} Hz is not a positive finite number")]
+    BadRate {
+        /// The rate.
+        rate_hz: f64,
+    },
+    /// A sample is NaN or infinite.
+    #[error("sample {index} is not finite")]
+    NotFinite {
+        /// Its index.
+        index: usize,
+    },
+    /// No run of τ has the −1/2 slope of white noise.
+    #[error("no range of τ has the −1/2 slope of white noise (slopes {slopes:?})")]
+    NoWhiteNoiseRegion {
+        /// The local slopes between consecutive τ.
+        slopes: Vec<f64>,
+    },
+}
+
+/// One point of an Allan deviation curve.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct AllanPoint {
+    /// Averaging time τ (s).
+    pub tau_s: f64,
+    /// Averaging factor m (τ = m τ₀).
+    pub m: usize,
+    /// Overlapping Allan deviation (m/s² for accelerometer samples).
+    pub adev: f64,
+    /// Equivalent degrees of freedom for white noise (Howe, Allan, Barnes 1981), giving the
+    /// deviation's relative standard error ≈ 1/√(2·edf).
+    pub edf: f64,
+}
+
+/// Octave-spaced averaging factors 1, 2, 4, … with at least 4 independent differences each
+/// (2m ≤ N/2).
+pub fn octave_factors(samples: usize) -> Vec<usize> {
+    std::iter::successors(Some(1usize), |m| m.checked_mul(2))
+        .take_while(|&m| 4 * m <= samples)
+        .collect()
+}
+
+/// The overlapping Allan deviation of `samples` (a rate, e.g. m/s²) taken at `rate_hz`, at the
+/// averaging factors `factors` (those with 2m > N are left out).
+pub fn overlapping_adev(samples: &[f64], rate_hz: f64, factors: &[usize]) -> Result<Vec<AllanPoint>, AllanError> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err(AllanError::BadRate { rate_hz });
+    }
+    let n = samples.len();
+    if n < 8 {
+        return Err(AllanError::TooFewSamples { samples: n });
+    }
+    if let Some(index) = samples.iter().position(|y| !y.is_finite()) {
+        return Err(AllanError::NotFinite { index });
+    }
+    let tau0 = 1.0 / rate_hz;
+    // A constant offset (gravity, bias) cancels in the second difference; removing the mean
+    // first keeps the running sum small, so its rounding stays far below the noise.
+    let mean = samples.iter().sum::<f64>() / n as f64;
+    let mut x = Vec::with_capacity(n + 1);
+    x.push(0.0);
+    let mut acc = 0.0;
+    for &y in samples {
+        acc += (y - mean) * tau0;
+        x.push(acc);
+    }
+    let mut out = Vec::with_capacity(factors.len());
+    for &m in factors {
+        if m == 0 || 2 * m > n {
+            continue;
+        }
+        let terms = n - 2 * m + 1;
+        let mut sum = 0.0;
+        for j in 0..terms {
+            let d = x[j + 2 * m] - 2.0 * x[j + m] + x[j];
+            sum += d * d;
+        }
+        let tau = m as f64 * tau0;
+        let avar = sum / (2.0 * tau * tau * terms as f64);
+        out.push(AllanPoint {
+            tau_s: tau,
+            m,
+            adev: avar.sqrt(),
+            edf: edf_white(n, m),
+        });
+    }
+    Ok(out)
+}
+
+/// Equivalent degrees of freedom of the overlapping Allan variance for white (rate) noise,
+/// N samples, factor m (Howe, Allan and Barnes 1981, as in NIST SP 1065 table 5).
+fn edf_white(n: usize, m: usize) -> f64 {
+    let (n, m) = (n as f64 + 1.0, m as f64); // N phase points
+    let edf = (3.0 * (n - 1.0) / (2.0 * m) - 2.0 * (n - 2.0) / n) * 4.0 * m * m / (4.0 * m * m + 5.0);
+    edf.max(1.0)
+}
+
+/// The white-noise (slope −1/2) line fitted to an Allan curve, read at τ = 1 s.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct WhiteNoiseFit {
+    /// N = σ(1 s) on the fitted line (m/s/√s); S_v = N².
+    pub n_mps_per_rts: f64,
+    /// The white-noise PSD implied, S_v = N² (m²/s³, two-sided).
+    pub s_v_m2s3: f64,
+    /// Velocity random walk, 60 N (m/s/√h).
+    pub vrw_mps_per_rth: f64,
+    /// Smallest and largest τ used (s).
+    pub tau_range_s: (f64, f64),
+    /// Relative standard error of N from the best-determined point used, 1/√(2·edf).
+    pub n_rel_std: f64,
+}
+
+/// Largest departure of a local log-log slope from −1/2 still taken as white noise. A 20 Hz
+/// low-pass bends the curve below ~0.05 s and bias instability flattens it at long τ.
+const SLOPE_TOLERANCE: f64 = 0.15;
+
+/// Fits the slope −1/2 line on the longest run of consecutive τ whose local slopes stay within
+/// ±0.15 of −1/2 (preferring the run nearest τ = 1 s), weighting each point by its degrees of
+/// freedom, and reads it at τ = 1 s (IEEE Std 952-1997, annex C: the VRW coefficient).
+pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanError> {
+    let slopes: Vec<f64> = points
+        .windows(2)
+        .map(|w| (w[1].adev / w[0].adev).ln() / (w[1].tau_s / w[0].tau_s).ln())
+        .collect();
+    // Runs of consecutive good slopes: slope i joins points i and i+1.
+    let mut best: Option<(usize, usize)> = None; // point index range [a, b]
+    let mut i = 0;
+    while i < slopes.len() {
+        if (slopes[i] + 0.5).abs() > SLOPE_TOLERANCE || !slopes[i].is_finite() {
+            i += 1;
+            continue;
+        }
+        let start = i;
+        while i < slopes.len() && (slopes[i] + 0.5).abs() <= SLOPE_TOLERANCE {
+            i += 1;
+        }
+        let run = (start, i); // points start..=i
+        let score = |(a, b): (usize, usize)| {
+            let dist = (points[a].tau_s.ln().max(0.0)) + (-(points[b].tau_s.ln())).max(0.0);
+            (b - a, -dist)
+        };
+        best = match best {
+            None => Some(run),
+            Some(prev) => {
+                let (lp, dp) = score(prev);
+                let (lr, dr) = score(run);
+                if (lr, dr).partial_cmp(&(lp, dp)) == Some(std::cmp::Ordering::Greater) {
+                    Some(run)
+                } else {
+                    Some(prev)
+                }
+            }
+        };
+    }
+    let Some((a, b)) = best else {
+        return Err(AllanError::NoWhiteNoiseRegion { slopes });
+    };
+    let used = &points[a..=b];
+    // ln N = ln σ(τ) + ½ ln τ on the line; weighted mean with weights edf.
+    let (mut wsum, mut lsum) = (0.0, 0.0);
+    for p in used {
+        wsum += p.edf;
+        lsum += p.edf * (p.adev.ln() + 0.5 * p.tau_s.ln());
+    }
+    let n = (lsum / wsum).exp();
+    let best_edf = used.iter().map(|p| p.edf).fold(0.0, f64::max);
+    Ok(WhiteNoiseFit {
+        n_mps_per_rts: n,
+        s_v_m2s3: n * n,
+        vrw_mps_per_rth: vrw_mps_per_rth(n * n),
+        tau_range_s: (used[0].tau_s, used[used.len() - 1].tau_s),
+        n_rel_std: 1.0 / (2.0 * best_edf).sqrt(),
+    })
+}
+
+/// Velocity random walk in m/s/√h from S_v (m²/s³): 60 √S_v (1 m/s/√s = 60 m/s/√h).
+pub fn vrw_mps_per_rth(s_v_m2s3: f64) -> f64 {
+    60.0 * s_v_m2s3.sqrt()
+}
+
+/// The datasheet's one-sided noise density in µg/√Hz from the two-sided S_v (m²/s³):
+/// S_v = N₁²/2 with N₁ in (m/s²)/√Hz, so N₁ = √(2 S_v), divided by 1 µg = 9.80665e-6 m/s².
+pub fn density_ug_per_rthz(s_v_m2s3: f64) -> f64 {
+    (2.0 * s_v_m2s3).sqrt() / (STANDARD_GRAVITY_MPS2 * 1e-6)
+}
+
+/// S_v (m²/s³) from a datasheet density in µg/√Hz: the inverse of [`density_ug_per_rthz`].
+pub fn s_v_from_density_ug_per_rthz(density: f64) -> f64 {
+    let n1 = density * STANDARD_GRAVITY_MPS2 * 1e-6;
+    n1 * n1 / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    fn white(n: usize, s_v: f64, rate_hz: f64, seed: u64) -> Vec<f64> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let d = Normal::new(9.80665, (s_v * rate_hz).sqrt()).unwrap();
+        (0..n).map(|_| d.sample(&mut rng)).collect()
+    }
+
+    #[test]
+    fn white_noise_follows_sqrt_s_v_over_tau_within_its_degrees_of_freedom() {
+        let (s_v, rate) = (2e-3, 400.0);
+        let y = white(400 * 600, s_v, rate, 7);
+        let pts = overlapping_adev(&y, rate, &octave_factors(y.len())).unwrap();
+        for p in &pts {
+            let expect = (s_v / p.tau_s).sqrt();
+            let rel_std = 1.0 / (2.0 * p.edf).sqrt();
+            assert!(
+                (p.adev / expect - 1.0).abs() < 4.0 * rel_std,
+                "τ {} s: {} vs {expect} (rel σ {rel_std})",
+                p.tau_s,
+                p.adev
+            );
+        }
+        let fit = fit_white_noise(&pts).unwrap();
+        assert!((fit.s_v_m2s3 / s_v - 1.0).abs() < 6.0 * fit.n_rel_std, "{fit:?}");
+        assert!(fit.tau_range_s.0 <= 0.01 && fit.tau_range_s.1 >= 10.0, "{fit:?}");
+    }
+
+    #[test]
+    fn a_random_walk_term_is_excluded_from_the_white_noise_fit() {
+        // White noise plus a rate random walk strong enough to dominate beyond ~10 s.
+        let (s_v, rate) = (1e-3, 200.0);
+        let mut y = white(200 * 900, s_v, rate, 3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let step = Normal::new(0.0, 2e-4).unwrap();
+        let mut b = 0.0;
+        for v in &mut y {
+            b += step.sample(&mut rng);
+            *v += b;
+        }
+        let pts = overlapping_adev(&y, rate, &octave_factors(y.len())).unwrap();
+        let fit = fit_white_noise(&pts).unwrap();
+        assert!(fit.tau_range_s.1 < 100.0, "{fit:?}");
+        assert!((fit.s_v_m2s3 / s_v - 1.0).abs() < 0.1, "{fit:?}");
+    }
+
+    #[test]
+    fn unit_conversions_follow_domain_definitions() {
+        // 1 m/s/√s is 60 m/s/√h.
+        assert_eq!(vrw_mps_per_rth(1.0), 60.0);
+        // A 100 µg/√Hz part: N₁ = 9.80665e-4 m/s²/√Hz, S_v = N₁²/2.
+        let s_v = s_v_from_density_ug_per_rthz(100.0);
+        assert!((s_v - 9.80665e-4f64.powi(2) / 2.0).abs() < 1e-18);
+        assert!((density_ug_per_rthz(s_v) - 100.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_input_is_an_error_not_a_panic() {
+        assert!(matches!(
+            overlapping_adev(&[1.0; 4], 100.0, &[1]),
+            Err(AllanError::TooFewSamples { .. })
+        ));
+        assert!(matches!(
+            overlapping_adev(&[1.0; 16], 0.0, &[1]),
+            Err(AllanError::BadRate { .. })
+        ));
+        let mut y = vec![1.0; 16];
+        y[3] = f64::NAN;
+        assert!(matches!(
+            overlapping_adev(&y, 10.0, &[1]),
+            Err(AllanError::NotFinite { index: 3 })
+        ));
+        assert!(matches!(
+            fit_white_noise(&[]),
+            Err(AllanError::NoWhiteNoiseRegion { .. })
+        ));
+    }
+}
