@@ -4,6 +4,7 @@
 /// The fuzz body for the .tlog reader and the decoder: any bytes, read whole and in 1-7 byte
 /// chunks, must give the same items, account for every byte, decode without panicking, and never
 /// panic anywhere.
+#[allow(dead_code)] // each includer uses one of the bodies
 pub fn tlog_fuzz_body(data: &[u8]) {
     use std::io::Read;
 
@@ -58,4 +59,66 @@ pub fn tlog_fuzz_body(data: &[u8]) {
         .map(|item| format!("{:?}", item.expect("reading a slice cannot fail")))
         .collect();
     assert_eq!(whole, chunked);
+}
+
+/// The fuzz body for the onboard-log readers: any bytes through the DataFlash reader (whole and
+/// in 1-7 byte chunks, which must agree and account for every byte), its event conversion, the
+/// ULog visitor and its event conversion, and content detection; nothing may panic.
+#[allow(dead_code)] // each includer uses one of the bodies
+pub fn logs_fuzz_body(data: &[u8]) {
+    use std::io::Read;
+
+    use vrwcal::logs::ardupilot::DataflashEvents;
+    use vrwcal::logs::dataflash::{DataflashReader, Item};
+    use vrwcal::logs::{LogOptions, detect_bytes, px4, ulog};
+
+    /// A `Read` that returns 1-7 bytes per call, sizes drawn from the input itself.
+    struct Chunks<'a> {
+        data: &'a [u8],
+        state: u32,
+    }
+    impl Read for Chunks<'_> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            self.state = self.state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            let n = (1 + (self.state >> 16) as usize % 7)
+                .min(buf.len())
+                .min(self.data.len());
+            buf[..n].copy_from_slice(&self.data[..n]);
+            self.data = &self.data[n..];
+            Ok(n)
+        }
+    }
+    fn describe<R: Read>(mut r: DataflashReader<R>) -> (Vec<String>, u64) {
+        let mut out = Vec::new();
+        while let Some(item) = r.next_item().expect("reading a slice cannot fail") {
+            out.push(match item {
+                Item::Record(rec) => {
+                    let values: Vec<String> = (0..rec.format.fields.len())
+                        .map(|i| format!("{:?}", rec.value(i)))
+                        .collect();
+                    format!("{} {:?} {}", rec.format.name, rec.time_us(), values.join(","))
+                }
+                Item::Skipped { reason, bytes } => format!("skip {reason:?} {bytes}"),
+            });
+        }
+        (out, r.bytes_consumed())
+    }
+
+    let _ = detect_bytes(data);
+    let (whole, consumed) = describe(DataflashReader::new(data));
+    assert_eq!(consumed, data.len() as u64);
+    let seed = data
+        .iter()
+        .take(4)
+        .fold(7u32, |s, &b| s.wrapping_mul(31) ^ u32::from(b));
+    let (chunked, _) = describe(DataflashReader::new(Chunks { data, state: seed }));
+    assert_eq!(whole, chunked);
+    for imu_instance in [0, 1] {
+        let options = LogOptions { imu_instance };
+        for item in DataflashEvents::new(data, options) {
+            let _ = item.expect("reading a slice cannot fail");
+        }
+        let _ = px4::read_ulog(std::io::Cursor::new(data), &options, &mut |_| {});
+    }
+    let _ = ulog::visit(std::io::Cursor::new(data), &mut |_| {});
 }

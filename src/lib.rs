@@ -11,6 +11,7 @@
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
+//! - [`at_rest`]: at-rest segments and the zero-velocity calibration of the accelerometer's own noise.
 //! - [`allan`]: overlapping Allan deviation and the velocity random walk read at τ = 1 s.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
@@ -23,6 +24,7 @@
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
 pub mod allan;
+pub mod at_rest;
 pub mod cli;
 pub mod config;
 pub mod crlb;

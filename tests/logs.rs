@@ -6,8 +6,13 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::Value;
+use vrwcal::ingest::decode::Reject;
+use vrwcal::ingest::event::{Event, FeedbackSource, FlightState, ImuSource, LandedState};
+use vrwcal::ingest::reason::SkipReason;
 use vrwcal::logs::dataflash::{DataflashReader, Item, Value as DfValue};
+use vrwcal::logs::detect::DetectError;
 use vrwcal::logs::ulog::{self, UlogMsg};
+use vrwcal::logs::{LogError, LogItem, LogKind, LogOptions, LogStats, read_log};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -186,8 +191,11 @@ fn dataflash_reader_matches_pymavlink_dfreader_on_current_and_2014_logs() {
     }
 }
 
+/// Per topic/multi-id: sample count and per field (sum, first, last).
+type TopicSummary = BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)>;
+
 /// Per topic/multi-id counts and per-field sums from the Rust ULog visitor.
-fn rust_ulog_summary(path: &Path) -> (BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)>, u64, f64) {
+fn rust_ulog_summary(path: &Path) -> (TopicSummary, u64, f64) {
     const FIELDS: [&str; 26] = [
         "timestamp",
         "timestamp_sample",
@@ -224,7 +232,7 @@ fn rust_ulog_summary(path: &Path) -> (BTreeMap<String, (u64, BTreeMap<String, (f
         "vehicle_land_detected",
         "vehicle_status",
     ];
-    let mut out: BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)> = BTreeMap::new();
+    let mut out: TopicSummary = BTreeMap::new();
     let mut params: BTreeMap<String, f64> = BTreeMap::new();
     let end = ulog::visit(std::fs::File::open(path).unwrap(), &mut |m| match m {
         UlogMsg::Data(d) => {
@@ -294,4 +302,162 @@ fn ulog_reader_matches_pyulog_on_its_sample_log() {
         assert_eq!(n_params, py["n_params"].as_u64().unwrap(), "parameter count");
         assert!(close(param_sum, py["param_sum"].as_f64().unwrap()), "parameter values");
     }
+}
+
+/// Every item of an onboard log, with its kind and stats.
+fn read_items(path: &Path, imu_instance: u8) -> (Vec<LogItem>, LogKind, LogStats) {
+    let mut items = Vec::new();
+    let (kind, stats) = read_log(path, &LogOptions { imu_instance }, &mut |i| items.push(i), &mut |_| {}).unwrap();
+    (items, kind, stats)
+}
+
+fn count(items: &[LogItem], f: impl Fn(&Event) -> bool) -> u64 {
+    items.iter().filter(|i| matches!(i, LogItem::Event(e) if f(e))).count() as u64
+}
+
+#[test]
+fn dataflash_events_carry_every_simulated_sample_of_the_chosen_imu() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    for style in ["current", "2014"] {
+        let (bin, truth) = make_bin(
+            dir.path(),
+            style,
+            &[
+                "--style",
+                style,
+                "--duration-s",
+                "8",
+                "--still-s",
+                "3",
+                "--imu-rate-hz",
+                "100",
+                "--imus",
+                "2",
+            ],
+        );
+        for instance in [0u8, 1] {
+            let (items, kind, stats) = read_items(&bin, instance);
+            assert_eq!(kind, LogKind::Dataflash);
+            let n_imu = truth["n_imu"].as_u64().unwrap();
+            let want = if instance == 0 {
+                ImuSource::DataflashImu0
+            } else {
+                ImuSource::DataflashImu1
+            };
+            assert_eq!(
+                count(&items, |e| matches!(e, Event::Imu(s) if s.source == want)),
+                n_imu,
+                "{style}"
+            );
+            assert_eq!(
+                count(&items, |e| matches!(e, Event::Imu(_))),
+                n_imu,
+                "only the chosen instance"
+            );
+            // Both instances are reported, at their logged rate.
+            assert_eq!(stats.imu.len(), 2);
+            for inst in stats.imu.values() {
+                assert_eq!(inst.samples, n_imu);
+                assert!((inst.rate_hz().unwrap() - 100.0).abs() < 0.5, "{style}: {inst:?}");
+            }
+            assert_eq!(
+                count(&items, |e| matches!(e, Event::Attitude(_))),
+                truth["n_att"].as_u64().unwrap()
+            );
+            let gps: Vec<_> = items
+                .iter()
+                .filter_map(|i| match i {
+                    LogItem::Event(Event::Feedback(f)) => Some(*f),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(gps.len() as u64, truth["n_gps"].as_u64().unwrap(), "{style}");
+            assert!(gps.iter().all(|f| f.source == FeedbackSource::DataflashGps0));
+            assert!(
+                gps.windows(2).all(|w| w[1].time_us > w[0].time_us),
+                "boot-time stamps, increasing"
+            );
+            if style == "current" {
+                // GPA's HAcc/VAcc/SAcc became the receiver's σ.
+                let pos_std = truth["pos_std"].as_f64().unwrap();
+                assert!(
+                    gps.iter()
+                        .all(|f| f.pos_std_m.is_some_and(|p| (p[0] - pos_std).abs() < 0.006))
+                );
+                assert!(gps.iter().all(|f| f.vel_std_mps.is_some()));
+            }
+            // Landed at the start, then armed and in the air.
+            let flights: Vec<FlightState> = items
+                .iter()
+                .filter_map(|i| match i {
+                    LogItem::Event(Event::Flight(f)) => Some(*f),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(
+                flights.first().and_then(|f| f.landed),
+                Some(LandedState::OnGround),
+                "{style}"
+            );
+            assert!(flights.iter().any(|f| f.armed == Some(true)));
+            assert_eq!(flights.last().and_then(|f| f.landed), Some(LandedState::InAir));
+            let params: BTreeMap<String, f64> = items
+                .iter()
+                .filter_map(|i| match i {
+                    LogItem::Param { name, value } => Some((name.clone(), *value)),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(params.get("SCHED_LOOP_RATE"), Some(&400.0));
+            assert_eq!(params.len(), truth["params"].as_object().unwrap().len());
+            assert!(stats.vehicle.as_deref().unwrap().starts_with("ArduCopter"));
+        }
+    }
+}
+
+#[test]
+fn ulog_events_carry_every_sensor_sample_of_the_px4_sample_log() {
+    require_python("numpy, pyulog");
+    let path = repo().join("tests/fixtures/logs/px4-sample-log-small.ulg");
+    let py = python_json("ulog_parity.py", &[&path]);
+    let topics = &py[0]["topics"];
+    let (items, kind, stats) = read_items(&path, 0);
+    assert_eq!(kind, LogKind::Ulog);
+    let n = |t: &str| topics[t]["count"].as_u64().unwrap();
+    assert_eq!(count(&items, |e| matches!(e, Event::Imu(_))), n("sensor_combined/0"));
+    assert_eq!(
+        count(&items, |e| matches!(e, Event::Attitude(_))),
+        n("vehicle_attitude/0")
+    );
+    // GPS samples with a 3-D fix become feedback; the others are counted as `no_fix`.
+    let no_fix = items
+        .iter()
+        .filter(|i| matches!(i, LogItem::Skipped(SkipReason::Rejected(Reject::NoFix))))
+        .count() as u64;
+    assert_eq!(
+        count(&items, |e| matches!(e, Event::Feedback(_))) + no_fix,
+        n("vehicle_gps_position/0")
+    );
+    assert_eq!(
+        count(&items, |e| matches!(e, Event::Flight(f) if f.landed.is_some())),
+        n("vehicle_land_detected/0")
+    );
+    assert_eq!(stats.imu[&0].samples, n("sensor_combined/0"));
+    assert!(stats.vehicle.is_some());
+    assert!(items.iter().any(|i| matches!(i, LogItem::Param { .. })));
+}
+
+#[test]
+fn empty_and_foreign_files_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let empty = dir.path().join("empty.bin");
+    std::fs::write(&empty, b"").unwrap();
+    let err = read_log(&empty, &LogOptions::default(), &mut |_| {}, &mut |_| {}).unwrap_err();
+    assert!(matches!(err, LogError::Detect(DetectError::Empty { .. })), "{err}");
+    let text = dir.path().join("notes.ulg");
+    std::fs::write(&text, b"this is not a flight log at all").unwrap();
+    let err = read_log(&text, &LogOptions::default(), &mut |_| {}, &mut |_| {}).unwrap_err();
+    assert!(matches!(err, LogError::Detect(DetectError::Unknown { .. })), "{err}");
+    assert!(err.to_string().contains("by content"), "{err}");
 }

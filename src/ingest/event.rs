@@ -18,6 +18,14 @@ pub enum ImuSource {
     ScaledImu2,
     /// SCALED_IMU3 (milli-g).
     ScaledImu3,
+    /// DataFlash IMU instance 0 (record IMU, or IMU with `I` = 0), m/s².
+    DataflashImu0,
+    /// DataFlash IMU instance 1 (IMU2, or IMU with `I` = 1), m/s².
+    DataflashImu1,
+    /// DataFlash IMU instance 2 (IMU3, or IMU with `I` = 2), m/s².
+    DataflashImu2,
+    /// ULog `sensor_combined` accelerometer, m/s².
+    UlogSensorCombined,
 }
 
 /// Which message a feedback sample came from.
@@ -36,16 +44,30 @@ pub enum FeedbackSource {
     LocalPositionNed,
     /// GLOBAL_POSITION_INT: the autopilot's own filter output, already fused with this IMU.
     GlobalPositionInt,
+    /// DataFlash GPS instance 0 (GPS, or GPS with `I` = 0): the receiver's own solution.
+    DataflashGps0,
+    /// DataFlash GPS instance 1 (GPS2, or GPS with `I` = 1).
+    DataflashGps1,
+    /// ULog `sensor_gps`: the receiver's own solution.
+    UlogSensorGps,
+    /// ULog `vehicle_gps_position`: PX4's selected (or blended) receiver solution.
+    UlogVehicleGpsPosition,
+    /// Zero velocity and a held position: a vehicle known to be at rest ([`crate::at_rest`]).
+    ZeroVelocity,
 }
 
 impl ImuSource {
     /// Every IMU source, best first: [`ImuSource::rank`] is the index here.
-    pub const ALL: [ImuSource; 5] = [
+    pub const ALL: [ImuSource; 9] = [
         ImuSource::HighresImu,
         ImuSource::RawImu,
         ImuSource::ScaledImu,
         ImuSource::ScaledImu2,
         ImuSource::ScaledImu3,
+        ImuSource::DataflashImu0,
+        ImuSource::DataflashImu1,
+        ImuSource::DataflashImu2,
+        ImuSource::UlogSensorCombined,
     ];
 
     /// The MAVLink message name, as summaries and configuration files spell it.
@@ -56,6 +78,10 @@ impl ImuSource {
             ImuSource::ScaledImu => "SCALED_IMU",
             ImuSource::ScaledImu2 => "SCALED_IMU2",
             ImuSource::ScaledImu3 => "SCALED_IMU3",
+            ImuSource::DataflashImu0 => "DATAFLASH_IMU0",
+            ImuSource::DataflashImu1 => "DATAFLASH_IMU1",
+            ImuSource::DataflashImu2 => "DATAFLASH_IMU2",
+            ImuSource::UlogSensorCombined => "ULOG_SENSOR_COMBINED",
         }
     }
 
@@ -67,6 +93,10 @@ impl ImuSource {
             ImuSource::ScaledImu => 2,
             ImuSource::ScaledImu2 => 3,
             ImuSource::ScaledImu3 => 4,
+            ImuSource::DataflashImu0 => 5,
+            ImuSource::DataflashImu1 => 6,
+            ImuSource::DataflashImu2 => 7,
+            ImuSource::UlogSensorCombined => 8,
         }
     }
 }
@@ -75,13 +105,19 @@ impl FeedbackSource {
     /// Every feedback source, best first: raw sensors before the autopilot's filter output
     /// (ODOMETRY before VISION_POSITION_ESTIMATE because it carries velocity).
     /// [`FeedbackSource::rank`] is the index here.
-    pub const ALL: [FeedbackSource; 6] = [
+    /// Onboard-log and at-rest sources come last: they never share a stream with MAVLink ones.
+    pub const ALL: [FeedbackSource; 11] = [
         FeedbackSource::GpsRawInt,
         FeedbackSource::AttPosMocap,
         FeedbackSource::Odometry,
         FeedbackSource::VisionPositionEstimate,
         FeedbackSource::LocalPositionNed,
         FeedbackSource::GlobalPositionInt,
+        FeedbackSource::DataflashGps0,
+        FeedbackSource::DataflashGps1,
+        FeedbackSource::UlogSensorGps,
+        FeedbackSource::UlogVehicleGpsPosition,
+        FeedbackSource::ZeroVelocity,
     ];
 
     /// The MAVLink message name, as summaries and configuration files spell it.
@@ -93,6 +129,11 @@ impl FeedbackSource {
             FeedbackSource::VisionPositionEstimate => "VISION_POSITION_ESTIMATE",
             FeedbackSource::LocalPositionNed => "LOCAL_POSITION_NED",
             FeedbackSource::GlobalPositionInt => "GLOBAL_POSITION_INT",
+            FeedbackSource::DataflashGps0 => "DATAFLASH_GPS0",
+            FeedbackSource::DataflashGps1 => "DATAFLASH_GPS1",
+            FeedbackSource::UlogSensorGps => "ULOG_SENSOR_GPS",
+            FeedbackSource::UlogVehicleGpsPosition => "ULOG_VEHICLE_GPS_POSITION",
+            FeedbackSource::ZeroVelocity => "ZERO_VELOCITY",
         }
     }
 
@@ -105,6 +146,11 @@ impl FeedbackSource {
             FeedbackSource::VisionPositionEstimate => 3,
             FeedbackSource::LocalPositionNed => 4,
             FeedbackSource::GlobalPositionInt => 5,
+            FeedbackSource::DataflashGps0 => 6,
+            FeedbackSource::DataflashGps1 => 7,
+            FeedbackSource::UlogSensorGps => 8,
+            FeedbackSource::UlogVehicleGpsPosition => 9,
+            FeedbackSource::ZeroVelocity => 10,
         }
     }
 
