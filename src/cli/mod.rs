@@ -16,6 +16,7 @@ macro_rules! for_axis_count {
 
 pub mod accuracy;
 pub mod estimate;
+pub mod logs;
 pub mod replay;
 pub mod simulate;
 

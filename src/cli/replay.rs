@@ -12,8 +12,21 @@ use crate::replay::{ReplayOptions, replay_tlog};
 /// Arguments of `vrwcal replay`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Telemetry log (.tlog) to replay.
-    pub file: PathBuf,
+    /// Logs to replay: .tlog, ArduPilot DataFlash .bin or PX4 ULog .ulg (told apart by content),
+    /// or folders searched recursively. Several are replayed in parallel, one per core, into one
+    /// table.
+    #[arg(required = true, value_name = "FILE_OR_FOLDER")]
+    pub files: Vec<PathBuf>,
+    /// Which IMU instance of an onboard log to use (0, 1, 2); every instance is reported.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub imu: u8,
+    /// Take the whole recording as at rest (a bench recording): calibrate with zero-velocity
+    /// feedback.
+    #[arg(long)]
+    pub at_rest: bool,
+    /// Print CSV on stdout instead of a table (several files).
+    #[arg(long, conflicts_with = "json")]
+    pub csv: bool,
     /// Scenario file (TOML) with three body axes, `[ingest]` and `[ekf]` (see config/ardupilot.toml).
     /// Default: the configuration compiled in for the autopilot the log's HEARTBEAT names.
     #[arg(long)]
@@ -29,7 +42,7 @@ pub struct Args {
     /// accuracy and the config.
     #[arg(long, value_name = "M/S")]
     pub vel_std: Option<f64>,
-    /// Print one JSON object on stdout instead of a table.
+    /// Print JSON on stdout instead of a table: one object, or an array for several files.
     #[arg(long)]
     pub json: bool,
 }
@@ -59,13 +72,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .as_deref()
         .map(|p| PipelineConfig::from_file(p, method).map(|c| c.with_noise(noise)))
         .transpose()?;
+    let single_tlog = args.files.len() == 1
+        && args.files[0].is_file()
+        && !args.at_rest
+        && crate::logs::detect_file(&args.files[0]).ok() == Some(crate::logs::LogKind::Tlog);
+    if !single_tlog {
+        let options = crate::logs::replay::FileOptions {
+            config,
+            method,
+            noise,
+            imu_instance: args.imu,
+            force_at_rest: args.at_rest,
+        };
+        return super::logs::run(&args.files, &options, args.json, args.csv);
+    }
     // Stage 2: the log.
     let bar = super::progress_bar(0, "bytes");
     let progress = |done: u64, total: u64| {
         bar.set_length(total);
         bar.set_position(done);
     };
-    let summary = replay_tlog(&args.file, ReplayOptions { config, method, noise }, &progress)?;
+    let summary = replay_tlog(&args.files[0], ReplayOptions { config, method, noise }, &progress)?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -5,6 +5,7 @@
 //! - [`ardupilot`]: DataFlash records to ingestion events (IMU, ATT, GPS/GPA, PARM, EV).
 //! - [`ulog`]: the streaming ULog visitor over PX4's `px4-ulog` parser.
 //! - [`px4`]: ULog topics to ingestion events.
+//! - [`replay`]: one file or a fleet of files through the pipeline, with the at-rest calibration.
 //!
 //! Both readers give [`LogItem`]s in file order: an ingestion [`Event`] (IMU, attitude,
 //! feedback, flight state), a vehicle parameter, or a counted skip. Memory does not grow with
@@ -14,6 +15,7 @@ pub mod ardupilot;
 pub mod dataflash;
 pub mod detect;
 pub mod px4;
+pub mod replay;
 pub mod ulog;
 
 use std::collections::BTreeMap;

@@ -1,0 +1,88 @@
+//! Printing onboard-log and fleet replays (`vrwcal replay` with .bin / .ulg files, several
+//! files or folders). Parses nothing and computes nothing: [`crate::logs::replay`] does.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::logs::replay::{
+    FileOptions, FleetRow, collect_logs, file_json, fleet_csv, fleet_table, replay_file, replay_files,
+};
+
+/// Replays `paths` and prints one summary (one onboard file) or the fleet table / JSON / CSV.
+/// Fails (after printing) when any file failed, naming how many.
+pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool) -> anyhow::Result<()> {
+    let files = collect_logs(paths).context("listing the logs")?;
+    anyhow::ensure!(
+        !files.is_empty(),
+        "no logs found under {paths:?} (files are recognised by content)"
+    );
+    if files.len() == 1 && !csv {
+        let bar = super::progress_bar(0, "bytes");
+        let r = replay_file(&files[0], options, &|done, total| {
+            bar.set_length(total);
+            bar.set_position(done);
+        });
+        bar.finish_and_clear();
+        let s = r?;
+        if json {
+            println!("{}", serde_json::to_string_pretty(&s)?);
+        } else {
+            print!("{}", s.summary);
+            print_log_extras(&s);
+        }
+        return Ok(());
+    }
+    let bar = super::progress_bar(files.len() as u64, "files");
+    let results = replay_files(&files, options, 0, &|_| bar.inc(1));
+    bar.finish_and_clear();
+    if json {
+        let all: Vec<serde_json::Value> = files.iter().zip(&results).map(|(p, r)| file_json(p, r)).collect();
+        println!("{}", serde_json::to_string_pretty(&all)?);
+    } else {
+        let rows: Vec<FleetRow> = files.iter().zip(&results).map(|(p, r)| FleetRow::new(p, r)).collect();
+        print!("{}", if csv { fleet_csv(&rows) } else { fleet_table(&rows) });
+    }
+    let failed = results.iter().filter(|r| r.is_err()).count();
+    anyhow::ensure!(
+        failed == 0,
+        "{failed} of {} files could not be replayed (their rows say why)",
+        files.len()
+    );
+    Ok(())
+}
+
+/// The lines an onboard log adds to the summary table.
+fn print_log_extras(s: &crate::logs::replay::FileSummary) {
+    if let Some(v) = &s.vehicle {
+        println!("vehicle: {v}");
+    }
+    for i in &s.imu_instances {
+        let used = if s.imu_used == Some(i.instance) { " (used)" } else { "" };
+        let rate = i.rate_hz.map_or("-".into(), |r| format!("{r:.1} Hz"));
+        println!("IMU {}: {} samples at {rate}{used}", i.instance, i.samples);
+    }
+    if let Some(t) = s.time_in_air_s {
+        println!("time in air: {t:.0} s");
+    }
+    match (&s.at_rest, &s.at_rest_reason) {
+        (Some(a), _) => {
+            println!(
+                "at rest: {:.0} s ({} IMU samples at {:.0} Hz{})",
+                a.duration_s,
+                a.imu_samples,
+                a.imu_rate_hz,
+                if a.forced { ", forced" } else { "" }
+            );
+            for (j, axis) in ["x", "y", "z"].iter().enumerate() {
+                let allan = a.allan_vrw[j].map_or("-".into(), |v| format!("{v:.4}"));
+                println!(
+                    "  {axis}: S_v {:.3e} ± {:.1e} m²/s³, VRW {:.4} m/s/√h, {:.0} µg/√Hz; Allan VRW {allan} m/s/√h",
+                    a.s_v[j], a.s_v_std[j], a.vrw_mps_per_rth[j], a.density_ug_per_rthz[j]
+                );
+            }
+        }
+        (None, Some(r)) => println!("at rest: none ({r})"),
+        (None, None) => {}
+    }
+}

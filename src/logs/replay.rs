@@ -1,0 +1,538 @@
+//! Replaying onboard logs (and fleets of logs) through the [`Pipeline`].
+//!
+//! One file: [`replay_file`] tells a .tlog, DataFlash .bin or ULog .ulg apart by content. An
+//! onboard log is read twice when it has an at-rest segment: the first pass feeds the in-flight
+//! pipeline and finds the segments ([`RestDetector`]); the second feeds the longest segment to
+//! the zero-velocity calibration ([`AtRestCalibrator`]). Many files: [`replay_files`] runs one
+//! file per core; a file that fails is its own error, the others are unaffected.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use crate::at_rest::{AtRest, AtRestCalibrator, RestCriteria, RestDetector, Segment, at_rest_config};
+use crate::estimators::Method;
+use crate::ingest::assemble::NoiseOverride;
+use crate::ingest::event::{Event, LandedState};
+use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::logs::{ImuInstance, LogError, LogItem, LogKind, LogOptions, detect_file, read_log};
+use crate::params::Autopilot;
+use crate::replay::{ReplayError, ReplayOptions, replay_tlog};
+use crate::report::Summary;
+
+/// How to replay a file.
+#[derive(Debug, Clone)]
+pub struct FileOptions {
+    /// An explicit configuration; `None` picks the embedded one of the log's autopilot.
+    pub config: Option<PipelineConfig>,
+    /// Estimation method (without `config`).
+    pub method: Method,
+    /// Noise overrides (without `config`).
+    pub noise: NoiseOverride,
+    /// Which IMU instance of an onboard log (`--imu N`).
+    pub imu_instance: u8,
+    /// Take the whole recording as at rest (`--at-rest`, a bench recording).
+    pub force_at_rest: bool,
+}
+
+/// An IMU instance of a log, for the summary.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ImuReport {
+    /// Instance number (`--imu N`).
+    pub instance: u8,
+    /// Samples logged.
+    pub samples: u64,
+    /// Mean logged rate (Hz).
+    pub rate_hz: Option<f64>,
+}
+
+impl ImuReport {
+    fn new(instance: u8, i: &ImuInstance) -> Self {
+        ImuReport {
+            instance,
+            samples: i.samples,
+            rate_hz: i.rate_hz(),
+        }
+    }
+}
+
+/// One file's result: the pipeline's summary and what the log itself says.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FileSummary {
+    /// The in-flight summary, as for a .tlog.
+    #[serde(flatten)]
+    pub summary: Summary,
+    /// What the file is.
+    pub log_kind: LogKind,
+    /// The vehicle's firmware description, when the log has one.
+    pub vehicle: Option<String>,
+    /// Every IMU instance present (onboard logs).
+    pub imu_instances: Vec<ImuReport>,
+    /// The instance used.
+    pub imu_used: Option<u8>,
+    /// Time between take-off and landing (or armed time, when the log has no landed state), s.
+    pub time_in_air_s: Option<f64>,
+    /// The at-rest calibration, or `null` with `at_rest_reason`.
+    pub at_rest: Option<AtRest>,
+    /// Why there is no at-rest figure.
+    pub at_rest_reason: Option<String>,
+}
+
+/// Why one file gave nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum FileError {
+    /// The onboard log could not be read.
+    #[error(transparent)]
+    Log(#[from] LogError),
+    /// The tlog replay failed.
+    #[error(transparent)]
+    Tlog(#[from] ReplayError),
+    /// Neither an in-flight nor an at-rest estimate.
+    #[error("{path}: {flight}; and {at_rest}")]
+    NoEstimate {
+        /// The file.
+        path: PathBuf,
+        /// Why in flight.
+        flight: String,
+        /// Why at rest.
+        at_rest: String,
+    },
+}
+
+/// Time in the air from flight-state events.
+#[derive(Debug, Default)]
+struct AirTime {
+    since_us: Option<u64>,
+    total_us: u64,
+    landed_known: bool,
+    armed_since_us: Option<u64>,
+    armed_total_us: u64,
+    armed_known: bool,
+    last_us: u64,
+}
+
+impl AirTime {
+    fn push(&mut self, e: &Event) {
+        self.last_us = self.last_us.max(e.time_us());
+        let Event::Flight(f) = e else { return };
+        if let Some(l) = f.landed {
+            self.landed_known = true;
+            match l {
+                LandedState::InAir | LandedState::Takeoff | LandedState::Landing => {
+                    self.since_us.get_or_insert(f.time_us);
+                }
+                LandedState::OnGround => {
+                    if let Some(s) = self.since_us.take() {
+                        self.total_us += f.time_us.saturating_sub(s);
+                    }
+                }
+            }
+        }
+        if let Some(a) = f.armed {
+            self.armed_known = true;
+            if a {
+                self.armed_since_us.get_or_insert(f.time_us);
+            } else if let Some(s) = self.armed_since_us.take() {
+                self.armed_total_us += f.time_us.saturating_sub(s);
+            }
+        }
+    }
+
+    fn seconds(&self) -> Option<f64> {
+        let end = self.last_us;
+        if self.landed_known {
+            let open = self.since_us.map_or(0, |s| end.saturating_sub(s));
+            Some((self.total_us + open) as f64 * 1e-6)
+        } else if self.armed_known {
+            let open = self.armed_since_us.map_or(0, |s| end.saturating_sub(s));
+            Some((self.armed_total_us + open) as f64 * 1e-6)
+        } else {
+            None
+        }
+    }
+}
+
+/// Replays one file of any kind; `progress(bytes_done, bytes_total)` now and then.
+pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u64)) -> Result<FileSummary, FileError> {
+    let kind = detect_file(path).map_err(LogError::from)?;
+    if kind == LogKind::Tlog {
+        let summary = replay_tlog(
+            path,
+            ReplayOptions {
+                config: options.config.clone(),
+                method: options.method,
+                noise: options.noise,
+            },
+            progress,
+        )?;
+        return Ok(FileSummary {
+            summary,
+            log_kind: kind,
+            vehicle: None,
+            imu_instances: Vec::new(),
+            imu_used: None,
+            time_in_air_s: None,
+            at_rest: None,
+            at_rest_reason: Some("at-rest calibration reads onboard logs (.bin, .ulg) only".into()),
+        });
+    }
+    replay_onboard(path, kind, options, progress)
+}
+
+fn replay_onboard(
+    path: &Path,
+    kind: LogKind,
+    options: &FileOptions,
+    progress: &dyn Fn(u64, u64),
+) -> Result<FileSummary, FileError> {
+    let total = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let autopilot = if kind == LogKind::Ulog {
+        Autopilot::Px4
+    } else {
+        Autopilot::Ardupilot
+    };
+    let config = options
+        .config
+        .clone()
+        .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise));
+    let log_options = LogOptions {
+        imu_instance: options.imu_instance,
+    };
+    let passes = 2;
+    // Pass 1: in flight, and where the vehicle was at rest.
+    let mut pipeline = Pipeline::new(config, path.display().to_string());
+    let mut detector = RestDetector::new(RestCriteria::default());
+    let mut air = AirTime::default();
+    let (_, stats) = read_log(
+        path,
+        &log_options,
+        &mut |item| match item {
+            LogItem::Event(e) => {
+                detector.push(&e);
+                air.push(&e);
+                pipeline.push_event(e);
+            }
+            LogItem::Param { name, value } => pipeline.push_param(&name, value),
+            LogItem::Skipped(reason) => pipeline.count_skipped(reason, 1),
+        },
+        &mut |done| progress(done, total * passes),
+    )?;
+    pipeline.finish();
+    let flight = pipeline.check_usable();
+    let span = detector.imu_span();
+    let segment: Result<Segment, String> = if options.force_at_rest {
+        span.ok_or_else(|| "no IMU data of the chosen instance".to_string())
+    } else {
+        detector
+            .finish()
+            .into_iter()
+            .max_by_key(|s| s.end_us - s.start_us)
+            .ok_or_else(|| {
+                crate::at_rest::AtRestError::NoSegment {
+                    min_s: RestCriteria::default().min_duration_us as f64 * 1e-6,
+                }
+                .to_string()
+            })
+    };
+    // Pass 2: the longest at-rest segment with zero-velocity feedback.
+    let at_rest: Result<AtRest, String> = match segment {
+        Ok(seg) => {
+            let mut cal = AtRestCalibrator::new(
+                at_rest_config(autopilot),
+                seg,
+                options.force_at_rest,
+                path.display().to_string(),
+            );
+            read_log(
+                path,
+                &log_options,
+                &mut |item| {
+                    if let LogItem::Event(e) = item {
+                        cal.push(&e);
+                    }
+                },
+                &mut |done| progress(total + done, total * passes),
+            )?;
+            cal.finish().map_err(|e| e.to_string())
+        }
+        Err(e) => Err(e),
+    };
+    progress(total * passes, total * passes);
+    let mut summary = pipeline.summary();
+    summary.autopilot = Some(autopilot);
+    if let Err(e) = &flight {
+        if let Err(r) = &at_rest {
+            return Err(FileError::NoEstimate {
+                path: path.into(),
+                flight: e.to_string(),
+                at_rest: r.clone(),
+            });
+        }
+        summary.warnings.push(format!("no in-flight estimate: {e}"));
+    }
+    if let Some(note) = &stats.end_note {
+        summary.warnings.push(note.clone());
+    }
+    if !stats.imu.contains_key(&options.imu_instance) && !stats.imu.is_empty() {
+        summary.warnings.push(format!(
+            "IMU instance {} is not in the log (instances: {:?}); use --imu",
+            options.imu_instance,
+            stats.imu.keys().collect::<Vec<_>>()
+        ));
+    }
+    let (at_rest, at_rest_reason) = match at_rest {
+        Ok(a) => (Some(a), None),
+        Err(r) => (None, Some(r)),
+    };
+    Ok(FileSummary {
+        summary,
+        log_kind: kind,
+        vehicle: stats.vehicle.clone(),
+        imu_instances: stats.imu.iter().map(|(k, v)| ImuReport::new(*k, v)).collect(),
+        imu_used: stats
+            .imu
+            .contains_key(&options.imu_instance)
+            .then_some(options.imu_instance),
+        time_in_air_s: air.seconds(),
+        at_rest,
+        at_rest_reason,
+    })
+}
+
+/// The logs under `paths`: files as given, folders searched recursively for files whose
+/// content is a log (by content, not extension), sorted.
+pub fn collect_logs(paths: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            walk(p, &mut out)?;
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .map(|e| e.map(|e| e.path()))
+        .collect::<Result<_, _>>()?;
+    entries.sort();
+    for p in entries {
+        if p.is_dir() {
+            walk(&p, out)?;
+        } else if detect_file(&p).is_ok() {
+            out.push(p);
+        }
+    }
+    Ok(())
+}
+
+/// Replays `files` in parallel, `threads` at a time (0: one per core), in the order given;
+/// `done(index)` is called as each finishes.
+pub fn replay_files(
+    files: &[PathBuf],
+    options: &FileOptions,
+    threads: usize,
+    done: &(dyn Fn(usize) + Sync),
+) -> Vec<Result<FileSummary, FileError>> {
+    let threads = if threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        threads
+    }
+    .min(files.len().max(1));
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<Result<FileSummary, FileError>>>> =
+        Mutex::new((0..files.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(path) = files.get(i) else { break };
+                    let r = replay_file(path, options, &|_, _| {});
+                    results.lock().expect("no panic while holding the lock")[i] = Some(r);
+                    done(i);
+                }
+            });
+        }
+    });
+    results
+        .into_inner()
+        .expect("no panic while holding the lock")
+        .into_iter()
+        .map(|r| r.expect("every index was taken by a worker"))
+        .collect()
+}
+
+/// One row of the fleet table: a file's figures, or its error.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetRow {
+    /// The file.
+    pub file: String,
+    /// Vehicle firmware, or `-`.
+    pub vehicle: String,
+    /// `ardupilot` / `px4` / `-`.
+    pub autopilot: String,
+    /// Time in air (s), when known.
+    pub time_in_air_s: Option<f64>,
+    /// S_v ± σ per body axis (m²/s³).
+    pub s_v: [Option<(f64, f64)>; 3],
+    /// The at-rest density per axis (µg/√Hz).
+    pub at_rest_density_ug_per_rthz: Option<[f64; 3]>,
+    /// `usable`, `not usable` (the first warning says why) or `error`.
+    pub verdict: String,
+    /// `NAME=VALUE`, or `-`.
+    pub recommendation: String,
+    /// The error or the first warning.
+    pub note: String,
+}
+
+impl FleetRow {
+    /// The row of one file's result.
+    pub fn new(path: &Path, r: &Result<FileSummary, FileError>) -> Self {
+        let file = path.display().to_string();
+        match r {
+            Err(e) => FleetRow {
+                file,
+                vehicle: "-".into(),
+                autopilot: "-".into(),
+                time_in_air_s: None,
+                s_v: [None; 3],
+                at_rest_density_ug_per_rthz: None,
+                verdict: "error".into(),
+                recommendation: "-".into(),
+                note: e.to_string(),
+            },
+            Ok(s) => {
+                let axis = |a: &str| {
+                    let v = *s.summary.s_v.get(a)?;
+                    Some((v, s.summary.s_v_std.get(a).copied().unwrap_or(f64::INFINITY)))
+                };
+                FleetRow {
+                    file,
+                    vehicle: s.vehicle.clone().unwrap_or_else(|| "-".into()),
+                    autopilot: s
+                        .summary
+                        .autopilot
+                        .map_or("-".into(), |a| format!("{a:?}").to_lowercase()),
+                    time_in_air_s: s.time_in_air_s,
+                    s_v: [axis("x"), axis("y"), axis("z")],
+                    at_rest_density_ug_per_rthz: s.at_rest.as_ref().map(|a| a.density_ug_per_rthz),
+                    verdict: if s.summary.recommendation.is_some() {
+                        "usable".into()
+                    } else {
+                        "not usable".into()
+                    },
+                    recommendation: s
+                        .summary
+                        .recommendation
+                        .as_ref()
+                        .map_or("-".into(), |r| format!("{}={:.3}", r.name, r.value)),
+                    note: s.summary.warnings.first().cloned().unwrap_or_default(),
+                }
+            }
+        }
+    }
+
+    const HEADER: [&'static str; 11] = [
+        "file",
+        "vehicle",
+        "autopilot",
+        "air_s",
+        "s_v_x",
+        "s_v_y",
+        "s_v_z",
+        "at_rest_ug_rthz",
+        "verdict",
+        "recommendation",
+        "note",
+    ];
+
+    fn cells(&self) -> [String; 11] {
+        let sv = |a: Option<(f64, f64)>| a.map_or("-".into(), |(v, s)| format!("{v:.3e}±{s:.1e}"));
+        [
+            self.file.clone(),
+            self.vehicle.clone(),
+            self.autopilot.clone(),
+            self.time_in_air_s.map_or("-".into(), |t| format!("{t:.0}")),
+            sv(self.s_v[0]),
+            sv(self.s_v[1]),
+            sv(self.s_v[2]),
+            self.at_rest_density_ug_per_rthz
+                .map_or("-".into(), |d| format!("{:.0}/{:.0}/{:.0}", d[0], d[1], d[2])),
+            self.verdict.clone(),
+            self.recommendation.clone(),
+            self.note.clone(),
+        ]
+    }
+}
+
+/// The fleet as an aligned text table.
+pub fn fleet_table(rows: &[FleetRow]) -> String {
+    let cells: Vec<[String; 11]> = rows.iter().map(FleetRow::cells).collect();
+    let mut width: [usize; 11] = FleetRow::HEADER.map(str::len);
+    for c in &cells {
+        for (w, s) in width.iter_mut().zip(c) {
+            *w = (*w).max(s.chars().count());
+        }
+    }
+    let line = |c: &[String]| {
+        let mut s = String::new();
+        for (i, (cell, w)) in c.iter().zip(width).enumerate() {
+            if i + 1 == c.len() {
+                s.push_str(cell);
+            } else {
+                s.push_str(&format!("{cell:<w$}  "));
+            }
+        }
+        s.trim_end().to_string() + "\n"
+    };
+    let mut out = line(&FleetRow::HEADER.map(String::from));
+    for c in &cells {
+        out.push_str(&line(c));
+    }
+    out
+}
+
+/// The fleet as CSV (RFC 4180 quoting), S_v and σ in separate columns.
+pub fn fleet_csv(rows: &[FleetRow]) -> String {
+    let q = |s: &str| {
+        if s.contains([',', '"', '\n']) {
+            format!("\"{}\"", s.replace('"', "\"\""))
+        } else {
+            s.to_string()
+        }
+    };
+    let num = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:e}"));
+    let mut out = String::from(
+        "file,vehicle,autopilot,time_in_air_s,s_v_x,s_v_x_std,s_v_y,s_v_y_std,s_v_z,s_v_z_std,\
+         at_rest_density_x_ug_rthz,at_rest_density_y_ug_rthz,at_rest_density_z_ug_rthz,verdict,recommendation,note\n",
+    );
+    for r in rows {
+        let mut f = vec![q(&r.file), q(&r.vehicle), q(&r.autopilot), num(r.time_in_air_s)];
+        for a in r.s_v {
+            f.push(num(a.map(|x| x.0)));
+            f.push(num(a.map(|x| x.1).filter(|s| s.is_finite())));
+        }
+        for j in 0..3 {
+            f.push(num(r.at_rest_density_ug_per_rthz.map(|d| d[j])));
+        }
+        f.push(q(&r.verdict));
+        f.push(q(&r.recommendation));
+        f.push(q(&r.note));
+        out.push_str(&f.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// One file's JSON for `--json`: its summary, or `{"file", "error"}`.
+pub fn file_json(path: &Path, r: &Result<FileSummary, FileError>) -> serde_json::Value {
+    match r {
+        Ok(s) => serde_json::to_value(s)
+            .unwrap_or_else(|e| serde_json::json!({"file": path.display().to_string(), "error": e.to_string()})),
+        Err(e) => serde_json::json!({"file": path.display().to_string(), "error": e.to_string()}),
+    }
+}
