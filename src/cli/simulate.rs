@@ -316,6 +316,7 @@ fn draw_figures<const A: usize>(
             },
         ],
         legend: true,
+        ..Panel::default()
     };
     for (offset, file, what, unit) in [
         (0, "position_error.png", "position", "m"),
@@ -356,6 +357,7 @@ fn draw_figures<const A: usize>(
                 })
                 .collect(),
             legend: false,
+            ..Panel::default()
         })
         .collect();
     let path = out.join("s_v_error.png");
