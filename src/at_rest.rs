@@ -66,7 +66,7 @@ impl Default for RestCriteria {
             window_us: 1_000_000,
             gravity_tolerance_mps2: 0.5,
             max_mean_step_mps2: 0.05,
-            max_std_mps2: 0.5,
+            max_std_mps2: 1.0,
             max_turn_deg: 0.5,
             max_speed_mps: 0.3,
             trim_us: 2_000_000,

@@ -461,3 +461,192 @@ fn empty_and_foreign_files_are_clear_errors() {
     assert!(matches!(err, LogError::Detect(DetectError::Unknown { .. })), "{err}");
     assert!(err.to_string().contains("by content"), "{err}");
 }
+
+/// Runs `vrwcal` with `args`; returns (exit success, stdout, stderr).
+fn vrwcal(args: &[&std::ffi::OsStr]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .args(args)
+        .output()
+        .expect("vrwcal runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn replay_of_a_simulated_bin_finds_its_s_v_in_flight_and_at_rest() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let (bin, truth) = make_bin(
+        dir.path(),
+        "flight",
+        &[
+            "--duration-s",
+            "240",
+            "--still-s",
+            "90",
+            "--imu-rate-hz",
+            "200",
+            "--imus",
+            "2",
+            "--seed",
+            "5",
+            "--s-v",
+            "1e-3",
+            "1e-3",
+            "2e-3",
+        ],
+    );
+    let (ok, stdout, stderr) = vrwcal(&["replay".as_ref(), bin.as_os_str(), "--json".as_ref()]);
+    assert!(ok, "{stderr}");
+    let s: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(s["log_kind"], "dataflash");
+    assert_eq!(s["autopilot"], "ardupilot");
+    assert_eq!(s["sources"]["imu"], "DATAFLASH_IMU0");
+    assert_eq!(s["imu_instances"].as_array().unwrap().len(), 2);
+    let n_imu = truth["n_imu"].as_f64().unwrap();
+    assert!(
+        s["imu_samples"].as_f64().unwrap() >= 0.95 * n_imu,
+        "{}",
+        s["imu_samples"]
+    );
+    let truth_s_v: Vec<f64> = truth["s_v"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    for (j, axis) in ["x", "y", "z"].iter().enumerate() {
+        let (est, std) = (s["s_v"][axis].as_f64().unwrap(), s["s_v_std"][axis].as_f64().unwrap());
+        assert!(
+            (est - truth_s_v[j]).abs() < 4.0 * std,
+            "in flight {axis}: {est} ± {std} vs {}",
+            truth_s_v[j]
+        );
+    }
+    // 150 s flown after 90 s on the ground.
+    let air = s["time_in_air_s"].as_f64().unwrap();
+    assert!((air - 150.0).abs() < 1.0, "time in air {air}");
+    // The ground segment: 90 s less the trims, with zero-velocity feedback.
+    let r = &s["at_rest"];
+    assert!(r.is_object(), "{}", s["at_rest_reason"]);
+    let dur = r["duration_s"].as_f64().unwrap();
+    assert!((80.0..=90.0).contains(&dur), "at-rest duration {dur}");
+    for j in 0..3 {
+        let (est, std) = (r["s_v"][j].as_f64().unwrap(), r["s_v_std"][j].as_f64().unwrap());
+        assert!(
+            (est - truth_s_v[j]).abs() < 3.0 * std,
+            "at rest axis {j}: {est} ± {std} vs {}",
+            truth_s_v[j]
+        );
+        let allan_vrw = r["allan_vrw"][j].as_f64().unwrap();
+        let truth_vrw = 60.0 * truth_s_v[j].sqrt();
+        assert!(
+            (allan_vrw / truth_vrw - 1.0).abs() < 0.1,
+            "Allan VRW axis {j}: {allan_vrw} vs {truth_vrw}"
+        );
+    }
+    // The other IMU instance is an independent sensor with the same noise.
+    let (ok, stdout1, stderr) = vrwcal(&[
+        "replay".as_ref(),
+        bin.as_os_str(),
+        "--json".as_ref(),
+        "--imu".as_ref(),
+        "1".as_ref(),
+    ]);
+    assert!(ok, "{stderr}");
+    let s1: Value = serde_json::from_str(&stdout1).unwrap();
+    assert_eq!(s1["sources"]["imu"], "DATAFLASH_IMU1");
+    assert_ne!(s1["s_v"]["x"], s["s_v"]["x"]);
+}
+
+#[test]
+fn a_folder_of_logs_replays_in_parallel_one_row_per_file_equal_to_its_single_replay() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let fleet = dir.path().join("fleet");
+    std::fs::create_dir_all(fleet.join("nested")).unwrap();
+    let (a, _) = make_bin(
+        &fleet,
+        "a",
+        &[
+            "--duration-s",
+            "60",
+            "--still-s",
+            "5",
+            "--imu-rate-hz",
+            "100",
+            "--seed",
+            "1",
+        ],
+    );
+    let (b, _) = make_bin(
+        &fleet.join("nested"),
+        "b",
+        &[
+            "--style",
+            "2014",
+            "--duration-s",
+            "60",
+            "--still-s",
+            "5",
+            "--imu-rate-hz",
+            "50",
+            "--seed",
+            "2",
+        ],
+    );
+    // Not logs: ignored inside a folder (content, not extension, decides).
+    std::fs::write(fleet.join("notes.bin"), b"flight notes").unwrap();
+    std::fs::remove_file(fleet.join("a.json")).unwrap();
+    std::fs::remove_file(fleet.join("nested/b.json")).unwrap();
+    // Given explicitly, a log with no IMU data is its own row with its error.
+    let broken = dir.path().join("broken.bin");
+    std::fs::write(&broken, &std::fs::read(&a).unwrap()[..2000]).unwrap();
+
+    let (ok, stdout, stderr) = vrwcal(&[
+        "replay".as_ref(),
+        fleet.as_os_str(),
+        broken.as_os_str(),
+        "--json".as_ref(),
+    ]);
+    assert!(!ok, "one file failed, so the exit status says so");
+    assert!(stderr.contains("1 of 3 files"), "{stderr}");
+    let rows: Vec<Value> = serde_json::from_str(&stdout).unwrap();
+    let files: Vec<&str> = rows.iter().map(|r| r["file"].as_str().unwrap()).collect();
+    assert_eq!(
+        files,
+        [a.to_str().unwrap(), b.to_str().unwrap(), broken.to_str().unwrap()]
+    );
+    assert!(rows[2]["error"].as_str().unwrap().contains("IMU"), "{}", rows[2]);
+    for (row, path) in rows[..2].iter().zip([&a, &b]) {
+        let (ok, single, stderr) = vrwcal(&["replay".as_ref(), path.as_os_str(), "--json".as_ref()]);
+        assert!(ok, "{stderr}");
+        let single: Value = serde_json::from_str(&single).unwrap();
+        assert_eq!(row, &single, "{}", path.display());
+    }
+    // The table and the CSV have one line per file and a header.
+    let (_, table, _) = vrwcal(&["replay".as_ref(), fleet.as_os_str(), broken.as_os_str()]);
+    assert_eq!(table.lines().count(), 4, "{table}");
+    assert!(table.lines().nth(3).unwrap().contains("error"), "{table}");
+    let (_, csv, _) = vrwcal(&["replay".as_ref(), fleet.as_os_str(), "--csv".as_ref()]);
+    assert_eq!(csv.lines().count(), 3, "{csv}");
+    assert!(csv.starts_with("file,vehicle,autopilot,time_in_air_s,s_v_x,s_v_x_std"));
+}
+
+#[test]
+fn replay_of_the_px4_sample_ulog_reads_it_as_px4() {
+    let path = repo().join("tests/fixtures/logs/px4-sample-log-small.ulg");
+    let (_, stdout, stderr) = vrwcal(&["replay".as_ref(), path.as_os_str(), "--json".as_ref()]);
+    // A 13-second log may be too short for an estimate; either way it is read as PX4's.
+    match serde_json::from_str::<Value>(&stdout) {
+        Ok(s) => {
+            assert_eq!(s["log_kind"], "ulog");
+            assert_eq!(s["autopilot"], "px4");
+            assert_eq!(s["sources"]["imu"], "ULOG_SENSOR_COMBINED");
+        }
+        Err(_) => assert!(stderr.contains("feedback") || stderr.contains("interval"), "{stderr}"),
+    }
+}
