@@ -114,7 +114,7 @@ pub fn logs_fuzz_body(data: &[u8]) {
     let (chunked, _) = describe(DataflashReader::new(Chunks { data, state: seed }));
     assert_eq!(whole, chunked);
     for imu_instance in [0, 1] {
-        let options = LogOptions { imu_instance };
+        let options = LogOptions { imu_instance, stop_after_us: None };
         for item in DataflashEvents::new(data, options) {
             let _ = item.expect("reading a slice cannot fail");
         }

@@ -307,7 +307,16 @@ fn ulog_reader_matches_pyulog_on_its_sample_log() {
 /// Every item of an onboard log, with its kind and stats.
 fn read_items(path: &Path, imu_instance: u8) -> (Vec<LogItem>, LogKind, LogStats) {
     let mut items = Vec::new();
-    let (kind, stats) = read_log(path, &LogOptions { imu_instance }, &mut |i| items.push(i), &mut |_| {}).unwrap();
+    let (kind, stats) = read_log(
+        path,
+        &LogOptions {
+            imu_instance,
+            stop_after_us: None,
+        },
+        &mut |i| items.push(i),
+        &mut |_| {},
+    )
+    .unwrap();
     (items, kind, stats)
 }
 

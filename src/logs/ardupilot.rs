@@ -191,6 +191,7 @@ pub struct DataflashEvents<R> {
     last_tow: [Option<(u64, u64)>; 2],
     last_time_us: u64,
     stats: LogStats,
+    stopped: bool,
 }
 
 impl<R: Read> DataflashEvents<R> {
@@ -205,6 +206,7 @@ impl<R: Read> DataflashEvents<R> {
             last_tow: [None; 2],
             last_time_us: 0,
             stats: LogStats::default(),
+            stopped: false,
         }
     }
 
@@ -226,6 +228,9 @@ impl<R: Read> DataflashEvents<R> {
 
     /// Reads one record and queues what it means; `false` at the end of the input.
     fn step(&mut self) -> Result<bool, DataflashError> {
+        if self.stopped {
+            return Ok(false);
+        }
         let Some(item) = self.reader.next_item()? else {
             self.flush_gps();
             return Ok(false);
@@ -269,6 +274,11 @@ impl<R: Read> DataflashEvents<R> {
                 let inst = instance.and_then(|i| rec.f64(i)).map_or(fixed, |v| v as u8);
                 let time_us = rec.time_us().unwrap_or(self.last_time_us);
                 self.stats.imu_seen(inst, time_us);
+                if inst == self.options.imu_instance && self.options.stop_after_us.is_some_and(|s| time_us > s) {
+                    self.stopped = true;
+                    self.pending_gps = None;
+                    return Ok(false);
+                }
                 if inst == self.options.imu_instance {
                     let f = [rec.f64(acc[0]), rec.f64(acc[1]), rec.f64(acc[2])];
                     out = Some(match f {

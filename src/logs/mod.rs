@@ -49,6 +49,9 @@ pub struct LogOptions {
     /// Which IMU instance becomes IMU events (`--imu N`); every instance is counted in
     /// [`LogStats::imu`].
     pub imu_instance: u8,
+    /// Stop reading at the first IMU sample of that instance later than this (µs since boot):
+    /// a second pass that needs only an early part of a log (logs are written in time order).
+    pub stop_after_us: Option<u64>,
 }
 
 /// One IMU instance present in a log.

@@ -97,7 +97,7 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats) ->
             let time_us = (timestamp as i64 + rel as i64).max(0) as u64;
             let instance = d.multi_id.value();
             stats.imu_seen(instance, time_us);
-            if instance != options.imu_instance {
+            if instance != options.imu_instance || options.stop_after_us.is_some_and(|s| time_us > s) {
                 return None;
             }
             let f = [

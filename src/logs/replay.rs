@@ -197,6 +197,7 @@ fn replay_onboard(
         .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise));
     let log_options = LogOptions {
         imu_instance: options.imu_instance,
+        stop_after_us: None,
     };
     let passes = 2;
     // Pass 1: in flight, and where the vehicle was at rest.
@@ -243,9 +244,13 @@ fn replay_onboard(
                 options.force_at_rest,
                 path.display().to_string(),
             );
+            let until_segment_end = LogOptions {
+                stop_after_us: Some(seg.end_us),
+                ..log_options
+            };
             read_log(
                 path,
-                &log_options,
+                &until_segment_end,
                 &mut |item| {
                     if let LogItem::Event(e) = item {
                         cal.push(&e);
