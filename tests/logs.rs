@@ -659,3 +659,95 @@ fn replay_of_the_px4_sample_ulog_reads_it_as_px4() {
         Err(_) => assert!(stderr.contains("feedback") || stderr.contains("interval"), "{stderr}"),
     }
 }
+
+// The fuzz target's body, shared so CI exercises it on stable without cargo-fuzz.
+include!("../fuzz/fuzz_body.rs");
+
+/// A small deterministic generator (64-bit LCG, high bits).
+struct Lcg(u64);
+impl Lcg {
+    fn next_u32(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 33) as u32
+    }
+    fn below(&mut self, n: u32) -> u32 {
+        self.next_u32() % n
+    }
+}
+
+/// `valid` with 1-5 random mutations: bit flips, byte writes, deletions, insertions, truncation.
+fn mutate(valid: &[u8], rng: &mut Lcg) -> Vec<u8> {
+    let mut data = valid.to_vec();
+    for _ in 0..1 + rng.below(5) {
+        if data.is_empty() {
+            break;
+        }
+        let at = rng.below(data.len() as u32) as usize;
+        match rng.below(5) {
+            0 => data[at] ^= 1 << rng.below(8),
+            1 => data[at] = rng.next_u32() as u8,
+            2 => {
+                let n = (1 + rng.below(40) as usize).min(data.len() - at);
+                data.drain(at..at + n);
+            }
+            3 => {
+                let junk: Vec<u8> = (0..1 + rng.below(30)).map(|_| rng.next_u32() as u8).collect();
+                data.splice(at..at, junk);
+            }
+            _ => data.truncate(at),
+        }
+    }
+    data
+}
+
+#[test]
+fn log_readers_never_panic_on_random_truncated_or_mutated_input() {
+    require_python("numpy, pymavlink");
+    let mut rng = Lcg(2026);
+    // Noise, and noise made of DataFlash / ULog header bytes.
+    for _ in 0..800 {
+        let len = rng.below(600) as usize;
+        let small = rng.below(2) == 0;
+        let data: Vec<u8> = (0..len)
+            .map(|_| {
+                let b = rng.next_u32() as u8;
+                if small {
+                    [0xA3, 0x95, 0x80, 0x00, 0x59, b][rng.below(6) as usize]
+                } else {
+                    b
+                }
+            })
+            .collect();
+        logs_fuzz_body(&data);
+    }
+    // Valid logs of both eras, every truncation length of the head, and mutations.
+    let dir = tempfile::tempdir().unwrap();
+    let (cur, _) = make_bin(
+        dir.path(),
+        "cur",
+        &["--duration-s", "1", "--imu-rate-hz", "50", "--imus", "3"],
+    );
+    let (old, _) = make_bin(
+        dir.path(),
+        "old",
+        &["--style", "2014", "--duration-s", "1", "--imu-rate-hz", "50"],
+    );
+    let ulg = std::fs::read(repo().join("tests/fixtures/logs/px4-sample-log-small.ulg")).unwrap();
+    let valids = [
+        std::fs::read(cur).unwrap(),
+        std::fs::read(old).unwrap(),
+        ulg[..24_000].to_vec(),
+    ];
+    for valid in &valids {
+        logs_fuzz_body(valid);
+        for cut in (0..valid.len().min(3000)).step_by(7) {
+            logs_fuzz_body(&valid[..cut]);
+        }
+        for _ in 0..400 {
+            logs_fuzz_body(&mutate(valid, &mut rng));
+        }
+    }
+}

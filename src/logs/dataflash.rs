@@ -555,7 +555,14 @@ impl<R: Read> DataflashReader<R> {
             self.fill(HEADER_LEN)?;
             let avail = self.end - self.start;
             if avail < HEADER_LEN {
-                // The end: whatever is left is a truncated header (or nothing).
+                // The end. A byte that cannot start a record is garbage, whatever the chunking
+                // was; what is left after that is a truncated header (or nothing).
+                let b = &self.buf[self.start..self.end];
+                if avail > 0 && (b[0] != MAGIC[0] || (avail > 1 && b[1] != MAGIC[1])) {
+                    self.pending_garbage += 1;
+                    self.advance(1);
+                    continue;
+                }
                 let garbage = std::mem::take(&mut self.pending_garbage);
                 if garbage > 0 {
                     return Ok(Some(Item::Skipped {

@@ -98,70 +98,156 @@ pub fn visit<R: Read + Seek>(mut reader: R, visit: &mut dyn FnMut(UlogMsg<'_>)) 
 
     let total = reader.seek(SeekFrom::End(0))?;
     reader.seek(SeekFrom::Start(0))?;
-    let mut buf = vec![0u8; READ_CHUNK_BYTES];
-    let mut pos = 0u64;
-
-    let malformed = |parser: &LogParser, e: String, pos: u64| {
-        if parser.in_data() {
-            Ok(UlogEnd::Malformed {
-                reason: e,
-                bytes_unread: total.saturating_sub(pos),
-            })
-        } else {
-            Err(UlogError::Definitions(e))
-        }
+    let mut framer = Framer {
+        buf: Vec::with_capacity(READ_CHUNK_BYTES),
+        start: 0,
+        pos: 0,
     };
-
-    // Until the flag bits are read the appended offsets are unknown: feed one byte at a time,
-    // as the crate's own driver does, so no byte past an appended offset is fed early.
-    while !parser.header_complete() && pos < total {
-        let n = reader.read(&mut buf[..1])?;
-        if n == 0 {
-            break;
-        }
-        pos += 1;
-        if let Err(e) = parser.consume_bytes(&buf[..1]) {
-            return malformed(&parser, e.to_string(), pos);
-        }
-    }
-    let mut sections: Vec<u64> = parser.appended_offsets().iter().copied().filter(|&o| o != 0).collect();
-    sections.sort_unstable();
-    let mut bounds: Vec<(u64, u64)> = Vec::with_capacity(sections.len() + 1);
-    bounds.push((pos, sections.first().copied().unwrap_or(total).min(total)));
-    for (i, &start) in sections.iter().enumerate() {
-        bounds.push((
-            start.min(total),
-            sections.get(i + 1).copied().unwrap_or(total).min(total),
-        ));
-    }
-    for (i, &(start, end)) in bounds.iter().enumerate() {
-        if i > 0 {
-            parser.clear_leftover();
-            reader.seek(SeekFrom::Start(start))?;
-        }
-        let mut at = start;
-        while at < end {
-            let want = (end - at).min(READ_CHUNK_BYTES as u64) as usize;
-            let n = reader.read(&mut buf[..want])?;
-            if n == 0 {
+    let mut chunk = vec![0u8; READ_CHUNK_BYTES];
+    let mut header_fed = false;
+    // Sections: the main one, then each appended one (the flag bits name them).
+    let mut section_end: Option<u64> = None;
+    let mut sections_done: Vec<u64> = Vec::new();
+    loop {
+        // Frame and feed every whole message buffered.
+        loop {
+            let limit = section_end.unwrap_or(total);
+            if framer.pos >= limit {
                 break;
             }
-            at += n as u64;
-            if let Err(e) = parser.consume_bytes(&buf[..n]) {
-                return malformed(&parser, e.to_string(), at);
+            let need = if header_fed { 3 } else { 16 };
+            let Some(avail) = framer.available(need) else { break };
+            let len = if header_fed {
+                let size = usize::from(u16::from_le_bytes([avail[0], avail[1]]));
+                if framer.available(3 + size).is_none() {
+                    break;
+                }
+                let msg = framer.available(3 + size).expect("checked");
+                if let Err(why) = check_message(msg[2], &msg[3..]) {
+                    return malformed(&parser, why, framer.pos, total);
+                }
+                3 + size
+            } else {
+                16
+            };
+            let msg = &framer.buf[framer.start..framer.start + len];
+            if let Err(e) = parser.consume_bytes(msg) {
+                return malformed(&parser, e.to_string(), framer.pos, total);
+            }
+            header_fed = true;
+            framer.start += len;
+            framer.pos += len as u64;
+            if section_end.is_none() && parser.header_complete() {
+                let first = parser.appended_offsets().iter().copied().filter(|&o| o != 0).min();
+                section_end = Some(first.unwrap_or(total).min(total).max(framer.pos));
+            }
+        }
+        let limit = section_end.unwrap_or(total);
+        if framer.pos < limit {
+            framer.compact();
+            let want = ((limit - framer.pos) as usize)
+                .saturating_sub(framer.buf.len())
+                .min(READ_CHUNK_BYTES);
+            let n = if want == 0 { 0 } else { reader.read(&mut chunk[..want])? };
+            if n > 0 {
+                framer.buf.extend_from_slice(&chunk[..n]);
+                continue;
+            }
+        }
+        // End of this section: a partial message left is a truncation.
+        let leftover = framer.buf.len() - framer.start > 0 && framer.pos < limit;
+        let next = parser
+            .appended_offsets()
+            .iter()
+            .copied()
+            .filter(|&o| o != 0 && o < total && o >= framer.pos && !sections_done.contains(&o))
+            .min();
+        match next {
+            Some(start) if !leftover => {
+                sections_done.push(start);
+                reader.seek(SeekFrom::Start(start))?;
+                framer = Framer {
+                    buf: Vec::with_capacity(READ_CHUNK_BYTES),
+                    start: 0,
+                    pos: start,
+                };
+                let after = parser
+                    .appended_offsets()
+                    .iter()
+                    .copied()
+                    .filter(|&o| o > start)
+                    .min()
+                    .unwrap_or(total);
+                section_end = Some(after.min(total));
+            }
+            _ => {
+                if !parser.in_data() && !parser.header_complete() {
+                    return Err(UlogError::Definitions(
+                        "the file ends before the ULog header and definitions".into(),
+                    ));
+                }
+                return Ok(if leftover {
+                    UlogEnd::Truncated
+                } else {
+                    UlogEnd::Complete
+                });
             }
         }
     }
-    if !parser.in_data() && !parser.header_complete() {
-        return Err(UlogError::Definitions(
-            "the file ends before the ULog header and definitions".into(),
+}
+
+/// The bytes read but not yet fed to the parser, and the file position of the first.
+struct Framer {
+    buf: Vec<u8>,
+    start: usize,
+    pos: u64,
+}
+
+impl Framer {
+    /// The next `n` unfed bytes, if buffered.
+    fn available(&self, n: usize) -> Option<&[u8]> {
+        self.buf.get(self.start..self.start + n)
+    }
+    /// Drops the fed bytes.
+    fn compact(&mut self) {
+        self.buf.drain(..self.start);
+        self.start = 0;
+    }
+}
+
+fn malformed(parser: &LogParser, reason: String, pos: u64, total: u64) -> Result<UlogEnd, UlogError> {
+    if parser.in_data() {
+        Ok(UlogEnd::Malformed {
+            reason,
+            bytes_unread: total.saturating_sub(pos),
+        })
+    } else {
+        Err(UlogError::Definitions(reason))
+    }
+}
+
+/// Checks the lengths the parser indexes without checking (px4-ulog 0.6 slices the payload of
+/// these message types by their own length fields and panics when they lie).
+fn check_message(msg_type: u8, p: &[u8]) -> Result<(), String> {
+    let min = match msg_type {
+        b'A' => 3,
+        b'P' | b'I' => 1 + usize::from(p.first().copied().unwrap_or(0)),
+        b'M' | b'Q' => 2 + usize::from(p.get(1).copied().unwrap_or(0)),
+        b'L' => 9,
+        b'C' => 11,
+        b'D' | b'R' | b'O' => 2,
+        b'S' => 8,
+        b'B' => 40,
+        _ => 0,
+    };
+    if p.len() < min {
+        return Err(format!(
+            "message '{}' of {} bytes is shorter than its fields ({min} bytes)",
+            char::from(msg_type),
+            p.len()
         ));
     }
-    Ok(if parser.has_leftover() {
-        UlogEnd::Truncated
-    } else {
-        UlogEnd::Complete
-    })
+    Ok(())
 }
 
 /// Field `name` of a data sample as f64, whatever its numeric type (`None` when absent).
