@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Simulated ArduPilot vehicle that writes an onboard DataFlash log (.bin) with known truth.
 
-Independent of the Rust code (numpy + stdlib struct only; the physics is sitl/make_tlog.py's),
+Independent of the Rust code (numpy + stdlib struct only; WGS-84 from sitl/physics.py),
 so it serves as an outside oracle for vrwcal's DataFlash reader and its at-rest calibration.
 
 Log layout, as ArduPilot writes it:
@@ -13,9 +13,9 @@ Log layout, as ArduPilot writes it:
 
 Physics (SI; NED world, FRD body):
   - flight: still on the ground for --still-s seconds (landed, EV LAND_COMPLETE), then armed,
-    NOT_LANDED and the make_tlog trajectory faded in over 5 s (smoothstep window), so position,
+    NOT_LANDED and a smooth trajectory (a few m/s) faded in over 5 s (smoothstep window), so position,
     velocity and acceleration stay consistent;
-  - attitude: fixed small tilt while still, make_tlog's attitude in flight;
+  - attitude: fixed small tilt while still, a slow turn with 10 deg of roll/pitch in flight;
   - accelerometer f_meas = R_nb^T (a - g) + b + n, n white with per-sample std sqrt(S_j * rate),
     two-sided PSD S_j (m^2/s^3) per body axis, independent per IMU instance;
   - gyro: white, 2e-3 rad/s per sample (not integrated by vrwcal);
@@ -33,8 +33,49 @@ import struct
 import sys
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-from make_tlog import (GRAVITY_MSS, attitude, ned_to_geodetic,  # noqa: E402
-                       rotation_body_to_ned, trajectory)
+from physics import GRAVITY_MSS, ned_to_geodetic  # noqa: E402
+
+
+def trajectory(t):
+    """NED position (m), velocity (m/s), acceleration (m/s^2) at times t (N,): a few m/s."""
+    import numpy as np
+
+    amp = np.array([20.0, 15.0, 2.0])
+    w = 2.0 * np.pi / np.array([60.0, 45.0, 30.0])
+    ph = np.array([0.0, 0.7, 0.0])
+    arg = np.outer(t, w) + ph
+    return amp * np.sin(arg), amp * w * np.cos(arg), -amp * w * w * np.sin(arg)
+
+
+def attitude(t, heading_rate_dps, tilt_deg):
+    """ZYX Euler angles (rad) at times t: a slow turn with a few degrees of roll and pitch."""
+    import numpy as np
+
+    tilt = math.radians(tilt_deg)
+    yaw = math.radians(20.0) + math.radians(heading_rate_dps) * t
+    roll = tilt * np.sin(2.0 * np.pi * t / 20.0)
+    pitch = tilt * np.sin(2.0 * np.pi * t / 27.0 + 0.5)
+    return roll, pitch, yaw, None
+
+
+def rotation_body_to_ned(roll, pitch, yaw):
+    """R_nb (N x 3 x 3) = Rz(yaw) Ry(pitch) Rx(roll)."""
+    import numpy as np
+
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    r = np.empty((len(roll), 3, 3))
+    r[:, 0, 0] = cy * cp
+    r[:, 0, 1] = cy * sp * sr - sy * cr
+    r[:, 0, 2] = cy * sp * cr + sy * sr
+    r[:, 1, 0] = sy * cp
+    r[:, 1, 1] = sy * sp * sr + cy * cr
+    r[:, 1, 2] = sy * sp * cr - cy * sr
+    r[:, 2, 0] = -sp
+    r[:, 2, 1] = cp * sr
+    r[:, 2, 2] = cp * cr
+    return r
 
 MAGIC = b"\xa3\x95"
 
@@ -139,7 +180,7 @@ def motion(t, still_s, a):
     vel = dw[:, None] * p + w[:, None] * v
     accel = ddw[:, None] * p + 2 * dw[:, None] * v + w[:, None] * acc
     roll_f, pitch_f, yaw_f, _ = attitude(tf, 3.0, 10.0)
-    # On the ground: 1.5 deg of roll, -2 deg of pitch, yaw 20 deg; in flight the make_tlog attitude.
+    # On the ground: 1.5 deg of roll, -2 deg of pitch, yaw 20 deg; in flight the turning attitude.
     roll = (1 - w) * math.radians(1.5) + w * roll_f
     pitch = (1 - w) * math.radians(-2.0) + w * pitch_f
     yaw = (1 - w) * math.radians(20.0) + w * yaw_f
