@@ -12,7 +12,10 @@
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
+//! - [`at_rest`]: at-rest segments and the zero-velocity calibration of the accelerometer's own noise.
+//! - [`allan`]: overlapping Allan deviation and the velocity random walk read at τ = 1 s.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
+//! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
 //! - [`link`]: the live MAVLink link, sans-IO: session, parameter read/write, streams, write guard, state file;
 //!   and its I/O edge: connection, tokio driver, a fake vehicle.
@@ -24,6 +27,8 @@
 //!   `ab_glyph` with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
 
+pub mod allan;
+pub mod at_rest;
 pub mod cli;
 pub mod config;
 pub mod crlb;
@@ -32,6 +37,7 @@ pub mod estimators;
 pub mod ingest;
 pub mod kalman;
 pub mod link;
+pub mod logs;
 pub mod model;
 pub mod params;
 pub mod plot;
