@@ -40,7 +40,7 @@ use std::collections::VecDeque;
 
 use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 
-use super::{EstimateError, Method, Setup, SvEstimate, VrwEstimator};
+use super::{EstimateError, Method, RowInnovation, Setup, SvEstimate, VrwEstimator};
 use crate::kalman::KalmanState;
 use crate::model::{Interval, Observation};
 
@@ -171,6 +171,8 @@ pub struct CovarianceMatching<const N: usize, const A: usize> {
     recent: VecDeque<Contribution<A>>,
     /// Lag-product sums, index = lag 0..=p.
     lags: Vec<LagSums<A>>,
+    /// The last epoch's innovations, for the diagnostics.
+    innovations: Vec<RowInnovation>,
 }
 
 impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
@@ -190,6 +192,7 @@ impl<const N: usize, const A: usize> CovarianceMatching<N, A> {
             rhs: SVector::zeros(),
             recent: VecDeque::new(),
             lags: Vec::new(),
+            innovations: Vec::new(),
         }
     }
 
@@ -354,11 +357,15 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for CovarianceMatching<N
             _ => KalmanState::from_first_observation(obs, &self.prior_std),
         };
         let fresh = self.filter.is_none() || interval.is_none();
+        // Reuse the buffer; a refused epoch leaves it empty.
+        let mut innovations = std::mem::take(&mut self.innovations);
+        innovations.clear();
         if !fresh {
             for (i, row) in obs.rows.iter().enumerate() {
-                filter.update_scalar(row, i)?;
+                innovations.push(RowInnovation::of(row, filter.update_scalar(row, i)?));
             }
         }
+        self.innovations = innovations;
         self.filter = Some(filter);
 
         if let (None, Some(iv)) = (self.p, interval) {
@@ -412,6 +419,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for CovarianceMatching<N
 
     fn method(&self) -> Method {
         Method::Cm
+    }
+
+    fn innovations(&self) -> &[RowInnovation] {
+        &self.innovations
     }
 }
 

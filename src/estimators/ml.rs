@@ -70,7 +70,7 @@
 
 use nalgebra::{SMatrix, SVector};
 
-use super::{EstimateError, Method, Setup, SvEstimate, VrwEstimator};
+use super::{EstimateError, Method, RowInnovation, Setup, SvEstimate, VrwEstimator};
 use crate::kalman::{FilterError, KalmanState};
 use crate::model::{Interval, Observation, ScalarObs};
 use crate::sensitivity::CovarianceSensitivity;
@@ -164,7 +164,12 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
     }
 
     /// One scalar row: the likelihood terms it adds, then the filter and sensitivity updates.
-    fn update(&mut self, obs: &ScalarObs<N>, row: usize) -> Result<LikelihoodAndScore<A>, FilterError> {
+    fn update(
+        &mut self,
+        obs: &ScalarObs<N>,
+        row: usize,
+        innovations: &mut Vec<RowInnovation>,
+    ) -> Result<LikelihoodAndScore<A>, FilterError> {
         let h = &obs.h;
         let ph = self.kf.p * h;
         let s = h.dot(&ph) + obs.r;
@@ -180,7 +185,7 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         terms.information = ds * ds.transpose() * (0.5 / (s * s)) + de * de.transpose() / s;
 
         // The shared filter checks s and e and does the Joseph update of x̂ and P.
-        self.kf.update_scalar(obs, row)?;
+        innovations.push(RowInnovation::of(obs, self.kf.update_scalar(obs, row)?));
         for (a, dx) in self.dx.iter_mut().enumerate() {
             // x̂'_a ← (I − K hᵀ) x̂'_a + K'_a e.
             *dx += K * de[a] + sens.gain_derivative(a, &K, s) * e;
@@ -203,11 +208,13 @@ impl<const N: usize, const A: usize> SensitivityFilter<N, A> {
         iv: &Interval<N, A>,
         obs: &Observation<N>,
         s_v: &[f64; A],
+        innovations: &mut Vec<RowInnovation>,
     ) -> Result<LikelihoodAndScore<A>, FilterError> {
         self.predict(iv, s_v);
         let mut terms = LikelihoodAndScore::zero();
+        innovations.clear();
         for (i, row) in obs.rows.iter().enumerate() {
-            terms.add(&self.update(row, i)?);
+            terms.add(&self.update(row, i, innovations)?);
         }
         Ok(terms)
     }
@@ -231,6 +238,8 @@ pub struct MaximumLikelihood<const N: usize, const A: usize> {
     totals: LikelihoodAndScore<A>,
     /// Scalar rows that have contributed to the likelihood.
     rows_used: u64,
+    /// The last epoch's innovations, for the diagnostics.
+    innovations: Vec<RowInnovation>,
 }
 
 impl<const N: usize, const A: usize> MaximumLikelihood<N, A> {
@@ -254,6 +263,7 @@ impl<const N: usize, const A: usize> MaximumLikelihood<N, A> {
             forgetting: options.forgetting_initial,
             totals: LikelihoodAndScore::zero(),
             rows_used: 0,
+            innovations: Vec::new(),
         }
     }
 
@@ -317,11 +327,12 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for MaximumLikelihood<N,
     fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
         let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
             self.filter = Some(SensitivityFilter::first(obs, &self.prior_std));
+            self.innovations.clear();
             return Ok(());
         };
         // Work on a copy so a refused epoch leaves the estimator as it was.
         let mut next = filter.clone();
-        let terms = next.epoch(iv, obs, &self.s_v_m2s3())?;
+        let terms = next.epoch(iv, obs, &self.s_v_m2s3(), &mut self.innovations)?;
         self.filter = Some(next);
         self.totals.add(&terms);
         self.accumulate(&terms.information);
@@ -356,6 +367,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for MaximumLikelihood<N,
     fn method(&self) -> Method {
         Method::Ml
     }
+
+    fn innovations(&self) -> &[RowInnovation] {
+        &self.innovations
+    }
 }
 
 /// The exact log-likelihood of a record at fixed `s_v_m2s3`, with its score and information in
@@ -372,7 +387,7 @@ pub fn log_likelihood_and_score<'a, const N: usize, const A: usize>(
     let mut totals = LikelihoodAndScore::zero();
     for (interval, obs) in epochs {
         match (filter.as_mut(), interval) {
-            (Some(f), Some(iv)) => totals.add(&f.epoch(iv, obs, s_v_m2s3)?),
+            (Some(f), Some(iv)) => totals.add(&f.epoch(iv, obs, s_v_m2s3, &mut Vec::new())?),
             _ => filter = Some(SensitivityFilter::first(obs, prior_std)),
         }
     }

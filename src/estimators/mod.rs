@@ -12,8 +12,8 @@ pub mod ml;
 
 use nalgebra::SVector;
 
-use crate::kalman::{FilterError, KalmanState};
-use crate::model::{Interval, Observation};
+use crate::kalman::{FilterError, Innovation, KalmanState};
+use crate::model::{Interval, Observation, ScalarObs};
 
 /// The estimation methods the tool offers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
@@ -74,6 +74,30 @@ pub struct SvEstimate {
     pub std_m2s3: f64,
 }
 
+/// One scalar update of an epoch as the diagnostics need it: which state the row measured, its
+/// innovation e with predicted variance s, and the measurement-noise variance r it assumed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RowInnovation {
+    /// Index of the state the row measures directly (the first entry of h equal to 1), `None` for
+    /// a row that is not a direct measurement of one state.
+    pub state: Option<usize>,
+    /// e = z − h x̂⁻ and s = h P⁻ hᵀ + r.
+    pub innovation: Innovation,
+    /// r (m² or m²/s²).
+    pub r: f64,
+}
+
+impl RowInnovation {
+    /// The record of `innovation`, produced by the update with `obs`.
+    pub fn of<const N: usize>(obs: &ScalarObs<N>, innovation: Innovation) -> Self {
+        Self {
+            state: obs.h.iter().position(|v| *v == 1.0),
+            innovation,
+            r: obs.r,
+        }
+    }
+}
+
 /// What every estimator needs to start: the initial guess and the prior of unmeasured states.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Setup<const N: usize, const A: usize> {
@@ -101,6 +125,10 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
 
     /// Which method this is.
     fn method(&self) -> Method;
+
+    /// The innovations of the last epoch's updates, in row order (empty after the first epoch of
+    /// a stack, which only initialises the state); what [`crate::diagnostics`] tests.
+    fn innovations(&self) -> &[RowInnovation];
 }
 
 /// Builds the estimator for `method`.
