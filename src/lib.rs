@@ -13,6 +13,8 @@
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
+//! - [`diagnostics`]: tests of every fit (NIS, whiteness, held-out, noise floor, clocks, IMU
+//!   sampling, data selection) and the verdict that gates a recommendation.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
 //! - [`plot`]: PNG figures (line charts, log axes) with a font shipped in `assets/`.
 //! - [`cli`]: the subcommands of the `vrwcal` binary.
@@ -21,6 +23,7 @@ pub mod cli;
 pub mod config;
 pub mod crlb;
 pub mod csvio;
+pub mod diagnostics;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;

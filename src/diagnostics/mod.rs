@@ -1,0 +1,327 @@
+//! Diagnostics of every fit: do the data follow the model the estimate assumes? Online, bounded
+//! memory, pure (no I/O).
+//!
+//! A [`Monitor`] watches what the estimator sees and does: the IMU samples, the feedback times,
+//! each epoch with its innovations. Its [`Monitor::diagnostics`] are the tests a
+//! [`verdict::Verdict`] is built from; a recommendation is made only when all of them pass.
+//!
+//! - [`nis`]: normalised innovation squared per feedback component (position/velocity × N/E/D)
+//!   against its chi-square interval.
+//! - [`whiteness`]: autocorrelation of the normalised innovations over lags 1–10 and the
+//!   Ljung–Box test.
+//! - [`held_out`]: S_v frozen at a split, NIS on the rest.
+//! - [`noise_floor`]: the accelerometer's high-band PSD from the IMU alone, as a white-equivalent
+//!   S_v beside the estimate.
+//! - [`clock`]: the IMU's sample count on the feedback clock against its own timestamps.
+//! - [`imu_sampling`]: the IMU rate against the accelerometer's low-pass cutoff (aliasing).
+//! - [`selection`]: which data count (in air, `--from/--to`, attitude limits).
+//! - [`balance`]: measured feedback noise beside the EKF's configured measurement noise.
+//! - [`verdict`]: the verdict, its reasons and the per-axis report.
+//! - [`stats`]: the chi-square distribution and Šidák's correction.
+//!
+//! **Sizing.** The statistical tests share one family-wise false-refusal probability
+//! ([`DiagnosticsConfig::family_alpha`], 1 % per flight) by Šidák's correction over the number of
+//! tests actually run. The first [`DiagnosticsConfig::burn_in_epochs`] epochs are not tested: the
+//! estimator is still converging there and its innovations follow the estimate, not the data.
+
+pub mod balance;
+pub mod clock;
+pub mod held_out;
+pub mod imu_sampling;
+pub mod noise_floor;
+pub mod nis;
+pub mod selection;
+pub mod stats;
+pub mod verdict;
+pub mod whiteness;
+
+use std::collections::BTreeMap;
+
+use nalgebra::SVector;
+use serde::Serialize;
+
+use crate::estimators::RowInnovation;
+use crate::ingest::event::ImuSample;
+use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
+use balance::{BalanceRow, NoiseSums};
+use clock::{ClockCheck, ClockResult};
+use held_out::{HeldOut, HeldOutResult};
+use imu_sampling::{CutoffOrigin, ImuSamplingCheck};
+use nis::{NisAccumulator, NisResult};
+use noise_floor::{NoiseFloor, NoiseFloorResult};
+use selection::SelectionReport;
+use whiteness::{Autocorrelation, MAX_LAG, WhitenessResult};
+
+/// One feedback component: what a measurement row measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Component {
+    /// Position north.
+    PosN,
+    /// Position east.
+    PosE,
+    /// Position down.
+    PosD,
+    /// Velocity north.
+    VelN,
+    /// Velocity east.
+    VelE,
+    /// Velocity down.
+    VelD,
+}
+
+impl Component {
+    /// Number of components.
+    pub const COUNT: usize = 6;
+    /// Every component, in report order.
+    pub const ALL: [Component; 6] = [
+        Component::PosN,
+        Component::PosE,
+        Component::PosD,
+        Component::VelN,
+        Component::VelE,
+        Component::VelD,
+    ];
+
+    /// The component a row measuring state `index` of the kinematic model belongs to.
+    pub fn of_state(index: usize) -> Option<Self> {
+        let axis = index / STATES_PER_AXIS;
+        let pos = match index % STATES_PER_AXIS {
+            POS => true,
+            VEL => false,
+            _ => return None,
+        };
+        let all = if pos { &Self::ALL[..3] } else { &Self::ALL[3..] };
+        all.get(axis).copied()
+    }
+
+    /// "position north", ...
+    pub fn describe(self) -> &'static str {
+        match self {
+            Component::PosN => "position north",
+            Component::PosE => "position east",
+            Component::PosD => "position down",
+            Component::VelN => "velocity north",
+            Component::VelE => "velocity east",
+            Component::VelD => "velocity down",
+        }
+    }
+}
+
+/// What the diagnostics test and how strictly.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DiagnosticsConfig {
+    /// Probability that a flight following the model is refused by the statistical tests
+    /// together (Šidák over the tests run).
+    pub family_alpha: f64,
+    /// Epochs not tested at the start (the estimator converging).
+    pub burn_in_epochs: u64,
+    /// Lags of the whiteness test (≤ [`MAX_LAG`]).
+    pub lags: usize,
+    /// Largest Ŝ_v / noise floor accepted.
+    pub max_floor_ratio: f64,
+    /// Largest relative standard error of Ŝ_v accepted on any axis.
+    pub max_relative_std: f64,
+    /// Above this relative standard error an axis is reported with a multiplicative interval.
+    pub log_interval_above: f64,
+    /// Accelerometer low-pass cutoff when the vehicle does not report it (Hz).
+    pub accel_filter_hz: f64,
+    /// Its order.
+    pub accel_filter_order: u32,
+}
+
+impl Default for DiagnosticsConfig {
+    fn default() -> Self {
+        Self {
+            family_alpha: 0.01,
+            burn_in_epochs: 300,
+            lags: MAX_LAG,
+            max_floor_ratio: 30.0,
+            max_relative_std: 0.25,
+            log_interval_above: 0.30,
+            // ArduCopter's INS_ACCEL_FILTER default (2nd order).
+            accel_filter_hz: 20.0,
+            accel_filter_order: 2,
+        }
+    }
+}
+
+/// Vehicle parameters that name the accelerometer filter cutoff (Hz): ArduPilot, PX4.
+pub const ACCEL_FILTER_PARAMS: [&str; 2] = ["INS_ACCEL_FILTER", "IMU_ACCEL_CUTOFF"];
+
+/// Everything the diagnostics measured, as the summary prints it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Diagnostics {
+    /// Epochs the estimator processed.
+    pub epochs: u64,
+    /// Epochs not tested at the start.
+    pub burn_in_epochs: u64,
+    /// The family-wise false-refusal probability of the statistical tests.
+    pub family_alpha: f64,
+    /// Statistical tests run.
+    pub tests: usize,
+    /// Level of each (Šidák).
+    pub per_test_alpha: f64,
+    /// NIS per component.
+    pub nis: BTreeMap<Component, NisResult>,
+    /// Whiteness per component.
+    pub whiteness: BTreeMap<Component, WhitenessResult>,
+    /// The held-out check.
+    pub held_out: Option<HeldOutResult>,
+    /// The high-band noise floor.
+    pub noise_floor: Option<NoiseFloorResult>,
+    /// Ŝ_v / floor per body axis.
+    pub floor_ratio: Option<[f64; 3]>,
+    /// The IMU-sampling check.
+    pub imu_sampling: Option<ImuSamplingCheck>,
+    /// The clock-rate check.
+    pub clock: Option<ClockResult>,
+    /// Measured feedback noise against the EKF's settings.
+    pub ekf_balance: Vec<BalanceRow>,
+    /// Which data counted (filled in by the caller that ran the selector).
+    pub selection: Option<SelectionReport>,
+}
+
+/// The online diagnostics of one estimator run (`N` states, `A` axes).
+#[derive(Debug)]
+pub struct Monitor<const N: usize, const A: usize> {
+    config: DiagnosticsConfig,
+    epochs: u64,
+    nis: [NisAccumulator; Component::COUNT],
+    white: [Autocorrelation; Component::COUNT],
+    noise: [NoiseSums; Component::COUNT],
+    held_out: HeldOut<N, A>,
+    floor: NoiseFloor,
+    clock: ClockCheck,
+}
+
+impl<const N: usize, const A: usize> Monitor<N, A> {
+    /// Diagnostics for an estimator started with `prior_std` (the held-out filter uses it).
+    pub fn new(config: DiagnosticsConfig, prior_std: SVector<f64, N>) -> Self {
+        Self {
+            config,
+            epochs: 0,
+            nis: Default::default(),
+            white: Default::default(),
+            noise: Default::default(),
+            held_out: HeldOut::new(2 * config.burn_in_epochs.max(1), prior_std),
+            floor: NoiseFloor::new(),
+            clock: ClockCheck::default(),
+        }
+    }
+
+    /// One IMU sample of the stream in use.
+    pub fn imu(&mut self, sample: &ImuSample) {
+        self.floor.push(sample.time_us, sample.specific_force_body_mps2);
+        self.clock.imu(sample.time_us);
+    }
+
+    /// One feedback sample of the source in use, at its own time.
+    pub fn feedback(&mut self, time_us: u64) {
+        self.clock.feedback(time_us);
+    }
+
+    /// One epoch the estimator accepted: the interval and feedback it got, the innovations it
+    /// produced, and its estimate after the step.
+    pub fn epoch(
+        &mut self,
+        interval: Option<&Interval<N, A>>,
+        obs: &Observation<N>,
+        innovations: &[RowInnovation],
+        s_v_m2s3: [f64; A],
+    ) {
+        self.epochs += 1;
+        self.held_out.step(interval, obs, s_v_m2s3);
+        if self.epochs <= self.config.burn_in_epochs {
+            return;
+        }
+        for row in innovations {
+            let Some(c) = row.state.and_then(Component::of_state) else {
+                continue;
+            };
+            let (e, s) = (row.innovation.e, row.innovation.s);
+            self.nis[c as usize].push(e, s);
+            self.white[c as usize].push(e / s.sqrt());
+            self.noise[c as usize].push(e, s, row.r);
+        }
+    }
+
+    /// The chain of epochs broke (the estimator restarts its state).
+    pub fn restart(&mut self) {
+        self.held_out.restart();
+        for w in &mut self.white {
+            w.break_sequence();
+        }
+    }
+
+    /// The diagnostics now, with the vehicle's parameters and the estimate per body axis.
+    pub fn diagnostics(&self, params: &BTreeMap<String, f64>, s_v_m2s3: Option<[f64; 3]>) -> Diagnostics {
+        let lags = self.config.lags.clamp(1, MAX_LAG);
+        let sum_r2 = |c: Component| self.white[c as usize].sum_r2(lags);
+        // Count the tests first: Šidák needs their number.
+        let nis_comps: Vec<Component> = Component::ALL
+            .into_iter()
+            .filter(|c| self.nis[*c as usize].samples() > 0)
+            .collect();
+        let white_comps: Vec<Component> = Component::ALL
+            .into_iter()
+            .filter(|c| self.white[*c as usize].result(lags, 0.5).is_some())
+            .collect();
+        let held_out_tests = self.held_out.result(0.5, sum_r2).map_or(0, |h| h.nis.len());
+        let tests = nis_comps.len() + white_comps.len() + held_out_tests;
+        let alpha = stats::sidak_alpha(self.config.family_alpha, tests);
+
+        let (cutoff_hz, origin) = ACCEL_FILTER_PARAMS
+            .iter()
+            .find_map(|name| params.get(*name).map(|v| (*v, CutoffOrigin::VehicleParam(name.to_string()))))
+            .unwrap_or((self.config.accel_filter_hz, CutoffOrigin::Configured));
+        // ArduPilot: INS_ACCEL_FILTER = 0 disables the filter.
+        let cutoff_hz = if cutoff_hz > 0.0 { cutoff_hz } else { f64::INFINITY };
+        let order = self.config.accel_filter_order;
+        let noise_floor = self.floor.result(cutoff_hz, order);
+        let floor_ratio = match (&noise_floor, s_v_m2s3) {
+            (Some(f), Some(s)) => Some(std::array::from_fn(|a| s[a] / f.s_v_floor_m2s3[a])),
+            _ => None,
+        };
+        let imu_sampling = noise_floor
+            .as_ref()
+            .map(|f| ImuSamplingCheck::new(f.rate_hz, cutoff_hz, order, origin));
+        Diagnostics {
+            epochs: self.epochs,
+            burn_in_epochs: self.config.burn_in_epochs,
+            family_alpha: self.config.family_alpha,
+            tests,
+            per_test_alpha: alpha,
+            nis: nis_comps
+                .iter()
+                .filter_map(|&c| self.nis[c as usize].result(sum_r2(c), alpha).map(|r| (c, r)))
+                .collect(),
+            whiteness: white_comps
+                .iter()
+                .filter_map(|&c| self.white[c as usize].result(lags, alpha).map(|r| (c, r)))
+                .collect(),
+            held_out: self.held_out.result(alpha, sum_r2),
+            noise_floor,
+            floor_ratio,
+            imu_sampling,
+            clock: self.clock.result(),
+            ekf_balance: balance::balance(&self.noise, params),
+            selection: None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn components_follow_the_state_layout() {
+        assert_eq!(Component::of_state(POS), Some(Component::PosN));
+        assert_eq!(Component::of_state(STATES_PER_AXIS + VEL), Some(Component::VelE));
+        assert_eq!(Component::of_state(2 * STATES_PER_AXIS + POS), Some(Component::PosD));
+        assert_eq!(Component::of_state(crate::model::BIAS), None);
+        assert_eq!(Component::of_state(3 * STATES_PER_AXIS), None);
+        assert_eq!(serde_json::to_string(&Component::VelD).unwrap(), "\"vel_d\"");
+    }
+}
