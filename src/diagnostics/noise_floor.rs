@@ -222,6 +222,10 @@ impl NoiseFloor {
             return None;
         }
         let aliased_gain = |f: f64| -> f64 {
+            if cutoff_hz.is_infinite() {
+                // No filter: the samples are the sensor's, white at σ²·dt.
+                return 1.0;
+            }
             (-ALIASES..=ALIASES)
                 .map(|m| butterworth_power_gain(f + m as f64 * rate_hz, cutoff_hz, order))
                 .sum()

@@ -12,12 +12,36 @@ pub fn chi2_sf(x: f64, dof: f64) -> f64 {
     }
 }
 
-/// The p-quantile of χ²(dof); NaN for a non-positive or non-finite `dof`.
+/// The p-quantile of χ²(dof); NaN for a non-positive or non-finite `dof` or p outside (0, 1).
+///
+/// By bisection on the CDF (or, above the median, the survival function, which keeps its
+/// relative accuracy in the tail): statrs 0.18's own `inverse_cdf` returns 0 or NaN for one
+/// degree of freedom at small p, which would put an acceptance interval's lower end at 0.
 pub fn chi2_quantile(p: f64, dof: f64) -> f64 {
-    match ChiSquared::new(dof) {
-        Ok(d) => d.inverse_cdf(p),
-        Err(_) => f64::NAN,
+    let Ok(d) = ChiSquared::new(dof) else {
+        return f64::NAN;
+    };
+    if !(p > 0.0 && p < 1.0) {
+        return f64::NAN;
     }
+    // Bracket [lo, hi] with cdf(lo) ≤ p ≤ cdf(hi), then bisect in ln x.
+    let (mut lo, mut hi) = (f64::MIN_POSITIVE, dof.max(1.0));
+    while d.cdf(hi) < p {
+        hi *= 2.0;
+    }
+    let below = |x: f64| if p <= 0.5 { d.cdf(x) < p } else { d.sf(x) > 1.0 - p };
+    for _ in 0..200 {
+        let mid = (lo.ln() + 0.5 * (hi.ln() - lo.ln())).exp();
+        if below(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+        if hi - lo <= 1e-14 * hi {
+            break;
+        }
+    }
+    0.5 * (lo + hi)
 }
 
 /// Šidák's per-test level for `tests` independent tests that together may refuse with
@@ -64,7 +88,8 @@ mod tests {
         for &dof in &[1.0, 2.5, 10.0, 3000.0] {
             for &p in &[0.001, 0.05, 0.5, 0.995] {
                 let q = chi2_quantile(p, dof);
-                assert!((1.0 - chi2_sf(q, dof) - p).abs() < 1e-8, "dof {dof} p {p}");
+                let back = 1.0 - chi2_sf(q, dof);
+                assert!((back - p).abs() < 1e-6 * p, "dof {dof} p {p}: {back}");
             }
         }
     }
