@@ -1,0 +1,208 @@
+//! The diagnostics and the verdict on simulated flights: a flight that follows the model is
+//! rarely refused, and each real effect left unmodelled is caught.
+//!
+//! The flights come from an exact generator written here (independent of `vrwcal::sim`): three
+//! axes, GPS-grade feedback at 10 Hz (σ 0.05 m / 0.03 m/s), S_v = 6e-4 m²/s³, manoeuvres of
+//! 1–2 m/s², 5 minutes (3000 epochs); the truth is integrated on a 100 Hz grid so that feedback
+//! latency can be simulated. Effects (issue 10): latency 0.12 s, a Gauss–Markov velocity error
+//! (0.08 m/s, τ 1 s), accuracy claims of half the real noise.
+//!
+//! Sizing: the family-wise level is 1 % per flight. `VRWCAL_DIAG_RUNS` (default 12) sets the
+//! number of good flights; with p = 0.01 the chance of more than 1 refusal in 12 is 0.6 %, so
+//! the test allows 1. The measured rates over many runs are in the README.
+
+use nalgebra::SVector;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, StandardNormal};
+use vrwcal::diagnostics::verdict::{Verdict, judge};
+use vrwcal::diagnostics::{DiagnosticsConfig, Monitor};
+use vrwcal::estimators::{Method, Setup, build};
+use vrwcal::model::{BIAS, BiasModel, Interval, Observation, POS, STATES_PER_AXIS, VEL};
+
+const N: usize = 9;
+const A: usize = 3;
+const DT_S: f64 = 0.1;
+const SUBSTEPS: usize = 10;
+const S_V: f64 = 6e-4;
+const POS_STD_M: f64 = 0.05;
+const VEL_STD_MPS: f64 = 0.03;
+
+/// Effects added to the ideal flight.
+#[derive(Debug, Clone, Copy, Default)]
+struct Effects {
+    latency_s: f64,
+    gm_vel_sigma_mps: f64,
+    gm_vel_tau_s: f64,
+    /// Claimed noise std / real noise std.
+    claim_factor: Option<f64>,
+}
+
+fn normal(rng: &mut StdRng) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+/// One flight: (interval, observation) per epoch.
+fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>, Observation<N>)> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let h = DT_S / SUBSTEPS as f64;
+    let periods = [11.0, 23.0, 61.0];
+    let phases: [[f64; 3]; 3] = std::array::from_fn(|_| std::array::from_fn(|_| rng.gen_range_tau()));
+    let accel = |t: f64, j: usize| -> f64 {
+        (0..3)
+            .map(|i| (std::f64::consts::TAU * t / periods[i] + phases[i][j]).sin())
+            .sum::<f64>()
+            * 0.8
+    };
+    let bias = [BiasModel {
+        tau_s: 3600.0,
+        sigma_ss_mps2: 0.01,
+    }; A];
+    let claim = fx.claim_factor.unwrap_or(1.0);
+    let (r_pos, r_vel) = ((claim * POS_STD_M).powi(2), (claim * VEL_STD_MPS).powi(2));
+    let lag = (fx.latency_s / h).round() as usize;
+    // Truth history on the fine grid, newest last: (pos, vel) per axis.
+    let mut history: std::collections::VecDeque<([f64; 3], [f64; 3])> = std::collections::VecDeque::new();
+    let (mut p, mut v) = ([0.0; 3], [0.0; 3]);
+    let mut gm = [0.0; 3];
+    let phi = if fx.gm_vel_tau_s > 0.0 { (-DT_S / fx.gm_vel_tau_s).exp() } else { 0.0 };
+    let mut t = 0.0;
+    let mut out = Vec::with_capacity(epochs);
+    for _ in 0..=lag {
+        history.push_back((p, v));
+    }
+    for k in 0..epochs {
+        let mut dv = [0.0; 3];
+        if k > 0 {
+            for _ in 0..SUBSTEPS {
+                for j in 0..3 {
+                    let a = accel(t + h / 2.0, j);
+                    let n = normal(&mut rng) * (S_V * h).sqrt();
+                    p[j] += v[j] * h + a * h * h / 2.0;
+                    v[j] += a * h;
+                    dv[j] += a * h + n;
+                }
+                t += h;
+                history.push_back((p, v));
+                if history.len() > lag + 1 {
+                    history.pop_front();
+                }
+            }
+        }
+        let (pm, vm) = history[0];
+        for g in &mut gm {
+            *g = phi * *g + (1.0 - phi * phi).sqrt() * fx.gm_vel_sigma_mps * normal(&mut rng);
+        }
+        let pos: Vec<Option<(f64, f64)>> = (0..3).map(|j| Some((pm[j] + POS_STD_M * normal(&mut rng), r_pos))).collect();
+        let vel: Vec<Option<(f64, f64)>> =
+            (0..3).map(|j| Some((vm[j] + gm[j] + VEL_STD_MPS * normal(&mut rng), r_vel))).collect();
+        let obs = Observation::pos_vel(&pos, &vel);
+        // The accelerometer's noise drives the truth through −ν: here the truth follows the
+        // true acceleration and the measured delta-v carries the noise, the same model.
+        let iv = (k > 0).then(|| Interval::published(DT_S, &dv, &bias));
+        out.push((iv, obs));
+    }
+    out
+}
+
+trait TauRange {
+    fn gen_range_tau(&mut self) -> f64;
+}
+impl TauRange for StdRng {
+    fn gen_range_tau(&mut self) -> f64 {
+        use rand::Rng;
+        self.gen_range(0.0..std::f64::consts::TAU)
+    }
+}
+
+fn judge_flight(seed: u64, fx: Effects) -> Verdict {
+    let mut prior_std = SVector::<f64, N>::zeros();
+    for j in 0..A {
+        prior_std[STATES_PER_AXIS * j + POS] = 10.0;
+        prior_std[STATES_PER_AXIS * j + VEL] = 1.0;
+        prior_std[STATES_PER_AXIS * j + BIAS] = 0.01;
+    }
+    let initial = [1.5e-3; 3];
+    let setup = Setup::<N, A> {
+        initial_s_v_m2s3: initial,
+        prior_std,
+    };
+    let mut est = build::<N, A>(Method::Ml, &setup);
+    let config = DiagnosticsConfig::default();
+    let mut monitor = Monitor::<N, A>::new(config, prior_std);
+    for (iv, obs) in flight(seed, 3000, fx) {
+        est.step(iv.as_ref(), &obs).expect("the flight follows the model's shapes");
+        let s = est.s_v();
+        monitor.epoch(iv.as_ref(), &obs, est.innovations(), std::array::from_fn(|a| s[a].s_v_m2s3));
+    }
+    let s = est.s_v();
+    let d = monitor.diagnostics(&Default::default(), Some(std::array::from_fn(|a| s[a].s_v_m2s3)));
+    judge(Some(&s), &initial, None, d, &config)
+}
+
+fn runs() -> u64 {
+    std::env::var("VRWCAL_DIAG_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(12)
+}
+
+#[test]
+fn good_flights_are_rarely_refused() {
+    let n = runs();
+    let mut refused = Vec::new();
+    for seed in 0..n {
+        let v = judge_flight(1000 + seed, Effects::default());
+        if !v.ok {
+            refused.push((seed, v.reasons));
+        }
+    }
+    eprintln!("good flights refused: {} of {n}: {refused:#?}", refused.len());
+    // Binomial(n, 0.01): allow the 99.4 % quantile for n = 12 (1), scaled for larger n.
+    let allowed = 1 + (n as f64 * 0.01 + 3.0 * (n as f64 * 0.01).sqrt()) as usize;
+    assert!(refused.len() <= allowed, "{} of {n} good flights refused", refused.len());
+}
+
+fn caught(name: &str, fx: Effects) {
+    let n = runs().min(6);
+    let mut missed = Vec::new();
+    for seed in 0..n {
+        let v = judge_flight(2000 + seed, fx);
+        eprintln!("{name} seed {seed}: ok {} reasons {:#?}", v.ok, v.reasons);
+        if v.ok {
+            missed.push(seed);
+        }
+    }
+    assert!(missed.is_empty(), "{name}: not caught on seeds {missed:?}");
+}
+
+#[test]
+fn latency_is_caught() {
+    caught(
+        "latency 0.12 s",
+        Effects {
+            latency_s: 0.12,
+            ..Default::default()
+        },
+    );
+}
+
+#[test]
+fn correlated_velocity_error_is_caught() {
+    caught(
+        "GM velocity error 0.08 m/s, 1 s",
+        Effects {
+            gm_vel_sigma_mps: 0.08,
+            gm_vel_tau_s: 1.0,
+            ..Default::default()
+        },
+    );
+}
+
+#[test]
+fn optimistic_accuracy_claims_are_caught() {
+    caught(
+        "claims half the real noise",
+        Effects {
+            claim_factor: Some(0.5),
+            ..Default::default()
+        },
+    );
+}
