@@ -132,11 +132,10 @@ fn judge_flight(seed: u64, fx: Effects) -> Verdict {
     let mut monitor = Monitor::<N, A>::new(config, prior_std);
     for (iv, obs) in flight(seed, 3000, fx) {
         est.step(iv.as_ref(), &obs).expect("the flight follows the model's shapes");
-        let s = est.s_v();
-        monitor.epoch(iv.as_ref(), &obs, est.innovations(), std::array::from_fn(|a| s[a].s_v_m2s3));
+        monitor.epoch(iv.as_ref(), &obs, est.innovations(), || est.s_v());
     }
     let s = est.s_v();
-    let d = monitor.diagnostics(&Default::default(), Some(std::array::from_fn(|a| s[a].s_v_m2s3)));
+    let d = monitor.diagnostics(&Default::default(), Some(std::array::from_fn(|a| s[a].s_v_m2s3)), None);
     judge(Some(&s), &initial, None, d, &config)
 }
 

@@ -9,6 +9,13 @@
 //! Kalman filter of [`crate::kalman`], initialised like the estimators' (at the first epoch of
 //! each stack from the observation and the prior), so its innovations are what the estimator
 //! would have produced had it stopped learning at the checkpoint.
+//!
+//! **The frozen value is itself uncertain.** A relative error ε of the frozen Ŝ_v moves the
+//! held-out NIS by ≈ −c·ε, with c = mean((s − r)/s) the share of the innovation variance that the
+//! state's uncertainty (driven by S_v) makes up. The acceptance interval therefore uses
+//! Var(mean) = 2(1 + 2Σρ²)/n + (c·σ_ln)², σ_ln the largest relative standard error of Ŝ_v at the
+//! freeze; without that term seeded good flights were refused about twice as often as the level
+//! says.
 
 use std::collections::BTreeMap;
 
@@ -17,6 +24,7 @@ use serde::Serialize;
 
 use super::Component;
 use super::nis::{NisAccumulator, NisResult};
+use crate::estimators::SvEstimate;
 use crate::kalman::KalmanState;
 use crate::model::{Interval, Observation};
 
@@ -31,8 +39,12 @@ const CHECKPOINT_RATIO: f64 = 1.5;
 struct Frozen<const N: usize, const A: usize> {
     start_epoch: u64,
     s_v_m2s3: [f64; A],
+    /// Largest relative standard error of the frozen Ŝ_v.
+    rel_std: f64,
     kf: Option<KalmanState<N>>,
     nis: [NisAccumulator; Component::COUNT],
+    /// Σ (s − r)/s per component.
+    state_share: [f64; Component::COUNT],
 }
 
 /// The held-out NIS of the chosen split.
@@ -69,20 +81,31 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
         }
     }
 
-    /// One epoch as the estimator saw it, with the estimate `s_v_m2s3` in force after it.
-    pub fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>, s_v_m2s3: [f64; A]) {
+    /// One epoch as the estimator saw it; `estimate` gives the estimate in force after it (asked
+    /// only at a checkpoint).
+    pub fn step(
+        &mut self,
+        interval: Option<&Interval<N, A>>,
+        obs: &Observation<N>,
+        estimate: impl FnOnce() -> [SvEstimate; A],
+    ) {
         self.epochs += 1;
         for f in &mut self.filters {
             f.step(interval, obs, &self.prior_std);
         }
         if self.epochs as f64 >= self.next_checkpoint {
             self.next_checkpoint *= CHECKPOINT_RATIO;
-            if s_v_m2s3.iter().all(|s| s.is_finite() && *s > 0.0) {
+            let estimate = estimate();
+            let s_v_m2s3 = estimate.map(|e| e.s_v_m2s3);
+            let rel_std = estimate.iter().map(|e| e.std_m2s3 / e.s_v_m2s3).fold(0.0, f64::max);
+            if s_v_m2s3.iter().all(|s| s.is_finite() && *s > 0.0) && rel_std.is_finite() {
                 self.filters.push(Frozen {
                     start_epoch: self.epochs,
                     s_v_m2s3,
+                    rel_std,
                     kf: None,
                     nis: Default::default(),
+                    state_share: [0.0; Component::COUNT],
                 });
                 if self.filters.len() > LIVE_FILTERS {
                     self.filters.remove(0);
@@ -113,7 +136,12 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
             frozen_s_v_m2s3: f.s_v_m2s3.to_vec(),
             nis: Component::ALL
                 .iter()
-                .filter_map(|&c| f.nis[c as usize].result(sum_r2(c), alpha).map(|r| (c, r)))
+                .filter_map(|&c| {
+                    let n = f.nis[c as usize];
+                    let share = f.state_share[c as usize] / n.samples().max(1) as f64;
+                    n.result_with_extra_variance(sum_r2(c), (share * f.rel_std).powi(2), alpha)
+                        .map(|r| (c, r))
+                })
                 .collect(),
         })
     }
@@ -130,7 +158,7 @@ impl<const N: usize, const A: usize> Frozen<N, A> {
         let mut rows = Vec::with_capacity(obs.rows.len());
         for (i, row) in obs.rows.iter().enumerate() {
             match next.update_scalar(row, i) {
-                Ok(inn) => rows.push((row.h.iter().position(|v| *v == 1.0), inn)),
+                Ok(inn) => rows.push((row.h.iter().position(|v| *v == 1.0), inn, row.r)),
                 Err(_) => {
                     // The frozen model cannot process this epoch: start over at the next one.
                     self.kf = None;
@@ -139,9 +167,10 @@ impl<const N: usize, const A: usize> Frozen<N, A> {
             }
         }
         *kf = next;
-        for (state, inn) in rows {
+        for (state, inn, r) in rows {
             if let Some(c) = state.and_then(Component::of_state) {
                 self.nis[c as usize].push(inn.e, inn.s);
+                self.state_share[c as usize] += (inn.s - r) / inn.s;
             }
         }
     }
@@ -185,7 +214,12 @@ mod tests {
         let data = record(s_true, 3000, 21);
         let mut h = HeldOut::<3, 1>::new(600, SVector::repeat(1.0));
         for (k, (iv, obs)) in data.iter().enumerate() {
-            h.step((k > 0).then_some(iv), obs, [s_frozen]);
+            h.step((k > 0).then_some(iv), obs, || {
+                [SvEstimate {
+                    s_v_m2s3: s_frozen,
+                    std_m2s3: 0.0,
+                }]
+            });
         }
         h.result(0.01, |_| 0.0).unwrap()
     }

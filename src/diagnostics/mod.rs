@@ -40,8 +40,8 @@ use std::collections::BTreeMap;
 use nalgebra::SVector;
 use serde::Serialize;
 
-use crate::estimators::RowInnovation;
-use crate::ingest::event::ImuSample;
+use crate::estimators::{RowInnovation, SvEstimate};
+use crate::ingest::event::{FeedbackSource, ImuSample, ImuSource};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
 use balance::{BalanceRow, NoiseSums};
 use clock::{ClockCheck, ClockResult};
@@ -191,6 +191,15 @@ pub struct Monitor<const N: usize, const A: usize> {
     white: [Autocorrelation; Component::COUNT],
     noise: [NoiseSums; Component::COUNT],
     held_out: HeldOut<N, A>,
+    /// Noise floor and clock check per IMU source (indexed as [`ImuSource::ALL`]): the
+    /// assembler picks the source, the report uses its stream.
+    imu: [Option<Box<ImuStream>>; ImuSource::ALL.len()],
+    /// Rank of the best feedback source seen; only it drives the clock check.
+    feedback_rank: Option<usize>,
+}
+
+#[derive(Debug, Default)]
+struct ImuStream {
     floor: NoiseFloor,
     clock: ClockCheck,
 }
@@ -205,33 +214,51 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
             white: Default::default(),
             noise: Default::default(),
             held_out: HeldOut::new(2 * config.burn_in_epochs.max(1), prior_std),
-            floor: NoiseFloor::new(),
-            clock: ClockCheck::default(),
+            imu: Default::default(),
+            feedback_rank: None,
         }
     }
 
-    /// One IMU sample of the stream in use.
+    /// One IMU sample (any source; each is kept apart).
     pub fn imu(&mut self, sample: &ImuSample) {
-        self.floor.push(sample.time_us, sample.specific_force_body_mps2);
-        self.clock.imu(sample.time_us);
+        let Some(i) = ImuSource::ALL.iter().position(|s| *s == sample.source) else {
+            return;
+        };
+        let stream = self.imu[i].get_or_insert_with(Default::default);
+        stream.floor.push(sample.time_us, sample.specific_force_body_mps2);
+        stream.clock.imu(sample.time_us);
     }
 
-    /// One feedback sample of the source in use, at its own time.
-    pub fn feedback(&mut self, time_us: u64) {
-        self.clock.feedback(time_us);
+    /// One feedback sample at its own time. Only the best-ranked source seen drives the clock
+    /// check; a better one starts it again.
+    pub fn feedback(&mut self, source: FeedbackSource, time_us: u64) {
+        let rank = source.rank();
+        match self.feedback_rank {
+            Some(best) if rank > best => return,
+            Some(best) if rank < best => {
+                for stream in self.imu.iter_mut().flatten() {
+                    stream.clock = ClockCheck::default();
+                }
+            }
+            _ => {}
+        }
+        self.feedback_rank = Some(rank);
+        for stream in self.imu.iter_mut().flatten() {
+            stream.clock.feedback(time_us);
+        }
     }
 
     /// One epoch the estimator accepted: the interval and feedback it got, the innovations it
-    /// produced, and its estimate after the step.
+    /// produced, and (asked when needed) its estimate after the step.
     pub fn epoch(
         &mut self,
         interval: Option<&Interval<N, A>>,
         obs: &Observation<N>,
         innovations: &[RowInnovation],
-        s_v_m2s3: [f64; A],
+        estimate: impl FnOnce() -> [SvEstimate; A],
     ) {
         self.epochs += 1;
-        self.held_out.step(interval, obs, s_v_m2s3);
+        self.held_out.step(interval, obs, estimate);
         if self.epochs <= self.config.burn_in_epochs {
             return;
         }
@@ -254,8 +281,17 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
         }
     }
 
-    /// The diagnostics now, with the vehicle's parameters and the estimate per body axis.
-    pub fn diagnostics(&self, params: &BTreeMap<String, f64>, s_v_m2s3: Option<[f64; 3]>) -> Diagnostics {
+    /// The diagnostics now, with the vehicle's parameters, the estimate per body axis and the IMU
+    /// source the estimator used.
+    pub fn diagnostics(
+        &self,
+        params: &BTreeMap<String, f64>,
+        s_v_m2s3: Option<[f64; 3]>,
+        imu_source: Option<ImuSource>,
+    ) -> Diagnostics {
+        let stream = imu_source
+            .and_then(|src| ImuSource::ALL.iter().position(|s| *s == src))
+            .and_then(|i| self.imu[i].as_deref());
         let lags = self.config.lags.clamp(1, MAX_LAG);
         let sum_r2 = |c: Component| self.white[c as usize].sum_r2(lags);
         // Count the tests first: Šidák needs their number.
@@ -278,7 +314,7 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
         // ArduPilot: INS_ACCEL_FILTER = 0 disables the filter.
         let cutoff_hz = if cutoff_hz > 0.0 { cutoff_hz } else { f64::INFINITY };
         let order = self.config.accel_filter_order;
-        let noise_floor = self.floor.result(cutoff_hz, order);
+        let noise_floor = stream.and_then(|s| s.floor.result(cutoff_hz, order));
         let floor_ratio = match (&noise_floor, s_v_m2s3) {
             (Some(f), Some(s)) => Some(std::array::from_fn(|a| s[a] / f.s_v_floor_m2s3[a])),
             _ => None,
@@ -304,7 +340,7 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
             noise_floor,
             floor_ratio,
             imu_sampling,
-            clock: self.clock.result(),
+            clock: stream.and_then(|s| s.clock.result()),
             ekf_balance: balance::balance(&self.noise, params),
             selection: None,
         }

@@ -69,11 +69,18 @@ impl NisAccumulator {
     /// The test at two-sided level `alpha`, with `sum_rho2` = Σ_{k=1}^{L} ρ_k² of the same
     /// component's normalised innovations (0 for independent ones). `None` before any sample.
     pub fn result(&self, sum_rho2: f64, alpha: f64) -> Option<NisResult> {
+        self.result_with_extra_variance(sum_rho2, 0.0, alpha)
+    }
+
+    /// The test with `extra_var` added to the variance of the mean (the spread a frozen,
+    /// estimated S_v adds: see [`super::held_out`]); n_eff = 2 / Var(mean).
+    pub fn result_with_extra_variance(&self, sum_rho2: f64, extra_var: f64, alpha: f64) -> Option<NisResult> {
         if self.samples == 0 {
             return None;
         }
         let n = self.samples as f64;
-        let n_eff = (n / (1.0 + 2.0 * sum_rho2.max(0.0))).max(1.0);
+        let var_mean = 2.0 * (1.0 + 2.0 * sum_rho2.max(0.0)) / n + extra_var.max(0.0);
+        let n_eff = (2.0 / var_mean).max(1.0);
         let lower = chi2_quantile(alpha / 2.0, n_eff) / n_eff;
         let upper = chi2_quantile(1.0 - alpha / 2.0, n_eff) / n_eff;
         let mean = self.mean();

@@ -23,7 +23,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::ingest::event::{Event, Position};
+use crate::ingest::event::{Event, FlightState, LandedState, Position};
 
 /// Which data count.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,17 +53,6 @@ impl Default for SelectionConfig {
             moving_climb_m: 1.0,
         }
     }
-}
-
-/// The landed state as the vehicle reports it (EXTENDED_SYS_STATE.landed_state).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum AirState {
-    /// On the ground.
-    OnGround,
-    /// Flying.
-    InAir,
-    /// Taking off or landing.
-    Transition,
 }
 
 /// Why an event was not used.
@@ -130,7 +119,7 @@ pub struct SelectionReport {
 pub struct DataSelector {
     config: SelectionConfig,
     start_us: Option<u64>,
-    air: Option<AirState>,
+    landed: Option<LandedState>,
     armed: Option<bool>,
     /// Armed and seen moving (cleared at disarm).
     airborne: bool,
@@ -151,7 +140,7 @@ impl DataSelector {
         Self {
             config,
             start_us: None,
-            air: None,
+            landed: None,
             armed: None,
             airborne: false,
             armed_altitude_m: None,
@@ -165,14 +154,13 @@ impl DataSelector {
         }
     }
 
-    /// The vehicle's flight state at `time_us`: whether it is armed and its landed state, each
-    /// when the message carried it.
-    pub fn flight_state(&mut self, time_us: u64, armed: Option<bool>, air: Option<AirState>) {
-        self.start_us.get_or_insert(time_us);
-        if let Some(a) = air {
-            self.air = Some(a);
+    /// The vehicle's flight state: whether it is armed and its landed state, each when the
+    /// message carried it.
+    pub fn flight_state(&mut self, state: &FlightState) {
+        if let Some(l) = state.landed {
+            self.landed = Some(l);
         }
-        if let Some(arm) = armed {
+        if let Some(arm) = state.armed {
             if !arm {
                 self.airborne = false;
                 self.armed_altitude_m = None;
@@ -181,8 +169,13 @@ impl DataSelector {
         }
     }
 
-    /// Whether `event` counts; counts it either way.
+    /// Whether `event` counts; counts it either way. A flight-state event updates the selector
+    /// and always passes (it is no data).
     pub fn admit(&mut self, event: &Event) -> bool {
+        if let Event::Flight(f) = event {
+            self.flight_state(f);
+            return true;
+        }
         let time_us = event.time_us();
         let start = *self.start_us.get_or_insert(time_us);
         if let Event::Attitude(a) = event {
@@ -243,10 +236,10 @@ impl DataSelector {
         if self.config.from_s.is_some_and(|f| t_s < f) || self.config.to_s.is_some_and(|t| t_s > t) {
             return Some(Exclusion::OutsideWindow);
         }
-        match self.air {
-            Some(AirState::OnGround) => return Some(Exclusion::OnGround),
-            Some(AirState::Transition) => return Some(Exclusion::TakeoffOrLanding),
-            Some(AirState::InAir) => {}
+        match self.landed {
+            Some(LandedState::OnGround) => return Some(Exclusion::OnGround),
+            Some(LandedState::Takeoff | LandedState::Landing) => return Some(Exclusion::TakeoffOrLanding),
+            Some(LandedState::InAir) => {}
             None => match self.armed {
                 Some(false) => return Some(Exclusion::Disarmed),
                 Some(true) if !self.airborne => return Some(Exclusion::NotYetMoving),
@@ -262,7 +255,7 @@ impl DataSelector {
     /// What was kept and excluded so far.
     pub fn report(&self) -> SelectionReport {
         SelectionReport {
-            flight_state: match (self.air, self.armed) {
+            flight_state: match (self.landed, self.armed) {
                 (Some(_), _) => FlightStateSource::LandedState,
                 (None, Some(_)) => FlightStateSource::ArmedAndMoving,
                 (None, None) => FlightStateSource::Unknown,
@@ -293,6 +286,14 @@ mod tests {
         })
     }
 
+    fn state(armed: Option<bool>, landed: Option<LandedState>) -> Event {
+        Event::Flight(FlightState {
+            time_us: 0,
+            armed,
+            landed,
+        })
+    }
+
     fn att(time_us: u64, roll_deg: f64) -> Event {
         Event::Attitude(AttitudeSample {
             time_us,
@@ -303,11 +304,11 @@ mod tests {
     #[test]
     fn landed_state_decides_and_every_exclusion_is_counted() {
         let mut s = DataSelector::new(SelectionConfig::default());
-        s.flight_state(0, Some(true), Some(AirState::OnGround));
+        assert!(s.admit(&state(Some(true), Some(LandedState::OnGround))));
         assert!(!s.admit(&fb(0, 3.0, 0.0)));
-        s.flight_state(1, None, Some(AirState::Transition));
+        s.admit(&state(None, Some(LandedState::Takeoff)));
         assert!(!s.admit(&fb(100_000, 3.0, 0.0)));
-        s.flight_state(2, None, Some(AirState::InAir));
+        s.admit(&state(None, Some(LandedState::InAir)));
         assert!(s.admit(&fb(200_000, 0.0, 0.0)), "in air counts even hovering");
         let r = s.report();
         assert_eq!(r.flight_state, FlightStateSource::LandedState);
@@ -319,13 +320,13 @@ mod tests {
     #[test]
     fn armed_counts_once_moving_until_disarmed() {
         let mut s = DataSelector::new(SelectionConfig::default());
-        s.flight_state(0, Some(false), None);
+        s.admit(&state(Some(false), None));
         assert!(!s.admit(&fb(0, 0.0, 0.0)));
-        s.flight_state(1, Some(true), None);
+        s.admit(&state(Some(true), None));
         assert!(!s.admit(&fb(100_000, 0.1, 0.0)), "armed, standing");
         assert!(s.admit(&fb(200_000, 0.1, -1.5)), "climbed 1.5 m");
         assert!(s.admit(&fb(300_000, 0.0, -1.5)), "hovering still counts");
-        s.flight_state(4, Some(false), None);
+        s.admit(&state(Some(false), None));
         assert!(!s.admit(&fb(400_000, 0.0, 0.0)));
         let r = s.report();
         assert_eq!(r.excluded_feedback[&Exclusion::Disarmed], 2);
