@@ -1,0 +1,704 @@
+//! The one path from MAVLink messages to an estimate, shared by `replay`, `run`, the tests and
+//! the benches.
+//!
+//! ```text
+//! (rx time, header, message) ─▶ vehicle filter ─▶ decode ─▶ Assembler ─▶ estimator ─▶ Summary
+//!          │                     (system id)      (SI)      (epochs,      (3 body     (+ EKF
+//!          ├─▶ PARAM_VALUE ─▶ vehicle parameters             restarts)     axes)       parameter)
+//!          └─▶ HEARTBEAT / EXTENDED_SYS_STATE ─▶ autopilot, flight state
+//! ```
+//!
+//! [`Pipeline`] is sans-IO: it takes one message at a time in the order received, holds bounded
+//! state (the assembler's queues, a fixed estimator, counters keyed by message type and reason,
+//! and the parameters seen), and can be read at any moment ([`Pipeline::estimate`],
+//! [`Pipeline::summary`]). A live link calls [`Pipeline::flush`] when it goes quiet, so events
+//! stuck in the reorder queue are released; a file calls [`Pipeline::finish`] at its end.
+//!
+//! # Which vehicle
+//!
+//! Messages are taken from one vehicle: the system id of the first IMU or attitude message.
+//! IMU, attitude and the autopilot's own position messages from other system ids are skipped
+//! (`other_system`); external-pose feedback (ATT_POS_MOCAP, VISION_POSITION_ESTIMATE, ODOMETRY)
+//! is accepted from any system id, since a ground station or companion computer sends it.
+//! RAW_IMU is taken as milli-g (ArduPilot) unless the scenario's `[ekf] autopilot = "px4"`,
+//! whose RAW_IMU holds raw sensor counts and is refused.
+//!
+//! # When a value is recommended
+//!
+//! [`Summary::recommendation`] is `None` unless every axis has an estimate whose relative
+//! standard error is at most [`MAX_TRUSTED_REL_STD`], the feedback was not the autopilot's own
+//! filter output (already fused with this IMU, so S_v comes out low), and √(S_v/dt) lies inside
+//! the parameter's range without clamping; each failed condition is one warning.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+
+use mavlink::MavHeader;
+use mavlink::Message;
+use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
+use tracing::debug;
+
+use crate::config::{Checked, ConfigError, Scenario};
+use crate::estimators::{Method, SvEstimate, VrwEstimator, build};
+use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
+use crate::ingest::decode::{DecodeOptions, Decoded, decode};
+use crate::ingest::event::{Event, FlightState, LandedState};
+use crate::ingest::reason::{RestartReason, SkipReason};
+use crate::ingest::strapdown::{AXES, STATES};
+use crate::params::{Autopilot, EkfConfig, ekf_param};
+use crate::report::{MAX_TRUSTED_REL_STD, Recommendation, Sources, Summary};
+
+/// Largest number of notes kept between two [`Pipeline::drain_notes`] calls; older ones are
+/// dropped (they are also in the summary's counters).
+pub const MAX_NOTES: usize = 256;
+/// Largest number of distinct vehicle parameters kept.
+pub const MAX_VEHICLE_PARAMS: usize = 4096;
+
+/// Where the scenario came from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ConfigOrigin {
+    /// The configuration compiled in for this autopilot (`config/ardupilot.toml`, `config/px4.toml`).
+    Embedded(Autopilot),
+    /// A file given with `--config`.
+    File(PathBuf),
+}
+
+impl std::fmt::Display for ConfigOrigin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ConfigOrigin::Embedded(Autopilot::Ardupilot) => f.write_str("embedded ardupilot (config/ardupilot.toml)"),
+            ConfigOrigin::Embedded(Autopilot::Px4) => f.write_str("embedded px4 (config/px4.toml)"),
+            ConfigOrigin::File(p) => write!(f, "{}", p.display()),
+        }
+    }
+}
+
+/// Everything a pipeline needs, validated: build it with [`PipelineConfig::embedded`],
+/// [`PipelineConfig::from_file`] or [`PipelineConfig::new`].
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    scenario: Scenario,
+    checked: Checked<AXES>,
+    origin: ConfigOrigin,
+    method: Method,
+    noise: NoiseOverride,
+}
+
+impl PipelineConfig {
+    /// Checks `scenario` (every section, three body axes).
+    pub fn new(scenario: Scenario, origin: ConfigOrigin, method: Method) -> Result<Self, ConfigError> {
+        let path = match &origin {
+            ConfigOrigin::File(p) => p.clone(),
+            ConfigOrigin::Embedded(_) => PathBuf::from("(embedded)"),
+        };
+        let checked = scenario.check::<AXES>(&path)?;
+        Ok(Self {
+            scenario,
+            checked,
+            origin,
+            method,
+            noise: NoiseOverride::default(),
+        })
+    }
+
+    /// The configuration compiled in for `autopilot`.
+    pub fn embedded(autopilot: Autopilot, method: Method) -> Self {
+        Self::new(Scenario::embedded(autopilot), ConfigOrigin::Embedded(autopilot), method)
+            .expect("the embedded configurations are valid (tested)")
+    }
+
+    /// Reads and checks the scenario file at `path`.
+    pub fn from_file(path: &Path, method: Method) -> Result<Self, ConfigError> {
+        Self::new(Scenario::load(path)?, ConfigOrigin::File(path.into()), method)
+    }
+
+    /// Sets the command-line noise overrides.
+    pub fn with_noise(mut self, noise: NoiseOverride) -> Self {
+        self.noise = noise;
+        self
+    }
+
+    /// The scenario.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// Where the scenario came from.
+    pub fn origin(&self) -> &ConfigOrigin {
+        &self.origin
+    }
+
+    /// The estimation method.
+    pub fn method(&self) -> Method {
+        self.method
+    }
+}
+
+/// Something that happened in the stream, for a live log.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[serde(tag = "note", rename_all = "snake_case")]
+pub enum Note {
+    /// The chain of epochs broke (the estimator keeps what it learned).
+    Restart {
+        /// Why.
+        reason: RestartReason,
+        /// Stream time of the break (µs since boot).
+        time_us: u64,
+    },
+    /// A vehicle parameter was seen (first time, or with a new value).
+    VehicleParam {
+        /// Parameter name.
+        name: String,
+        /// Its value.
+        value: f64,
+    },
+    /// The vehicle's HEARTBEAT named its autopilot.
+    Autopilot {
+        /// Which.
+        autopilot: Autopilot,
+    },
+}
+
+/// Why a stream gave no estimate at all.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IngestError {
+    /// No IMU message decoded.
+    #[error(
+        "no usable IMU data (HIGHRES_IMU, RAW_IMU with known scale, SCALED_IMU/2/3); messages seen: {seen}; \
+         skipped: {skipped}"
+    )]
+    NoImu {
+        /// Message counts by type.
+        seen: String,
+        /// Skips by reason.
+        skipped: String,
+    },
+    /// No feedback message decoded.
+    #[error(
+        "no usable feedback (GPS_RAW_INT with 3-D fix, ATT_POS_MOCAP, ODOMETRY, VISION_POSITION_ESTIMATE, \
+         LOCAL_POSITION_NED, GLOBAL_POSITION_INT); messages seen: {seen}; skipped: {skipped}"
+    )]
+    NoFeedback {
+        /// Message counts by type.
+        seen: String,
+        /// Skips by reason.
+        skipped: String,
+    },
+    /// IMU and feedback were present but no interval was usable.
+    #[error(
+        "IMU ({imu}) and feedback ({feedback}) found, but no feedback interval was usable ({attitude} attitude \
+         samples); skipped: {skipped}; messages seen: {seen}"
+    )]
+    NoEpochs {
+        /// IMU source.
+        imu: &'static str,
+        /// Feedback source.
+        feedback: &'static str,
+        /// Attitude samples stored.
+        attitude: u64,
+        /// Skips by reason.
+        skipped: String,
+        /// Message counts by type.
+        seen: String,
+    },
+}
+
+/// A callback that sees every epoch fed to the estimator (tests and diagnostics).
+pub type EpochObserver = Box<dyn FnMut(&Epoch) + Send>;
+
+/// The ingestion pipeline: see the module documentation.
+pub struct Pipeline {
+    config: PipelineConfig,
+    input: String,
+    decode: DecodeOptions,
+    assembler: Assembler,
+    estimator: Box<dyn VrwEstimator<STATES, AXES> + Send>,
+    actions: Vec<Action>,
+    vehicle_system_id: Option<u32>,
+    autopilot: Option<Autopilot>,
+    messages: u64,
+    message_counts: BTreeMap<&'static str, u64>,
+    other_system: u64,
+    vehicle_params: BTreeMap<String, f64>,
+    flight: FlightState,
+    notes: VecDeque<Note>,
+    observer: Option<EpochObserver>,
+}
+
+impl std::fmt::Debug for Pipeline {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pipeline")
+            .field("input", &self.input)
+            .field("messages", &self.messages)
+            .field("epochs", &self.assembler.stats().epochs)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Pipeline {
+    /// A pipeline for `config`; `input` names the stream in the summary (a file, a link address).
+    pub fn new(config: PipelineConfig, input: impl Into<String>) -> Self {
+        let raw_imu_is_milli_g = config
+            .scenario
+            .ekf
+            .as_ref()
+            .is_none_or(|e| e.autopilot == Autopilot::Ardupilot);
+        let assembler = Assembler::new(&config.scenario.ingest, config.checked.bias, config.noise);
+        let estimator = build::<STATES, AXES>(config.method, &config.checked.setup());
+        Self {
+            config,
+            input: input.into(),
+            decode: DecodeOptions {
+                raw_imu_is_milli_g,
+                ..DecodeOptions::default()
+            },
+            assembler,
+            estimator,
+            actions: Vec::new(),
+            vehicle_system_id: None,
+            autopilot: None,
+            messages: 0,
+            message_counts: BTreeMap::new(),
+            other_system: 0,
+            vehicle_params: BTreeMap::new(),
+            flight: FlightState {
+                time_us: 0,
+                armed: None,
+                landed: None,
+            },
+            notes: VecDeque::new(),
+            observer: None,
+        }
+    }
+
+    /// Calls `observer` with every epoch before the estimator sees it.
+    pub fn observe_epochs(&mut self, observer: EpochObserver) {
+        self.observer = Some(observer);
+    }
+
+    /// One MAVLink message as received. `rx_unix_us` is the receive time in Unix µs (the tlog's
+    /// stamp, or the wall clock of a live link); it is only used to put GPS times stamped in
+    /// Unix time onto the vehicle's boot clock.
+    pub fn push_message(&mut self, rx_unix_us: u64, header: &MavHeader, msg: &MavMessage) {
+        self.messages += 1;
+        *self.message_counts.entry(msg.message_name()).or_default() += 1;
+        let from_vehicle = self.vehicle_system_id.is_none_or(|v| v == header.system_id);
+        match msg {
+            MavMessage::PARAM_VALUE(p) if from_vehicle => {
+                if let Ok(name) = p.param_id.to_str() {
+                    self.push_param(name.trim_end_matches('\0'), f64::from(p.param_value));
+                }
+                return;
+            }
+            MavMessage::HEARTBEAT(h) if from_vehicle => {
+                self.on_heartbeat(header, h.autopilot, h.base_mode);
+                return;
+            }
+            MavMessage::EXTENDED_SYS_STATE(s) if from_vehicle => {
+                let landed = match s.landed_state {
+                    MavLandedState::MAV_LANDED_STATE_ON_GROUND => Some(LandedState::OnGround),
+                    MavLandedState::MAV_LANDED_STATE_TAKEOFF => Some(LandedState::Takeoff),
+                    MavLandedState::MAV_LANDED_STATE_IN_AIR => Some(LandedState::InAir),
+                    MavLandedState::MAV_LANDED_STATE_LANDING => Some(LandedState::Landing),
+                    _ => None,
+                };
+                self.push_event(Event::Flight(FlightState {
+                    time_us: self.flight.time_us,
+                    armed: self.flight.armed,
+                    landed,
+                }));
+                return;
+            }
+            _ => {}
+        }
+        let event = match decode(msg, &self.decode) {
+            Decoded::Event(e) => e,
+            Decoded::Ignored => return,
+            Decoded::Rejected(r) => {
+                self.count_skipped(SkipReason::Rejected(r), 1);
+                return;
+            }
+        };
+        if matches!(event, Event::Imu(_) | Event::Attitude(_)) {
+            self.decode.unix_time_at_boot_us =
+                unix_time_at_boot(self.decode.unix_time_at_boot_us, rx_unix_us, event.time_us());
+        }
+        let vehicle_only = match &event {
+            Event::Feedback(f) => !f.source.is_external_pose(),
+            _ => true,
+        };
+        if vehicle_only {
+            if matches!(event, Event::Imu(_) | Event::Attitude(_)) && self.vehicle_system_id.is_none() {
+                self.vehicle_system_id = Some(header.system_id);
+            }
+            if self.vehicle_system_id.is_some_and(|v| v != header.system_id) {
+                self.other_system += 1;
+                return;
+            }
+        }
+        self.push_event(event);
+    }
+
+    fn on_heartbeat(&mut self, header: &MavHeader, autopilot: MavAutopilot, base_mode: MavModeFlag) {
+        let ap = match autopilot {
+            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::Ardupilot),
+            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Autopilot::Px4),
+            _ => None,
+        };
+        let Some(ap) = ap else {
+            return; // a ground station, a gimbal, a companion computer
+        };
+        if self.autopilot.is_none() {
+            self.autopilot = Some(ap);
+            self.note(Note::Autopilot { autopilot: ap });
+        }
+        if self.vehicle_system_id.is_none() {
+            self.vehicle_system_id = Some(header.system_id);
+        }
+        let armed = base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+        if self.flight.armed != Some(armed) {
+            self.push_event(Event::Flight(FlightState {
+                time_us: self.flight.time_us,
+                armed: Some(armed),
+                landed: self.flight.landed,
+            }));
+        }
+    }
+
+    /// One already-decoded event from a non-MAVLink source (onboard logs), taken as the
+    /// vehicle's own.
+    pub fn push_event(&mut self, event: Event) {
+        if let Event::Flight(f) = event {
+            self.flight = f;
+        } else {
+            self.flight.time_us = self.flight.time_us.max(event.time_us());
+        }
+        self.assembler.push(event, &mut self.actions);
+        self.apply_actions();
+    }
+
+    /// A vehicle parameter learned from the stream (PARAM_VALUE) or elsewhere (a log's PARM).
+    pub fn push_param(&mut self, name: &str, value: f64) {
+        if self.vehicle_params.get(name) == Some(&value) {
+            return;
+        }
+        if self.vehicle_params.len() >= MAX_VEHICLE_PARAMS && !self.vehicle_params.contains_key(name) {
+            return;
+        }
+        self.vehicle_params.insert(name.to_string(), value);
+        self.note(Note::VehicleParam {
+            name: name.to_string(),
+            value,
+        });
+    }
+
+    /// Counts `n` frames or messages not used for `reason` (a log reader's corrupt frames).
+    pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
+        self.assembler.count_skipped(reason, n);
+    }
+
+    /// The link went quiet: releases everything waiting in the reorder queue and breaks the
+    /// chain; what was learned of S_v is kept and the next feedback starts a new chain.
+    pub fn flush(&mut self) {
+        self.assembler.flush(&mut self.actions);
+        self.apply_actions();
+    }
+
+    /// End of input: processes everything queued.
+    pub fn finish(&mut self) {
+        self.assembler.finish(&mut self.actions);
+        self.apply_actions();
+    }
+
+    /// Feeds the assembler's actions to the estimator; an epoch the estimator refuses restarts it.
+    fn apply_actions(&mut self) {
+        for action in std::mem::take(&mut self.actions) {
+            match action {
+                Action::Epoch(ep) => {
+                    if let Some(obs) = self.observer.as_mut() {
+                        obs(&ep);
+                    }
+                    if let Err(e) = self.estimator.step(ep.interval.as_ref(), &ep.obs) {
+                        debug!(error = %e, time_us = ep.time_us, "estimator refused an epoch; restarting it");
+                        self.estimator.restart();
+                        self.assembler.estimator_failed();
+                        self.note(Note::Restart {
+                            reason: RestartReason::EstimatorError,
+                            time_us: ep.time_us,
+                        });
+                    }
+                }
+                Action::Restart { reason, time_us } => {
+                    self.estimator.restart();
+                    self.note(Note::Restart { reason, time_us });
+                }
+            }
+        }
+    }
+
+    fn note(&mut self, note: Note) {
+        if self.notes.len() >= MAX_NOTES {
+            self.notes.pop_front();
+        }
+        self.notes.push_back(note);
+    }
+
+    /// Notes of what happened since the last call, oldest first.
+    pub fn drain_notes(&mut self) -> impl Iterator<Item = Note> + '_ {
+        self.notes.drain(..)
+    }
+
+    /// The current estimate per body axis; `None` before the first epoch reached the estimator.
+    pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
+        (self.assembler.stats().epochs > 0).then(|| self.estimator.s_v())
+    }
+
+    /// Vehicle parameters seen, by name.
+    pub fn vehicle_params(&self) -> &BTreeMap<String, f64> {
+        &self.vehicle_params
+    }
+
+    /// The autopilot named by the vehicle's HEARTBEAT, once seen.
+    pub fn autopilot(&self) -> Option<Autopilot> {
+        self.autopilot
+    }
+
+    /// The latest armed / landed state.
+    pub fn flight_state(&self) -> FlightState {
+        self.flight
+    }
+
+    /// Events waiting in the assembler's reorder queue and attitude samples held: both bounded
+    /// (for memory checks).
+    pub fn buffered(&self) -> (usize, usize) {
+        (self.assembler.queued_events(), self.assembler.attitude_samples_held())
+    }
+
+    /// The configuration in use.
+    pub fn config(&self) -> &PipelineConfig {
+        &self.config
+    }
+
+    /// The assembler's counters, with the pipeline's own skips added.
+    pub fn ingest_stats(&self) -> IngestStats {
+        let mut stats = self.assembler.stats();
+        if self.other_system > 0 {
+            *stats.skipped.entry(SkipReason::OtherSystem).or_default() += self.other_system;
+        }
+        stats
+    }
+
+    /// Err when the stream so far gave no estimate at all, saying what was missing.
+    pub fn check_usable(&self) -> Result<(), IngestError> {
+        let stats = self.ingest_stats();
+        let seen = crate::report::join_counts(&self.message_counts);
+        let skipped = crate::report::join_counts(&stats.skipped);
+        let (Some(imu), Some(feedback)) = (stats.imu_source, stats.feedback_source) else {
+            return Err(if stats.imu_source.is_none() {
+                IngestError::NoImu { seen, skipped }
+            } else {
+                IngestError::NoFeedback { seen, skipped }
+            });
+        };
+        if stats.epochs < 2 {
+            return Err(IngestError::NoEpochs {
+                imu: imu.name(),
+                feedback: feedback.name(),
+                attitude: stats.attitude_samples,
+                skipped,
+                seen,
+            });
+        }
+        Ok(())
+    }
+
+    /// The EKF configuration with the vehicle's own prediction-interval parameter when the
+    /// stream carried it, and a line saying where dt came from.
+    fn ekf_config(&self) -> Option<(EkfConfig, String)> {
+        let mut ekf = self.config.scenario.ekf.clone()?;
+        let source = match ekf.autopilot {
+            Autopilot::Ardupilot => match self.vehicle_params.get("SCHED_LOOP_RATE") {
+                Some(&rate) if rate.is_finite() && rate > 0.0 => {
+                    ekf.sched_loop_rate_hz = Some(rate);
+                    format!("vehicle SCHED_LOOP_RATE = {rate}")
+                }
+                _ => format!(
+                    "config sched_loop_rate_hz = {}",
+                    ekf.sched_loop_rate_hz.unwrap_or(400.0)
+                ),
+            },
+            Autopilot::Px4 => match self.vehicle_params.get("EKF2_PREDICT_US") {
+                Some(&us) if us.is_finite() && us >= 1.0 && us <= f64::from(u32::MAX) => {
+                    ekf.ekf2_predict_us = Some(us.round() as u32);
+                    format!("vehicle EKF2_PREDICT_US = {us}")
+                }
+                _ => format!("config ekf2_predict_us = {}", ekf.ekf2_predict_us.unwrap_or(10_000)),
+            },
+        };
+        Some((ekf, source))
+    }
+
+    /// The summary as `replay` and `run` print it; see the module documentation for when it
+    /// carries a recommendation.
+    pub fn summary(&self) -> Summary {
+        let stats = self.ingest_stats();
+        let axes = &self.config.checked.axes;
+        let estimate = self.estimate();
+        let mut warnings = Vec::new();
+        if stats.used_autopilot_output {
+            warnings.push(
+                "feedback includes the autopilot's own filter output, already fused with this IMU: S_v is biased \
+                 low, so no value is recommended"
+                    .to_string(),
+            );
+        }
+        let per_axis = |f: &dyn Fn(&SvEstimate) -> f64| -> BTreeMap<String, f64> {
+            match &estimate {
+                Some(e) => axes.iter().zip(e).map(|(a, e)| (a.clone(), f(e))).collect(),
+                None => BTreeMap::new(),
+            }
+        };
+        let mut usable = estimate.is_some();
+        if let Some(e) = &estimate {
+            for (axis, e) in axes.iter().zip(e) {
+                let rel = e.std_m2s3 / e.s_v_m2s3;
+                // A NaN or infinite σ (no information yet) counts as uncertain too.
+                if rel.is_nan() || rel > MAX_TRUSTED_REL_STD {
+                    usable = false;
+                    warnings.push(format!(
+                        "S_v,{axis} is uncertain (±{:.0} % at 1σ): record longer, or with more feedback, before \
+                         tuning the EKF",
+                        rel * 100.0
+                    ));
+                }
+            }
+        }
+        let ekf = self.ekf_config();
+        let params = match (&ekf, &estimate) {
+            (Some((ekf, _)), Some(e)) => {
+                let s_v: Vec<f64> = e.iter().map(|e| e.s_v_m2s3).collect();
+                match ekf_param(ekf, &s_v) {
+                    Ok(p) => {
+                        if p.clamped {
+                            usable = false;
+                            warnings.push(format!(
+                                "{} = {:.4} is outside the autopilot's range and was clamped to {}: a clamped value \
+                                 is never recommended",
+                                p.name, p.unclamped, p.value
+                            ));
+                        }
+                        Some(p)
+                    }
+                    Err(e) => {
+                        warnings.push(format!("no EKF parameter: {e}"));
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        let recommendation = params
+            .as_ref()
+            .filter(|_| usable && !stats.used_autopilot_output)
+            .map(|p| Recommendation {
+                name: p.name,
+                value: p.value,
+                dt_s: p.dt_s,
+                s_v_m2s3: p.s_v_m2s3,
+            });
+        Summary {
+            file: self.input.clone(),
+            config: self.config.origin.to_string(),
+            autopilot: self.autopilot,
+            messages: self.messages,
+            message_counts: self.message_counts.clone(),
+            imu_samples: stats.imu_samples,
+            feedback_samples: stats.feedback_samples,
+            attitude_samples: stats.attitude_samples,
+            epochs: stats.epochs,
+            duration_s: stats.epoch_time_range_us.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-6),
+            skipped: stats.skipped.clone(),
+            method: self.estimator.method(),
+            sources: Sources {
+                imu: stats.imu_source.map(|s| s.name()),
+                feedback: stats.feedback_source.map(|s| s.name()),
+                feedback_is_autopilot_output: stats.used_autopilot_output,
+            },
+            restarts: stats.restarts.clone(),
+            s_v: per_axis(&|e| e.s_v_m2s3),
+            s_v_std: per_axis(&|e| e.std_m2s3),
+            vrw: per_axis(&|e| crate::units::vrw_mps_per_rthour(e.s_v_m2s3)),
+            params,
+            dt_source: ekf.map(|(_, s)| s),
+            recommendation,
+            vehicle_params: self.vehicle_params.clone(),
+            warnings,
+        }
+    }
+}
+
+/// The autopilot a HEARTBEAT names, if it is one this tool knows.
+pub fn autopilot_of(msg: &MavMessage) -> Option<Autopilot> {
+    match msg {
+        MavMessage::HEARTBEAT(h) => match h.autopilot {
+            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::Ardupilot),
+            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Autopilot::Px4),
+            _ => None,
+        },
+        _ => None,
+    }
+}
+
+/// Updates the estimate of the Unix time (µs) at which the vehicle's boot clock read zero, from a
+/// boot-stamped message logged at `logged_unix_us`: the smallest difference is the least delayed
+/// one, and a difference more than 5 s above the estimate means the vehicle rebooted. Messages
+/// whose `time_usec` is Unix time (MAVLink allows it, e.g. GPS_RAW_INT) are put on boot time
+/// with it.
+fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -> Option<u64> {
+    const REBOOT_JUMP_US: u64 = 5_000_000;
+    let Some(candidate) = logged_unix_us.checked_sub(boot_us) else {
+        return estimate;
+    };
+    match estimate {
+        Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
+        _ => Some(candidate),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unix_time_at_boot_keeps_the_least_delayed_and_follows_a_reboot() {
+        let boot0 = 1_700_000_000_000_000;
+        let e = unix_time_at_boot(None, boot0 + 5_000, 1_000).unwrap();
+        assert_eq!(e, boot0 + 4_000);
+        // A message that waited longer in the link does not move the estimate.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 12_000, 2_000), Some(e));
+        // A less delayed one does.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 3_500, 1_000), Some(boot0 + 2_500));
+        // After a reboot the boot clock starts again from zero: the Unix time at boot jumps.
+        let later = boot0 + 600_000_000;
+        assert_eq!(unix_time_at_boot(Some(e), later + 100, 100), Some(later));
+    }
+
+    #[test]
+    fn no_estimate_before_the_first_epoch_and_no_recommendation_then() {
+        let p = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "empty");
+        assert!(p.estimate().is_none());
+        let s = p.summary();
+        assert!(s.s_v.is_empty() && s.recommendation.is_none() && s.params.is_none());
+        assert!(matches!(p.check_usable(), Err(IngestError::NoImu { .. })));
+    }
+
+    #[test]
+    fn the_vehicles_loop_rate_sets_the_ekf_interval() {
+        let mut p = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "x");
+        p.push_param("SCHED_LOOP_RATE", 50.0);
+        let (ekf, source) = p.ekf_config().unwrap();
+        assert_eq!(ekf.sched_loop_rate_hz, Some(50.0));
+        assert!(source.contains("vehicle SCHED_LOOP_RATE"), "{source}");
+        assert_eq!(p.drain_notes().count(), 1);
+    }
+}
