@@ -9,6 +9,7 @@ use std::fs::File;
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
+use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::{IngestError, Pipeline, PipelineConfig, autopilot_of};
@@ -56,6 +57,8 @@ pub struct ReplayOptions {
     pub method: Method,
     /// Noise overrides (used when `config` is `None`; an explicit config carries its own).
     pub noise: NoiseOverride,
+    /// Which data count (`--from/--to`, attitude limit); applied to either configuration.
+    pub selection: SelectionConfig,
 }
 
 /// The autopilot named by the first autopilot HEARTBEAT of a tlog, reading no further.
@@ -98,7 +101,8 @@ pub fn replay_tlog(path: &Path, options: ReplayOptions, progress: &dyn Fn(u64, u
             });
             PipelineConfig::embedded(ap, options.method).with_noise(options.noise)
         }
-    };
+    }
+    .with_selection(options.selection);
     let file = open()?;
     let total = file.metadata().map(|m| m.len()).unwrap_or(0);
     let mut reader = TlogReader::new(file);

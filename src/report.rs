@@ -9,6 +9,7 @@ use std::fmt;
 
 use serde::Serialize;
 
+use crate::diagnostics::verdict::Verdict;
 use crate::estimators::Method;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::params::{Autopilot, EkfParam};
@@ -89,6 +90,11 @@ pub struct Summary {
     pub vehicle_params: BTreeMap<String, f64>,
     /// Everything a reader should know about the result, each said once.
     pub warnings: Vec<String>,
+    /// The multiplicative 68 % interval of S_v (m²/s³) per body axis whose relative standard
+    /// error is above 30 %: [Ŝ e^(−σ/Ŝ), Ŝ e^(σ/Ŝ)], read it instead of ± std.
+    pub s_v_interval: BTreeMap<String, [f64; 2]>,
+    /// Every diagnostic of the fit and the verdict on it: `recommendation` is null unless `ok`.
+    pub verdict: Verdict,
 }
 
 /// "k1 v1, k2 v2" or "none".
@@ -142,9 +148,16 @@ impl fmt::Display for Summary {
                 p.name, p.value, p.s_v_m2s3, p.dt_s
             )?;
         }
+        for (axis, [lo, hi]) in &self.s_v_interval {
+            writeln!(f, "S_v,{axis}: too uncertain for ± std; 68 % interval {lo:.2e} … {hi:.2e} m²/s³")?;
+        }
+        for a in self.verdict.axes.iter().filter(|a| !a.estimated) {
+            writeln!(f, "S_v,{}: no estimate ({})", a.axis, a.note.as_deref().unwrap_or("-"))?;
+        }
+        write!(f, "{}", self.verdict)?;
         match &self.recommendation {
             Some(r) => writeln!(f, "recommendation: {} = {:.4}", r.name, r.value)?,
-            None => writeln!(f, "recommendation: none (see the warnings)")?,
+            None => writeln!(f, "recommendation: none (see the verdict and the warnings)")?,
         }
         for w in &self.warnings {
             writeln!(f, "warning: {w}")?;

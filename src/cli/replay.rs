@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
+use crate::diagnostics::selection::SelectionConfig;
 use crate::ingest::pipeline::PipelineConfig;
 use crate::replay::{ReplayOptions, replay_tlog};
 
@@ -32,6 +33,15 @@ pub struct Args {
     /// Print one JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Use data from this many seconds after the log's first message (vehicle time).
+    #[arg(long, value_name = "S")]
+    pub from: Option<f64>,
+    /// Use data up to this many seconds after the log's first message (vehicle time).
+    #[arg(long, value_name = "S")]
+    pub to: Option<f64>,
+    /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
+    #[arg(long, value_name = "DEG", default_value_t = 60.0)]
+    pub max_tilt_deg: f64,
 }
 
 /// A positive, finite standard deviation, or an error naming the flag.
@@ -54,6 +64,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pos_std_m: args.pos_std,
         vel_std_mps: args.vel_std,
     };
+    if let (Some(from), Some(to)) = (args.from, args.to)
+        && !(from < to)
+    {
+        anyhow::bail!("--from {from} must be before --to {to}");
+    }
+    if !(args.max_tilt_deg > 0.0 && args.max_tilt_deg <= 180.0) {
+        anyhow::bail!("--max-tilt-deg is {}; it must be in (0, 180]", args.max_tilt_deg);
+    }
+    let selection = SelectionConfig {
+        from_s: args.from,
+        to_s: args.to,
+        max_tilt_deg: args.max_tilt_deg,
+        ..SelectionConfig::default()
+    };
     let config = args
         .config
         .as_deref()
@@ -65,7 +89,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_length(total);
         bar.set_position(done);
     };
-    let summary = replay_tlog(&args.file, ReplayOptions { config, method, noise }, &progress)?;
+    let summary = replay_tlog(&args.file, ReplayOptions {
+            config,
+            method,
+            noise,
+            selection,
+        }, &progress)?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

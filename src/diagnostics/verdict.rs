@@ -209,6 +209,119 @@ pub fn judge(
     }
 }
 
+/// The table a person reads: one line per diagnostic, then the reasons and warnings.
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let d = &self.diagnostics;
+        let mark = |pass: bool| if pass { "ok" } else { "FAIL" };
+        writeln!(
+            f,
+            "diagnostics: {} epochs ({} burn-in), {} tests at {:.1e} each (family {:.0} %)",
+            d.epochs,
+            d.burn_in_epochs,
+            d.tests,
+            d.per_test_alpha,
+            100.0 * d.family_alpha
+        )?;
+        for (c, r) in &d.nis {
+            let w = d.whiteness.get(c);
+            write!(
+                f,
+                "  {:<16} NIS {:>6.3} [{:.3}, {:.3}] {:<4}",
+                c.describe(),
+                r.mean,
+                r.lower,
+                r.upper,
+                mark(r.pass)
+            )?;
+            match w {
+                Some(w) => writeln!(
+                    f,
+                    "  r1 {:+.2}  Ljung–Box p {:.1e} {}",
+                    w.autocorrelation.first().copied().unwrap_or(f64::NAN),
+                    w.p_value,
+                    mark(w.pass)
+                )?,
+                None => writeln!(f)?,
+            }
+        }
+        if let Some(h) = &d.held_out {
+            let pass = h.nis.values().all(|r| r.pass);
+            let means: Vec<String> = h.nis.values().map(|r| format!("{:.2}", r.mean)).collect();
+            writeln!(
+                f,
+                "  held-out (last {} epochs, S_v frozen at epoch {}): NIS {} {}",
+                h.held_out_epochs,
+                h.split_epoch,
+                means.join(" "),
+                mark(pass)
+            )?;
+        }
+        if let (Some(fl), Some(ratio)) = (&d.noise_floor, d.floor_ratio) {
+            writeln!(
+                f,
+                "  noise floor {:.1}–{:.1} Hz: {:.2e} {:.2e} {:.2e} m²/s³; estimate/floor {:.1} {:.1} {:.1}",
+                fl.band_hz[0],
+                fl.band_hz[1],
+                fl.s_v_floor_m2s3[0],
+                fl.s_v_floor_m2s3[1],
+                fl.s_v_floor_m2s3[2],
+                ratio[0],
+                ratio[1],
+                ratio[2]
+            )?;
+        }
+        if let Some(s) = &d.imu_sampling {
+            writeln!(
+                f,
+                "  IMU {:.1} Hz behind {:.0} Hz low-pass: variance factor {:.3} {}",
+                s.rate_hz,
+                s.cutoff_hz,
+                s.variance_factor,
+                mark(s.pass)
+            )?;
+        }
+        if let Some(c) = &d.clock {
+            writeln!(
+                f,
+                "  clock: IMU {:.2} Hz on feedback time, {:.2} Hz own ({:+.3} %) {}",
+                c.imu_rate_on_feedback_clock_hz,
+                c.imu_rate_own_clock_hz,
+                100.0 * c.relative_drift,
+                mark(c.pass)
+            )?;
+        }
+        for b in &d.ekf_balance {
+            let ekf = b.ekf_param.as_ref().map_or("-".to_string(), |(n, v)| format!("{n} {v:.3}"));
+            let measured = b.measured_std.map_or("-".to_string(), |m| format!("{m:.3}"));
+            writeln!(
+                f,
+                "  {:<20} measured {measured}, assumed {:.3}, EKF {ekf}{}",
+                b.group,
+                b.assumed_std,
+                if b.flagged { "  (> 2× apart)" } else { "" }
+            )?;
+        }
+        if let Some(sel) = &d.selection {
+            let excluded: Vec<String> = sel.excluded_feedback.iter().map(|(k, v)| format!("{k:?} {v}")).collect();
+            writeln!(
+                f,
+                "  data: {} feedback samples kept; excluded: {}",
+                sel.kept_feedback,
+                if excluded.is_empty() { "none".to_string() } else { excluded.join(", ") }
+            )?;
+        }
+        writeln!(f, "verdict: {}", if self.ok { "ok" } else { "refused" })?;
+        for r in &self.reasons {
+            writeln!(f, "  reason: {r}")?;
+        }
+        for w in &self.warnings {
+            writeln!(f, "  warning: {w}")?;
+        }
+        Ok(())
+    }
+}
+
 fn nis_reason(c: Component, mean: f64, lower: f64, upper: f64, where_: &str, what: &str) -> String {
     let look = if mean > upper {
         "the feedback noise is larger than assumed (receiver accuracy fields optimistic? \

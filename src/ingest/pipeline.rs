@@ -39,6 +39,9 @@ use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage,
 use tracing::debug;
 
 use crate::config::{Checked, ConfigError, Scenario};
+use crate::diagnostics::selection::{DataSelector, SelectionConfig};
+use crate::diagnostics::verdict::judge;
+use crate::diagnostics::{DiagnosticsConfig, Monitor};
 use crate::estimators::{Method, SvEstimate, VrwEstimator, build};
 use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
 use crate::ingest::decode::{DecodeOptions, Decoded, decode};
@@ -82,6 +85,8 @@ pub struct PipelineConfig {
     origin: ConfigOrigin,
     method: Method,
     noise: NoiseOverride,
+    selection: SelectionConfig,
+    diagnostics: DiagnosticsConfig,
 }
 
 impl PipelineConfig {
@@ -92,12 +97,23 @@ impl PipelineConfig {
             ConfigOrigin::Embedded(_) => PathBuf::from("(embedded)"),
         };
         let checked = scenario.check::<AXES>(&path)?;
+        // The accelerometer filter when the vehicle does not report it: ArduCopter's
+        // INS_ACCEL_FILTER default 20 Hz, PX4's IMU_ACCEL_CUTOFF default 30 Hz.
+        let accel_filter_hz = match scenario.ekf.as_ref().map(|e| e.autopilot) {
+            Some(Autopilot::Px4) => 30.0,
+            _ => 20.0,
+        };
         Ok(Self {
             scenario,
             checked,
             origin,
             method,
             noise: NoiseOverride::default(),
+            selection: SelectionConfig::default(),
+            diagnostics: DiagnosticsConfig {
+                accel_filter_hz,
+                ..DiagnosticsConfig::default()
+            },
         })
     }
 
@@ -115,6 +131,18 @@ impl PipelineConfig {
     /// Sets the command-line noise overrides.
     pub fn with_noise(mut self, noise: NoiseOverride) -> Self {
         self.noise = noise;
+        self
+    }
+
+    /// Sets which data count (`--from/--to`, attitude limit).
+    pub fn with_selection(mut self, selection: SelectionConfig) -> Self {
+        self.selection = selection;
+        self
+    }
+
+    /// Sets the diagnostics' levels and limits.
+    pub fn with_diagnostics(mut self, diagnostics: DiagnosticsConfig) -> Self {
+        self.diagnostics = diagnostics;
         self
     }
 
@@ -223,6 +251,8 @@ pub struct Pipeline {
     flight: FlightState,
     notes: VecDeque<Note>,
     observer: Option<EpochObserver>,
+    selector: DataSelector,
+    monitor: Monitor<STATES, AXES>,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -245,6 +275,8 @@ impl Pipeline {
             .is_none_or(|e| e.autopilot == Autopilot::Ardupilot);
         let assembler = Assembler::new(&config.scenario.ingest, config.checked.bias, config.noise);
         let estimator = build::<STATES, AXES>(config.method, &config.checked.setup());
+        let selector = DataSelector::new(config.selection);
+        let monitor = Monitor::new(config.diagnostics, config.checked.setup().prior_std);
         Self {
             config,
             input: input.into(),
@@ -268,6 +300,8 @@ impl Pipeline {
             },
             notes: VecDeque::new(),
             observer: None,
+            selector,
+            monitor,
         }
     }
 
@@ -373,6 +407,15 @@ impl Pipeline {
         } else {
             self.flight.time_us = self.flight.time_us.max(event.time_us());
         }
+        // What data count (in air, window, attitude): excluded events are counted there.
+        if !self.selector.admit(&event) {
+            return;
+        }
+        match &event {
+            Event::Imu(s) => self.monitor.imu(s),
+            Event::Feedback(f) => self.monitor.feedback(f.source, f.time_us),
+            _ => {}
+        }
         self.assembler.push(event, &mut self.actions);
         self.apply_actions();
     }
@@ -421,15 +464,21 @@ impl Pipeline {
                     if let Err(e) = self.estimator.step(ep.interval.as_ref(), &ep.obs) {
                         debug!(error = %e, time_us = ep.time_us, "estimator refused an epoch; restarting it");
                         self.estimator.restart();
+                        self.monitor.restart();
                         self.assembler.estimator_failed();
                         self.note(Note::Restart {
                             reason: RestartReason::EstimatorError,
                             time_us: ep.time_us,
                         });
+                    } else {
+                        let estimator = &self.estimator;
+                        self.monitor
+                            .epoch(ep.interval.as_ref(), &ep.obs, estimator.innovations(), || estimator.s_v());
                     }
                 }
                 Action::Restart { reason, time_us } => {
                     self.estimator.restart();
+                    self.monitor.restart();
                     self.note(Note::Restart { reason, time_us });
                 }
             }
@@ -597,9 +646,28 @@ impl Pipeline {
             }
             _ => None,
         };
+        // Issue 10: every diagnostic must pass as well (the verdict's reasons say what failed).
+        let mut diagnostics = self.monitor.diagnostics(
+            &self.vehicle_params,
+            estimate.map(|e| e.map(|e| e.s_v_m2s3)),
+            stats.imu_source,
+        );
+        diagnostics.selection = Some(self.selector.report());
+        let verdict = judge(
+            estimate.as_ref(),
+            &self.config.checked.initial_s_v_m2s3,
+            params.as_ref(),
+            diagnostics,
+            &self.config.diagnostics,
+        );
+        let s_v_interval = axes
+            .iter()
+            .zip(&verdict.axes)
+            .filter_map(|(name, a)| a.s_v_interval.map(|i| (name.clone(), i)))
+            .collect();
         let recommendation = params
             .as_ref()
-            .filter(|_| usable && !stats.used_autopilot_output)
+            .filter(|_| usable && !stats.used_autopilot_output && verdict.ok)
             .map(|p| Recommendation {
                 name: p.name,
                 value: p.value,
@@ -633,6 +701,8 @@ impl Pipeline {
             recommendation,
             vehicle_params: self.vehicle_params.clone(),
             warnings,
+            s_v_interval,
+            verdict,
         }
     }
 }
