@@ -3,7 +3,8 @@
 
 For every case and seed: sitl/make_tlog.py writes a flight (GPS 10 Hz, sigma 0.05 m / 0.03 m/s,
 true S_v 6e-4 m^2/s^3, IMU 100 Hz unless the case says otherwise, 5 min), `vrwcal replay --json`
-judges it, and the script counts verdict.ok and whether a recommendation was made. A good flight
+judges it (manoeuvres of 1.5 m/s^2 with a multirotor's thrust attitude, 15 s on the ground at
+each end), and the script counts verdict.ok and whether a recommendation was made. A good flight
 refused is a false refusal; an effect flight accepted is a miss. Prints one line per case and the
 reasons of every false refusal and miss.
 
@@ -17,14 +18,28 @@ import sys
 import tempfile
 
 BASE = ["--duration-s", "300", "--feedback-rate-hz", "10", "--pos-std", "0.05", "--vel-std", "0.03",
-        "--s-v", "6e-4", "6e-4", "6e-4", "--mavlink2"]
+        "--s-v", "6e-4", "6e-4", "6e-4", "--mavlink2", "--manoeuvre", "sines", "--accel-amp-mps2", "1.5",
+        "--attitude-model", "thrust", "--ground-s", "15"]
 CASES = {
     "good": [],
-    "latency 0.12 s": ["--gps-latency-s", "0.12", "--accel-amp-mps2", "1.5"],
+    "latency 0.12 s": ["--gps-latency-s", "0.12"],
     "GM vel 0.08 m/s tau 1 s": ["--gps-vel-gm-sigma", "0.08", "--gps-vel-gm-tau", "1.0"],
     "claims half": ["--acc-claim-factor", "0.5"],
     "attitude 0.3 deg": ["--attitude-error-deg", "0.3"],
     "20 Hz LP IMU at 25 Hz": ["--imu-filter-hz", "20", "--imu-rate-hz", "25"],
+}
+
+# What each kind of reason says (a phrase of the verdict's sentences).
+KINDS = {
+    "nis": "do not match their predicted variance:",
+    "whiteness": "are not white",
+    "held_out": "held-out innovations",
+    "noise_floor": "high-band noise floor",
+    "imu_sampling": "low-pass filter",
+    "clock": "clocks disagree",
+    "uncertain": "too uncertain",
+    "clamped": "needed clamping",
+    "no_estimate": "no estimate",
 }
 
 
@@ -38,7 +53,7 @@ def main():
     here = os.path.dirname(os.path.abspath(__file__))
     with tempfile.TemporaryDirectory() as tmp:
         for case in a.cases:
-            refused, recommended, failures = 0, 0, []
+            refused, recommended, failures, caught_by, ratios = 0, 0, [], {}, []
             for seed in range(a.first_seed, a.first_seed + a.seeds):
                 tlog = os.path.join(tmp, "f.tlog")
                 truth = os.path.join(tmp, "f.json")
@@ -55,14 +70,18 @@ def main():
                     continue
                 s = json.loads(out.stdout)
                 ok = s["verdict"]["ok"]
+                ratios.append(max(s["s_v"].values()) / 6e-4)
+                for kind in {k for r in s["verdict"]["reasons"] for k in KINDS if KINDS[k] in r}:
+                    caught_by[kind] = caught_by.get(kind, 0) + 1
                 recommended += s["recommendation"] is not None
                 if not ok:
                     refused += 1
-                if ok == (case != "good") or not ok and case == "good":
+                if ok == (case != "good"):
                     failures.append((seed, s["verdict"]["reasons"], s["s_v"]))
             rate = refused / a.seeds
-            print(f"{case:26s} refused {refused}/{a.seeds} ({100 * rate:.0f} %), recommended {recommended}",
-                  flush=True)
+            ratios.sort()
+            print(f"{case:26s} refused {refused}/{a.seeds} ({100 * rate:.0f} %), recommended {recommended}, "
+                  f"median max-axis S_v/truth {ratios[len(ratios) // 2]:.2f}, refused by {caught_by}", flush=True)
             for f in failures:
                 print("   ", json.dumps(f)[:1500], flush=True)
 

@@ -149,7 +149,10 @@ impl fmt::Display for Summary {
             )?;
         }
         for (axis, [lo, hi]) in &self.s_v_interval {
-            writeln!(f, "S_v,{axis}: too uncertain for ± std; 68 % interval {lo:.2e} … {hi:.2e} m²/s³")?;
+            writeln!(
+                f,
+                "S_v,{axis}: too uncertain for ± std; 68 % interval {lo:.2e} … {hi:.2e} m²/s³"
+            )?;
         }
         for a in self.verdict.axes.iter().filter(|a| !a.estimated) {
             writeln!(f, "S_v,{}: no estimate ({})", a.axis, a.note.as_deref().unwrap_or("-"))?;

@@ -65,7 +65,11 @@ fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>,
     let mut history: std::collections::VecDeque<([f64; 3], [f64; 3])> = std::collections::VecDeque::new();
     let (mut p, mut v) = ([0.0; 3], [0.0; 3]);
     let mut gm = [0.0; 3];
-    let phi = if fx.gm_vel_tau_s > 0.0 { (-DT_S / fx.gm_vel_tau_s).exp() } else { 0.0 };
+    let phi = if fx.gm_vel_tau_s > 0.0 {
+        (-DT_S / fx.gm_vel_tau_s).exp()
+    } else {
+        0.0
+    };
     let mut t = 0.0;
     let mut out = Vec::with_capacity(epochs);
     for _ in 0..=lag {
@@ -93,9 +97,12 @@ fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>,
         for g in &mut gm {
             *g = phi * *g + (1.0 - phi * phi).sqrt() * fx.gm_vel_sigma_mps * normal(&mut rng);
         }
-        let pos: Vec<Option<(f64, f64)>> = (0..3).map(|j| Some((pm[j] + POS_STD_M * normal(&mut rng), r_pos))).collect();
-        let vel: Vec<Option<(f64, f64)>> =
-            (0..3).map(|j| Some((vm[j] + gm[j] + VEL_STD_MPS * normal(&mut rng), r_vel))).collect();
+        let pos: Vec<Option<(f64, f64)>> = (0..3)
+            .map(|j| Some((pm[j] + POS_STD_M * normal(&mut rng), r_pos)))
+            .collect();
+        let vel: Vec<Option<(f64, f64)>> = (0..3)
+            .map(|j| Some((vm[j] + gm[j] + VEL_STD_MPS * normal(&mut rng), r_vel)))
+            .collect();
         let obs = Observation::pos_vel(&pos, &vel);
         // The accelerometer's noise drives the truth through −ν: here the truth follows the
         // true acceleration and the measured delta-v carries the noise, the same model.
@@ -131,7 +138,8 @@ fn judge_flight(seed: u64, fx: Effects) -> Verdict {
     let config = DiagnosticsConfig::default();
     let mut monitor = Monitor::<N, A>::new(config, prior_std);
     for (iv, obs) in flight(seed, 3000, fx) {
-        est.step(iv.as_ref(), &obs).expect("the flight follows the model's shapes");
+        est.step(iv.as_ref(), &obs)
+            .expect("the flight follows the model's shapes");
         monitor.epoch(iv.as_ref(), &obs, est.innovations(), || est.s_v());
     }
     let s = est.s_v();
@@ -140,7 +148,10 @@ fn judge_flight(seed: u64, fx: Effects) -> Verdict {
 }
 
 fn runs() -> u64 {
-    std::env::var("VRWCAL_DIAG_RUNS").ok().and_then(|v| v.parse().ok()).unwrap_or(12)
+    std::env::var("VRWCAL_DIAG_RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(12)
 }
 
 #[test]
@@ -156,7 +167,11 @@ fn good_flights_are_rarely_refused() {
     eprintln!("good flights refused: {} of {n}: {refused:#?}", refused.len());
     // Binomial(n, 0.01): allow the 99.4 % quantile for n = 12 (1), scaled for larger n.
     let allowed = 1 + (n as f64 * 0.01 + 3.0 * (n as f64 * 0.01).sqrt()) as usize;
-    assert!(refused.len() <= allowed, "{} of {n} good flights refused", refused.len());
+    assert!(
+        refused.len() <= allowed,
+        "{} of {n} good flights refused",
+        refused.len()
+    );
 }
 
 fn caught(name: &str, fx: Effects) {
@@ -203,5 +218,97 @@ fn optimistic_accuracy_claims_are_caught() {
             claim_factor: Some(0.5),
             ..Default::default()
         },
+    );
+}
+
+/// A tlog from the independent vehicle `sitl/make_tlog.py` (GPS 10 Hz, σ 0.05 m / 0.03 m/s,
+/// S_v 6e-4, manoeuvres with thrust attitude, ground segments), replayed through the pipeline.
+fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
+    use std::process::Command;
+    let ok = Command::new("python3")
+        .args(["-c", "import pymavlink, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    assert!(
+        ok,
+        "python3 with pymavlink and numpy is required: pip install -r sitl/requirements.txt"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let tlog = dir.path().join(format!("{name}.tlog"));
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new("python3")
+        .arg(root.join("sitl/make_tlog.py"))
+        .arg("--out")
+        .arg(&tlog)
+        .arg("--truth-out")
+        .arg(dir.path().join("truth.json"))
+        .args([
+            "--duration-s",
+            "300",
+            "--feedback-rate-hz",
+            "10",
+            "--pos-std",
+            "0.05",
+            "--vel-std",
+            "0.03",
+            "--s-v",
+            "6e-4",
+            "6e-4",
+            "6e-4",
+            "--mavlink2",
+            "--manoeuvre",
+            "sines",
+            "--accel-amp-mps2",
+            "1.5",
+            "--attitude-model",
+            "thrust",
+            "--ground-s",
+            "15",
+            "--seed",
+            "7",
+        ])
+        .args(extra)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "make_tlog.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let options = vrwcal::replay::ReplayOptions {
+        config: None,
+        method: Method::Ml,
+        noise: Default::default(),
+        selection: Default::default(),
+    };
+    vrwcal::replay::replay_tlog(&tlog, options, &|_, _| {}).expect("the log replays")
+}
+
+#[test]
+fn a_good_simulated_flight_is_recommended_and_its_ground_time_excluded() {
+    let s = replay_sim("good", &["--imu-rate-hz", "100"]);
+    assert!(s.verdict.ok, "{:?}", s.verdict.reasons);
+    assert!(s.recommendation.is_some());
+    let sel = s.verdict.diagnostics.selection.as_ref().unwrap();
+    use vrwcal::diagnostics::selection::Exclusion;
+    assert!(
+        sel.excluded_feedback.get(&Exclusion::OnGround).copied().unwrap_or(0) > 100,
+        "{sel:?}"
+    );
+}
+
+#[test]
+fn a_filtered_imu_streamed_below_its_cutoff_is_refused_with_its_rate_named() {
+    // 20 Hz 2nd-order low-pass sampled at 25 Hz: delta-v variance 1.65× (issue 10).
+    let s = replay_sim("lp25", &["--imu-rate-hz", "25", "--imu-filter-hz", "20"]);
+    assert!(s.recommendation.is_none() && !s.verdict.ok);
+    assert!(
+        s.verdict
+            .reasons
+            .iter()
+            .any(|r| r.contains("25.0 Hz") && r.contains("20 Hz")),
+        "{:?}",
+        s.verdict.reasons
     );
 }

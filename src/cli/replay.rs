@@ -4,9 +4,9 @@
 
 use std::path::PathBuf;
 
+use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
-use crate::diagnostics::selection::SelectionConfig;
 use crate::ingest::pipeline::PipelineConfig;
 use crate::replay::{ReplayOptions, replay_tlog};
 
@@ -65,7 +65,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         vel_std_mps: args.vel_std,
     };
     if let (Some(from), Some(to)) = (args.from, args.to)
-        && !(from < to)
+        && from.partial_cmp(&to) != Some(std::cmp::Ordering::Less)
     {
         anyhow::bail!("--from {from} must be before --to {to}");
     }
@@ -89,12 +89,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_length(total);
         bar.set_position(done);
     };
-    let summary = replay_tlog(&args.file, ReplayOptions {
+    let summary = replay_tlog(
+        &args.file,
+        ReplayOptions {
             config,
             method,
             noise,
             selection,
-        }, &progress)?;
+        },
+        &progress,
+    )?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -76,10 +76,30 @@ pub struct BalanceRow {
 
 /// Groups: name, components, ArduPilot parameter, PX4 parameter.
 const GROUPS: [(&str, [Component; 2], &str, &str); 4] = [
-    ("horizontal velocity", [Component::VelN, Component::VelE], "EK3_VELNE_M_NSE", "EKF2_GPS_V_NOISE"),
-    ("vertical velocity", [Component::VelD, Component::VelD], "EK3_VELD_M_NSE", "EKF2_GPS_V_NOISE"),
-    ("horizontal position", [Component::PosN, Component::PosE], "EK3_POSNE_M_NSE", "EKF2_GPS_P_NOISE"),
-    ("vertical position", [Component::PosD, Component::PosD], "EK3_ALT_M_NSE", "EKF2_GPS_P_NOISE"),
+    (
+        "horizontal velocity",
+        [Component::VelN, Component::VelE],
+        "EK3_VELNE_M_NSE",
+        "EKF2_GPS_V_NOISE",
+    ),
+    (
+        "vertical velocity",
+        [Component::VelD, Component::VelD],
+        "EK3_VELD_M_NSE",
+        "EKF2_GPS_V_NOISE",
+    ),
+    (
+        "horizontal position",
+        [Component::PosN, Component::PosE],
+        "EK3_POSNE_M_NSE",
+        "EKF2_GPS_P_NOISE",
+    ),
+    (
+        "vertical position",
+        [Component::PosD, Component::PosD],
+        "EK3_ALT_M_NSE",
+        "EKF2_GPS_P_NOISE",
+    ),
 ];
 
 /// The balance rows for the groups that had innovations.
@@ -158,7 +178,10 @@ mod tests {
         let rows = balance(&sums, &params);
         assert_eq!(rows.len(), 1);
         let row = &rows[0];
-        assert!((row.measured_std.unwrap() / 0.1 - 1.0).abs() < 4.0 * 0.013 / 2.0 + 0.01, "{row:?}");
+        assert!(
+            (row.measured_std.unwrap() / 0.1 - 1.0).abs() < 4.0 * 0.013 / 2.0 + 0.01,
+            "{row:?}"
+        );
         assert!((row.assumed_std - 0.01).abs() < 1e-12);
         assert!(row.flagged && (row.ratio.unwrap() - 3.0).abs() < 0.15);
         assert!(row.warning().contains("EK3_VELNE_M_NSE"));

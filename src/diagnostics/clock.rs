@@ -18,6 +18,9 @@ use serde::Serialize;
 pub const MAX_RELATIVE_DRIFT: f64 = 0.005;
 /// Shortest feedback span the check is made on (s).
 pub const MIN_SPAN_S: f64 = 10.0;
+/// A feedback gap longer than this (s) ends a run: the data between were not delivered (or were
+/// excluded), so neither clock's span may include it.
+pub const MAX_MARK_GAP_S: f64 = 1.0;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Mark {
@@ -74,6 +77,12 @@ impl ClockCheck {
         if self.last.is_some_and(|m| time_us < m.feedback_us) {
             self.close_run();
             return;
+        }
+        if self
+            .last
+            .is_some_and(|m| (time_us - m.feedback_us) as f64 * 1e-6 > MAX_MARK_GAP_S)
+        {
+            self.close_run();
         }
         let mark = Mark {
             feedback_us: time_us,
@@ -160,8 +169,31 @@ mod tests {
         assert!((same.imu_rate_own_clock_hz - 100.0).abs() < 1e-9);
         let fast = run(1.01);
         // Feedback clock 1 % fast: 1/1.01 − 1 = −0.99 %.
-        assert!(!fast.pass && (fast.relative_drift - (1.0 / 1.01 - 1.0)).abs() < 1e-9, "{fast:?}");
+        assert!(
+            !fast.pass && (fast.relative_drift - (1.0 / 1.01 - 1.0)).abs() < 1e-9,
+            "{fast:?}"
+        );
         assert!(ClockCheck::reason(&fast).contains("-0.99 %"));
+    }
+
+    #[test]
+    fn a_gap_in_the_data_is_not_counted_on_either_clock() {
+        // 100 Hz for 20 s, 30 s excluded (nothing delivered), 100 Hz for 20 s.
+        let mut c = ClockCheck::default();
+        for (start, n) in [(0u64, 2000u64), (50_000_000, 2000)] {
+            for i in 0..n {
+                let t = start + i * 10_000;
+                c.imu(t);
+                if i % 10 == 0 {
+                    c.feedback(t);
+                }
+            }
+        }
+        let r = c.result().unwrap();
+        assert!(
+            (r.imu_rate_own_clock_hz - 100.0).abs() < 1e-9 && (r.feedback_span_s - 39.8).abs() < 1e-9,
+            "{r:?}"
+        );
     }
 
     #[test]

@@ -129,7 +129,11 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
             .filters
             .iter()
             .filter(|f| f.nis.iter().any(|n| n.samples() > 0))
-            .min_by(|a, b| (a.start_epoch as f64 - target).abs().total_cmp(&(b.start_epoch as f64 - target).abs()))?;
+            .min_by(|a, b| {
+                (a.start_epoch as f64 - target)
+                    .abs()
+                    .total_cmp(&(b.start_epoch as f64 - target).abs())
+            })?;
         Some(HeldOutResult {
             split_epoch: f.start_epoch,
             held_out_epochs: self.epochs - f.start_epoch,
@@ -187,7 +191,10 @@ mod tests {
     fn record(s_true: f64, epochs: usize, seed: u64) -> Vec<(Interval<3, 1>, Observation<3>)> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let dt = 0.1;
-        let bias = [BiasModel { tau_s: 1e6, sigma_ss_mps2: 1e-9 }];
+        let bias = [BiasModel {
+            tau_s: 1e6,
+            sigma_ss_mps2: 1e-9,
+        }];
         let (pos_std, vel_std) = (0.05, 0.03);
         let (mut p, mut v) = (0.0, 0.0);
         (0..epochs)

@@ -89,7 +89,7 @@ impl ImuSamplingCheck {
     /// The sentence a refusal gives.
     pub fn reason(&self) -> String {
         let origin = match &self.cutoff_origin {
-            CutoffOrigin::VehicleParam(name) => format!("{name}"),
+            CutoffOrigin::VehicleParam(name) => name.to_string(),
             CutoffOrigin::Configured => "configured".to_string(),
         };
         format!(
@@ -139,7 +139,14 @@ mod tests {
         assert!(rows.len() >= 20);
         for r in rows {
             let got = delta_v_variance_factor(r.rate_hz, r.cutoff_hz, r.order);
-            assert!((got - r.factor).abs() < 1e-12, "{} Hz / {} Hz n {}: {got} vs {}", r.rate_hz, r.cutoff_hz, r.order, r.factor);
+            assert!(
+                (got - r.factor).abs() < 1e-12,
+                "{} Hz / {} Hz n {}: {got} vs {}",
+                r.rate_hz,
+                r.cutoff_hz,
+                r.order,
+                r.factor
+            );
         }
     }
 
@@ -155,7 +162,10 @@ mod tests {
         let k = (std::f64::consts::PI * fc / fs).tan();
         let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
         let (b0, b1, b2) = (k * k * norm, 2.0 * k * k * norm, k * k * norm);
-        let (a1, a2) = (2.0 * (k * k - 1.0) * norm, (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm);
+        let (a1, a2) = (
+            2.0 * (k * k - 1.0) * norm,
+            (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm,
+        );
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let (mut x1, mut x2, mut y1, mut y2) = (0.0, 0.0, 0.0, 0.0);
         let window = 2000usize;
@@ -180,7 +190,10 @@ mod tests {
         }
         let ratio = var_held / var_full;
         let factor = delta_v_variance_factor(fs / decim as f64, fc, 2);
-        assert!((ratio / factor - 1.0).abs() < 4.0 * 0.032, "measured {ratio}, factor {factor}");
+        assert!(
+            (ratio / factor - 1.0).abs() < 4.0 * 0.032,
+            "measured {ratio}, factor {factor}"
+        );
     }
 
     #[test]
@@ -188,7 +201,10 @@ mod tests {
         let c = ImuSamplingCheck::new(25.0, 20.0, 2, CutoffOrigin::VehicleParam("INS_ACCEL_FILTER".into()));
         assert!(!c.pass);
         let why = c.reason();
-        assert!(why.contains("25.0 Hz") && why.contains("20 Hz") && why.contains("INS_ACCEL_FILTER"), "{why}");
+        assert!(
+            why.contains("25.0 Hz") && why.contains("20 Hz") && why.contains("INS_ACCEL_FILTER"),
+            "{why}"
+        );
         assert!(ImuSamplingCheck::new(100.0, 20.0, 2, CutoffOrigin::Configured).pass);
         let min = c.min_rate_hz();
         assert!((delta_v_variance_factor(min, 20.0, 2) - MAX_VARIANCE_FACTOR).abs() < 1e-9 && min > 40.0 && min < 45.0);

@@ -28,8 +28,8 @@ pub mod balance;
 pub mod clock;
 pub mod held_out;
 pub mod imu_sampling;
-pub mod noise_floor;
 pub mod nis;
+pub mod noise_floor;
 pub mod selection;
 pub mod stats;
 pub mod verdict;
@@ -309,7 +309,11 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
 
         let (cutoff_hz, origin) = ACCEL_FILTER_PARAMS
             .iter()
-            .find_map(|name| params.get(*name).map(|v| (*v, CutoffOrigin::VehicleParam(name.to_string()))))
+            .find_map(|name| {
+                params
+                    .get(*name)
+                    .map(|v| (*v, CutoffOrigin::VehicleParam(name.to_string())))
+            })
             .unwrap_or((self.config.accel_filter_hz, CutoffOrigin::Configured));
         // ArduPilot: INS_ACCEL_FILTER = 0 disables the filter.
         let cutoff_hz = if cutoff_hz > 0.0 { cutoff_hz } else { f64::INFINITY };

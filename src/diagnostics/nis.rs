@@ -110,8 +110,16 @@ mod tests {
         acc.push(1.0, 1.0);
         let r = acc.result(0.0, 0.05).unwrap();
         // χ²(1) quantiles at 0.025 and 0.975 are (Φ⁻¹(0.5125))² and (Φ⁻¹(0.9875))².
-        assert!((r.upper - 2.241_402_727_604_947_f64.powi(2)).abs() < 1e-6, "{}", r.upper);
-        assert!((r.lower - 0.031_337_982_021_426_f64.powi(2)).abs() < 1e-8, "{}", r.lower);
+        assert!(
+            (r.upper - 2.241_402_727_604_947_f64.powi(2)).abs() < 1e-6,
+            "{}",
+            r.upper
+        );
+        assert!(
+            (r.lower - 0.031_337_982_021_426_f64.powi(2)).abs() < 1e-8,
+            "{}",
+            r.lower
+        );
         let mut two = NisAccumulator::default();
         two.push(1.0, 1.0);
         two.push(1.0, 1.0);

@@ -182,7 +182,12 @@ impl NoiseFloor {
         for axis in 0..3 {
             let x = &self.samples[axis];
             let mean = x.iter().sum::<f64>() / n as f64;
-            let slope = x.iter().enumerate().map(|(i, v)| (i as f64 - i_mean) * (v - mean)).sum::<f64>() / i_var;
+            let slope = x
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (i as f64 - i_mean) * (v - mean))
+                .sum::<f64>()
+                / i_var;
             for (i, slot) in input.iter_mut().enumerate() {
                 *slot = (x[i] - mean - slope * (i as f64 - i_mean)) * self.window[i];
             }
@@ -276,8 +281,8 @@ mod tests {
         let r = floor.result(f64::INFINITY, 2).unwrap();
         assert!((r.rate_hz - rate).abs() < 1e-6 && r.segment_samples == 256 && r.broken_segments == 0);
         assert!((r.band_hz[0] - 12.5).abs() < 1e-9 && (r.band_hz[1] - 45.0).abs() < 1e-9);
-        for a in 0..3 {
-            assert!((r.s_v_floor_m2s3[a] / s_v[a] - 1.0).abs() < 0.05, "axis {a}: {:?}", r.s_v_floor_m2s3);
+        for (a, (got, want)) in r.s_v_floor_m2s3.iter().zip(s_v).enumerate() {
+            assert!((got / want - 1.0).abs() < 0.05, "axis {a}: {:?}", r.s_v_floor_m2s3);
         }
     }
 
@@ -290,7 +295,10 @@ mod tests {
         let k = (std::f64::consts::PI * fc / fs).tan();
         let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
         let (b0, b1, b2) = (k * k * norm, 2.0 * k * k * norm, k * k * norm);
-        let (a1, a2) = (2.0 * (k * k - 1.0) * norm, (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm);
+        let (a1, a2) = (
+            2.0 * (k * k - 1.0) * norm,
+            (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm,
+        );
         let mut rng = rand::rngs::StdRng::seed_from_u64(6);
         let mut state = [[0.0_f64; 4]; 3];
         let mut floor = NoiseFloor::new();
@@ -309,7 +317,12 @@ mod tests {
         }
         let r = floor.result(fc, 2).unwrap();
         for a in 0..3 {
-            assert!((r.s_v_floor_m2s3[a] / s_v - 1.0).abs() < 0.06, "axis {a}: {:?} band {:?}", r.s_v_floor_m2s3, r.band_hz);
+            assert!(
+                (r.s_v_floor_m2s3[a] / s_v - 1.0).abs() < 0.06,
+                "axis {a}: {:?} band {:?}",
+                r.s_v_floor_m2s3,
+                r.band_hz
+            );
         }
     }
 

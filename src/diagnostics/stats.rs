@@ -76,7 +76,11 @@ mod tests {
         for &(x, m) in &[(3.0, 1), (18.307, 5), (25.0, 5), (40.0, 5), (2.0, 10), (60.0, 15)] {
             let exact = sf_even(x, m);
             let got = chi2_sf(x, 2.0 * m as f64);
-            assert!((got - exact).abs() <= 1e-10 * exact.max(1e-300) + 1e-14, "x {x} dof {}: {got} vs {exact}", 2 * m);
+            assert!(
+                (got - exact).abs() <= 1e-10 * exact.max(1e-300) + 1e-14,
+                "x {x} dof {}: {got} vs {exact}",
+                2 * m
+            );
         }
         assert_eq!(chi2_sf(0.0, 3.0), 1.0);
         assert_eq!(chi2_sf(-1.0, 3.0), 1.0);

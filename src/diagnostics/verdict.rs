@@ -77,7 +77,10 @@ pub fn axis_reports(
             let finite = e.s_v_m2s3.is_finite() && e.s_v_m2s3 > 0.0 && e.std_m2s3.is_finite();
             if never_moved || !finite {
                 let note = if never_moved {
-                    format!("the estimator never left its initial value {:.3e} m²/s³", initial_s_v_m2s3[a])
+                    format!(
+                        "the estimator never left its initial value {:.3e} m²/s³",
+                        initial_s_v_m2s3[a]
+                    )
                 } else {
                     "the estimator has no finite standard error on this axis".to_string()
                 };
@@ -172,7 +175,10 @@ pub fn judge(
                     r.mean,
                     r.lower,
                     r.upper,
-                    &format!(" on the held-out last {} epochs with S_v frozen at epoch {}", h.held_out_epochs, h.split_epoch),
+                    &format!(
+                        " on the held-out last {} epochs with S_v frozen at epoch {}",
+                        h.held_out_epochs, h.split_epoch
+                    ),
                     "held-out innovations",
                 ));
             }
@@ -199,7 +205,12 @@ pub fn judge(
     if let Some(c) = d.clock.as_ref().filter(|c| !c.pass) {
         reasons.push(ClockCheck::reason(c));
     }
-    let warnings = d.ekf_balance.iter().filter(|b| b.flagged).map(|b| b.warning()).collect();
+    let warnings = d
+        .ekf_balance
+        .iter()
+        .filter(|b| b.flagged)
+        .map(|b| b.warning())
+        .collect();
     Verdict {
         ok: reasons.is_empty(),
         reasons,
@@ -292,7 +303,10 @@ impl std::fmt::Display for Verdict {
             )?;
         }
         for b in &d.ekf_balance {
-            let ekf = b.ekf_param.as_ref().map_or("-".to_string(), |(n, v)| format!("{n} {v:.3}"));
+            let ekf = b
+                .ekf_param
+                .as_ref()
+                .map_or("-".to_string(), |(n, v)| format!("{n} {v:.3}"));
             let measured = b.measured_std.map_or("-".to_string(), |m| format!("{m:.3}"));
             writeln!(
                 f,
@@ -303,12 +317,20 @@ impl std::fmt::Display for Verdict {
             )?;
         }
         if let Some(sel) = &d.selection {
-            let excluded: Vec<String> = sel.excluded_feedback.iter().map(|(k, v)| format!("{k:?} {v}")).collect();
+            let excluded: Vec<String> = sel
+                .excluded_feedback
+                .iter()
+                .map(|(k, v)| format!("{k:?} {v}"))
+                .collect();
             writeln!(
                 f,
                 "  data: {} feedback samples kept; excluded: {}",
                 sel.kept_feedback,
-                if excluded.is_empty() { "none".to_string() } else { excluded.join(", ") }
+                if excluded.is_empty() {
+                    "none".to_string()
+                } else {
+                    excluded.join(", ")
+                }
             )?;
         }
         writeln!(f, "verdict: {}", if self.ok { "ok" } else { "refused" })?;
@@ -374,7 +396,9 @@ mod tests {
         let e = [est(1e-3, 1e-4), est(5e-3, 1e-4), est(2e-3, f64::INFINITY)];
         let axes = axis_reports(Some(&e), &[1.5e-3, 5e-3, 1.5e-3], &cfg);
         assert!(axes[0].estimated && axes[0].s_v_interval.is_none());
-        assert!(!axes[1].estimated && axes[1].s_v_m2s3.is_none() && axes[1].note.as_ref().unwrap().contains("never left"));
+        assert!(
+            !axes[1].estimated && axes[1].s_v_m2s3.is_none() && axes[1].note.as_ref().unwrap().contains("never left")
+        );
         assert!(!axes[2].estimated && axes[2].note.as_ref().unwrap().contains("finite"));
     }
 
@@ -387,7 +411,11 @@ mod tests {
         assert!((lo - 1e-3 * (-0.5f64).exp()).abs() < 1e-15 && (hi - 1e-3 * 0.5f64.exp()).abs() < 1e-15);
         let v = judge(Some(&e), &[1.0; 3], None, empty_diagnostics(1000), &cfg);
         assert!(!v.ok);
-        assert!(v.reasons.iter().any(|r| r.contains("x axis is too uncertain")), "{:?}", v.reasons);
+        assert!(
+            v.reasons.iter().any(|r| r.contains("x axis is too uncertain")),
+            "{:?}",
+            v.reasons
+        );
     }
 
     #[test]

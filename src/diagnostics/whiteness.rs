@@ -133,8 +133,7 @@ mod tests {
     #[test]
     fn matches_the_numpy_oracle() {
         // tests/fixtures/diagnostics/ljung_box.py wrote this: an AR(1) series, its r_k, Q(h), p.
-        let o: Oracle =
-            serde_json::from_str(include_str!("../../tests/fixtures/diagnostics/ljung_box.json")).unwrap();
+        let o: Oracle = serde_json::from_str(include_str!("../../tests/fixtures/diagnostics/ljung_box.json")).unwrap();
         let mut acc = Autocorrelation::default();
         for z in &o.z {
             acc.push(*z);

@@ -473,7 +473,9 @@ impl Pipeline {
                     } else {
                         let estimator = &self.estimator;
                         self.monitor
-                            .epoch(ep.interval.as_ref(), &ep.obs, estimator.innovations(), || estimator.s_v());
+                            .epoch(ep.interval.as_ref(), &ep.obs, estimator.innovations(), || {
+                                estimator.s_v()
+                            });
                     }
                 }
                 Action::Restart { reason, time_us } => {
