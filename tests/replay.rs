@@ -247,9 +247,10 @@ fn heading_changes_and_tilt_still_recover_per_axis_truth() {
 fn a_short_real_log_warns_that_the_estimate_is_not_fit_for_tuning() {
     // Ten seconds of a real ArduPilot log (tests/fixtures/tlog/): the estimate exists but its
     // standard error is far too wide to write to an EKF, and the summary must say so.
+    // The log is of a disarmed vehicle: only in-air data count unless --include-ground.
     let s = replay_json(
         &root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"),
-        &method_args(),
+        &["--method", "ml", "--include-ground"],
     );
     let warnings: Vec<&str> = s["warnings"]
         .as_array()
@@ -408,6 +409,7 @@ fn warnings_are_said_once_in_the_summary_and_the_diagnostic_log_stays_quiet() {
     let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
         .arg("replay")
         .arg(root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"))
+        .arg("--include-ground") // a disarmed vehicle's log
         .env_remove("RUST_LOG")
         .output()
         .expect("vrwcal runs");

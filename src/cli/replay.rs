@@ -42,6 +42,10 @@ pub struct Args {
     /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
     #[arg(long, value_name = "DEG", default_value_t = 60.0)]
     pub max_tilt_deg: f64,
+    /// Use data on the ground and while disarmed too (a bench log); by default only in-air data
+    /// count.
+    #[arg(long)]
+    pub include_ground: bool,
 }
 
 /// A positive, finite standard deviation, or an error naming the flag.
@@ -76,6 +80,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         from_s: args.from,
         to_s: args.to,
         max_tilt_deg: args.max_tilt_deg,
+        in_air_only: !args.include_ground,
         ..SelectionConfig::default()
     };
     let config = args

@@ -40,6 +40,9 @@ pub struct SelectionConfig {
     pub moving_speed_mps: f64,
     /// Climb above the armed altitude that says an armed vehicle is flying (m).
     pub moving_climb_m: f64,
+    /// Count only in-air data (false: ground and disarmed data count too, for bench logs; the
+    /// verdict still judges what they give).
+    pub in_air_only: bool,
 }
 
 impl Default for SelectionConfig {
@@ -51,6 +54,7 @@ impl Default for SelectionConfig {
             tilt_hold_s: 2.0,
             moving_speed_mps: 0.5,
             moving_climb_m: 1.0,
+            in_air_only: true,
         }
     }
 }
@@ -236,11 +240,11 @@ impl DataSelector {
         if self.config.from_s.is_some_and(|f| t_s < f) || self.config.to_s.is_some_and(|t| t_s > t) {
             return Some(Exclusion::OutsideWindow);
         }
-        match self.landed {
+        match self.landed.filter(|_| self.config.in_air_only) {
             Some(LandedState::OnGround) => return Some(Exclusion::OnGround),
             Some(LandedState::Takeoff | LandedState::Landing) => return Some(Exclusion::TakeoffOrLanding),
             Some(LandedState::InAir) => {}
-            None => match self.armed {
+            None => match self.armed.filter(|_| self.config.in_air_only) {
                 Some(false) => return Some(Exclusion::Disarmed),
                 Some(true) if !self.airborne => return Some(Exclusion::NotYetMoving),
                 _ => {}
@@ -347,6 +351,16 @@ mod tests {
         assert!((r.max_tilt_seen_deg - 75.0).abs() < 1e-9);
         assert_eq!(r.excluded_events[&Exclusion::AttitudeLimit], 3);
         assert_eq!(r.flight_state, FlightStateSource::Unknown);
+    }
+
+    #[test]
+    fn ground_data_count_when_asked() {
+        let mut s = DataSelector::new(SelectionConfig {
+            in_air_only: false,
+            ..Default::default()
+        });
+        s.admit(&state(Some(false), Some(LandedState::OnGround)));
+        assert!(s.admit(&fb(0, 0.0, 0.0)));
     }
 
     #[test]
