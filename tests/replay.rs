@@ -247,10 +247,11 @@ fn heading_changes_and_tilt_still_recover_per_axis_truth() {
 fn a_short_real_log_warns_that_the_estimate_is_not_fit_for_tuning() {
     // Ten seconds of a real ArduPilot log (tests/fixtures/tlog/): the estimate exists but its
     // standard error is far too wide to write to an EKF, and the summary must say so.
-    // The log is of a disarmed vehicle: only in-air data count unless --include-ground.
+    // The log is of a disarmed vehicle lying on its side (tilt 90°): only in-air data within the
+    // tilt limit count unless --all-data.
     let s = replay_json(
         &root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"),
-        &["--method", "ml", "--include-ground"],
+        &["--method", "ml", "--all-data"],
     );
     let warnings: Vec<&str> = s["warnings"]
         .as_array()
@@ -409,7 +410,7 @@ fn warnings_are_said_once_in_the_summary_and_the_diagnostic_log_stays_quiet() {
     let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
         .arg("replay")
         .arg(root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"))
-        .arg("--include-ground") // a disarmed vehicle's log
+        .arg("--all-data") // a disarmed vehicle on its side
         .env_remove("RUST_LOG")
         .output()
         .expect("vrwcal runs");

@@ -42,10 +42,10 @@ pub struct Args {
     /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
     #[arg(long, value_name = "DEG", default_value_t = 60.0)]
     pub max_tilt_deg: f64,
-    /// Use data on the ground and while disarmed too (a bench log); by default only in-air data
-    /// count.
+    /// Use every sample, on the ground, disarmed and at any tilt too (a bench log); by default
+    /// only in-air data within --max-tilt-deg count. --from/--to still apply.
     #[arg(long)]
-    pub include_ground: bool,
+    pub all_data: bool,
 }
 
 /// A positive, finite standard deviation, or an error naming the flag.
@@ -79,8 +79,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let selection = SelectionConfig {
         from_s: args.from,
         to_s: args.to,
-        max_tilt_deg: args.max_tilt_deg,
-        in_air_only: !args.include_ground,
+        max_tilt_deg: if args.all_data { 180.0 } else { args.max_tilt_deg },
+        in_air_only: !args.all_data,
         ..SelectionConfig::default()
     };
     let config = args
