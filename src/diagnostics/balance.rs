@@ -5,7 +5,7 @@
 //! measurement noise, not on either alone: writing a measured S_v into an EKF whose GPS noise
 //! settings are several times the real noise changes the balance it was tuned for. The measured
 //! noise is the innovation-based estimate (Mehra, "On the identification of variances and
-//! adaptive Kalman filtering", IEEE Trans. Automatic Control 15(2), 1970): E[e²] = h P⁻ hᵀ + r,
+//! adaptive Kalman filtering", IEEE Trans. Automatic Control 15(2), 1970): `E(e²) = h P⁻ hᵀ + r`,
 //! so
 //!
 //! ```text
