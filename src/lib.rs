@@ -17,6 +17,8 @@
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
+//! - [`diagnostics`]: tests of every fit (NIS, whiteness, held-out, noise floor, clocks, IMU
+//!   sampling, data selection) and the verdict that gates a recommendation.
 //! - [`link`]: the live MAVLink link, sans-IO: session, parameter read/write, streams, write guard, state file;
 //!   and its I/O edge: connection, tokio driver, a fake vehicle.
 //! - [`params`]: S_v to the autopilot's EKF accelerometer-noise parameter (ArduPilot EKF3, PX4 EKF2).
@@ -33,6 +35,7 @@ pub mod cli;
 pub mod config;
 pub mod crlb;
 pub mod csvio;
+pub mod diagnostics;
 pub mod estimators;
 pub mod ingest;
 pub mod kalman;

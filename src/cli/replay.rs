@@ -4,6 +4,7 @@
 
 use std::path::PathBuf;
 
+use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::PipelineConfig;
@@ -45,6 +46,19 @@ pub struct Args {
     /// Print JSON on stdout instead of a table: one object, or an array for several files.
     #[arg(long)]
     pub json: bool,
+    /// Use data from this many seconds after the log's first message (vehicle time).
+    #[arg(long, value_name = "S")]
+    pub from: Option<f64>,
+    /// Use data up to this many seconds after the log's first message (vehicle time).
+    #[arg(long, value_name = "S")]
+    pub to: Option<f64>,
+    /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
+    #[arg(long, value_name = "DEG", default_value_t = 60.0)]
+    pub max_tilt_deg: f64,
+    /// Use every sample, on the ground, disarmed and at any tilt too (a bench log); by default
+    /// only in-air data within --max-tilt-deg count. --from/--to still apply.
+    #[arg(long)]
+    pub all_data: bool,
 }
 
 /// A positive, finite standard deviation, or an error naming the flag.
@@ -67,6 +81,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pos_std_m: args.pos_std,
         vel_std_mps: args.vel_std,
     };
+    if let (Some(from), Some(to)) = (args.from, args.to)
+        && from.partial_cmp(&to) != Some(std::cmp::Ordering::Less)
+    {
+        anyhow::bail!("--from {from} must be before --to {to}");
+    }
+    if !(args.max_tilt_deg > 0.0 && args.max_tilt_deg <= 180.0) {
+        anyhow::bail!("--max-tilt-deg is {}; it must be in (0, 180]", args.max_tilt_deg);
+    }
+    let selection = SelectionConfig {
+        from_s: args.from,
+        to_s: args.to,
+        max_tilt_deg: if args.all_data { 180.0 } else { args.max_tilt_deg },
+        in_air_only: !args.all_data,
+        ..SelectionConfig::default()
+    };
     let config = args
         .config
         .as_deref()
@@ -83,6 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             noise,
             imu_instance: args.imu,
             force_at_rest: args.at_rest,
+            selection,
         };
         return super::logs::run(&args.files, &options, args.json, args.csv);
     }
@@ -92,7 +122,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_length(total);
         bar.set_position(done);
     };
-    let summary = replay_tlog(&args.files[0], ReplayOptions { config, method, noise }, &progress)?;
+    let summary = replay_tlog(
+        &args.files[0],
+        ReplayOptions {
+            config,
+            method,
+            noise,
+            selection,
+        },
+        &progress,
+    )?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -85,8 +85,8 @@
 
 use nalgebra::{SMatrix, SVector};
 
-use super::{EstimateError, Method, Setup, SvEstimate, VrwEstimator};
-use crate::kalman::{FilterError, KalmanState};
+use super::{EstimateError, Method, RowInnovation, Setup, SvEstimate, VrwEstimator};
+use crate::kalman::{FilterError, Innovation, KalmanState};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
 
 /// Number of augmented states.
@@ -469,6 +469,9 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     forgetting: f64,
     rows_used: u64,
     last_log_likelihood: Option<f64>,
+    /// The last epoch's innovations (full model: R scaled, error states included), for the
+    /// diagnostics.
+    innovations: Vec<RowInnovation>,
     total_log_likelihood: f64,
     sparse: SparseF,
 }
@@ -558,6 +561,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             forgetting: options.forgetting_initial,
             rows_used: 0,
             last_log_likelihood: None,
+            innovations: Vec::new(),
             total_log_likelihood: 0.0,
             sparse,
         }
@@ -815,7 +819,13 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
     }
 
     /// One scalar row: its likelihood terms, then the filter and sensitivity updates.
-    fn update_row(&self, f: &mut Filter, row: &Row, index: usize, res: &Resolved) -> Result<Terms, FilterError> {
+    fn update_row(
+        &self,
+        f: &mut Filter,
+        row: &Row,
+        index: usize,
+        res: &Resolved,
+    ) -> Result<(Terms, Innovation, f64), FilterError> {
         let scale = row.scale_param(A.min(TILT_AXES));
         let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
         let r = row.r_reported * kappa;
@@ -860,7 +870,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 what: "likelihood sensitivity",
             });
         }
-        Ok(terms)
+        Ok((terms, Innovation { e, s }, r))
     }
 
     /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
@@ -909,6 +919,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
             self.filter = Some(self.first(obs)?);
             self.last_log_likelihood = None;
+            self.innovations.clear();
             self.refresh_base();
             return Ok(());
         };
@@ -917,13 +928,19 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         let res = self.resolved();
         self.predict(&mut next, iv, &res);
         let mut terms = Terms::zero();
+        let mut innovations = Vec::with_capacity(obs.rows.len());
         for (i, row) in self.rows(obs).iter().enumerate() {
-            let t = self.update_row(&mut next, row, i, &res)?;
+            let (t, innovation, r) = self.update_row(&mut next, row, i, &res)?;
+            innovations.push(RowInnovation {
+                r,
+                ..RowInnovation::of(&obs.rows[i], innovation)
+            });
             terms.log_likelihood += t.log_likelihood;
             terms.score += t.score;
             terms.information += t.information;
         }
         self.filter = Some(next);
+        self.innovations = innovations;
         self.accumulate(&terms.information);
         self.rows_used += obs.rows.len() as u64;
         self.last_log_likelihood = Some(terms.log_likelihood);
@@ -951,6 +968,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
                 std_m2s3: s * var[a].sqrt(),
             }
         })
+    }
+
+    fn innovations(&self) -> &[RowInnovation] {
+        &self.innovations
     }
 
     fn state(&self) -> &KalmanState<N> {

@@ -25,7 +25,7 @@
 use std::collections::BTreeMap;
 
 use mavlink::MavHeader;
-use mavlink::dialects::ardupilotmega::{MavMessage, MavParamType, PARAM_REQUEST_READ_DATA, PARAM_VALUE_DATA};
+use mavlink::dialects::ardupilotmega::{MavMessage, PARAM_REQUEST_READ_DATA};
 use serde::{Deserialize, Serialize};
 
 use crate::link::{param_id, param_name};
@@ -129,22 +129,7 @@ pub fn accel_cutoff_param(autopilot: Autopilot) -> &'static str {
     }
 }
 
-/// A PARAM_VALUE's value as a number: the float for REAL32 (and for every type on ArduPilot),
-/// the integer whose bytes the float field carries for PX4's integer types.
-pub fn decode_value(autopilot: Autopilot, v: &PARAM_VALUE_DATA) -> f64 {
-    let bits = v.param_value.to_bits();
-    match (autopilot, v.param_type) {
-        (Autopilot::Ardupilot, _) | (_, MavParamType::MAV_PARAM_TYPE_REAL32) => f64::from(v.param_value),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_UINT8) => f64::from(bits as u8),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_INT8) => f64::from(bits as u8 as i8),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_UINT16) => f64::from(bits as u16),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_INT16) => f64::from(bits as u16 as i16),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_UINT32) => f64::from(bits),
-        (Autopilot::Px4, MavParamType::MAV_PARAM_TYPE_INT32) => f64::from(bits as i32),
-        // 64-bit types do not fit in the float field; take the float as sent.
-        (Autopilot::Px4, _) => f64::from(v.param_value),
-    }
-}
+pub use crate::ingest::decode::param_value as decode_value;
 
 /// The EKF prediction interval (s) the vehicle's parameters give, if they are known:
 /// ArduPilot from SCHED_LOOP_RATE ([`ardupilot_prediction_dt_s`]), PX4 EKF2_PREDICT_US · 10⁻⁶.
@@ -315,6 +300,7 @@ impl ParamReader {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use mavlink::dialects::ardupilotmega::{MavParamType, PARAM_VALUE_DATA};
     use crate::link::test_support::{hdr, param_value};
 
     const S: u64 = 1_000_000;

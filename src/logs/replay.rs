@@ -33,6 +33,8 @@ pub struct FileOptions {
     pub imu_instance: u8,
     /// Take the whole recording as at rest (`--at-rest`, a bench recording).
     pub force_at_rest: bool,
+    /// Which data count (in-air only, time window, attitude limits).
+    pub selection: crate::diagnostics::selection::SelectionConfig,
 }
 
 /// An IMU instance of a log, for the summary.
@@ -162,6 +164,7 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
                 config: options.config.clone(),
                 method: options.method,
                 noise: options.noise,
+                selection: options.selection.clone(),
             },
             progress,
         )?;
@@ -194,7 +197,8 @@ fn replay_onboard(
     let config = options
         .config
         .clone()
-        .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise));
+        .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise))
+        .with_selection(options.selection.clone());
     let log_options = LogOptions {
         imu_instance: options.imu_instance,
         stop_after_us: None,
