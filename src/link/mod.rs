@@ -14,13 +14,24 @@
 //! - [`write_guard`]: the pure decision whether a recommended value may be written now, and why not.
 //! - [`param_write`]: one confirmed PARAM_SET (matched echo, 3 tries, refusals).
 //! - [`state_file`]: the original values saved before the first write (atomic JSON file) and
-//!   [`RevertSession`](state_file::RevertSession), which restores them.
+//!   [`RevertSession`], which restores them.
 //!
 //! - [`connection`]: opening a link (address forms, our ids, signing checked and counted).
 //! - [`driver`]: the tokio driver of `run` and `revert` (the only async code).
 //! - [`fake_vehicle`]: a simulated ArduCopter for tests and `vrwcal demo`.
 //!
 //! MAVLink types come from `mavlink::dialects::ardupilotmega` (it includes `common.xml`).
+//!
+//! # Driving a session
+//! One task owns `recv`; for every message: `pipeline.push_message(..)` and
+//! [`Session::on_message`]. Every ~100 ms (and when the estimate changes):
+//! [`Session::on_tick`] with `pipeline.summary().recommendation`. Then carry out the actions in
+//! order: `Send` with [`Session::own_header`] (one sender, never raced), `Event` to the log,
+//! `SaveOriginal` → [`state_file::save_atomic`] → [`Session::on_save_result`], `Ask` → the
+//! terminal → [`Session::on_user_answer`], `LinkQuiet` → `pipeline.flush()`, `Autopilot` → the
+//! embedded configuration. At the end: [`Session::on_shutdown`], keep feeding until
+//! [`Session::is_finished`] (at most the write's remaining tries, ~3 s) or call it again to
+//! abandon; then [`Session::report`].
 
 pub mod connection;
 pub mod driver;
@@ -33,7 +44,8 @@ pub mod streams;
 pub mod write_guard;
 
 pub use session::{
-    LinkPhase, LinkState, Session, SessionAction, SessionConfig, SessionEvent, SessionReport, WriteMode,
+    LinkConfigError, LinkPhase, LinkState, Session, SessionAction, SessionConfig, SessionEvent, SessionReport,
+    WriteMode,
 };
 pub use state_file::{RevertSession, SavedParams};
 pub use streams::StreamRates;

@@ -3,8 +3,8 @@
 //!
 //! The protocol as MAVProxy and QGroundControl run it (domain notes, "Parameter protocol in
 //! practice"):
-//! - PARAM_SET with `param_type` REAL32 always: PX4 refuses a float set with another type ("[pm]
-//!   param types mismatch"); ArduPilot ignores the field.
+//! - PARAM_SET with `param_type` REAL32 always: PX4 refuses a float set with another type
+//!   (`[pm] param types mismatch`); ArduPilot ignores the field.
 //! - The vehicle answers with PARAM_VALUE carrying the value now in force (ArduPilot with
 //!   `param_index` 65535), so the echo is matched by name and value, float32-rounded
 //!   ([`same_f32`]), and only from the target system and component.
@@ -13,7 +13,7 @@
 //! - Up to [`WriteConfig::tries`] PARAM_SETs, [`WriteConfig::retry_interval_us`] apart; after the
 //!   last one has waited its interval, silence or a non-matching echo ends the write.
 //! - PARAM_ERROR (common.xml) or a STATUSTEXT refusal at warning severity or worse that names the
-//!   parameter or comes from PX4's parameter manager ("[pm] ...") ends it at once, without retry.
+//!   parameter or comes from PX4's parameter manager (`[pm] ...`) ends it at once, without retry.
 //!
 //! Whatever the outcome, the session does not write that parameter again in this run.
 
@@ -199,7 +199,7 @@ impl ParamWrite {
         self.last_echo
     }
 
-    fn from_target(&self, header: &MavHeader) -> bool {
+    fn is_from_target(&self, header: &MavHeader) -> bool {
         header.system_id == u32::from(self.target_system)
             && (self.target_component == 0 || header.component_id == self.target_component)
     }
@@ -214,7 +214,7 @@ impl ParamWrite {
 
     /// A received message; `Some` when it ends the write.
     pub fn on_message(&mut self, header: &MavHeader, msg: &MavMessage) -> Option<WriteOutcome> {
-        if !self.from_target(header) {
+        if !self.is_from_target(header) {
             return None;
         }
         match msg {
@@ -237,8 +237,8 @@ impl ParamWrite {
                 let bytes: &[u8; 50] = &s.text;
                 let len = bytes.iter().position(|&b| b == 0).unwrap_or(50);
                 let text = String::from_utf8_lossy(&bytes[..len]).into_owned();
-                (text.contains("[pm]") || text.contains(&self.name))
-                    .then(|| WriteOutcome::Failed(WriteFailure::StatusText { text }))
+                let refusal = text.contains("[pm]") || text.contains(&self.name);
+                refusal.then_some(WriteOutcome::Failed(WriteFailure::StatusText { text }))
             }
             _ => None,
         }

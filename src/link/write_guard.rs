@@ -18,20 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::param_write::WriteFailure;
 
-/// The value the pipeline would write (`crate::report::Recommendation`).
-///
-/// Defined here until `crate::report` lands on main; then this becomes a re-export of it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Recommendation {
-    /// Parameter name (EK3_ACC_P_NSE or EKF2_ACC_NOISE).
-    pub name: String,
-    /// The value √(S_v / dt) (m/s²), inside the autopilot's range without clamping.
-    pub value: f64,
-    /// The EKF prediction interval the value was computed for (s).
-    pub dt_s: f64,
-    /// The S_v it stands for (m²/s³).
-    pub s_v_m2s3: f64,
-}
+/// The value the pipeline would write (the summary's `recommendation`).
+pub use crate::report::Recommendation;
 
 /// Thresholds of the write guard.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -274,8 +262,8 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 /// transient, so the reason shown is the one to fix first.
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
-    let name = rec.name.clone();
-    if !input.allow_list.iter().any(|n| *n == rec.name) {
+    let name = rec.name.to_string();
+    if !input.allow_list.iter().any(|n| n == rec.name) {
         return Err(WaitReason::NotAllowed { name });
     }
     if let Some(why) = input.blocked {
@@ -288,7 +276,8 @@ pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, 
         return Err(WaitReason::CurrentUnusable { name, value: old });
     }
     if let Some(vehicle_dt_s) = input.vehicle_dt_s
-        && !((rec.dt_s - vehicle_dt_s).abs() <= config.max_dt_mismatch * vehicle_dt_s)
+        && let mismatch_s = (rec.dt_s - vehicle_dt_s).abs()
+        && (mismatch_s.is_nan() || mismatch_s > config.max_dt_mismatch * vehicle_dt_s)
     {
         return Err(WaitReason::DtMismatch {
             recommendation_dt_s: rec.dt_s,
@@ -296,7 +285,7 @@ pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, 
         });
     }
     let rel_change = (rec.value - old).abs() / old;
-    if !(rel_change > config.min_rel_change) {
+    if rel_change.is_nan() || rel_change <= config.min_rel_change {
         return Err(WaitReason::ChangeTooSmall {
             rel_change,
             min_rel_change: config.min_rel_change,
@@ -329,7 +318,7 @@ mod tests {
 
     fn rec(value: f64) -> Recommendation {
         Recommendation {
-            name: "EK3_ACC_P_NSE".into(),
+            name: "EK3_ACC_P_NSE",
             value,
             dt_s: 0.0125,
             s_v_m2s3: value * value * 0.0125,
@@ -378,7 +367,7 @@ mod tests {
     #[test]
     fn parameter_off_the_allow_list_is_never_written() {
         let r = Recommendation {
-            name: "EK3_GYRO_P_NSE".into(),
+            name: "EK3_GYRO_P_NSE",
             ..rec(0.5)
         };
         let a = allow();
