@@ -1,0 +1,510 @@
+//! End to end (issue 9, item 4): `vrwcal run`, `revert` and `replay`, the release binary, against
+//! the simulated vehicles of `sitl/` (Python + pymavlink, an outside oracle with known truth),
+//! MAVProxy (a real ground station) in the loop, and MAVSDK's own parameter server as the vehicle.
+//!
+//! Each scenario starts its vehicle on a free loopback UDP port (`--listen udp:127.0.0.1:0`; the
+//! vehicle prints the port), lets it end by its own `--duration` (simulated seconds at
+//! `--speed 20`), then ends `vrwcal run` with Ctrl-C (SIGINT, a clean end with the summary). Every
+//! child is held by a guard that kills it on drop, and every wait is bounded ([`SCENARIO_LIMIT`]),
+//! so a hang fails the test instead of stalling CI. Independent scenarios of one test run on
+//! threads side by side (the machine's cores are mostly idle while vehicles simulate in real
+//! time).
+//!
+//! Outcomes are read from the vehicle's truth record (`params_final`: what it holds at the end;
+//! `param_sets`: every PARAM_SET that reached it, with simulated time and outcome), from `vrwcal`'s
+//! JSON summary and from its `--log` JSONL (the estimate and its σ when a write was attempted).
+//!
+//! Needs `bash sitl/install.sh` (pymavlink, numpy, MAVProxy, MAVSDK); fails, never skips, without.
+
+mod sitl_support;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use sitl_support::{
+    Finished, Proc, Vehicle, Vrwcal, assert_param_within_sigma, estimate_at_write, events, free_udp_port, num,
+    param_sets, read_log, strings, vrwcal,
+};
+
+/// Wall-clock bound on one scenario, vehicle start to truth record.
+const SCENARIO_LIMIT: Duration = Duration::from_secs(90);
+/// The simulated vehicles run this many times real time.
+const SPEED: &str = "20";
+/// Standard errors allowed between the written parameter and the truth. With a fixed seed the
+/// outcome is nearly deterministic; 3σ keeps a correct estimator's false-failure rate at 0.3 %.
+const K_SIGMA: f64 = 3.0;
+
+/// One live run: the vehicle started with `vehicle_args`, `vrwcal run` against it with
+/// `run_args`, both stopped; returns the truth, the summary and the event log.
+struct Outcome {
+    truth: Value,
+    summary: Value,
+    log: Vec<Value>,
+    finished: Finished,
+}
+
+/// Starts `script` (`mock_vehicle.py` …) with `vehicle_args`, then `vrwcal run --connect … --json
+/// --log … --state …` plus `run_args`; waits for the vehicle's own `--duration` to end, then
+/// Ctrl-C's `vrwcal`. Both within [`SCENARIO_LIMIT`].
+fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args: &[&str]) -> Outcome {
+    let started = Instant::now();
+    let mut vehicle = Vehicle::start(script, &strings(vehicle_args), dir, tag);
+    let log_path = dir.join(format!("{tag}.jsonl"));
+    let mut args = strings(&["run", "--connect", &vehicle.address(), "--json", "--connect-timeout", "30"]);
+    args.extend(strings(&["--log", log_path.to_str().unwrap()]));
+    args.extend(strings(&["--state", dir.join(format!("{tag}.state.json")).to_str().unwrap()]));
+    // A backstop only: the run is ended below, when the vehicle's simulated flight is over.
+    args.extend(strings(&["--duration", &SCENARIO_LIMIT.as_secs().to_string()]));
+    args.extend(strings(run_args));
+    let run = Vrwcal::start(&args, dir, &format!("{tag}.vrwcal"));
+    let left = SCENARIO_LIMIT.saturating_sub(started.elapsed());
+    assert!(
+        vehicle.wait_for_end(left),
+        "{tag}: the vehicle's flight did not end within {SCENARIO_LIMIT:?} (machine too loaded for --speed {SPEED}?)"
+    );
+    let finished = run.interrupt();
+    let truth = vehicle.finish();
+    assert_eq!(finished.code, Some(0), "{tag}: vrwcal run exit code; stderr:\n{}", finished.stderr);
+    Outcome {
+        summary: finished.json(),
+        log: read_log(&log_path),
+        truth,
+        finished,
+    }
+}
+
+/// Runs scenarios side by side on threads; a panic in one is re-raised with its name.
+fn in_parallel(scenarios: Vec<(&'static str, Box<dyn FnOnce() + Send>)>) {
+    let handles: Vec<_> = scenarios
+        .into_iter()
+        .map(|(name, f)| (name, std::thread::spawn(f)))
+        .collect();
+    let mut failed = Vec::new();
+    for (name, h) in handles {
+        if let Err(e) = h.join() {
+            let msg = e
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            failed.push(format!("{name}: {msg}"));
+        }
+    }
+    assert!(failed.is_empty(), "scenarios failed:\n{}", failed.join("\n\n"));
+}
+
+/// The truth's parameter name and value √(max S_v / dt).
+fn truth_param(truth: &Value) -> (String, f64) {
+    (
+        truth["param"]["name"].as_str().unwrap().to_string(),
+        num(&truth["param"]["value"], "param.value"),
+    )
+}
+
+/// The confirmed writes of the summary.
+fn confirmed_writes(summary: &Value) -> Vec<&Value> {
+    summary["writes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["confirmed"] == true)
+        .collect()
+}
+
+/// The vehicle holds the last confirmed write, only the accelerometer-noise parameter was ever
+/// set, and that value is √(S_v/dt) of the truth within [`K_SIGMA`] of the σ the run reported
+/// at the write.
+fn assert_written_value_matches_truth(tag: &str, o: &Outcome) {
+    let (name, truth) = truth_param(&o.truth);
+    let writes = confirmed_writes(&o.summary);
+    let last = writes
+        .last()
+        .unwrap_or_else(|| panic!("{tag}: no confirmed write; summary:\n{:#}", o.summary));
+    assert_eq!(last["name"], name.as_str(), "{tag}");
+    let written = num(&last["new"], "new");
+    let held = num(&o.truth["params_final"][&name], "params_final");
+    assert!(
+        (held - written).abs() <= 1e-6 * written,
+        "{tag}: vehicle holds {held}, confirmed {written}"
+    );
+    for set in param_sets(&o.truth) {
+        assert_eq!(set["name"], name.as_str(), "{tag}: only {name} may be written: {set}");
+    }
+    let at_write = estimate_at_write(&o.log, written);
+    let (_, rel) = at_write.max_axis();
+    assert_param_within_sigma(tag, held, truth, rel, K_SIGMA);
+}
+
+#[test]
+fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estimate() {
+    let dir = tempfile::tempdir().unwrap();
+    let d1 = dir.path().to_path_buf();
+    let d2 = dir.path().to_path_buf();
+    in_parallel(vec![
+        (
+            "ardupilot",
+            Box::new(move || {
+                let tlog = d1.join("ardupilot.tlog");
+                let o = live_run(
+                    &d1,
+                    "ardupilot",
+                    "mock_vehicle.py",
+                    &[
+                        "--autopilot", "ardupilot", "--speed", SPEED, "--duration", "1000", "--seed", "11",
+                        "--tlog", tlog.to_str().unwrap(),
+                    ],
+                    &["--write", "auto"],
+                );
+                assert_eq!(o.truth["param"]["dt_s"], 0.0125, "ArduPilot at SCHED_LOOP_RATE 400");
+                assert_written_value_matches_truth("ardupilot", &o);
+                assert_replay_matches_live(&d1, &tlog, &o);
+            }),
+        ),
+        (
+            "px4",
+            Box::new(move || {
+                let o = live_run(
+                    &d2,
+                    "px4",
+                    "mock_vehicle.py",
+                    &["--autopilot", "px4", "--speed", SPEED, "--duration", "1000", "--seed", "12"],
+                    &["--write", "auto"],
+                );
+                assert_eq!(o.truth["param"]["name"], "EKF2_ACC_NOISE");
+                assert_eq!(o.truth["param"]["dt_s"], 0.01, "EKF2_PREDICT_US 10000");
+                assert_written_value_matches_truth("px4", &o);
+                for set in param_sets(&o.truth) {
+                    assert_eq!(set["param_type"], 9, "PX4 needs MAV_PARAM_TYPE_REAL32: {set}");
+                }
+            }),
+        ),
+    ]);
+}
+
+/// `vrwcal replay` of the vehicle's own tlog (what it sent on the link, stamped in simulated
+/// time) gives the live run's estimate.
+///
+/// Both are driven by message time, through the same library pipeline, over the same frames: the
+/// vehicle ran to its end before the live run was stopped, so the live run saw every frame it
+/// sent. The one difference is the start: the live pipeline exists from the vehicle's first
+/// HEARTBEAT (it picks the embedded configuration of the autopilot it names), the replay from the
+/// first frame, so the replay can hold up to one HEARTBEAT period (1 s simulated) more data out of
+/// 1000 s, a 0.1 % change in the sample. An estimate's dependence on one extra ‰ of the data is
+/// of order 10⁻³ of its σ·√N spread per sample, far below the tolerance used here: a tenth of the
+/// reported standard error per axis (anything systematic, such as the live path reading a clock
+/// the replay does not have, moves the estimate by much more).
+fn assert_replay_matches_live(dir: &Path, tlog: &Path, live: &Outcome) {
+    let f = vrwcal(
+        &strings(&["replay", tlog.to_str().unwrap(), "--json"]),
+        dir,
+        "ardupilot.replay",
+        Duration::from_secs(60),
+    );
+    assert_eq!(f.code, Some(0), "replay: {}", f.stderr);
+    let replay = f.json();
+    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
+        let s_live = num(&live.summary["s_v"][i], "live s_v");
+        let sd_live = num(&live.summary["s_v_std"][i], "live s_v_std");
+        let s_replay = num(&replay["s_v"][axis], "replay s_v");
+        assert!(
+            (s_live - s_replay).abs() <= 0.1 * sd_live,
+            "axis {axis}: live {s_live:.4e} vs replay {s_replay:.4e}, more than σ/10 = {:.2e} apart",
+            0.1 * sd_live
+        );
+    }
+    assert_eq!(
+        replay["dt_source"], live.summary["estimate"]["dt_source"],
+        "both take dt from the vehicle's SCHED_LOOP_RATE"
+    );
+}
+
+#[test]
+fn an_armed_vehicle_is_never_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let (d1, d2) = (dir.path().to_path_buf(), dir.path().to_path_buf());
+    in_parallel(vec![
+        (
+            "armed from the start",
+            Box::new(move || {
+                let o = live_run(
+                    &d1,
+                    "armed",
+                    "mock_vehicle.py",
+                    &["--speed", SPEED, "--duration", "600", "--seed", "21", "--armed"],
+                    &["--write", "auto"],
+                );
+                assert!(
+                    !o.summary["recommendation"].is_null(),
+                    "a value was ready to be written (else the test proves nothing): {:#}",
+                    o.summary
+                );
+                assert!(param_sets(&o.truth).is_empty(), "PARAM_SET to an armed vehicle: {:#}", o.truth["param_sets"]);
+                assert!(o.summary["writes"].as_array().unwrap().is_empty());
+                assert_eq!(o.truth["params_final"], o.truth["params_initial"]);
+            }),
+        ),
+        (
+            "armed during the run",
+            Box::new(move || {
+                let arm_at_s = 350.0;
+                let o = live_run(
+                    &d2,
+                    "arm_at",
+                    "mock_vehicle.py",
+                    &["--speed", SPEED, "--duration", "1100", "--seed", "22", "--arm-at", "350"],
+                    &["--write", "auto"],
+                );
+                assert_eq!(o.truth["armed"]["at_end"], true);
+                assert!(!o.summary["recommendation"].is_null(), "{:#}", o.summary);
+                for set in param_sets(&o.truth) {
+                    assert!(
+                        num(&set["t_sim_s"], "t_sim_s") < arm_at_s,
+                        "PARAM_SET after arming at {arm_at_s} s: {set}"
+                    );
+                }
+                assert!(
+                    events(&o.log, "armed").any(|e| e["armed"] == true),
+                    "vrwcal saw the arming"
+                );
+            }),
+        ),
+    ]);
+}
+
+#[test]
+fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (d1, d2) = (dir.path().to_path_buf(), dir.path().to_path_buf());
+    in_parallel(vec![
+        (
+            "ignored",
+            Box::new(move || {
+                let o = live_run(
+                    &d1,
+                    "ignored",
+                    "mock_vehicle.py",
+                    &["--speed", SPEED, "--duration", "800", "--seed", "31", "--ignore-param-set"],
+                    &["--write", "auto"],
+                );
+                let sets = param_sets(&o.truth);
+                assert!((1..=3).contains(&sets.len()), "1-3 PARAM_SETs, got {:#}", o.truth["param_sets"]);
+                assert!(sets.iter().all(|s| s["outcome"] == "ignored"));
+                let writes = o.summary["writes"].as_array().unwrap();
+                assert_eq!(writes.len(), 1, "one write, reported: {:#}", o.summary["writes"]);
+                assert_eq!(writes[0]["confirmed"], false);
+                assert_eq!(writes[0]["why_not"]["kind"], "no_echo", "{:#}", writes[0]);
+                assert_eq!(num(&writes[0]["tries"], "tries") as usize, sets.len());
+                let refusals = o.summary["refusals"].as_array().unwrap();
+                assert!(refusals.iter().any(|r| r["name"] == "EK3_ACC_P_NSE"), "{:#}", o.summary);
+                assert_eq!(o.truth["params_final"], o.truth["params_initial"]);
+            }),
+        ),
+        (
+            "rejected",
+            Box::new(move || {
+                // Long enough after the first write for a second one (30 s wall, 600 s simulated).
+                let o = live_run(
+                    &d2,
+                    "rejected",
+                    "mock_vehicle.py",
+                    &[
+                        "--speed", SPEED, "--duration", "1300", "--seed", "32", "--reject-param", "EK3_ACC_P_NSE",
+                    ],
+                    &["--write", "auto"],
+                );
+                let sets = param_sets(&o.truth);
+                assert_eq!(sets.len(), 1, "rejected once, not retried: {:#}", o.truth["param_sets"]);
+                assert_eq!(sets[0]["outcome"], "rejected");
+                let writes = o.summary["writes"].as_array().unwrap();
+                assert_eq!(writes.len(), 1, "{:#}", o.summary["writes"]);
+                assert_eq!(writes[0]["confirmed"], false);
+                let kind = writes[0]["why_not"]["kind"].as_str().unwrap();
+                assert!(kind == "echoed_old" || kind == "status_text", "why_not: {:#}", writes[0]);
+                assert_eq!(events(&o.log, "write_refused").count(), 1, "reported once");
+                assert_eq!(o.truth["params_final"], o.truth["params_initial"]);
+            }),
+        ),
+    ]);
+}
+
+#[test]
+fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (cut0, cut1) = (100.0, 220.0);
+    let started = Instant::now();
+    let vehicle = Vehicle::start(
+        "mock_vehicle.py",
+        &strings(&[
+            "--speed", SPEED, "--duration", "2400", "--seed", "41", "--drop", "0.05", "--corrupt", "0.01",
+            "--gps-outage", "400:460", "--link-cut", "100:220", "--reboot-at", "520",
+        ]),
+        d,
+        "faults",
+    );
+    let state = d.join("faults.state.json");
+    let log_path = d.join("faults.jsonl");
+    // 40 s wall = 800 s simulated: past the cut, the outage and the reboot, and shorter than the
+    // first write plus the guard's 30 s between writes, so one write is all a correct run makes.
+    let run = vrwcal(
+        &strings(&[
+            "run", "--connect", &vehicle.address(), "--write", "auto", "--json", "--duration", "40",
+            "--state", state.to_str().unwrap(), "--log", log_path.to_str().unwrap(),
+        ]),
+        d,
+        "faults.vrwcal",
+        Duration::from_secs(60),
+    );
+    assert_eq!(run.code, Some(0), "{}", run.stderr);
+    let summary = run.json();
+    let log = read_log(&log_path);
+    let writes = confirmed_writes(&summary);
+    assert_eq!(
+        summary["writes"].as_array().unwrap().len(),
+        1,
+        "one write: {:#}",
+        summary["writes"]
+    );
+    assert_eq!(writes.len(), 1, "confirmed: {:#}", summary["writes"]);
+    assert!(num(&summary["link_losses"], "link_losses") >= 1.0, "the cut was seen: {summary:#}");
+    assert!(num(&summary["reboots"], "reboots") >= 1.0, "the reboot was seen: {summary:#}");
+    let written = num(&writes[0]["new"], "new");
+    let original = num(&writes[0]["old"], "old");
+
+    let revert = vrwcal(
+        &strings(&[
+            "revert", "--connect", &vehicle.address(), "--json", "--state", state.to_str().unwrap(),
+        ]),
+        d,
+        "faults.revert",
+        Duration::from_secs(40),
+    );
+    assert_eq!(revert.code, Some(0), "revert confirmed: {}\n{}", revert.stdout, revert.stderr);
+    assert!(started.elapsed() < SCENARIO_LIMIT + Duration::from_secs(10));
+    let truth = vehicle.finish();
+    let name = truth["param"]["name"].as_str().unwrap();
+
+    let sets = param_sets(&truth);
+    let write_sets: Vec<&Value> = sets
+        .iter()
+        .filter(|s| (num(&s["value"], "value") - written).abs() <= 1e-6 * written)
+        .collect();
+    assert!(!write_sets.is_empty() && write_sets.len() <= 3, "{:#}", truth["param_sets"]);
+    assert!(
+        write_sets.iter().any(|s| s["outcome"] == "applied"),
+        "{:#}",
+        truth["param_sets"]
+    );
+    for s in sets {
+        let t = num(&s["t_sim_s"], "t_sim_s");
+        assert!(!(cut0..=cut1).contains(&t), "PARAM_SET during the link cut: {s}");
+    }
+    // The restore: the original value, applied, after the write; the vehicle ends with it.
+    let restore_sets: Vec<&Value> = sets
+        .iter()
+        .filter(|s| (num(&s["value"], "value") - original).abs() <= 1e-6 * original)
+        .collect();
+    assert!(restore_sets.iter().any(|s| s["outcome"] == "applied"), "{:#}", truth["param_sets"]);
+    assert_eq!(
+        truth["params_final"][name], truth["params_initial"][name],
+        "revert restored what the vehicle had"
+    );
+    let at_write = estimate_at_write(&log, written);
+    let (_, rel) = at_write.max_axis();
+    let (_, truth_value) = truth_param(&truth);
+    assert_param_within_sigma("faults", written, truth_value, rel, K_SIGMA);
+}
+
+#[test]
+fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let started = Instant::now();
+    // MAVProxy forwards about a thousand frames a second here (Python): at 5× real time the
+    // vehicle's ~170 frames per simulated second fit. Mocap-grade feedback converges in the
+    // simulated minutes that leaves (no real-world effects: the model holds).
+    let mut vehicle = Vehicle::start(
+        "mock_vehicle.py",
+        &strings(&[
+            "--speed", "5", "--duration", "330", "--seed", "51", "--pos-std", "0.1", "--vel-std", "0.03",
+        ]),
+        d,
+        "mavproxy",
+    );
+    let out_port = free_udp_port();
+    let mut mavproxy_cmd = std::process::Command::new("mavproxy.py");
+    std::fs::create_dir_all(d.join("mavproxy-state")).unwrap();
+    mavproxy_cmd
+        .arg(format!("--master=udpout:127.0.0.1:{}", vehicle.port))
+        .arg(format!("--out=udpout:127.0.0.1:{out_port}"))
+        .args(["--daemon", "--non-interactive"])
+        .arg(format!("--state-basedir={}", d.join("mavproxy-state").display()))
+        .current_dir(d)
+        .stdout(std::process::Stdio::null());
+    let mut mavproxy = Proc::spawn(mavproxy_cmd, "mavproxy.py", d, "mavproxy.proxy");
+    let log_path = d.join("mavproxy.jsonl");
+    let run = Vrwcal::start(
+        &strings(&[
+            "run", "--connect", &format!("udpin:127.0.0.1:{out_port}"), "--write", "auto", "--json",
+            "--duration", "90", "--connect-timeout", "40", "--state", d.join("mavproxy.state.json").to_str().unwrap(),
+            "--log", log_path.to_str().unwrap(),
+        ]),
+        d,
+        "mavproxy.vrwcal",
+    );
+    let left = SCENARIO_LIMIT.saturating_sub(started.elapsed());
+    assert!(vehicle.wait_for_end(left), "the vehicle's flight did not end within {SCENARIO_LIMIT:?}");
+    let finished = run.interrupt();
+    mavproxy.stop_with("TERM");
+    let truth = vehicle.finish();
+    assert_eq!(finished.code, Some(0), "{}", finished.stderr);
+    let o = Outcome {
+        summary: finished.json(),
+        log: read_log(&log_path),
+        truth,
+        finished,
+    };
+    assert_written_value_matches_truth("mavproxy", &o);
+    // MAVProxy asked for its own rates (REQUEST_DATA_STREAM, 4 Hz) and vrwcal asked again.
+    let mavproxy_requests = o.truth["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["event"] == "request_data_stream")
+        .count();
+    assert!(mavproxy_requests >= 1, "MAVProxy requested its rates: {:#}", o.truth["events"]);
+    assert!(
+        events(&o.log, "rate_rerequest").next().is_some(),
+        "vrwcal re-requested the rates MAVProxy lowered; stderr:\n{}",
+        o.finished.stderr
+    );
+}
+
+#[test]
+fn mavsdk_parameter_server_confirms_the_write() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = live_run(
+        dir.path(),
+        "mavsdk",
+        "mavsdk_vehicle.py",
+        &["--speed", "10", "--duration", "600", "--seed", "61", "--pos-std", "0.1", "--vel-std", "0.03"],
+        &["--write", "auto"],
+    );
+    let (name, _) = truth_param(&o.truth);
+    assert_eq!(name, "EKF2_ACC_NOISE");
+    let read = &o.summary["vehicle_params"];
+    for p in ["EKF2_ACC_NOISE", "EKF2_PREDICT_US", "IMU_ACCEL_CUTOFF"] {
+        assert!(read[p].is_number(), "{p} read from MAVSDK's ParamServer: {:#}", o.summary);
+    }
+    assert_written_value_matches_truth("mavsdk", &o);
+    let written = num(&confirmed_writes(&o.summary).last().unwrap()["new"], "new");
+    let changes = o.truth["param_changes"].as_array().expect("param_changes");
+    assert!(
+        changes
+            .iter()
+            .any(|c| c["name"] == name.as_str() && (num(&c["value"], "value") - written).abs() <= 1e-6 * written),
+        "MAVSDK's changed-parameter callback saw {written}: {:#}",
+        o.truth["param_changes"]
+    );
+}

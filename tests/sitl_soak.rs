@@ -1,0 +1,153 @@
+//! Soak (issue 9, item 5): a long simulated flight at high speed-up with faults (frame loss and
+//! corruption, a GPS outage, a link cut, a reboot) against `vrwcal run --write auto`, checking
+//! that its memory stays flat (RSS sampled from /proc), that its estimate stays inside its own
+//! error bars throughout (from `--log`), and that nothing is written in any gap.
+//!
+//! By default the flight is 20 simulated minutes (about a minute of wall time); `VRWCAL_SOAK=1`
+//! makes it the full hour (`VRWCAL_SOAK=1 cargo test --release --test sitl_soak`, a few minutes).
+//! Every child is killed on drop, every wait bounded.
+
+mod sitl_support;
+
+use std::time::{Duration, Instant};
+
+use sitl_support::{Vehicle, Vrwcal, estimates, num, param_sets, read_log, strings};
+
+/// Standard errors an estimate may stray from the truth at any logged moment after it first
+/// converged. The log has thousands of strongly correlated lines: 4σ rather than 3σ for a
+/// maximum over a path.
+const K_SIGMA_PATH: f64 = 4.0;
+/// Relative σ of S_v on every axis from which an estimate counts as converged (the pipeline's own
+/// bound for recommending a value, `report::MAX_TRUSTED_REL_STD`).
+const CONVERGED_REL_STD: f64 = 0.25;
+
+/// vrwcal's resident set size (kB), from /proc/PID/status.
+fn rss_kb(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+#[test]
+fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
+    let hour = std::env::var("VRWCAL_SOAK").is_ok_and(|v| v == "1");
+    // (flight s, speed, wall limit): the hour at 40× is 90 s of wall time when the vehicle keeps
+    // up; it slows down (never skips) on a loaded machine, hence the limits.
+    let (flight_s, speed, limit) = if hour {
+        (3600.0, 40.0, Duration::from_secs(300))
+    } else {
+        (1200.0, 40.0, Duration::from_secs(120))
+    };
+    let f = |x: f64| format!("{}", (x * flight_s).round());
+    let gaps = [
+        ("link cut", 0.30 * flight_s, 0.30 * flight_s + 150.0),
+        ("gps outage", 0.50 * flight_s, 0.50 * flight_s + 90.0),
+        ("reboot", 0.70 * flight_s, 0.70 * flight_s + 2.0),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let started = Instant::now();
+    let mut vehicle = Vehicle::start(
+        "mock_vehicle.py",
+        &strings(&[
+            "--speed",
+            &speed.to_string(),
+            "--duration",
+            &flight_s.to_string(),
+            "--seed",
+            "71",
+            "--drop",
+            "0.02",
+            "--corrupt",
+            "0.005",
+            "--link-cut",
+            &format!("{}:{}", f(0.30), (0.30 * flight_s + 150.0).round()),
+            "--gps-outage",
+            &format!("{}:{}", f(0.50), (0.50 * flight_s + 90.0).round()),
+            "--reboot-at",
+            &f(0.70),
+        ]),
+        d,
+        "soak",
+    );
+    let log_path = d.join("soak.jsonl");
+    let mut run = Vrwcal::start(
+        &strings(&[
+            "run", "--connect", &vehicle.address(), "--write", "auto", "--json", "--duration",
+            &limit.as_secs().to_string(), "--state", d.join("soak.state.json").to_str().unwrap(), "--log",
+            log_path.to_str().unwrap(),
+        ]),
+        d,
+        "soak.vrwcal",
+    );
+    let pid = run.proc.pid();
+    let mut rss: Vec<(f64, u64)> = Vec::new();
+    while started.elapsed() < limit {
+        if vehicle.wait_for_end(Duration::from_secs(1)) {
+            break;
+        }
+        if let Some(kb) = rss_kb(pid) {
+            rss.push((started.elapsed().as_secs_f64(), kb));
+        }
+        assert!(run.proc.wait_for(Duration::ZERO).is_none(), "vrwcal ended early: {}", run.proc.stderr());
+    }
+    assert!(
+        vehicle.wait_for_end(Duration::ZERO),
+        "the {flight_s} s flight did not end within {limit:?}"
+    );
+    let finished = run.interrupt();
+    let truth = vehicle.finish();
+    assert_eq!(finished.code, Some(0), "{}", finished.stderr);
+    let summary = finished.json();
+    let log = read_log(&log_path);
+
+    // Memory: after the first quarter (buffers, the pipeline's state, the history vector's first
+    // allocations), the RSS may not grow by more than 2 MB plus 10 %.
+    assert!(rss.len() >= 10, "too few RSS samples: {rss:?}");
+    let quarter = rss[rss.len() / 4].1;
+    let peak_late = rss[rss.len() / 4..].iter().map(|s| s.1).max().unwrap();
+    eprintln!(
+        "soak: {flight_s} s simulated in {:.0} s, RSS {} kB at a quarter, peak after {peak_late} kB, end {} kB",
+        started.elapsed().as_secs_f64(),
+        quarter,
+        rss.last().unwrap().1
+    );
+    assert!(
+        peak_late <= quarter + 2048 + quarter / 10,
+        "RSS grew from {quarter} kB to {peak_late} kB: {rss:?}"
+    );
+
+    // The estimate inside its error bars from the moment every axis converged.
+    let s_true = [0, 1, 2].map(|i| num(&truth["s_v_body_m2ps3"][i], "s_v"));
+    let path = estimates(&log);
+    let first = path
+        .iter()
+        .position(|e| (0..3).all(|i| e.s_v_std[i] / e.s_v[i] <= CONVERGED_REL_STD))
+        .expect("the estimate converged");
+    for e in &path[first..] {
+        for i in 0..3 {
+            assert!(
+                (e.s_v[i] - s_true[i]).abs() <= K_SIGMA_PATH * e.s_v_std[i],
+                "at {:.1} s axis {i}: Ŝ_v {:.3e} ± {:.1e}, truth {:.3e}",
+                e.t_s,
+                e.s_v[i],
+                e.s_v_std[i],
+                s_true[i]
+            );
+        }
+    }
+
+    // Writes: at least one confirmed, none in a gap.
+    assert!(
+        summary["writes"].as_array().unwrap().iter().any(|w| w["confirmed"] == true),
+        "{summary:#}"
+    );
+    for s in param_sets(&truth) {
+        let t = num(&s["t_sim_s"], "t_sim_s");
+        for (gap, t0, t1) in gaps {
+            assert!(!(t0..=t1).contains(&t), "PARAM_SET during the {gap} ({t0}-{t1} s): {s}");
+        }
+    }
+    assert!(num(&summary["link_losses"], "link_losses") >= 1.0);
+    assert!(num(&summary["reboots"], "reboots") >= 1.0);
+}
