@@ -207,6 +207,10 @@ fn assert_replay_matches_live(dir: &Path, tlog: &Path, live: &Outcome) {
         let s_live = num(&live.summary["s_v"][i], "live s_v");
         let sd_live = num(&live.summary["s_v_std"][i], "live s_v_std");
         let s_replay = num(&replay["s_v"][axis], "replay s_v");
+        eprintln!(
+            "replay axis {axis}: live {s_live:.5e}, replay {s_replay:.5e}, {:.4} σ apart",
+            (s_live - s_replay).abs() / sd_live
+        );
         assert!(
             (s_live - s_replay).abs() <= 0.1 * sd_live,
             "axis {axis}: live {s_live:.4e} vs replay {s_replay:.4e}, more than σ/10 = {:.2e} apart",
@@ -406,9 +410,14 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         .filter(|s| (num(&s["value"], "value") - original).abs() <= 1e-6 * original)
         .collect();
     assert!(restore_sets.iter().any(|s| s["outcome"] == "applied"), "{:#}", truth["param_sets"]);
-    assert_eq!(
-        truth["params_final"][name], truth["params_initial"][name],
-        "revert restored what the vehicle had"
+    let (held, had) = (
+        num(&truth["params_final"][name], "params_final"),
+        num(&truth["params_initial"][name], "params_initial"),
+    );
+    // The vehicle stores a float32: 0.35 comes back as 0.3499999940395355.
+    assert!(
+        (held - had).abs() <= 1e-6 * had,
+        "revert restored what the vehicle had: holds {held}, had {had}"
     );
     let at_write = estimate_at_write(&log, written);
     let (_, rel) = at_write.max_axis();

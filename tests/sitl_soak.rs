@@ -40,7 +40,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     };
     let f = |x: f64| format!("{}", (x * flight_s).round());
     let gaps = [
-        ("link cut", 0.30 * flight_s, 0.30 * flight_s + 150.0),
+        ("link cut", 0.30 * flight_s, 0.30 * flight_s + 300.0),
         ("gps outage", 0.50 * flight_s, 0.50 * flight_s + 90.0),
         ("reboot", 0.70 * flight_s, 0.70 * flight_s + 2.0),
     ];
@@ -61,7 +61,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             "--corrupt",
             "0.005",
             "--link-cut",
-            &format!("{}:{}", f(0.30), (0.30 * flight_s + 150.0).round()),
+            &format!("{}:{}", f(0.30), (0.30 * flight_s + 300.0).round()),
             "--gps-outage",
             &format!("{}:{}", f(0.50), (0.50 * flight_s + 90.0).round()),
             "--reboot-at",

@@ -381,6 +381,11 @@ pub fn assert_param_within_sigma(what: &str, held: f64, truth: f64, rel_std_s_v:
     );
     let rel_std_param = 0.5 * rel_std_s_v;
     let tol = k * rel_std_param * truth;
+    eprintln!(
+        "{what}: holds {held:.4}, truth {truth:.4} ({:+.1} %, σ of the parameter {:.1} %)",
+        100.0 * (held - truth) / truth,
+        100.0 * rel_std_param
+    );
     assert!(
         (held - truth).abs() <= tol,
         "{what}: the vehicle holds {held:.4}, truth √(S_v/dt) = {truth:.4}: off by {:.1} %, more than {k} σ = {:.1} % \
