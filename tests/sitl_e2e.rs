@@ -51,9 +51,19 @@ fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args
     let started = Instant::now();
     let mut vehicle = Vehicle::start(script, &strings(vehicle_args), dir, tag);
     let log_path = dir.join(format!("{tag}.jsonl"));
-    let mut args = strings(&["run", "--connect", &vehicle.address(), "--json", "--connect-timeout", "30"]);
+    let mut args = strings(&[
+        "run",
+        "--connect",
+        &vehicle.address(),
+        "--json",
+        "--connect-timeout",
+        "30",
+    ]);
     args.extend(strings(&["--log", log_path.to_str().unwrap()]));
-    args.extend(strings(&["--state", dir.join(format!("{tag}.state.json")).to_str().unwrap()]));
+    args.extend(strings(&[
+        "--state",
+        dir.join(format!("{tag}.state.json")).to_str().unwrap(),
+    ]));
     // A backstop only: the run is ended below, when the vehicle's simulated flight is over.
     args.extend(strings(&["--duration", &SCENARIO_LIMIT.as_secs().to_string()]));
     args.extend(strings(run_args));
@@ -65,7 +75,12 @@ fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args
     );
     let finished = run.interrupt();
     let truth = vehicle.finish();
-    assert_eq!(finished.code, Some(0), "{tag}: vrwcal run exit code; stderr:\n{}", finished.stderr);
+    assert_eq!(
+        finished.code,
+        Some(0),
+        "{tag}: vrwcal run exit code; stderr:\n{}",
+        finished.stderr
+    );
     Outcome {
         summary: finished.json(),
         log: read_log(&log_path),
@@ -151,8 +166,16 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                     "ardupilot",
                     "mock_vehicle.py",
                     &[
-                        "--autopilot", "ardupilot", "--speed", SPEED, "--duration", "1000", "--seed", "11",
-                        "--tlog", tlog.to_str().unwrap(),
+                        "--autopilot",
+                        "ardupilot",
+                        "--speed",
+                        SPEED,
+                        "--duration",
+                        "1000",
+                        "--seed",
+                        "11",
+                        "--tlog",
+                        tlog.to_str().unwrap(),
                     ],
                     &["--write", "auto"],
                 );
@@ -168,7 +191,16 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                     &d2,
                     "px4",
                     "mock_vehicle.py",
-                    &["--autopilot", "px4", "--speed", SPEED, "--duration", "1000", "--seed", "12"],
+                    &[
+                        "--autopilot",
+                        "px4",
+                        "--speed",
+                        SPEED,
+                        "--duration",
+                        "1000",
+                        "--seed",
+                        "12",
+                    ],
                     &["--write", "auto"],
                 );
                 assert_eq!(o.truth["param"]["name"], "EKF2_ACC_NOISE");
@@ -243,7 +275,11 @@ fn an_armed_vehicle_is_never_written() {
                     "a value was ready to be written (else the test proves nothing): {:#}",
                     o.summary
                 );
-                assert!(param_sets(&o.truth).is_empty(), "PARAM_SET to an armed vehicle: {:#}", o.truth["param_sets"]);
+                assert!(
+                    param_sets(&o.truth).is_empty(),
+                    "PARAM_SET to an armed vehicle: {:#}",
+                    o.truth["param_sets"]
+                );
                 assert!(o.summary["writes"].as_array().unwrap().is_empty());
                 assert_eq!(o.truth["params_final"], o.truth["params_initial"]);
             }),
@@ -256,7 +292,16 @@ fn an_armed_vehicle_is_never_written() {
                     &d2,
                     "arm_at",
                     "mock_vehicle.py",
-                    &["--speed", SPEED, "--duration", "1100", "--seed", "22", "--arm-at", "350"],
+                    &[
+                        "--speed",
+                        SPEED,
+                        "--duration",
+                        "1100",
+                        "--seed",
+                        "22",
+                        "--arm-at",
+                        "350",
+                    ],
                     &["--write", "auto"],
                 );
                 assert_eq!(o.truth["armed"]["at_end"], true);
@@ -288,11 +333,23 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                     &d1,
                     "ignored",
                     "mock_vehicle.py",
-                    &["--speed", SPEED, "--duration", "800", "--seed", "31", "--ignore-param-set"],
+                    &[
+                        "--speed",
+                        SPEED,
+                        "--duration",
+                        "800",
+                        "--seed",
+                        "31",
+                        "--ignore-param-set",
+                    ],
                     &["--write", "auto"],
                 );
                 let sets = param_sets(&o.truth);
-                assert!((1..=3).contains(&sets.len()), "1-3 PARAM_SETs, got {:#}", o.truth["param_sets"]);
+                assert!(
+                    (1..=3).contains(&sets.len()),
+                    "1-3 PARAM_SETs, got {:#}",
+                    o.truth["param_sets"]
+                );
                 assert!(sets.iter().all(|s| s["outcome"] == "ignored"));
                 let writes = o.summary["writes"].as_array().unwrap();
                 assert_eq!(writes.len(), 1, "one write, reported: {:#}", o.summary["writes"]);
@@ -313,7 +370,14 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                     "rejected",
                     "mock_vehicle.py",
                     &[
-                        "--speed", SPEED, "--duration", "1300", "--seed", "32", "--reject-param", "EK3_ACC_P_NSE",
+                        "--speed",
+                        SPEED,
+                        "--duration",
+                        "1300",
+                        "--seed",
+                        "32",
+                        "--reject-param",
+                        "EK3_ACC_P_NSE",
                     ],
                     &["--write", "auto"],
                 );
@@ -324,7 +388,11 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                 assert_eq!(writes.len(), 1, "{:#}", o.summary["writes"]);
                 assert_eq!(writes[0]["confirmed"], false);
                 let kind = writes[0]["why_not"]["kind"].as_str().unwrap();
-                assert!(kind == "echoed_old" || kind == "status_text", "why_not: {:#}", writes[0]);
+                assert!(
+                    kind == "echoed_old" || kind == "status_text",
+                    "why_not: {:#}",
+                    writes[0]
+                );
                 assert_eq!(events(&o.log, "write_refused").count(), 1, "reported once");
                 assert_eq!(o.truth["params_final"], o.truth["params_initial"]);
             }),
@@ -341,8 +409,22 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
     let vehicle = Vehicle::start(
         "mock_vehicle.py",
         &strings(&[
-            "--speed", SPEED, "--duration", "2400", "--seed", "41", "--drop", "0.05", "--corrupt", "0.01",
-            "--gps-outage", "400:460", "--link-cut", "100:220", "--reboot-at", "520",
+            "--speed",
+            SPEED,
+            "--duration",
+            "2400",
+            "--seed",
+            "41",
+            "--drop",
+            "0.05",
+            "--corrupt",
+            "0.01",
+            "--gps-outage",
+            "400:460",
+            "--link-cut",
+            "100:220",
+            "--reboot-at",
+            "520",
         ]),
         d,
         "faults",
@@ -353,8 +435,18 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
     // first write plus the guard's 30 s between writes, so one write is all a correct run makes.
     let run = vrwcal(
         &strings(&[
-            "run", "--connect", &vehicle.address(), "--write", "auto", "--json", "--duration", "40",
-            "--state", state.to_str().unwrap(), "--log", log_path.to_str().unwrap(),
+            "run",
+            "--connect",
+            &vehicle.address(),
+            "--write",
+            "auto",
+            "--json",
+            "--duration",
+            "40",
+            "--state",
+            state.to_str().unwrap(),
+            "--log",
+            log_path.to_str().unwrap(),
         ]),
         d,
         "faults.vrwcal",
@@ -371,20 +463,37 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         summary["writes"]
     );
     assert_eq!(writes.len(), 1, "confirmed: {:#}", summary["writes"]);
-    assert!(num(&summary["link_losses"], "link_losses") >= 1.0, "the cut was seen: {summary:#}");
-    assert!(num(&summary["reboots"], "reboots") >= 1.0, "the reboot was seen: {summary:#}");
+    assert!(
+        num(&summary["link_losses"], "link_losses") >= 1.0,
+        "the cut was seen: {summary:#}"
+    );
+    assert!(
+        num(&summary["reboots"], "reboots") >= 1.0,
+        "the reboot was seen: {summary:#}"
+    );
     let written = num(&writes[0]["new"], "new");
     let original = num(&writes[0]["old"], "old");
 
     let revert = vrwcal(
         &strings(&[
-            "revert", "--connect", &vehicle.address(), "--json", "--state", state.to_str().unwrap(),
+            "revert",
+            "--connect",
+            &vehicle.address(),
+            "--json",
+            "--state",
+            state.to_str().unwrap(),
         ]),
         d,
         "faults.revert",
         Duration::from_secs(40),
     );
-    assert_eq!(revert.code, Some(0), "revert confirmed: {}\n{}", revert.stdout, revert.stderr);
+    assert_eq!(
+        revert.code,
+        Some(0),
+        "revert confirmed: {}\n{}",
+        revert.stdout,
+        revert.stderr
+    );
     assert!(started.elapsed() < SCENARIO_LIMIT + Duration::from_secs(10));
     let truth = vehicle.finish();
     let name = truth["param"]["name"].as_str().unwrap();
@@ -394,7 +503,11 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         .iter()
         .filter(|s| (num(&s["value"], "value") - written).abs() <= 1e-6 * written)
         .collect();
-    assert!(!write_sets.is_empty() && write_sets.len() <= 3, "{:#}", truth["param_sets"]);
+    assert!(
+        !write_sets.is_empty() && write_sets.len() <= 3,
+        "{:#}",
+        truth["param_sets"]
+    );
     assert!(
         write_sets.iter().any(|s| s["outcome"] == "applied"),
         "{:#}",
@@ -409,7 +522,11 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         .iter()
         .filter(|s| (num(&s["value"], "value") - original).abs() <= 1e-6 * original)
         .collect();
-    assert!(restore_sets.iter().any(|s| s["outcome"] == "applied"), "{:#}", truth["param_sets"]);
+    assert!(
+        restore_sets.iter().any(|s| s["outcome"] == "applied"),
+        "{:#}",
+        truth["param_sets"]
+    );
     let (held, had) = (
         num(&truth["params_final"][name], "params_final"),
         num(&truth["params_initial"][name], "params_initial"),
@@ -436,7 +553,16 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
     let mut vehicle = Vehicle::start(
         "mock_vehicle.py",
         &strings(&[
-            "--speed", "5", "--duration", "330", "--seed", "51", "--pos-std", "0.1", "--vel-std", "0.03",
+            "--speed",
+            "5",
+            "--duration",
+            "330",
+            "--seed",
+            "51",
+            "--pos-std",
+            "0.1",
+            "--vel-std",
+            "0.03",
         ]),
         d,
         "mavproxy",
@@ -455,15 +581,29 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
     let log_path = d.join("mavproxy.jsonl");
     let run = Vrwcal::start(
         &strings(&[
-            "run", "--connect", &format!("udpin:127.0.0.1:{out_port}"), "--write", "auto", "--json",
-            "--duration", "90", "--connect-timeout", "40", "--state", d.join("mavproxy.state.json").to_str().unwrap(),
-            "--log", log_path.to_str().unwrap(),
+            "run",
+            "--connect",
+            &format!("udpin:127.0.0.1:{out_port}"),
+            "--write",
+            "auto",
+            "--json",
+            "--duration",
+            "90",
+            "--connect-timeout",
+            "40",
+            "--state",
+            d.join("mavproxy.state.json").to_str().unwrap(),
+            "--log",
+            log_path.to_str().unwrap(),
         ]),
         d,
         "mavproxy.vrwcal",
     );
     let left = SCENARIO_LIMIT.saturating_sub(started.elapsed());
-    assert!(vehicle.wait_for_end(left), "the vehicle's flight did not end within {SCENARIO_LIMIT:?}");
+    assert!(
+        vehicle.wait_for_end(left),
+        "the vehicle's flight did not end within {SCENARIO_LIMIT:?}"
+    );
     let finished = run.interrupt();
     mavproxy.stop_with("TERM");
     let truth = vehicle.finish();
@@ -482,7 +622,11 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
         .iter()
         .filter(|e| e["event"] == "request_data_stream")
         .count();
-    assert!(mavproxy_requests >= 1, "MAVProxy requested its rates: {:#}", o.truth["events"]);
+    assert!(
+        mavproxy_requests >= 1,
+        "MAVProxy requested its rates: {:#}",
+        o.truth["events"]
+    );
     assert!(
         events(&o.log, "rate_rerequest").next().is_some(),
         "vrwcal re-requested the rates MAVProxy lowered; stderr:\n{}",
@@ -497,14 +641,29 @@ fn mavsdk_parameter_server_confirms_the_write() {
         dir.path(),
         "mavsdk",
         "mavsdk_vehicle.py",
-        &["--speed", "10", "--duration", "600", "--seed", "61", "--pos-std", "0.1", "--vel-std", "0.03"],
+        &[
+            "--speed",
+            "10",
+            "--duration",
+            "600",
+            "--seed",
+            "61",
+            "--pos-std",
+            "0.1",
+            "--vel-std",
+            "0.03",
+        ],
         &["--write", "auto"],
     );
     let (name, _) = truth_param(&o.truth);
     assert_eq!(name, "EKF2_ACC_NOISE");
     let read = &o.summary["vehicle_params"];
     for p in ["EKF2_ACC_NOISE", "EKF2_PREDICT_US", "IMU_ACCEL_CUTOFF"] {
-        assert!(read[p].is_number(), "{p} read from MAVSDK's ParamServer: {:#}", o.summary);
+        assert!(
+            read[p].is_number(),
+            "{p} read from MAVSDK's ParamServer: {:#}",
+            o.summary
+        );
     }
     assert_written_value_matches_truth("mavsdk", &o);
     let written = num(&confirmed_writes(&o.summary).last().unwrap()["new"], "new");

@@ -73,8 +73,17 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     let log_path = d.join("soak.jsonl");
     let mut run = Vrwcal::start(
         &strings(&[
-            "run", "--connect", &vehicle.address(), "--write", "auto", "--json", "--duration",
-            &limit.as_secs().to_string(), "--state", d.join("soak.state.json").to_str().unwrap(), "--log",
+            "run",
+            "--connect",
+            &vehicle.address(),
+            "--write",
+            "auto",
+            "--json",
+            "--duration",
+            &limit.as_secs().to_string(),
+            "--state",
+            d.join("soak.state.json").to_str().unwrap(),
+            "--log",
             log_path.to_str().unwrap(),
         ]),
         d,
@@ -89,7 +98,11 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
         if let Some(kb) = rss_kb(pid) {
             rss.push((started.elapsed().as_secs_f64(), kb));
         }
-        assert!(run.proc.wait_for(Duration::ZERO).is_none(), "vrwcal ended early: {}", run.proc.stderr());
+        assert!(
+            run.proc.wait_for(Duration::ZERO).is_none(),
+            "vrwcal ended early: {}",
+            run.proc.stderr()
+        );
     }
     assert!(
         vehicle.wait_for_end(Duration::ZERO),
@@ -139,7 +152,11 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
 
     // Writes: at least one confirmed, none in a gap.
     assert!(
-        summary["writes"].as_array().unwrap().iter().any(|w| w["confirmed"] == true),
+        summary["writes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w["confirmed"] == true),
         "{summary:#}"
     );
     for s in param_sets(&truth) {

@@ -187,11 +187,7 @@ impl Vehicle {
             .next()
             .and_then(|p| p.trim().parse().ok())
             .unwrap_or_else(|| panic!("no port in {line:?}"));
-        Vehicle {
-            proc,
-            port,
-            truth_path,
-        }
+        Vehicle { proc, port, truth_path }
     }
 
     /// `udpout:127.0.0.1:PORT`, the address `vrwcal` connects to (its first HEARTBEAT tells the
