@@ -89,8 +89,11 @@ fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args
     }
 }
 
+/// A named scenario, run on its own thread.
+type Scenario = (&'static str, Box<dyn FnOnce() + Send>);
+
 /// Runs scenarios side by side on threads; a panic in one is re-raised with its name.
-fn in_parallel(scenarios: Vec<(&'static str, Box<dyn FnOnce() + Send>)>) {
+fn in_parallel(scenarios: Vec<Scenario>) {
     let handles: Vec<_> = scenarios
         .into_iter()
         .map(|(name, f)| (name, std::thread::spawn(f)))

@@ -138,14 +138,13 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
         .position(|e| (0..3).all(|i| e.s_v_std[i] / e.s_v[i] <= CONVERGED_REL_STD))
         .expect("the estimate converged");
     for e in &path[first..] {
-        for i in 0..3 {
+        for (i, truth_i) in s_true.iter().enumerate() {
             assert!(
-                (e.s_v[i] - s_true[i]).abs() <= K_SIGMA_PATH * e.s_v_std[i],
-                "at {:.1} s axis {i}: Ŝ_v {:.3e} ± {:.1e}, truth {:.3e}",
+                (e.s_v[i] - truth_i).abs() <= K_SIGMA_PATH * e.s_v_std[i],
+                "at {:.1} s axis {i}: Ŝ_v {:.3e} ± {:.1e}, truth {truth_i:.3e}",
                 e.t_s,
                 e.s_v[i],
-                e.s_v_std[i],
-                s_true[i]
+                e.s_v_std[i]
             );
         }
     }
