@@ -41,6 +41,9 @@ pub struct Recommendation {
     pub dt_s: f64,
     /// The S_v it comes from (m²/s³), after the axis rule.
     pub s_v_m2s3: f64,
+    /// The largest relative standard error of S_v over the axes: how converged the estimate
+    /// is (a live write waits until it is below its own, stricter bound).
+    pub s_v_rel_std_max: f64,
 }
 
 /// The summary of one stream (a log file or a live run).

@@ -183,6 +183,16 @@ pub struct Args {
     /// Write the vehicle even while it is armed.
     #[arg(long)]
     pub allow_armed: bool,
+    /// Write only once the estimate has converged: the largest relative standard error of S_v
+    /// over the axes at most this fraction (±5 % in the parameter at the default 0.10).
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.10)]
+    pub max_rel_std: f64,
+    /// A write needs the new value to differ from the vehicle's by more than this fraction.
+    #[arg(long, value_name = "FRACTION", default_value_t = 0.10)]
+    pub min_change: f64,
+    /// Seconds of wall-clock time between two writes of a parameter.
+    #[arg(long, value_name = "S", default_value_t = 30.0)]
+    pub write_interval: f64,
     /// Event log: one JSON line per estimate update and per event.
     #[arg(long, value_name = "FILE.jsonl")]
     pub log: Option<PathBuf>,
@@ -275,6 +285,12 @@ impl Args {
             write_mode,
             allow_armed: self.allow_armed,
             saved,
+            guard: crate::link::write_guard::GuardConfig {
+                max_rel_std: self.max_rel_std,
+                min_rel_change: self.min_change,
+                min_interval_us: (self.write_interval.max(0.0) * 1e6) as u64,
+                ..Default::default()
+            },
             ..SessionConfig::default()
         };
         let asker: Option<Asker> = (write_mode == WriteMode::Ask).then(|| Arc::new(ask_on_terminal) as Asker);

@@ -276,8 +276,8 @@ impl DataSelector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ingest::quaternion::quaternion_from_euler_zyx;
     use crate::ingest::event::{AttitudeSample, FeedbackSample, FeedbackSource};
+    use crate::ingest::quaternion::quaternion_from_euler_zyx;
 
     fn fb(time_us: u64, speed: f64, down_m: f64) -> Event {
         Event::Feedback(FeedbackSample {

@@ -495,15 +495,27 @@ fn unit_quaternion(q: [f64; 4]) -> Result<[f64; 4], Reject> {
 pub fn param_value(autopilot: crate::params::Autopilot, v: &mavlink::dialects::ardupilotmega::PARAM_VALUE_DATA) -> f64 {
     let bits = v.param_value.to_bits();
     match (autopilot, v.param_type) {
-        (crate::params::Autopilot::Ardupilot, _) | (_, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32) => f64::from(v.param_value),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT8) => f64::from(bits as u8),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT8) => f64::from(bits as u8 as i8),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT16) => f64::from(bits as u16),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT16) => f64::from(bits as u16 as i16),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT32) => f64::from(bits),
-        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT32) => f64::from(bits as i32),
+        (crate::params::Autopilot::Ardupilot, _)
+        | (_, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_REAL32) => f64::from(v.param_value),
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT8) => {
+            f64::from(bits as u8)
+        }
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT8) => {
+            f64::from(bits as u8 as i8)
+        }
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT16) => {
+            f64::from(bits as u16)
+        }
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT16) => {
+            f64::from(bits as u16 as i16)
+        }
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_UINT32) => {
+            f64::from(bits)
+        }
+        (crate::params::Autopilot::Px4, mavlink::dialects::ardupilotmega::MavParamType::MAV_PARAM_TYPE_INT32) => {
+            f64::from(bits as i32)
+        }
         // 64-bit types do not fit in the float field; take the float as sent.
         (crate::params::Autopilot::Px4, _) => f64::from(v.param_value),
     }
 }
-

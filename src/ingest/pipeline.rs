@@ -320,7 +320,9 @@ impl Pipeline {
         match msg {
             MavMessage::PARAM_VALUE(p) if from_vehicle => {
                 if let Ok(name) = p.param_id.to_str() {
-                    let autopilot = self.autopilot.or(self.config.scenario.ekf.as_ref().map(|e| e.autopilot));
+                    let autopilot = self
+                        .autopilot
+                        .or(self.config.scenario.ekf.as_ref().map(|e| e.autopilot));
                     // PX4 sends integer parameters as the bytes of the integer in the float field.
                     let value = crate::ingest::decode::param_value(autopilot.unwrap_or(Autopilot::Ardupilot), p);
                     self.push_param(name.trim_end_matches('\0'), value);
@@ -678,6 +680,11 @@ impl Pipeline {
                 value: p.value,
                 dt_s: p.dt_s,
                 s_v_m2s3: p.s_v_m2s3,
+                s_v_rel_std_max: estimate
+                    .iter()
+                    .flatten()
+                    .map(|e| e.std_m2s3 / e.s_v_m2s3)
+                    .fold(0.0, f64::max),
             });
         Summary {
             file: self.input.clone(),

@@ -300,8 +300,8 @@ impl ParamReader {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mavlink::dialects::ardupilotmega::{MavParamType, PARAM_VALUE_DATA};
     use crate::link::test_support::{hdr, param_value};
+    use mavlink::dialects::ardupilotmega::{MavParamType, PARAM_VALUE_DATA};
 
     const S: u64 = 1_000_000;
 

@@ -1227,6 +1227,7 @@ mod tests {
             value,
             dt_s: 0.0125,
             s_v_m2s3: value * value * 0.0125,
+            s_v_rel_std_max: 0.05,
         }
     }
 
@@ -1481,6 +1482,7 @@ mod tests {
             value: 0.2,
             dt_s: 0.01,
             s_v_m2s3: 0.2 * 0.2 * 0.01,
+            s_v_rel_std_max: 0.05,
         };
         rig.run(10, Some(&r));
         let sets = rig.param_sets();

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::param_write::WriteFailure;
 
+use crate::report::MAX_TRUSTED_REL_STD;
 /// The value the pipeline would write (the summary's `recommendation`).
 pub use crate::report::Recommendation;
 
@@ -25,6 +26,9 @@ pub use crate::report::Recommendation;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GuardConfig {
+    /// A write needs the estimate converged: the largest relative standard error of S_v over
+    /// the axes at most this (default 0.10, i.e. ±5 % in the parameter √(S_v/dt)).
+    pub max_rel_std: f64,
     /// A write needs |target − current| / current above this (default 0.10).
     pub min_rel_change: f64,
     /// Minimum time between two writes (µs, default 30 s).
@@ -39,6 +43,7 @@ pub struct GuardConfig {
 impl Default for GuardConfig {
     fn default() -> Self {
         Self {
+            max_rel_std: 0.10,
             min_rel_change: 0.10,
             min_interval_us: 30_000_000,
             max_factor: 2.0,
@@ -50,6 +55,12 @@ impl Default for GuardConfig {
 impl GuardConfig {
     /// Checks the thresholds; the message names the field and what is expected.
     pub fn check(&self) -> Result<(), String> {
+        if !(self.max_rel_std.is_finite() && self.max_rel_std > 0.0 && self.max_rel_std <= MAX_TRUSTED_REL_STD) {
+            return Err(format!(
+                "max_rel_std is {}; give a fraction in (0, {MAX_TRUSTED_REL_STD}] such as 0.1",
+                self.max_rel_std
+            ));
+        }
         if !(self.min_rel_change.is_finite() && self.min_rel_change >= 0.0) {
             return Err(format!(
                 "min_rel_change is {}; give a fraction ≥ 0 such as 0.1",
@@ -108,6 +119,13 @@ pub enum WaitReason {
     },
     /// The pipeline has nothing to recommend yet (not converged, or the value needed clamping).
     NoRecommendation,
+    /// The estimate has not converged to the write bound yet.
+    NotConverged {
+        /// The largest relative standard error of S_v now.
+        rel_std: f64,
+        /// The bound ([`GuardConfig::max_rel_std`]).
+        limit: f64,
+    },
     /// The parameter is not on the allow-list.
     NotAllowed {
         /// The parameter.
@@ -177,6 +195,12 @@ impl fmt::Display for WaitReason {
             Self::ReadingParams => write!(f, "reading parameters"),
             Self::WritingDisabled { why } => write!(f, "writing disabled ({why})"),
             Self::NoRecommendation => write!(f, "no recommendation"),
+            Self::NotConverged { rel_std, limit } => write!(
+                f,
+                "converging (±{:.0} % at 1σ, writes at ±{:.0} %)",
+                rel_std * 100.0,
+                limit * 100.0
+            ),
             Self::NotAllowed { name } => write!(f, "{name} not on the allow-list"),
             Self::Blocked { name, why } => match why {
                 BlockReason::WriteFailed { failure } => write!(f, "{name} not written again ({failure})"),
@@ -262,6 +286,15 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 /// transient, so the reason shown is the one to fix first.
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
+    // A NaN σ is not converged either.
+    let converged = rec.s_v_rel_std_max.partial_cmp(&config.max_rel_std) != Some(std::cmp::Ordering::Greater)
+        && !rec.s_v_rel_std_max.is_nan();
+    if !converged {
+        return Err(WaitReason::NotConverged {
+            rel_std: rec.s_v_rel_std_max,
+            limit: config.max_rel_std,
+        });
+    }
     let name = rec.name.to_string();
     if !input.allow_list.iter().any(|n| n == rec.name) {
         return Err(WaitReason::NotAllowed { name });
@@ -322,6 +355,7 @@ mod tests {
             value,
             dt_s: 0.0125,
             s_v_m2s3: value * value * 0.0125,
+            s_v_rel_std_max: 0.05,
         }
     }
 
@@ -362,6 +396,31 @@ mod tests {
             decide(&GuardConfig::default(), &input),
             Err(WaitReason::NoRecommendation)
         );
+    }
+
+    #[test]
+    fn an_estimate_short_of_the_convergence_bound_is_not_written() {
+        // Regression: writes started at the pipeline's 25 % readiness rule, so the first value
+        // written could be 16 % off the truth.
+        let a = allow();
+        for rel_std in [0.11, 0.25, f64::NAN] {
+            let r = Recommendation {
+                s_v_rel_std_max: rel_std,
+                ..rec(0.5)
+            };
+            assert!(
+                matches!(
+                    decide(&GuardConfig::default(), &open(&r, &a)),
+                    Err(WaitReason::NotConverged { .. })
+                ),
+                "{rel_std}"
+            );
+        }
+        let r = Recommendation {
+            s_v_rel_std_max: 0.09,
+            ..rec(0.5)
+        };
+        assert!(decide(&GuardConfig::default(), &open(&r, &a)).is_ok());
     }
 
     #[test]

@@ -164,7 +164,7 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
                 config: options.config.clone(),
                 method: options.method,
                 noise: options.noise,
-                selection: options.selection.clone(),
+                selection: options.selection,
             },
             progress,
         )?;
@@ -198,7 +198,7 @@ fn replay_onboard(
         .config
         .clone()
         .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise))
-        .with_selection(options.selection.clone());
+        .with_selection(options.selection);
     let log_options = LogOptions {
         imu_instance: options.imu_instance,
         stop_after_us: None,
