@@ -184,8 +184,9 @@ pub struct Args {
     #[arg(long)]
     pub allow_armed: bool,
     /// Write only once the estimate has converged: the largest relative standard error of S_v
-    /// over the axes at most this fraction (±5 % in the parameter at the default 0.10).
-    #[arg(long, value_name = "FRACTION", default_value_t = 0.10)]
+    /// over the axes at most this fraction (0.25 gives ±12.5 % in the parameter at 1σ; 0.1 gives
+    /// ±5 % and waits about six times longer).
+    #[arg(long, value_name = "FRACTION", default_value_t = crate::report::MAX_TRUSTED_REL_STD)]
     pub max_rel_std: f64,
     /// A write needs the new value to differ from the vehicle's by more than this fraction.
     #[arg(long, value_name = "FRACTION", default_value_t = 0.10)]

@@ -27,7 +27,8 @@ pub use crate::report::Recommendation;
 #[serde(deny_unknown_fields, default)]
 pub struct GuardConfig {
     /// A write needs the estimate converged: the largest relative standard error of S_v over
-    /// the axes at most this (default 0.10, i.e. ±5 % in the parameter √(S_v/dt)).
+    /// the axes at most this (default [`MAX_TRUSTED_REL_STD`], 0.25: ±12.5 % in the parameter
+    /// √(S_v/dt); `vrwcal run --max-rel-std 0.1` waits for ±5 %).
     pub max_rel_std: f64,
     /// A write needs |target − current| / current above this (default 0.10).
     pub min_rel_change: f64,
@@ -43,7 +44,7 @@ pub struct GuardConfig {
 impl Default for GuardConfig {
     fn default() -> Self {
         Self {
-            max_rel_std: 0.10,
+            max_rel_std: MAX_TRUSTED_REL_STD,
             min_rel_change: 0.10,
             min_interval_us: 30_000_000,
             max_factor: 2.0,
@@ -400,19 +401,21 @@ mod tests {
 
     #[test]
     fn an_estimate_short_of_the_convergence_bound_is_not_written() {
-        // Regression: writes started at the pipeline's 25 % readiness rule, so the first value
-        // written could be 16 % off the truth.
+        // Regression: the guard had no convergence bound of its own, so a stricter bound
+        // (`vrwcal run --max-rel-std 0.1`) could not hold a write back from the pipeline's 25 %
+        // readiness rule.
         let a = allow();
+        let strict = GuardConfig {
+            max_rel_std: 0.10,
+            ..GuardConfig::default()
+        };
         for rel_std in [0.11, 0.25, f64::NAN] {
             let r = Recommendation {
                 s_v_rel_std_max: rel_std,
                 ..rec(0.5)
             };
             assert!(
-                matches!(
-                    decide(&GuardConfig::default(), &open(&r, &a)),
-                    Err(WaitReason::NotConverged { .. })
-                ),
+                matches!(decide(&strict, &open(&r, &a)), Err(WaitReason::NotConverged { .. })),
                 "{rel_std}"
             );
         }
@@ -420,7 +423,15 @@ mod tests {
             s_v_rel_std_max: 0.09,
             ..rec(0.5)
         };
-        assert!(decide(&GuardConfig::default(), &open(&r, &a)).is_ok());
+        assert!(decide(&strict, &open(&r, &a)).is_ok());
+        let loose = Recommendation {
+            s_v_rel_std_max: 0.3,
+            ..rec(0.5)
+        };
+        assert!(matches!(
+            decide(&GuardConfig::default(), &open(&loose, &a)),
+            Err(WaitReason::NotConverged { .. })
+        ));
     }
 
     #[test]
