@@ -358,16 +358,14 @@ impl Sim {
         })
     }
 
-    /// EXTENDED_SYS_STATE: in the air while armed, on the ground otherwise (the armed flag is the
-    /// write guard's knob; the trajectory is flown either way).
+    /// EXTENDED_SYS_STATE: in the air, always. The trajectory is flown whether armed or not (the
+    /// armed flag is only the write guard's knob), and the pipeline counts in-air data only, so
+    /// reporting ON_GROUND while disarmed would exclude every sample (as sitl/mock_vehicle.py,
+    /// whose landed state is independent of the armed flag).
     fn extended_sys_state(&self) -> MavMessage {
         MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
             vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
-            landed_state: if self.armed {
-                MavLandedState::MAV_LANDED_STATE_IN_AIR
-            } else {
-                MavLandedState::MAV_LANDED_STATE_ON_GROUND
-            },
+            landed_state: MavLandedState::MAV_LANDED_STATE_IN_AIR,
         })
     }
 
