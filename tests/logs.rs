@@ -508,7 +508,14 @@ fn replay_of_a_simulated_bin_finds_its_s_v_in_flight_and_at_rest() {
             "2e-3",
         ],
     );
-    let (ok, stdout, stderr) = vrwcal(&["replay".as_ref(), bin.as_os_str(), "--json".as_ref()]);
+    // --all-data: this test is about the reader seeing every sample; the in-air selection that
+    // would drop the 90 s on the ground is tested in tests/diagnostics.rs.
+    let (ok, stdout, stderr) = vrwcal(&[
+        "replay".as_ref(),
+        bin.as_os_str(),
+        "--json".as_ref(),
+        "--all-data".as_ref(),
+    ]);
     assert!(ok, "{stderr}");
     let s: Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(s["log_kind"], "dataflash");
