@@ -285,6 +285,9 @@ pub struct AtRest {
     /// The Allan curves (for `allan.png`).
     #[serde(skip)]
     pub allan_curves: [Vec<AllanPoint>; 3],
+    /// The white-noise lines fitted to them (for `allan.png`).
+    #[serde(skip)]
+    pub allan_fits: [Option<WhiteNoiseFit>; 3],
 }
 
 /// Why no at-rest figure was made.
@@ -405,6 +408,7 @@ impl AtRestCalibrator {
             allan_vrw: std::array::from_fn(|j| fits[j].1.map(|f| f.vrw_mps_per_rth)),
             allan_s_v,
             allan_to_estimate_ratio: std::array::from_fn(|j| allan_s_v[j].map(|a: f64| (a / s_v[j]).sqrt())),
+            allan_fits: std::array::from_fn(|j| fits[j].1),
             allan_curves: fits.map(|(p, _)| p),
         })
     }

@@ -506,18 +506,33 @@ fn replay_of_a_simulated_bin_finds_its_s_v_in_flight_and_at_rest() {
             "1e-3",
             "1e-3",
             "2e-3",
+            "--ekf-rate-hz",
+            "10",
         ],
     );
     // --all-data: this test is about the reader seeing every sample; the in-air selection that
     // would drop the 90 s on the ground is tested in tests/diagnostics.rs.
+    let figures = dir.path().join("figures");
     let (ok, stdout, stderr) = vrwcal(&[
         "replay".as_ref(),
         bin.as_os_str(),
         "--json".as_ref(),
         "--all-data".as_ref(),
+        "--out".as_ref(),
+        figures.as_os_str(),
     ]);
     assert!(ok, "{stderr}");
     let s: Value = serde_json::from_str(&stdout).unwrap();
+    // allan.png: a PNG with one 1000 x 400 panel per body axis (the IHDR chunk's size).
+    let png = std::fs::read(figures.join("allan.png")).expect("allan.png is written");
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let size = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
+    assert_eq!((size(16), size(20)), (1000, 3 * 400));
+    assert!(
+        png.len() > 20_000,
+        "a drawn figure, not an empty image: {} bytes",
+        png.len()
+    );
     assert_eq!(s["log_kind"], "dataflash");
     assert_eq!(s["autopilot"], "ardupilot");
     assert_eq!(s["sources"]["imu"], "DATAFLASH_IMU0");
@@ -540,6 +555,33 @@ fn replay_of_a_simulated_bin_finds_its_s_v_in_flight_and_at_rest() {
             (est - truth_s_v[j]).abs() < 4.0 * std,
             "in flight {axis}: {est} ± {std} vs {}",
             truth_s_v[j]
+        );
+    }
+    // The onboard EKF3's XKF3/XKF4 records, in the air: exactly what make_bin.py wrote.
+    let o = &s["onboard_ekf_innovations"];
+    assert_eq!(o["filter"], "ardupilot_ekf3", "{}", s["onboard_ekf_reason"]);
+    assert_eq!(o["scope"], "in_air");
+    let core = &o["cores"][0];
+    let want = &truth["onboard_ekf"];
+    assert_eq!(core["records"], want["records_in_air"]);
+    for (stat, tol) in [("rms", 1e-9), ("mean_nis", 1e-9)] {
+        for (k, v) in want[stat].as_object().unwrap() {
+            let (ours, theirs) = (core[stat][k].as_f64().unwrap(), v.as_f64().unwrap());
+            assert!((ours / theirs - 1.0).abs() < tol, "{stat} {k}: {ours} vs {theirs}");
+        }
+    }
+    // And the NIS is the simulated σ²/S within its sampling error (χ² with 3 / 2 / 1 degrees
+    // of freedom per record, N records: relative σ √(2/(k N))), plus the 0.01 quantisation.
+    let n = want["records_in_air"].as_f64().unwrap();
+    for (k, dof) in [("vel", 3.0), ("pos_ne", 2.0), ("hgt", 1.0)] {
+        let (ours, expect) = (
+            core["mean_nis"][k].as_f64().unwrap(),
+            want["expected_nis"][k].as_f64().unwrap(),
+        );
+        let tol = 4.0 * (2.0 / (dof * n)).sqrt() + 0.02;
+        assert!(
+            (ours / expect - 1.0).abs() < tol,
+            "NIS {k}: {ours} vs {expect} (tol {tol})"
         );
     }
     // 150 s flown after 90 s on the ground.
@@ -755,6 +797,49 @@ fn log_readers_never_panic_on_random_truncated_or_mutated_input() {
         }
         for _ in 0..400 {
             logs_fuzz_body(&mutate(valid, &mut rng));
+        }
+    }
+}
+
+#[test]
+fn px4_onboard_innovations_match_pyulog_on_the_sample_log() {
+    use vrwcal::logs::onboard_ekf::{OnboardEkfSummary, OnboardFilter};
+    require_python("numpy, pyulog");
+    let path = repo().join("tests/fixtures/logs/px4-sample-log-small.ulg");
+    // Only the EKF records, so the scope is the whole log as the oracle takes it.
+    let mut onboard = OnboardEkfSummary::default();
+    read_log(
+        &path,
+        &LogOptions::default(),
+        &mut |item| {
+            if matches!(item, LogItem::Ekf(_)) {
+                onboard.push(&item);
+            }
+        },
+        &mut |_| {},
+    )
+    .unwrap();
+    let ours = onboard.finish().unwrap();
+    assert_eq!(ours.filter, OnboardFilter::Px4Ekf2);
+    assert_eq!(ours.scope, "whole_log");
+    let py = python_json("px4_innovations.py", &[&path]);
+    let core = &ours.cores[0];
+    assert_eq!(core.records, py["records"].as_u64().unwrap());
+    for stat in ["rms", "mean_nis"] {
+        let theirs = py[stat].as_object().unwrap();
+        let mine = if stat == "rms" { &core.rms } else { &core.mean_nis };
+        assert_eq!(
+            mine.keys().collect::<Vec<_>>(),
+            theirs.keys().collect::<Vec<_>>(),
+            "{stat} components"
+        );
+        for (k, v) in theirs {
+            let v = v.as_f64().unwrap();
+            assert!(
+                (mine[k] / v - 1.0).abs() < 1e-9,
+                "{stat} {k}: {} vs pyulog {v}",
+                mine[k]
+            );
         }
     }
 }

@@ -112,6 +112,13 @@ def parse_args(argv):
     p.add_argument("--boot-offset-s", type=float, default=10.0)
     p.add_argument("--origin", type=float, nargs=3, default=[30.2672, -97.7431, 150.0])
     p.add_argument("--sched-loop-rate", type=int, default=400)
+    p.add_argument("--ekf-rate-hz", type=float, default=0.0,
+                   help="write the onboard EKF3's XKF3 innovations and XKF4 test ratios at this rate "
+                        "(current style; 0: none)")
+    p.add_argument("--ekf-innov-std", type=float, nargs=2, default=[0.1, 0.3],
+                   help="sigma of the simulated velocity (m/s) and position (m) innovations")
+    p.add_argument("--ekf-innov-var", type=float, nargs=2, default=[0.02, 0.18],
+                   help="innovation variance the simulated EKF claims, velocity (m^2/s^2) and position (m^2)")
     return p.parse_args(argv)
 
 
@@ -238,6 +245,9 @@ def main(argv=None):
             w.define("ATT", "QccccCCCCB", "TimeUS,DesRoll,Roll,DesPitch,Pitch,DesYaw,Yaw,ErrRP,ErrYaw,AEKF")
             w.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
             w.define("GPA", "QBCCCCfBIH", "TimeUS,I,VDop,HAcc,VAcc,SAcc,YAcc,VV,SMS,Delta")
+            # As libraries/AP_NavEKF3/LogStructure.h defines them.
+            w.define("XKF3", "QBcccccchhhccff", "TimeUS,C,IVN,IVE,IVD,IPN,IPE,IPD,IMX,IMY,IMZ,IYAW,IVT,RErr,ErSc")
+            w.define("XKF4", "QBHHHHHfffHBIHb", "TimeUS,C,SV,SP,SH,SM,SVT,errRP,OFN,OFE,FS,TS,SS,GPS,PI")
             for uid, label in [(ord("s"), "s"), (ord("o"), "m/s/s"), (ord("E"), "rad/s"), (ord("d"), "deg"),
                                (ord("m"), "m"), (ord("n"), "m/s"), (ord("D"), "deglatitude"),
                                (ord("U"), "deglongitude"), (ord("-"), "")]:
@@ -268,6 +278,12 @@ def main(argv=None):
             w.write("EV", EV_LAND_COMPLETE)
             w.write("MODE", 0, 0)
 
+        ekf_every = int(round(a.imu_rate_hz / a.ekf_rate_hz)) if current and a.ekf_rate_hz > 0 else 0
+        # What the written (quantised) values give in the air, for the truth file.
+        ekf_sq = np.zeros(6)
+        ekf_ratio_sq = np.zeros(3)
+        ekf_n = 0
+        ekf_gate = 5.0  # EK3_*_I_GATE default 500 -> max(0.01 * 500, 1) sigma
         pending_gps = []  # (arrival_us, k)
         n_gps_written = 0
         for i in range(n_imu):
@@ -293,6 +309,22 @@ def main(argv=None):
                     w.write("ATT", t_us, rd, rd, pd, pd, yd, yd, 0.0, 0.0, 3)
                 else:
                     w.write("ATT", t_ms, rd, rd, pd, pd, yd, yd)
+            if ekf_every and i % ekf_every == 0:
+                sv, sp = a.ekf_innov_std
+                nu = rng.standard_normal(6) * np.array([sv, sv, sv, sp, sp, sp])
+                nu = np.round(nu * 100.0) / 100.0  # 'c': centi-units
+                var_v, var_p = a.ekf_innov_var
+                # AP_NavEKF3_PosVelFusion.cpp: test ratios, SV = 100 sqrt(ratio) ('H' with multiplier 0.01)
+                ratios = [np.sum(nu[:3] ** 2) / (3 * var_v * ekf_gate ** 2),
+                          np.sum(nu[3:5] ** 2) / (2 * var_p * ekf_gate ** 2),
+                          nu[5] ** 2 / (var_p * ekf_gate ** 2)]
+                shs = [int(round(100.0 * math.sqrt(r))) for r in ratios]
+                w.write("XKF3", t_us, 0, *nu, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                w.write("XKF4", t_us, 0, shs[0], shs[1], shs[2], 0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0)
+                if takeoff_idx is not None and i >= takeoff_idx:
+                    ekf_n += 1
+                    ekf_sq += nu ** 2
+                    ekf_ratio_sq += (np.array(shs) / 100.0) ** 2
             if i in gps_at:
                 pending_gps.append((int(arrival_us[gps_at[i]]), gps_at[i]))
             while pending_gps and pending_gps[0][0] <= t_us:
@@ -317,6 +349,16 @@ def main(argv=None):
             "still_s": still_s, "duration_s": a.duration_s, "pos_std": a.pos_std, "vel_std": a.vel_std,
             "gps_delay_s": a.gps_delay_s, "seed": a.seed, "params": params,
         }
+        if ekf_n:
+            names = ["vel_n", "vel_e", "vel_d", "pos_n", "pos_e", "pos_d"]
+            truth["onboard_ekf"] = {
+                "records_in_air": ekf_n,
+                "rms": dict(zip(names, np.sqrt(ekf_sq / ekf_n).tolist())),
+                "mean_nis": dict(zip(["vel", "pos_ne", "hgt"], (ekf_ratio_sq / ekf_n * ekf_gate ** 2).tolist())),
+                "expected_nis": {"vel": a.ekf_innov_std[0] ** 2 / a.ekf_innov_var[0],
+                                 "pos_ne": a.ekf_innov_std[1] ** 2 / a.ekf_innov_var[1],
+                                 "hgt": a.ekf_innov_std[1] ** 2 / a.ekf_innov_var[1]},
+            }
         with open(a.truth_out, "w") as f:
             json.dump(truth, f, indent=1, sort_keys=True)
 

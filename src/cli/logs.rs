@@ -1,7 +1,7 @@
 //! Printing onboard-log and fleet replays (`vrwcal replay` with .bin / .ulg files, several
 //! files or folders). Parses nothing and computes nothing: [`crate::logs::replay`] does.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
@@ -9,14 +9,18 @@ use crate::logs::replay::{
     FileOptions, FleetRow, collect_logs, file_json, fleet_csv, fleet_table, replay_file, replay_files,
 };
 
-/// Replays `paths` and prints one summary (one onboard file) or the fleet table / JSON / CSV.
-/// Fails (after printing) when any file failed, naming how many.
-pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool) -> anyhow::Result<()> {
+/// Replays `paths` and prints one summary (one onboard file) or the fleet table / JSON / CSV;
+/// with `out`, draws the figures there. Fails (after printing) when any file failed, naming how
+/// many.
+pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool, out: Option<&Path>) -> anyhow::Result<()> {
     let files = collect_logs(paths).context("listing the logs")?;
     anyhow::ensure!(
         !files.is_empty(),
         "no logs found under {paths:?} (files are recognised by content)"
     );
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create --out {}", dir.display()))?;
+    }
     if files.len() == 1 && !csv {
         let bar = super::progress_bar(0, "bytes");
         let r = replay_file(&files[0], options, &|done, total| {
@@ -25,6 +29,9 @@ pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool) -> a
         });
         bar.finish_and_clear();
         let s = r?;
+        if let Some(dir) = out {
+            draw_figures(&s, &dir.join("allan.png"))?;
+        }
         if json {
             println!("{}", serde_json::to_string_pretty(&s)?);
         } else {
@@ -36,6 +43,16 @@ pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool) -> a
     let bar = super::progress_bar(files.len() as u64, "files");
     let results = replay_files(&files, options, 0, &|_| bar.inc(1));
     bar.finish_and_clear();
+    if let Some(dir) = out {
+        for (path, r) in files.iter().zip(&results) {
+            if let Ok(s) = r {
+                let name = path
+                    .file_name()
+                    .map_or("log".into(), |n| n.to_string_lossy().into_owned());
+                draw_figures(s, &dir.join(format!("{name}.allan.png")))?;
+            }
+        }
+    }
     if json {
         let all: Vec<serde_json::Value> = files.iter().zip(&results).map(|(p, r)| file_json(p, r)).collect();
         println!("{}", serde_json::to_string_pretty(&all)?);
@@ -49,6 +66,18 @@ pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool) -> a
         "{failed} of {} files could not be replayed (their rows say why)",
         files.len()
     );
+    Ok(())
+}
+
+/// Draws the Allan figure of one file at `png`, or says on stderr why there is none.
+fn draw_figures(s: &crate::logs::replay::FileSummary, png: &Path) -> anyhow::Result<()> {
+    match s
+        .draw_allan(png)
+        .with_context(|| format!("cannot draw {}", png.display()))?
+    {
+        None => eprintln!("wrote {}", png.display()),
+        Some(reason) => eprintln!("no {}: {reason}", png.display()),
+    }
     Ok(())
 }
 
@@ -83,6 +112,35 @@ fn print_log_extras(s: &crate::logs::replay::FileSummary) {
             }
         }
         (None, Some(r)) => println!("at rest: none ({r})"),
+        (None, None) => {}
+    }
+    match (&s.onboard_ekf_innovations, &s.onboard_ekf_reason) {
+        (Some(o), _) => {
+            println!(
+                "onboard EKF ({}, {}, {}): what it saw with its own parameters",
+                serde_json::to_value(o.filter).map_or_else(|_| "-".into(), |v| v.as_str().unwrap_or("-").to_string()),
+                o.records,
+                o.scope
+            );
+            let list = |m: &std::collections::BTreeMap<String, f64>, keys: &[&str], digits: usize| {
+                keys.iter()
+                    .map(|k| m.get(*k).map_or("-".into(), |v| format!("{v:.digits$}")))
+                    .collect::<Vec<_>>()
+                    .join("/")
+            };
+            for c in &o.cores {
+                let nis: Vec<String> = c.mean_nis.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+                println!(
+                    "  core {}: {} records; RMS innovation vel N/E/D {} m/s, pos N/E/D {} m; mean NIS {}",
+                    c.core,
+                    c.records,
+                    list(&c.rms, &["vel_n", "vel_e", "vel_d"], 3),
+                    list(&c.rms, &["pos_n", "pos_e", "pos_d"], 2),
+                    if nis.is_empty() { "-".into() } else { nis.join(", ") }
+                );
+            }
+        }
+        (None, Some(r)) => println!("onboard EKF: none ({r})"),
         (None, None) => {}
     }
 }

@@ -55,6 +55,10 @@ pub struct Args {
     /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
     #[arg(long, value_name = "DEG", default_value_t = 60.0)]
     pub max_tilt_deg: f64,
+    /// Write figures into this folder (created if missing): `allan.png` for an onboard log with an
+    /// at-rest segment (or --at-rest); with several files `<file name>.allan.png` each.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
     /// Use every sample, on the ground, disarmed and at any tilt too (a bench log); by default
     /// only in-air data within --max-tilt-deg count. --from/--to still apply.
     #[arg(long)]
@@ -104,6 +108,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let single_tlog = args.files.len() == 1
         && args.files[0].is_file()
         && !args.at_rest
+        && args.out.is_none()
         && crate::logs::detect_file(&args.files[0]).ok() == Some(crate::logs::LogKind::Tlog);
     if !single_tlog {
         let options = crate::logs::replay::FileOptions {
@@ -114,7 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             force_at_rest: args.at_rest,
             selection,
         };
-        return super::logs::run(&args.files, &options, args.json, args.csv);
+        return super::logs::run(&args.files, &options, args.json, args.csv, args.out.as_deref());
     }
     // Stage 2: the log.
     let bar = super::progress_bar(0, "bytes");

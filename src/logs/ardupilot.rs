@@ -8,6 +8,7 @@
 //! | PARM | [`LogItem::Param`] | |
 //! | EV, ARM | [`Event::Flight`] | EV 10/15 armed, 11 disarmed, 16 take-off, 18 landed, 28 in the air |
 //! | MSG | the vehicle's firmware string | the first `Ardu…`/`APM…` message |
+//! | XKF3 / NKF3 / EKF3, XKF4 / NKF4 | [`LogItem::Ekf`] | the onboard EKF's innovations and test ratios ([`crate::logs::onboard_ekf`]) |
 //!
 //! Times are boot time: `TimeUS`, or `TimeMS` × 1000 in 2014-era logs.
 //!
@@ -30,6 +31,7 @@ use crate::ingest::event::{
 };
 use crate::ingest::reason::SkipReason;
 use crate::logs::dataflash::{DataflashError, DataflashReader, DataflashSkip, FMT_TYPE, Item, Record};
+use crate::logs::onboard_ekf::{EkfRecord, OnboardFilter};
 use crate::logs::{ImuInstance, LogItem, LogOptions, LogStats};
 use crate::tlog::TlogSkip;
 
@@ -70,6 +72,16 @@ enum Kind {
     },
     Msg {
         message: usize,
+    },
+    EkfInnov {
+        filter: OnboardFilter,
+        core: Option<usize>,
+        values: [usize; 6],
+    },
+    EkfRatios {
+        filter: OnboardFilter,
+        core: Option<usize>,
+        ratios: [usize; 3],
     },
     Other,
 }
@@ -159,6 +171,33 @@ fn kind_of(rec: &Record<'_>) -> Kind {
         "EV" => ix("Id").map_or(Kind::Other, |id| Kind::Ev { id }),
         "ARM" => ix("ArmState").map_or(Kind::Other, |state| Kind::Arm { state }),
         "MSG" => ix("Message").map_or(Kind::Other, |message| Kind::Msg { message }),
+        "XKF3" | "NKF3" | "EKF3" => {
+            let filter = match name {
+                "XKF3" => OnboardFilter::ArdupilotEkf3,
+                "NKF3" => OnboardFilter::ArdupilotEkf2,
+                _ => OnboardFilter::ArdupilotEkf1,
+            };
+            match ["IVN", "IVE", "IVD", "IPN", "IPE", "IPD"].map(ix) {
+                [Some(a), Some(b), Some(c), Some(d), Some(e), Some(g)] if rec.time_us().is_some() => Kind::EkfInnov {
+                    filter,
+                    core: ix("C"),
+                    values: [a, b, c, d, e, g],
+                },
+                _ => Kind::Other,
+            }
+        }
+        "XKF4" | "NKF4" => match ["SV", "SP", "SH"].map(ix) {
+            [Some(a), Some(b), Some(c)] if rec.time_us().is_some() => Kind::EkfRatios {
+                filter: if name == "XKF4" {
+                    OnboardFilter::ArdupilotEkf3
+                } else {
+                    OnboardFilter::ArdupilotEkf2
+                },
+                core: ix("C"),
+                ratios: [a, b, c],
+            },
+            _ => Kind::Other,
+        },
         _ => Kind::Other,
     }
 }
@@ -387,6 +426,25 @@ impl<R: Read> DataflashEvents<R> {
                         self.stats.vehicle = Some(m.trim().to_string());
                     }
                 }
+            }
+            Kind::EkfInnov { filter, core, values } => {
+                let core = core.and_then(|i| rec.f64(i)).map_or(0, |v| v as u8);
+                out = Some(LogItem::Ekf(EkfRecord::Innovations {
+                    filter,
+                    time_us: rec.time_us().unwrap_or(self.last_time_us),
+                    core,
+                    values: values.map(|i| rec.f64(i).filter(|v| v.is_finite())),
+                }));
+            }
+            Kind::EkfRatios { filter, core, ratios } => {
+                let core = core.and_then(|i| rec.f64(i)).map_or(0, |v| v as u8);
+                // SV/SP/SH are 100·√(test ratio) (FMTU multiplier 0.01, not applied by the reader).
+                out = Some(LogItem::Ekf(EkfRecord::TestRatios {
+                    filter,
+                    time_us: rec.time_us().unwrap_or(self.last_time_us),
+                    core,
+                    sqrt_ratio: ratios.map(|i| rec.f64(i).filter(|v| v.is_finite()).map(|v| v * 0.01)),
+                }));
             }
             Kind::Other => {}
         }

@@ -3,6 +3,8 @@
 //! - [`detect`]: what a file is, from its first bytes (never its extension).
 //! - [`dataflash`]: the streaming DataFlash record reader (FMT / FMTU / MULT discovery).
 //! - [`ardupilot`]: DataFlash records to ingestion events (IMU, ATT, GPS/GPA, PARM, EV).
+//! - [`onboard_ekf`]: the vehicle's own EKF innovations (XKF3/XKF4, NKF3/NKF4, PX4's
+//!   estimator_innovations), summarised.
 //! - [`ulog`]: the streaming ULog visitor over PX4's `px4-ulog` parser.
 //! - [`px4`]: ULog topics to ingestion events.
 //! - [`replay`]: one file or a fleet of files through the pipeline, with the at-rest calibration.
@@ -14,6 +16,7 @@
 pub mod ardupilot;
 pub mod dataflash;
 pub mod detect;
+pub mod onboard_ekf;
 pub mod px4;
 pub mod replay;
 pub mod ulog;
@@ -39,6 +42,8 @@ pub enum LogItem {
         /// Its value.
         value: f64,
     },
+    /// A record of the vehicle's own EKF (its innovations), for [`onboard_ekf`].
+    Ekf(onboard_ekf::EkfRecord),
     /// Something that could not be used, counted by reason.
     Skipped(SkipReason),
 }

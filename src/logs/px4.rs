@@ -8,6 +8,7 @@
 //! | vehicle_land_detected (`landed`) | [`Event::Flight`] | |
 //! | vehicle_status (`arming_state` 2 = armed) | [`Event::Flight`] | |
 //! | parameters | [`LogItem::Param`] | initial values and changes |
+//! | estimator_innovations, estimator_innovation_variances (`gps_hvel[2]`, `gps_vvel`, `gps_hpos[2]`, `gps_vpos`) | [`LogItem::Ekf`] | the onboard EKF's GPS innovations; 0 (not fused) is left out |
 //! | info `sys_name`, `ver_sw` | the vehicle's description | |
 //!
 //! PX4's `sensor_combined` accelerometer is the integrated delta velocity over
@@ -23,9 +24,21 @@ use crate::ingest::event::{
     AttitudeSample, Event, FeedbackSample, FeedbackSource, FlightState, ImuSample, ImuSource, LandedState, Position,
 };
 use crate::ingest::reason::SkipReason;
+use crate::logs::onboard_ekf::{EkfRecord, OnboardFilter};
 use crate::logs::ulog::{self, UlogEnd, UlogError, UlogMsg, field_f64, field_u64};
 use crate::logs::{LogItem, LogOptions, LogStats};
 use crate::tlog::TlogSkip;
+
+/// The GPS innovation fields of `estimator_innovations` (and `_variances`), in the order of
+/// [`crate::logs::onboard_ekf::COMPONENTS`].
+const PX4_INNOVATION_FIELDS: [&str; 6] = [
+    "gps_hvel[0]",
+    "gps_hvel[1]",
+    "gps_vvel",
+    "gps_hpos[0]",
+    "gps_hpos[1]",
+    "gps_vpos",
+];
 
 /// uORB's marker for an invalid relative timestamp.
 const RELATIVE_TIMESTAMP_INVALID: f64 = 2_147_483_647.0;
@@ -189,6 +202,26 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats) ->
                 pos_std_m,
                 vel_std_mps,
             })))
+        }
+        name @ ("estimator_innovations" | "estimator_innovation_variances") => {
+            // A component PX4 did not fuse is logged as exactly 0 (innovation and variance).
+            let values = PX4_INNOVATION_FIELDS.map(|f| field_f64(d, f).filter(|v| v.is_finite() && *v != 0.0));
+            let (filter, core) = (OnboardFilter::Px4Ekf2, d.multi_id.value());
+            Some(LogItem::Ekf(if name == "estimator_innovations" {
+                EkfRecord::Innovations {
+                    filter,
+                    time_us: timestamp,
+                    core,
+                    values,
+                }
+            } else {
+                EkfRecord::Variances {
+                    filter,
+                    time_us: timestamp,
+                    core,
+                    values,
+                }
+            }))
         }
         "vehicle_land_detected" => {
             let landed = field_f64(d, "landed")?;

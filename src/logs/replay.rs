@@ -15,8 +15,10 @@ use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::event::{Event, LandedState};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::logs::onboard_ekf::{OnboardEkfSummary, OnboardInnovations};
 use crate::logs::{ImuInstance, LogError, LogItem, LogKind, LogOptions, detect_file, read_log};
 use crate::params::Autopilot;
+use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
 use crate::replay::{ReplayError, ReplayOptions, replay_tlog};
 use crate::report::Summary;
 
@@ -78,6 +80,53 @@ pub struct FileSummary {
     pub at_rest: Option<AtRest>,
     /// Why there is no at-rest figure.
     pub at_rest_reason: Option<String>,
+    /// What the vehicle's own EKF saw with its parameters: its innovations (RMS, mean NIS).
+    pub onboard_ekf_innovations: Option<OnboardInnovations>,
+    /// Why there is no `onboard_ekf_innovations`.
+    pub onboard_ekf_reason: Option<String>,
+}
+
+impl FileSummary {
+    /// The data of `allan.png`: the at-rest Allan curves per body axis with their fitted
+    /// white-noise lines and the at-rest and in-flight S_v; `None` without an at-rest figure.
+    pub fn allan_figure(&self) -> Option<(Vec<AllanAxis>, String)> {
+        let a = self.at_rest.as_ref()?;
+        if a.allan_curves.iter().all(Vec::is_empty) {
+            return None;
+        }
+        let axes = ["x", "y", "z"]
+            .iter()
+            .enumerate()
+            .map(|(j, name)| AllanAxis {
+                name: (*name).into(),
+                points: a.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
+                fit: a.allan_fits[j].map(|f| AllanLine {
+                    n_mps_per_rts: f.n_mps_per_rts,
+                    tau_range_s: f.tau_range_s,
+                }),
+                at_rest_s_v_m2s3: Some(a.s_v[j]),
+                in_flight_s_v_m2s3: self.summary.s_v.get(*name).copied(),
+            })
+            .collect();
+        let note = format!(
+            " ({:.0} s at rest{}, {:.0} Hz)",
+            a.duration_s,
+            if a.forced { ", forced" } else { "" },
+            a.imu_rate_hz
+        );
+        Some((axes, note))
+    }
+
+    /// Draws the Allan figure at `path`; `Ok(Some(reason))`, nothing drawn, without an at-rest
+    /// figure.
+    pub fn draw_allan(&self, path: &Path) -> Result<Option<String>, crate::plot::PlotError> {
+        match self.allan_figure() {
+            Some((axes, note)) => draw_allan_png(path, &axes, &note).map(|()| None),
+            None => Ok(Some(self.at_rest_reason.clone().unwrap_or_else(|| {
+                "the at-rest segment had too few samples for an Allan deviation".into()
+            }))),
+        }
+    }
 }
 
 /// Why one file gave nothing.
@@ -177,6 +226,8 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
             time_in_air_s: None,
             at_rest: None,
             at_rest_reason: Some("at-rest calibration reads onboard logs (.bin, .ulg) only".into()),
+            onboard_ekf_innovations: None,
+            onboard_ekf_reason: Some("the onboard EKF's innovations are in onboard logs (.bin, .ulg) only".into()),
         });
     }
     replay_onboard(path, kind, options, progress)
@@ -208,16 +259,22 @@ fn replay_onboard(
     let mut pipeline = Pipeline::new(config, path.display().to_string());
     let mut detector = RestDetector::new(RestCriteria::default());
     let mut air = AirTime::default();
+    let mut onboard = OnboardEkfSummary::default();
     let (_, stats) = read_log(
         path,
         &log_options,
         &mut |item| match item {
+            LogItem::Ekf(_) => onboard.push(&item),
             LogItem::Event(e) => {
+                onboard.push(&LogItem::Event(e));
                 detector.push(&e);
                 air.push(&e);
                 pipeline.push_event(e);
             }
-            LogItem::Param { name, value } => pipeline.push_param(&name, value),
+            LogItem::Param { name, value } => {
+                onboard.push_param(&name, value);
+                pipeline.push_param(&name, value)
+            }
             LogItem::Skipped(reason) => pipeline.count_skipped(reason, 1),
         },
         &mut |done| progress(done, total * passes),
@@ -293,6 +350,10 @@ fn replay_onboard(
         Ok(a) => (Some(a), None),
         Err(r) => (None, Some(r)),
     };
+    let (onboard_ekf_innovations, onboard_ekf_reason) = match onboard.finish() {
+        Ok(o) => (Some(o), None),
+        Err(r) => (None, Some(r)),
+    };
     Ok(FileSummary {
         summary,
         log_kind: kind,
@@ -305,6 +366,8 @@ fn replay_onboard(
         time_in_air_s: air.seconds(),
         at_rest,
         at_rest_reason,
+        onboard_ekf_innovations,
+        onboard_ekf_reason,
     })
 }
 

@@ -43,6 +43,8 @@
 //! ```
 //!
 //! # Layout
+//! - [`allan`]: the Allan-deviation figure of an at-rest calibration (`allan.png`).
+//!
 //! Plotters draws everything (grid, axes, tick marks and labels, captions, legend, series):
 //! - `axes`: data ranges, tick choice and tick label format (better than plotters' own for
 //!   short log ranges and mixed magnitudes; see there);
@@ -53,6 +55,7 @@
 //!   `assets/LICENSE-DejaVu.txt`), laid out and rasterised with `ab_glyph`, so no system font
 //!   library is needed.
 
+pub mod allan;
 mod axes;
 mod backend;
 mod data;
