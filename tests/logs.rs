@@ -410,6 +410,8 @@ fn dataflash_events_carry_every_simulated_sample_of_the_chosen_imu() {
                 "{style}"
             );
             assert!(flights.iter().any(|f| f.armed == Some(true)));
+            // Regression: 2014 logs (ArduCopter 3.1.3) log EV 16 TAKEOFF after 28 NOT_LANDED;
+            // read as "taking off" it kept whole real flights out of the in-air selection.
             assert_eq!(flights.last().and_then(|f| f.landed), Some(LandedState::InAir));
             let params: BTreeMap<String, f64> = items
                 .iter()
@@ -679,6 +681,13 @@ fn a_folder_of_logs_replays_in_parallel_one_row_per_file_equal_to_its_single_rep
         [a.to_str().unwrap(), b.to_str().unwrap(), broken.to_str().unwrap()]
     );
     assert!(rows[2]["error"].as_str().unwrap().contains("IMU"), "{}", rows[2]);
+    // Regression: the 2014 log's flight (55 s at 50 Hz after its TAKEOFF event) is in the air
+    // for the in-air selection, not held back as "taking off".
+    let b_imu = rows[1]["imu_samples"].as_f64().unwrap();
+    assert!(
+        b_imu >= 0.9 * 55.0 * 50.0,
+        "2014 log: {b_imu} IMU samples used in the air"
+    );
     for (row, path) in rows[..2].iter().zip([&a, &b]) {
         let (ok, single, stderr) = vrwcal(&["replay".as_ref(), path.as_os_str(), "--json".as_ref()]);
         assert!(ok, "{stderr}");

@@ -89,6 +89,10 @@ SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
 
 # ArduPilot LogEvent ids (AP_Logger/AP_Logger.h).
 EV_ARMED, EV_DISARMED, EV_LAND_COMPLETE, EV_NOT_LANDED = 10, 11, 18, 28
+# ArduCopter 3.1 (defines.h): DATA_AUTO_ARMED, and DATA_TAKEOFF, which set_takeoff_complete(true) logs
+# once airborne; in real 3.1.3 logs it follows NOT_LANDED by 1-3 s.
+EV_AUTO_ARMED, EV_TAKEOFF = 15, 16
+TAKEOFF_EVENT_DELAY_S = 1.7
 
 
 def parse_args(argv):
@@ -296,6 +300,10 @@ def main(argv=None):
                 else:
                     w.write("EV", EV_ARMED)
                     w.write("EV", EV_NOT_LANDED)
+                    w.write("EV", EV_AUTO_ARMED)
+            if (not current and takeoff_idx is not None
+                    and i == takeoff_idx + int(round(TAKEOFF_EVENT_DELAY_S * a.imu_rate_hz))):
+                w.write("EV", EV_TAKEOFF)
             for k in range(a.imus):
                 fm, gm = f_meas[k][i], gyro[k][i]
                 if current:

@@ -6,7 +6,7 @@
 //! | ATT (`Roll`, `Pitch`, `Yaw`, degrees) | [`Event::Attitude`] | ZYX Euler → quaternion body → NED |
 //! | GPS (+ GPA) | [`Event::Feedback`] | `Status` ≥ 3 (3-D fix); `Spd`/`GCrs`/`VZ` → NED velocity; GPA's `HAcc`/`VAcc`/`SAcc` as the receiver's σ |
 //! | PARM | [`LogItem::Param`] | |
-//! | EV, ARM | [`Event::Flight`] | EV 10/15 armed, 11 disarmed, 16 take-off, 18 landed, 28 in the air |
+//! | EV, ARM | [`Event::Flight`] | EV 10/15 armed, 11 disarmed, 16 take-off complete and 28 not landed (in the air), 18 landed |
 //! | MSG | the vehicle's firmware string | the first `Ardu…`/`APM…` message |
 //! | XKF3 / NKF3 / EKF3, XKF4 / NKF4 | [`LogItem::Ekf`] | the onboard EKF's innovations and test ratios ([`crate::logs::onboard_ekf`]) |
 //!
@@ -398,7 +398,10 @@ impl<R: Read> DataflashEvents<R> {
                 let (armed, landed) = match rec.f64(id).map(|v| v as i64) {
                     Some(10 | 15) => (Some(true), None),
                     Some(11) => (Some(false), None),
-                    Some(16) => (None, Some(LandedState::Takeoff)),
+                    // DATA_TAKEOFF: ArduCopter logs it from set_takeoff_complete(true), once the
+                    // vehicle has left the ground (in 3.1.3 logs it follows NOT_LANDED by 1-3 s):
+                    // in the air, not "taking off". As Takeoff it kept the whole flight excluded.
+                    Some(16) => (None, Some(LandedState::InAir)),
                     Some(18) => (None, Some(LandedState::OnGround)),
                     Some(28) => (None, Some(LandedState::InAir)),
                     _ => (None, None),
