@@ -163,6 +163,15 @@ fn dataflash_reader_matches_pymavlink_dfreader_on_current_and_2014_logs() {
             "3",
             "--imu-rate-hz",
             "200",
+            // Batch-sampler records (with `a` arrays) and EKF3 records too.
+            "--batch-rate-hz",
+            "1000",
+            "--batch-samples",
+            "100",
+            "--batch-every-s",
+            "1",
+            "--ekf-rate-hz",
+            "10",
         ],
     );
     let (old, _) = make_bin(
@@ -851,4 +860,55 @@ fn px4_onboard_innovations_match_pyulog_on_the_sample_log() {
             );
         }
     }
+}
+
+#[test]
+fn batch_sampler_accelerometer_batches_are_read_at_their_rate_and_multiplier() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let (bin, truth) = make_bin(
+        dir.path(),
+        "batches",
+        &[
+            "--duration-s",
+            "10",
+            "--imu-rate-hz",
+            "100",
+            "--batch-rate-hz",
+            "1000",
+            "--batch-samples",
+            "1000",
+        ],
+    );
+    let want = &truth["accel_batches"];
+    let (items, _, stats) = read_items(&bin, 0);
+    let samples: Vec<_> = items
+        .iter()
+        .filter_map(|i| match i {
+            LogItem::BatchAccel(b) => Some(*b),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(samples.len() as u64, want["samples"].as_u64().unwrap());
+    // Every value is raw / mul as written (the 1000-sample batch spans 32 ISBD records, the
+    // last one partly filled).
+    for j in 0..3 {
+        let sum: f64 = samples.iter().map(|s| s.specific_force_body_mps2[j]).sum();
+        let theirs = want["sum"][j].as_f64().unwrap();
+        assert!(
+            (sum - theirs).abs() < 1e-6 * theirs.abs().max(1.0),
+            "axis {j}: {sum} vs {theirs}"
+        );
+    }
+    // Samples within a batch are 1 ms apart, at the sensor's rate.
+    assert_eq!(samples[1].time_us - samples[0].time_us, 1000);
+    assert_eq!(samples[999].time_us - samples[0].time_us, 999_000);
+    let b = &stats.accel_batches[&0];
+    assert_eq!(b.batches, want["batches"].as_u64().unwrap());
+    assert_eq!(b.samples, samples.len() as u64);
+    assert_eq!(b.rate_hz, 1000.0);
+    assert_eq!(b.multiplier, want["multiplier"].as_f64().unwrap());
+    assert_eq!(stats.gyro_batches, 0);
+    // The IMU records are unaffected.
+    assert_eq!(stats.imu[&0].samples, truth["n_imu"].as_u64().unwrap());
 }

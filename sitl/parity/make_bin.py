@@ -82,7 +82,7 @@ MAGIC = b"\xa3\x95"
 # Field sizes of the DataFlash format characters (AP_Logger/LogStructure.h).
 SIZES = {"a": 64, "b": 1, "B": 1, "h": 2, "H": 2, "i": 4, "I": 4, "f": 4, "n": 4, "N": 16, "Z": 64,
          "c": 2, "C": 2, "e": 4, "E": 4, "L": 4, "d": 8, "M": 1, "q": 8, "Q": 8}
-STRUCT = {"b": "b", "B": "B", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "n": "4s", "N": "16s",
+STRUCT = {"a": "32h", "b": "b", "B": "B", "h": "h", "H": "H", "i": "i", "I": "I", "f": "f", "n": "4s", "N": "16s",
           "Z": "64s", "c": "h", "C": "H", "e": "i", "E": "I", "L": "i", "d": "d", "M": "B", "q": "q",
           "Q": "Q"}
 SCALE = {"c": 100.0, "C": 100.0, "e": 100.0, "E": 100.0, "L": 1e7}
@@ -116,6 +116,11 @@ def parse_args(argv):
     p.add_argument("--boot-offset-s", type=float, default=10.0)
     p.add_argument("--origin", type=float, nargs=3, default=[30.2672, -97.7431, 150.0])
     p.add_argument("--sched-loop-rate", type=int, default=400)
+    p.add_argument("--batch-rate-hz", type=float, default=0.0,
+                   help="write IMU batch-sampler accelerometer batches (ISBH/ISBD) at this sensor rate "
+                        "(current style; 0: none)")
+    p.add_argument("--batch-samples", type=int, default=1000, help="samples per batch (INS_LOG_BAT_CNT)")
+    p.add_argument("--batch-every-s", type=float, default=2.0, help="one batch every this many seconds")
     p.add_argument("--ekf-rate-hz", type=float, default=0.0,
                    help="write the onboard EKF3's XKF3 innovations and XKF4 test ratios at this rate "
                         "(current style; 0: none)")
@@ -154,6 +159,9 @@ class Writer:
         type_id, packer, scales, fmt = self.types[name]
         vals = []
         for v, s, c in zip(values, scales, fmt):
+            if c == "a":
+                vals.extend(int(x) for x in v)
+                continue
             if isinstance(v, str):
                 v = v.encode()
             elif s is not None:
@@ -250,6 +258,9 @@ def main(argv=None):
             w.define("GPS", "QBBIHBcLLeffffB", "TimeUS,I,Status,GMS,GWk,NSats,HDop,Lat,Lng,Alt,Spd,GCrs,VZ,Yaw,U")
             w.define("GPA", "QBCCCCfBIH", "TimeUS,I,VDop,HAcc,VAcc,SAcc,YAcc,VV,SMS,Delta")
             # As libraries/AP_NavEKF3/LogStructure.h defines them.
+            # As libraries/AP_InertialSensor/LogStructure.h defines them.
+            w.define("ISBH", "QHBBHHQf", "TimeUS,N,type,instance,mul,smp_cnt,SampleUS,smp_rate")
+            w.define("ISBD", "QHHaaa", "TimeUS,N,seqno,x,y,z")
             w.define("XKF3", "QBcccccchhhccff", "TimeUS,C,IVN,IVE,IVD,IPN,IPE,IPD,IMX,IMY,IMZ,IYAW,IVT,RErr,ErSc")
             w.define("XKF4", "QBHHHHHfffHBIHb", "TimeUS,C,SV,SP,SH,SM,SVT,errRP,OFN,OFE,FS,TS,SS,GPS,PI")
             for uid, label in [(ord("s"), "s"), (ord("o"), "m/s/s"), (ord("E"), "rad/s"), (ord("d"), "deg"),
@@ -282,6 +293,11 @@ def main(argv=None):
             w.write("EV", EV_LAND_COMPLETE)
             w.write("MODE", 0, 0)
 
+        batch_every = int(round(a.batch_every_s * a.imu_rate_hz)) if current and a.batch_rate_hz > 0 else 0
+        # AP_InertialSensor's accelerometer batch multiplier: INT16_MAX / (16 g), as uint16.
+        batch_mul = int(32767 / (16 * GRAVITY_MSS))
+        batch_n = batch_samples = 0
+        batch_sum = np.zeros(3)
         ekf_every = int(round(a.imu_rate_hz / a.ekf_rate_hz)) if current and a.ekf_rate_hz > 0 else 0
         # What the written (quantised) values give in the air, for the truth file.
         ekf_sq = np.zeros(6)
@@ -317,6 +333,22 @@ def main(argv=None):
                     w.write("ATT", t_us, rd, rd, pd, pd, yd, yd, 0.0, 0.0, 3)
                 else:
                     w.write("ATT", t_ms, rd, rd, pd, pd, yd, yd)
+            if batch_every and i % batch_every == 0:
+                # A burst of --batch-samples at the sensor rate: the body's specific force at this
+                # instant plus white noise of the same PSD, quantised to 1/mul.
+                raw = np.round((f_body[i] + np.array(a.bias)
+                                + rng.standard_normal((a.batch_samples, 3))
+                                * np.sqrt(np.array(a.s_v) * a.batch_rate_hz)) * batch_mul)
+                raw = np.clip(raw, -32768, 32767).astype(np.int64)
+                w.write("ISBH", t_us, batch_n & 0xFFFF, 0, 0, batch_mul, a.batch_samples, t_us, a.batch_rate_hz)
+                for seq in range((a.batch_samples + 31) // 32):
+                    chunk = np.zeros((32, 3), dtype=np.int64)
+                    part = raw[seq * 32:(seq + 1) * 32]
+                    chunk[:len(part)] = part
+                    w.write("ISBD", t_us, batch_n & 0xFFFF, seq, chunk[:, 0], chunk[:, 1], chunk[:, 2])
+                batch_n += 1
+                batch_samples += a.batch_samples
+                batch_sum += raw.sum(axis=0) / batch_mul
             if ekf_every and i % ekf_every == 0:
                 sv, sp = a.ekf_innov_std
                 nu = rng.standard_normal(6) * np.array([sv, sv, sv, sp, sp, sp])
@@ -357,6 +389,9 @@ def main(argv=None):
             "still_s": still_s, "duration_s": a.duration_s, "pos_std": a.pos_std, "vel_std": a.vel_std,
             "gps_delay_s": a.gps_delay_s, "seed": a.seed, "params": params,
         }
+        if batch_n:
+            truth["accel_batches"] = {"batches": batch_n, "samples": batch_samples, "rate_hz": a.batch_rate_hz,
+                                      "multiplier": batch_mul, "sum": batch_sum.tolist()}
         if ekf_n:
             names = ["vel_n", "vel_e", "vel_d", "pos_n", "pos_e", "pos_d"]
             truth["onboard_ekf"] = {

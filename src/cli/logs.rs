@@ -91,6 +91,15 @@ fn print_log_extras(s: &crate::logs::replay::FileSummary) {
         let rate = i.rate_hz.map_or("-".into(), |r| format!("{r:.1} Hz"));
         println!("IMU {}: {} samples at {rate}{used}", i.instance, i.samples);
     }
+    for (instance, b) in &s.accel_batches {
+        println!(
+            "accelerometer batches {instance}: {} batches, {} samples at {:.0} Hz (multiplier {})",
+            b.batches, b.samples, b.rate_hz, b.multiplier
+        );
+    }
+    if s.gyro_batches > 0 {
+        println!("gyro batches: {}", s.gyro_batches);
+    }
     if let Some(t) = s.time_in_air_s {
         println!("time in air: {t:.0} s");
     }

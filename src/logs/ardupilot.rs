@@ -8,6 +8,7 @@
 //! | PARM | [`LogItem::Param`] | |
 //! | EV, ARM | [`Event::Flight`] | EV 10/15 armed, 11 disarmed, 16 take-off complete and 28 not landed (in the air), 18 landed |
 //! | MSG | the vehicle's firmware string | the first `Ardu…`/`APM…` message |
+//! | ISBH + ISBD (batch sampler, `type` 0 = accelerometer) | [`LogItem::BatchAccel`] | `x/y/z[32]` ÷ `mul` (m/s²), sample i at `SampleUS` + i / `smp_rate`; counted per instance; gyro batches counted |
 //! | XKF3 / NKF3 / EKF3, XKF4 / NKF4 | [`LogItem::Ekf`] | the onboard EKF's innovations and test ratios ([`crate::logs::onboard_ekf`]) |
 //!
 //! Times are boot time: `TimeUS`, or `TimeMS` × 1000 in 2014-era logs.
@@ -30,9 +31,9 @@ use crate::ingest::event::{
     AttitudeSample, Event, FeedbackSample, FeedbackSource, FlightState, ImuSample, ImuSource, LandedState, Position,
 };
 use crate::ingest::reason::SkipReason;
-use crate::logs::dataflash::{DataflashError, DataflashReader, DataflashSkip, FMT_TYPE, Item, Record};
+use crate::logs::dataflash::{DataflashError, DataflashReader, DataflashSkip, FMT_TYPE, Item, Record, Value};
 use crate::logs::onboard_ekf::{EkfRecord, OnboardFilter};
-use crate::logs::{ImuInstance, LogItem, LogOptions, LogStats};
+use crate::logs::{BatchSample, ImuInstance, LogItem, LogOptions, LogStats};
 use crate::tlog::TlogSkip;
 
 /// Largest accelerometer value accepted (m/s², 16 g as the decoder's default).
@@ -72,6 +73,20 @@ enum Kind {
     },
     Msg {
         message: usize,
+    },
+    Isbh {
+        n: usize,
+        sensor: usize,
+        instance: usize,
+        mul: usize,
+        count: usize,
+        sample_us: usize,
+        rate: usize,
+    },
+    Isbd {
+        n: usize,
+        seqno: usize,
+        xyz: [usize; 3],
     },
     EkfInnov {
         filter: OnboardFilter,
@@ -186,6 +201,40 @@ fn kind_of(rec: &Record<'_>) -> Kind {
                 _ => Kind::Other,
             }
         }
+        "ISBH" => match ["N", "type", "instance", "mul", "smp_cnt", "SampleUS", "smp_rate"].map(ix) {
+            [
+                Some(n),
+                Some(sensor),
+                Some(instance),
+                Some(mul),
+                Some(count),
+                Some(sample_us),
+                Some(rate),
+            ] => Kind::Isbh {
+                n,
+                sensor,
+                instance,
+                mul,
+                count,
+                sample_us,
+                rate,
+            },
+            _ => Kind::Other,
+        },
+        "ISBD" => match ["N", "seqno", "x", "y", "z"].map(ix) {
+            [Some(n), Some(seqno), Some(x), Some(y), Some(z)]
+                if [x, y, z]
+                    .iter()
+                    .all(|&i| f.fields[i].kind == crate::logs::dataflash::FieldKind::I16Array32) =>
+            {
+                Kind::Isbd {
+                    n,
+                    seqno,
+                    xyz: [x, y, z],
+                }
+            }
+            _ => Kind::Other,
+        },
         "XKF4" | "NKF4" => match ["SV", "SP", "SH"].map(ix) {
             [Some(a), Some(b), Some(c)] if rec.time_us().is_some() => Kind::EkfRatios {
                 filter: if name == "XKF4" {
@@ -231,6 +280,24 @@ pub struct DataflashEvents<R> {
     last_time_us: u64,
     stats: LogStats,
     stopped: bool,
+    batch: Option<BatchHeader>,
+}
+
+/// ISBH's sensor type of accelerometer batches (AP_InertialSensor: 0 accel, 1 gyro).
+const ISB_SENSOR_ACCEL: u8 = 0;
+/// Samples per axis in one ISBD record (`int16_t x[32]`).
+const ISB_SAMPLES_PER_RECORD: u64 = 32;
+
+/// The batch the ISBD records that follow belong to.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BatchHeader {
+    seq: u16,
+    accel: bool,
+    instance: u8,
+    multiplier: f64,
+    samples: u32,
+    sample_us: u64,
+    rate_hz: f64,
 }
 
 impl<R: Read> DataflashEvents<R> {
@@ -246,6 +313,7 @@ impl<R: Read> DataflashEvents<R> {
             last_time_us: 0,
             stats: LogStats::default(),
             stopped: false,
+            batch: None,
         }
     }
 
@@ -430,6 +498,71 @@ impl<R: Read> DataflashEvents<R> {
                     }
                 }
             }
+            Kind::Isbh {
+                n,
+                sensor,
+                instance,
+                mul,
+                count,
+                sample_us,
+                rate,
+            } => {
+                let get = |i: usize| rec.f64(i).filter(|v| v.is_finite());
+                self.batch = match [n, sensor, instance, mul, count, sample_us, rate].map(get) {
+                    [
+                        Some(n),
+                        Some(sensor),
+                        Some(instance),
+                        Some(mul),
+                        Some(count),
+                        Some(t0),
+                        Some(rate),
+                    ] if mul > 0.0 && rate > 0.0 => {
+                        let header = BatchHeader {
+                            seq: n as u16,
+                            accel: sensor == f64::from(ISB_SENSOR_ACCEL),
+                            instance: instance as u8,
+                            multiplier: mul,
+                            samples: count as u32,
+                            sample_us: t0 as u64,
+                            rate_hz: rate,
+                        };
+                        self.stats.batch_seen(&header);
+                        Some(header)
+                    }
+                    _ => None,
+                };
+            }
+            Kind::Isbd { n, seqno, xyz } => {
+                if let Some(h) = self.batch
+                    && h.accel
+                    && rec.f64(n) == Some(f64::from(h.seq))
+                    && let Some(seqno) = rec.f64(seqno)
+                    && let [Some(Value::Array(x)), Some(Value::Array(y)), Some(Value::Array(z))] =
+                        xyz.map(|i| rec.value(i))
+                {
+                    let first = seqno as u64 * ISB_SAMPLES_PER_RECORD;
+                    for k in 0..ISB_SAMPLES_PER_RECORD as usize {
+                        let index = first + k as u64;
+                        if index >= u64::from(h.samples) {
+                            break;
+                        }
+                        let raw = |a: &[u8]| f64::from(i16::from_le_bytes([a[2 * k], a[2 * k + 1]]));
+                        // ArduPilot's Tools/scripts/extract_batch.py: value = raw / mul, sample i of
+                        // the batch at SampleUS + i / smp_rate.
+                        let time_us = h
+                            .sample_us
+                            .saturating_add((index as f64 * 1e6 / h.rate_hz).round() as u64);
+                        let f = [raw(x), raw(y), raw(z)].map(|v| v / h.multiplier);
+                        self.stats.batch_sample(h.instance);
+                        self.queue.push_back(LogItem::BatchAccel(BatchSample {
+                            time_us,
+                            instance: h.instance,
+                            specific_force_body_mps2: f,
+                        }));
+                    }
+                }
+            }
             Kind::EkfInnov { filter, core, values } => {
                 let core = core.and_then(|i| rec.f64(i)).map_or(0, |v| v as u8);
                 out = Some(LogItem::Ekf(EkfRecord::Innovations {
@@ -550,6 +683,25 @@ impl<R: Read> Iterator for DataflashEvents<R> {
 }
 
 impl LogStats {
+    fn batch_seen(&mut self, h: &BatchHeader) {
+        if !h.accel {
+            self.gyro_batches += 1;
+            return;
+        }
+        let e = self.accel_batches.entry(h.instance).or_default();
+        e.batches += 1;
+        e.rate_hz = h.rate_hz;
+        e.multiplier = h.multiplier;
+        e.first_us.get_or_insert(h.sample_us);
+        e.last_us = h.sample_us;
+    }
+
+    fn batch_sample(&mut self, instance: u8) {
+        if let Some(e) = self.accel_batches.get_mut(&instance) {
+            e.samples += 1;
+        }
+    }
+
     pub(crate) fn imu_seen(&mut self, instance: u8, time_us: u64) {
         let e = self.imu.entry(instance).or_insert(ImuInstance {
             samples: 0,

@@ -42,6 +42,9 @@ pub enum LogItem {
         /// Its value.
         value: f64,
     },
+    /// An accelerometer sample of the IMU batch sampler (ArduPilot ISBH/ISBD: the sensor at its
+    /// full rate, in bursts); not an ingestion event, as the bursts have gaps between them.
+    BatchAccel(BatchSample),
     /// A record of the vehicle's own EKF (its innovations), for [`onboard_ekf`].
     Ekf(onboard_ekf::EkfRecord),
     /// Something that could not be used, counted by reason.
@@ -78,6 +81,34 @@ impl ImuInstance {
     }
 }
 
+/// One accelerometer sample of a batch (ArduPilot's IMU batch sampler).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchSample {
+    /// Sample time (µs since boot).
+    pub time_us: u64,
+    /// Accelerometer instance.
+    pub instance: u8,
+    /// Specific force (m/s², body FRD).
+    pub specific_force_body_mps2: [f64; 3],
+}
+
+/// The accelerometer batches of one instance in a log.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct BatchInstance {
+    /// Batches (ISBH records).
+    pub batches: u64,
+    /// Samples read from their ISBD records.
+    pub samples: u64,
+    /// Sensor rate of the last batch (Hz).
+    pub rate_hz: f64,
+    /// Its multiplier (raw counts per m/s²).
+    pub multiplier: f64,
+    /// First batch start (µs since boot).
+    pub first_us: Option<u64>,
+    /// Last batch start (µs since boot).
+    pub last_us: u64,
+}
+
 /// What reading a log found besides its items.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
 pub struct LogStats {
@@ -89,6 +120,10 @@ pub struct LogStats {
     pub dropouts: u64,
     /// Every IMU instance present, by instance number.
     pub imu: BTreeMap<u8, ImuInstance>,
+    /// Accelerometer batches of the batch sampler, by instance (ArduPilot ISBH/ISBD).
+    pub accel_batches: BTreeMap<u8, BatchInstance>,
+    /// Gyro batches (counted, not read).
+    pub gyro_batches: u64,
     /// The vehicle's firmware description (`ArduCopter V3.1.3 (92cdd2a3)`, `PX4_FMU_V5 …`).
     pub vehicle: Option<String>,
     /// How the log ended when not cleanly.

@@ -6,6 +6,7 @@
 //! the zero-velocity calibration ([`AtRestCalibrator`]). Many files: [`replay_files`] runs one
 //! file per core; a file that fails is its own error, the others are unaffected.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -16,7 +17,7 @@ use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::event::{Event, LandedState};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::logs::onboard_ekf::{OnboardEkfSummary, OnboardInnovations};
-use crate::logs::{ImuInstance, LogError, LogItem, LogKind, LogOptions, detect_file, read_log};
+use crate::logs::{BatchInstance, ImuInstance, LogError, LogItem, LogKind, LogOptions, detect_file, read_log};
 use crate::params::Autopilot;
 use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
 use crate::replay::{ReplayError, ReplayOptions, replay_tlog};
@@ -84,6 +85,10 @@ pub struct FileSummary {
     pub onboard_ekf_innovations: Option<OnboardInnovations>,
     /// Why there is no `onboard_ekf_innovations`.
     pub onboard_ekf_reason: Option<String>,
+    /// The IMU batch sampler's accelerometer batches (the sensor at its full rate), by instance.
+    pub accel_batches: BTreeMap<u8, BatchInstance>,
+    /// Its gyro batches (counted).
+    pub gyro_batches: u64,
 }
 
 impl FileSummary {
@@ -228,6 +233,8 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
             at_rest_reason: Some("at-rest calibration reads onboard logs (.bin, .ulg) only".into()),
             onboard_ekf_innovations: None,
             onboard_ekf_reason: Some("the onboard EKF's innovations are in onboard logs (.bin, .ulg) only".into()),
+            accel_batches: BTreeMap::new(),
+            gyro_batches: 0,
         });
     }
     replay_onboard(path, kind, options, progress)
@@ -265,6 +272,8 @@ fn replay_onboard(
         &log_options,
         &mut |item| match item {
             LogItem::Ekf(_) => onboard.push(&item),
+            // Counted in the log's stats; bursts with gaps are not a stream for the pipeline.
+            LogItem::BatchAccel(_) => {}
             LogItem::Event(e) => {
                 onboard.push(&LogItem::Event(e));
                 detector.push(&e);
@@ -368,6 +377,8 @@ fn replay_onboard(
         at_rest_reason,
         onboard_ekf_innovations,
         onboard_ekf_reason,
+        accel_batches: stats.accel_batches.clone(),
+        gyro_batches: stats.gyro_batches,
     })
 }
 
