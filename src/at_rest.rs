@@ -16,6 +16,17 @@
 //!    windows make a segment, trimmed at both ends; a bench recording can force the whole log.
 //! 2. [`AtRestCalibrator`] feeds the longest segment's IMU and attitude to a fresh
 //!    [`Pipeline`] with zero-velocity feedback and keeps the samples for the Allan deviation.
+//!
+//! **Why `ml` was 18 % low at rest (measured).** On the simulated standing vehicle of the tests
+//! below (240 s at 400 Hz, S_v 1-2.5e-6 m²/s³, 10 Hz zero-velocity feedback, seeds 42/7/3), `ml`
+//! gave 0.81-0.84 × the truth with a position hold of σ 1e-5 m, while covariance matching gave
+//! 0.95-1.03×. Velocity-only feedback took `ml` to 0.93-0.98×, so the position rows were the
+//! cause: given both velocities, the position between two feedback samples varies by only
+//! S_v T³/12 = 8e-11 m², below the 1e-10 m² the hold claimed. The data have no such noise, and
+//! the likelihood explains the small position innovations by a smaller S_v. With σ 1e-7 m
+//! (now [`POSITION_HOLD_STD_M`]) `ml` gives 0.93-0.99× (mean 0.96, relative σ 2.2 % per axis)
+//! and `cm` 0.95-1.03× (mean 0.98, relative σ 3.5 %); a σ of 1e-4 m/s on the velocity rows
+//! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` is not explained yet.
 
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
 use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, LandedState, Position};
@@ -28,8 +39,12 @@ pub const ZERO_VELOCITY_PERIOD_US: u64 = 100_000;
 /// for a 30 µg/√Hz part). At 1e-4 m/s the estimates already lose precision (feedback noise
 /// comparable to the signal, see domain.md on r/q).
 pub const ZERO_VELOCITY_STD_MPS: f64 = 1e-5;
-/// σ of the position hold (m).
-pub const POSITION_HOLD_STD_M: f64 = 1e-5;
+/// σ of the position hold (m). It must be far below the position noise the accelerometer makes
+/// between two feedback samples given both velocities, √(S_v T³/12) (9e-6 m for S_v = 1e-6 m²/s³
+/// at T = 0.1 s): the vehicle really is still, so an assumed position noise the data do not have
+/// is explained by the likelihood as less accelerometer noise. At 1e-5 m (r/q ≈ 1 on those rows)
+/// `ml` came out 16-19 % low; see the module doc.
+pub const POSITION_HOLD_STD_M: f64 = 1e-7;
 /// Most samples per axis kept for the Allan deviation (2²⁰: 44 min at 400 Hz); the estimator
 /// sees the whole segment.
 pub const MAX_ALLAN_SAMPLES: usize = 1 << 20;
@@ -308,9 +323,7 @@ pub enum AtRestError {
 }
 
 /// The pipeline configuration for at-rest calibration: the embedded one of `autopilot` with the
-/// published covariance matching. With exact (zero-velocity) feedback covariance matching is
-/// unbiased (tested below, 3 seeds); the recursive maximum likelihood came out 15-20 % low on
-/// the same data, started 1000× above the truth.
+/// published covariance matching (see the module doc for `ml` at rest).
 pub fn at_rest_config(autopilot: crate::params::Autopilot) -> PipelineConfig {
     PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
 }
