@@ -13,6 +13,12 @@
 //!
 //! Times are boot time: `TimeUS`, or `TimeMS` × 1000 in 2014-era logs.
 //!
+//! **Attitude between ATT records** is the attitude store's interpolation, not the gyro
+//! propagated: IMU records carry `GyrX/Y/Z`, but an ingestion IMU event has no gyro field
+//! (`src/ingest/event.rs`), and on real ArduCopter flights propagating with the gyro between
+//! attitude samples changed S_v by < 2 % (shared notes, domain.md). Worth adding only with ATT
+//! below ~10 Hz under fast rotation.
+//!
 //! **GPS time.** A GPS record carries two times: when the autopilot logged it (`TimeUS`; `T` in
 //! 2014-era logs, whose `TimeMS` is the GPS time of week) and the receiver's own GPS week / time
 //! of week (`GWk`/`GMS`). The logged boot time is used: it is on the IMU's clock, which is the
