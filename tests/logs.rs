@@ -795,7 +795,23 @@ fn log_readers_never_panic_on_random_truncated_or_mutated_input() {
     let (cur, _) = make_bin(
         dir.path(),
         "cur",
-        &["--duration-s", "1", "--imu-rate-hz", "50", "--imus", "3"],
+        &[
+            "--duration-s",
+            "1",
+            "--imu-rate-hz",
+            "50",
+            "--imus",
+            "3",
+            // ISBH/ISBD and XKF3/XKF4 records too.
+            "--batch-rate-hz",
+            "400",
+            "--batch-samples",
+            "40",
+            "--batch-every-s",
+            "0.5",
+            "--ekf-rate-hz",
+            "10",
+        ],
     );
     let (old, _) = make_bin(
         dir.path(),
