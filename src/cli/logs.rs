@@ -131,20 +131,28 @@ fn print_log_extras(s: &crate::logs::replay::FileSummary) {
                 o.records,
                 o.scope
             );
-            let list = |m: &std::collections::BTreeMap<String, f64>, keys: &[&str], digits: usize| {
+            // Three decimals, or two significant digits for small values (a 6 mm innovation).
+            let num = |v: f64| {
+                if v.abs() >= 0.01 || v == 0.0 {
+                    format!("{v:.3}")
+                } else {
+                    format!("{v:.1e}")
+                }
+            };
+            let list = |m: &std::collections::BTreeMap<String, f64>, keys: &[&str]| {
                 keys.iter()
-                    .map(|k| m.get(*k).map_or("-".into(), |v| format!("{v:.digits$}")))
+                    .map(|k| m.get(*k).map_or("-".into(), |v| num(*v)))
                     .collect::<Vec<_>>()
                     .join("/")
             };
             for c in &o.cores {
-                let nis: Vec<String> = c.mean_nis.iter().map(|(k, v)| format!("{k} {v:.2}")).collect();
+                let nis: Vec<String> = c.mean_nis.iter().map(|(k, v)| format!("{k} {}", num(*v))).collect();
                 println!(
                     "  core {}: {} records; RMS innovation vel N/E/D {} m/s, pos N/E/D {} m; mean NIS {}",
                     c.core,
                     c.records,
-                    list(&c.rms, &["vel_n", "vel_e", "vel_d"], 3),
-                    list(&c.rms, &["pos_n", "pos_e", "pos_d"], 2),
+                    list(&c.rms, &["vel_n", "vel_e", "vel_d"]),
+                    list(&c.rms, &["pos_n", "pos_e", "pos_d"]),
                     if nis.is_empty() { "-".into() } else { nis.join(", ") }
                 );
             }
