@@ -928,3 +928,43 @@ fn batch_sampler_accelerometer_batches_are_read_at_their_rate_and_multiplier() {
     // The IMU records are unaffected.
     assert_eq!(stats.imu[&0].samples, truth["n_imu"].as_u64().unwrap());
 }
+
+#[test]
+fn ekf2_test_ratios_logged_as_centi_fields_give_the_same_nis() {
+    use vrwcal::logs::onboard_ekf::{OnboardEkfSummary, OnboardFilter};
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let (bin, truth) = make_bin(
+        dir.path(),
+        "ekf2",
+        &[
+            "--duration-s",
+            "60",
+            "--still-s",
+            "10",
+            "--imu-rate-hz",
+            "50",
+            "--ekf-rate-hz",
+            "10",
+            "--ekf-filter",
+            "2",
+        ],
+    );
+    let mut onboard = OnboardEkfSummary::default();
+    read_log(
+        &bin,
+        &LogOptions::default(),
+        &mut |item| onboard.push(&item),
+        &mut |_| {},
+    )
+    .unwrap();
+    let o = onboard.finish().unwrap();
+    assert_eq!(o.filter, OnboardFilter::ArdupilotEkf2);
+    assert_eq!(o.scope, "in_air");
+    let want = &truth["onboard_ekf"];
+    assert_eq!(o.cores[0].records, want["records_in_air"].as_u64().unwrap());
+    for (k, v) in want["mean_nis"].as_object().unwrap() {
+        let (ours, theirs) = (o.cores[0].mean_nis[k], v.as_f64().unwrap());
+        assert!((ours / theirs - 1.0).abs() < 1e-9, "NIS {k}: {ours} vs {theirs}");
+    }
+}

@@ -124,6 +124,8 @@ def parse_args(argv):
     p.add_argument("--ekf-rate-hz", type=float, default=0.0,
                    help="write the onboard EKF3's XKF3 innovations and XKF4 test ratios at this rate "
                         "(current style; 0: none)")
+    p.add_argument("--ekf-filter", type=int, choices=[2, 3], default=3,
+                   help="EKF3 (XKF3/XKF4, SV as uint16 'H') or EKF2 (NKF3/NKF4, SV as 'c')")
     p.add_argument("--ekf-innov-std", type=float, nargs=2, default=[0.1, 0.3],
                    help="sigma of the simulated velocity (m/s) and position (m) innovations")
     p.add_argument("--ekf-innov-var", type=float, nargs=2, default=[0.02, 0.18],
@@ -263,6 +265,9 @@ def main(argv=None):
             w.define("ISBD", "QHHaaa", "TimeUS,N,seqno,x,y,z")
             w.define("XKF3", "QBcccccchhhccff", "TimeUS,C,IVN,IVE,IVD,IPN,IPE,IPD,IMX,IMY,IMZ,IYAW,IVT,RErr,ErSc")
             w.define("XKF4", "QBHHHHHfffHBIHb", "TimeUS,C,SV,SP,SH,SM,SVT,errRP,OFN,OFE,FS,TS,SS,GPS,PI")
+            # libraries/AP_NavEKF2/LogStructure.h: the same innovations; SV..SVT are 'c' there.
+            w.define("NKF3", "QBcccccchhhccff", "TimeUS,C,IVN,IVE,IVD,IPN,IPE,IPD,IMX,IMY,IMZ,IYAW,IVT,RErr,ErSc")
+            w.define("NKF4", "QBcccccfbbHBIHb", "TimeUS,C,SV,SP,SH,SM,SVT,errRP,OFN,OFE,FS,TS,SS,GPS,PI")
             for uid, label in [(ord("s"), "s"), (ord("o"), "m/s/s"), (ord("E"), "rad/s"), (ord("d"), "deg"),
                                (ord("m"), "m"), (ord("n"), "m/s"), (ord("D"), "deglatitude"),
                                (ord("U"), "deglongitude"), (ord("-"), "")]:
@@ -359,8 +364,13 @@ def main(argv=None):
                           np.sum(nu[3:5] ** 2) / (2 * var_p * ekf_gate ** 2),
                           nu[5] ** 2 / (var_p * ekf_gate ** 2)]
                 shs = [int(round(100.0 * math.sqrt(r))) for r in ratios]
-                w.write("XKF3", t_us, 0, *nu, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-                w.write("XKF4", t_us, 0, shs[0], shs[1], shs[2], 0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0)
+                if a.ekf_filter == 3:
+                    w.write("XKF3", t_us, 0, *nu, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    w.write("XKF4", t_us, 0, shs[0], shs[1], shs[2], 0, 0, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0)
+                else:
+                    # The same int16 100*sqrt(ratio), in a 'c' field (the writer multiplies by 100).
+                    w.write("NKF3", t_us, 0, *nu, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                    w.write("NKF4", t_us, 0, *(v / 100.0 for v in shs), 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0)
                 if takeoff_idx is not None and i >= takeoff_idx:
                     ekf_n += 1
                     ekf_sq += nu ** 2

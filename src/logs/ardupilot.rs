@@ -37,7 +37,9 @@ use crate::ingest::event::{
     AttitudeSample, Event, FeedbackSample, FeedbackSource, FlightState, ImuSample, ImuSource, LandedState, Position,
 };
 use crate::ingest::reason::SkipReason;
-use crate::logs::dataflash::{DataflashError, DataflashReader, DataflashSkip, FMT_TYPE, Item, Record, Value};
+use crate::logs::dataflash::{
+    DataflashError, DataflashReader, DataflashSkip, FMT_TYPE, FieldKind, Item, Record, Value,
+};
 use crate::logs::onboard_ekf::{EkfRecord, OnboardFilter};
 use crate::logs::{BatchSample, ImuInstance, LogItem, LogOptions, LogStats};
 use crate::tlog::TlogSkip;
@@ -103,6 +105,9 @@ enum Kind {
         filter: OnboardFilter,
         core: Option<usize>,
         ratios: [usize; 3],
+        /// To √(test ratio): 0.01 for the integer `H` fields of XKF4 (FMTU multiplier 0.01, not
+        /// applied by the reader), 1 for the `c` fields of NKF4 and early XKF4 (×0.01 already).
+        scale: f64,
     },
     Other,
 }
@@ -250,6 +255,10 @@ fn kind_of(rec: &Record<'_>) -> Kind {
                 },
                 core: ix("C"),
                 ratios: [a, b, c],
+                scale: match f.fields[a].kind {
+                    FieldKind::U16 | FieldKind::I16 => 0.01,
+                    _ => 1.0,
+                },
             },
             _ => Kind::Other,
         },
@@ -578,14 +587,18 @@ impl<R: Read> DataflashEvents<R> {
                     values: values.map(|i| rec.f64(i).filter(|v| v.is_finite())),
                 }));
             }
-            Kind::EkfRatios { filter, core, ratios } => {
+            Kind::EkfRatios {
+                filter,
+                core,
+                ratios,
+                scale,
+            } => {
                 let core = core.and_then(|i| rec.f64(i)).map_or(0, |v| v as u8);
-                // SV/SP/SH are 100·√(test ratio) (FMTU multiplier 0.01, not applied by the reader).
                 out = Some(LogItem::Ekf(EkfRecord::TestRatios {
                     filter,
                     time_us: rec.time_us().unwrap_or(self.last_time_us),
                     core,
-                    sqrt_ratio: ratios.map(|i| rec.f64(i).filter(|v| v.is_finite()).map(|v| v * 0.01)),
+                    sqrt_ratio: ratios.map(|i| rec.f64(i).filter(|v| v.is_finite()).map(|v| v * scale)),
                 }));
             }
             Kind::Other => {}

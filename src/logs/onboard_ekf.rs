@@ -10,7 +10,8 @@
 //!
 //! Field names and scales: ArduPilot's `libraries/AP_NavEKF3/LogStructure.h` (XKF3 innovations
 //! are `c`, ×0.01, so the reader already gives m/s and m; XKF4's `SV`/`SP`/`SH` are `H` with
-//! the FMTU multiplier 0.01 that DataFlash readers do not apply, hence the `/100` below).
+//! the FMTU multiplier 0.01 that DataFlash readers do not apply, hence the `/100` below, while
+//! NKF4's (EKF2, `libraries/AP_NavEKF2/LogStructure.h`) are `c` and come out scaled already).
 //!
 //! **Normalised innovations.** A consistent filter's innovation ν with variance S has
 //! E[ν²/S] = 1. PX4 logs S per component, so the mean of ν²/S is computed per component.
