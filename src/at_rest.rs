@@ -309,7 +309,13 @@ pub enum AtRestError {
 /// unbiased (tested below, 3 seeds); the recursive maximum likelihood came out 15-20 % low on
 /// the same data, started 1000× above the truth.
 pub fn at_rest_config(autopilot: crate::params::Autopilot) -> PipelineConfig {
-    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
+    // Zero-velocity feedback is synthesised at the IMU's own time: it has no latency.
+    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm).with_latency(
+        crate::ingest::latency::LatencyOptions {
+            mode: crate::ingest::latency::LatencyMode::Fixed(0.0),
+            ..Default::default()
+        },
+    )
 }
 
 /// Feeds one segment to a zero-velocity pipeline and keeps its samples for the Allan deviation.

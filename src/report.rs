@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use crate::diagnostics::verdict::Verdict;
 use crate::estimators::Method;
+use crate::ingest::latency::LatencyEstimate;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::params::{Autopilot, EkfParam};
 
@@ -77,6 +78,8 @@ pub struct Summary {
     pub sources: Sources,
     /// Breaks of the chain of epochs, by reason.
     pub restarts: BTreeMap<RestartReason, u64>,
+    /// The feedback latency: estimated with its profile, or the fixed value (σ 0).
+    pub latency: LatencyEstimate,
     /// S_v per body axis (m²/s³); empty before the first epoch.
     pub s_v: BTreeMap<String, f64>,
     /// Standard error of S_v per body axis (m²/s³); infinite (null in JSON) while unknown.
@@ -127,6 +130,7 @@ impl fmt::Display for Summary {
         writeln!(f, "config: {}", self.config)?;
         writeln!(f, "skipped: {}", join_counts(&self.skipped))?;
         writeln!(f, "restarts: {}", join_counts(&self.restarts))?;
+        writeln!(f, "{}", self.latency)?;
         writeln!(
             f,
             "{:<6} {:>14} {:>14} {:>16}",

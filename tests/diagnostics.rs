@@ -140,7 +140,7 @@ fn judge_flight(seed: u64, fx: Effects) -> Verdict {
     for (iv, obs) in flight(seed, 3000, fx) {
         est.step(iv.as_ref(), &obs)
             .expect("the flight follows the model's shapes");
-        monitor.epoch(iv.as_ref(), &obs, est.innovations(), || est.s_v());
+        monitor.epoch(iv.as_ref(), &obs, &*est);
     }
     let s = est.s_v();
     let d = monitor.diagnostics(&Default::default(), Some(std::array::from_fn(|a| s[a].s_v_m2s3)), None);

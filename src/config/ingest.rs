@@ -12,7 +12,10 @@
 //! imu_gap_periods = 3.0             # an IMU gap longer than this many periods breaks an interval
 //! attitude_max_age_s = 0.2          # attitude further away than this is stale
 //! reboot_max_boot_time_s = 60.0     # a clock jumping back to below this is a reboot
-//! feedback_delay_s = 0.0            # feedback at message time t describes the state at t − delay
+//! latency = "estimate"              # feedback latency: "estimate" (default) or "fixed"
+//! feedback_delay_s = 0.0            # the fixed latency: feedback at message time t describes the state at t − delay
+//! latency_range_s = [0.0, 0.3]      # where an estimated latency is searched
+//! latency_chains = 5                # coarse grid of the search (each an estimator)
 //! gravity_mps2 = 9.80665
 //! default_pos_std_m = [2.0, 2.0, 4.0]   # N, E, D; when the source reports no accuracy
 //! default_vel_std_mps = [0.3, 0.3, 0.5] # N, E, D; when the source reports no accuracy
@@ -24,6 +27,16 @@ use serde::Deserialize;
 
 use super::ConfigError;
 use crate::ingest::event::{FeedbackSource, ImuSource};
+
+/// Whether the feedback latency is estimated or taken as `feedback_delay_s`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LatencySetting {
+    /// Estimated from the likelihood profile ([`crate::ingest::latency`]).
+    Estimate,
+    /// Fixed at `feedback_delay_s`.
+    Fixed,
+}
 
 /// How events are turned into epochs: source choice, timing limits, latency, fallback noise.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -49,8 +62,14 @@ pub struct IngestConfig {
     /// A clock that jumps back to below this boot time (s) means the vehicle rebooted; a jump back
     /// to a later time is "time going backwards".
     pub reboot_max_boot_time_s: f64,
-    /// Feedback latency (s): a measurement stamped t describes the vehicle at t − delay.
+    /// Whether the latency is estimated (default) or fixed at `feedback_delay_s`.
+    pub latency: LatencySetting,
+    /// Feedback latency (s) when fixed: a measurement stamped t describes the vehicle at t − delay.
     pub feedback_delay_s: f64,
+    /// Range (s) an estimated latency is searched in.
+    pub latency_range_s: [f64; 2],
+    /// Coarse chains spread over that range (at least 3; each runs its own estimator).
+    pub latency_chains: usize,
     /// Magnitude of gravity (m/s²), down in NED.
     pub gravity_mps2: f64,
     /// Position noise standard deviation north, east, down (m) for sources that report none.
@@ -70,7 +89,10 @@ impl Default for IngestConfig {
             imu_gap_periods: 3.0,
             attitude_max_age_s: 0.2,
             reboot_max_boot_time_s: 60.0,
+            latency: LatencySetting::Estimate,
             feedback_delay_s: 0.0,
+            latency_range_s: [0.0, 0.3],
+            latency_chains: 5,
             gravity_mps2: crate::units::STANDARD_GRAVITY_MPS2,
             default_pos_std_m: [2.0, 2.0, 4.0],
             default_vel_std_mps: [0.3, 0.3, 0.5],
@@ -106,6 +128,22 @@ impl IngestConfig {
                 format!("is {}; give a latency between 0 and 5 s", self.feedback_delay_s),
             ));
         }
+        let [lo, hi] = self.latency_range_s;
+        if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo + 0.03 <= hi && hi <= 5.0) {
+            return Err(invalid(
+                "latency_range_s",
+                format!("is [{lo}, {hi}]; give [low, high] within 0–5 s, at least 0.03 s wide"),
+            ));
+        }
+        if !(3..=16).contains(&self.latency_chains) {
+            return Err(invalid(
+                "latency_chains",
+                format!(
+                    "is {}; give 3 to 16 (each chain is an estimator run on every epoch)",
+                    self.latency_chains
+                ),
+            ));
+        }
         if self.imu_gap_periods < 1.5 {
             return Err(invalid(
                 "imu_gap_periods",
@@ -127,6 +165,20 @@ impl IngestConfig {
             }
         }
         Ok(())
+    }
+
+    /// The latency search these keys describe.
+    pub fn latency_options(&self) -> crate::ingest::latency::LatencyOptions {
+        use crate::ingest::latency::{LatencyMode, LatencyOptions};
+        LatencyOptions {
+            mode: match self.latency {
+                LatencySetting::Estimate => LatencyMode::Estimate,
+                LatencySetting::Fixed => LatencyMode::Fixed(self.feedback_delay_s),
+            },
+            range_s: (self.latency_range_s[0], self.latency_range_s[1]),
+            chains: self.latency_chains,
+            ..LatencyOptions::default()
+        }
     }
 
     /// The delay applied to feedback timestamps (µs).

@@ -6,9 +6,13 @@
 //! them are kept (the newest). The report uses the one whose checkpoint is nearest to
 //! [`FIT_FRACTION`] of the epochs seen, so about the last third is held out (between 1/4 and
 //! 4/9 of the record, by the spacing of the checkpoints). The frozen filter is the ordinary
-//! Kalman filter of [`crate::kalman`], initialised like the estimators' (at the first epoch of
-//! each stack from the observation and the prior), so its innovations are what the estimator
-//! would have produced had it stopped learning at the checkpoint.
+//! estimator's own model when it offers a frozen copy of itself
+//! ([`VrwEstimator::frozen_copy`]: `ml` and `mlx`, whose `mlx` copy keeps its estimated feedback
+//! noise, Gauss–Markov and tilt states), else the ordinary Kalman filter of [`crate::kalman`]
+//! with the white model, initialised like the estimators' (at the first epoch of each stack from
+//! the observation and the prior). Either way its innovations are what the estimator would have
+//! produced had it stopped learning at the checkpoint: testing `mlx`'s S_v with the white model
+//! would refuse every flight whose feedback error `mlx` models.
 //!
 //! **The frozen value is itself uncertain.** A relative error ε of the frozen Ŝ_v moves the
 //! held-out NIS by ≈ −c·ε, with c = mean((s − r)/s) the share of the innovation variance that the
@@ -24,7 +28,7 @@ use serde::Serialize;
 
 use super::Component;
 use super::nis::{NisAccumulator, NisResult};
-use crate::estimators::SvEstimate;
+use crate::estimators::{SvEstimate, VrwEstimator};
 use crate::kalman::KalmanState;
 use crate::model::{Interval, Observation};
 
@@ -35,12 +39,16 @@ pub const LIVE_FILTERS: usize = 3;
 /// Ratio between successive checkpoints.
 const CHECKPOINT_RATIO: f64 = 1.5;
 
-#[derive(Debug, Clone)]
+/// A copy of the estimator that no longer learns.
+pub type FrozenEstimator<const N: usize, const A: usize> = Box<dyn VrwEstimator<N, A> + Send>;
+
 struct Frozen<const N: usize, const A: usize> {
     start_epoch: u64,
     s_v_m2s3: [f64; A],
     /// Largest relative standard error of the frozen Ŝ_v.
     rel_std: f64,
+    /// The estimator's own model, frozen; `None`: the white model in `kf`.
+    model: Option<FrozenEstimator<N, A>>,
     kf: Option<KalmanState<N>>,
     nis: [NisAccumulator; Component::COUNT],
     /// Σ (s − r)/s per component.
@@ -60,8 +68,18 @@ pub struct HeldOutResult {
     pub nis: BTreeMap<Component, NisResult>,
 }
 
+impl<const N: usize, const A: usize> std::fmt::Debug for Frozen<N, A> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Frozen")
+            .field("start_epoch", &self.start_epoch)
+            .field("s_v_m2s3", &self.s_v_m2s3)
+            .field("own_model", &self.model.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
 /// Frozen filters started at checkpoints.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct HeldOut<const N: usize, const A: usize> {
     prior_std: SVector<f64, N>,
     epochs: u64,
@@ -82,12 +100,24 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
     }
 
     /// One epoch as the estimator saw it; `estimate` gives the estimate in force after it (asked
-    /// only at a checkpoint).
+    /// only at a checkpoint). The frozen filters use the white model.
     pub fn step(
         &mut self,
         interval: Option<&Interval<N, A>>,
         obs: &Observation<N>,
         estimate: impl FnOnce() -> [SvEstimate; A],
+    ) {
+        self.step_with_model(interval, obs, estimate, || None);
+    }
+
+    /// As [`HeldOut::step`], with `frozen_copy` giving (at a checkpoint) the estimator frozen
+    /// in its own model, when it has one.
+    pub fn step_with_model(
+        &mut self,
+        interval: Option<&Interval<N, A>>,
+        obs: &Observation<N>,
+        estimate: impl FnOnce() -> [SvEstimate; A],
+        frozen_copy: impl FnOnce() -> Option<FrozenEstimator<N, A>>,
     ) {
         self.epochs += 1;
         for f in &mut self.filters {
@@ -103,6 +133,7 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
                     start_epoch: self.epochs,
                     s_v_m2s3,
                     rel_std,
+                    model: frozen_copy(),
                     kf: None,
                     nis: Default::default(),
                     state_share: [0.0; Component::COUNT],
@@ -118,6 +149,9 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
     pub fn restart(&mut self) {
         for f in &mut self.filters {
             f.kf = None;
+            if let Some(m) = f.model.as_mut() {
+                m.restart();
+            }
         }
     }
 
@@ -153,6 +187,21 @@ impl<const N: usize, const A: usize> HeldOut<N, A> {
 
 impl<const N: usize, const A: usize> Frozen<N, A> {
     fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>, prior_std: &SVector<f64, N>) {
+        if let Some(model) = self.model.as_mut() {
+            if model.step(interval, obs).is_err() {
+                // The frozen model cannot process this epoch: start over at the next one.
+                model.restart();
+                return;
+            }
+            for row in model.innovations() {
+                if let Some(c) = row.state.and_then(Component::of_state) {
+                    let inn = row.innovation;
+                    self.nis[c as usize].push(inn.e, inn.s);
+                    self.state_share[c as usize] += (inn.s - row.r) / inn.s;
+                }
+            }
+            return;
+        }
         let (Some(kf), Some(iv)) = (self.kf.as_mut(), interval) else {
             self.kf = Some(KalmanState::from_first_observation(obs, prior_std));
             return;

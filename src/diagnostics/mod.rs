@@ -1,9 +1,10 @@
 //! Diagnostics of every fit: do the data follow the model the estimate assumes? Online, bounded
 //! memory, pure (no I/O).
 //!
-//! A [`Monitor`] watches what the estimator sees and does: the IMU samples, the feedback times,
-//! each epoch with its innovations. Its [`Monitor::diagnostics`] are the tests a
-//! [`verdict::Verdict`] is built from; a recommendation is made only when all of them pass.
+//! A [`StreamMonitor`] watches the streams (the IMU samples, the feedback times), a
+//! [`FitMonitor`] what one estimator is fed and does (each epoch with its innovations);
+//! [`diagnostics`] of the two are the tests a [`verdict::Verdict`] is built from, and a
+//! recommendation is made only when all of them pass. [`Monitor`] holds one of each.
 //!
 //! - [`nis`]: normalised innovation squared per feedback component (position/velocity × N/E/D)
 //!   against its chi-square interval.
@@ -40,7 +41,7 @@ use std::collections::BTreeMap;
 use nalgebra::SVector;
 use serde::Serialize;
 
-use crate::estimators::{RowInnovation, SvEstimate};
+use crate::estimators::VrwEstimator;
 use crate::ingest::event::{FeedbackSource, ImuSample, ImuSource};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
 use balance::{BalanceRow, NoiseSums};
@@ -182,15 +183,76 @@ pub struct Diagnostics {
     pub selection: Option<SelectionReport>,
 }
 
-/// The online diagnostics of one estimator run (`N` states, `A` axes).
+/// The diagnostics of one estimator's fit: what it was fed epoch by epoch and the innovations it
+/// produced (NIS, whiteness, measured noise, held-out check). One per estimator chain: with the
+/// latency estimated ([`crate::ingest::latency`]) every chain that may be reported has its own.
 #[derive(Debug)]
-pub struct Monitor<const N: usize, const A: usize> {
+pub struct FitMonitor<const N: usize, const A: usize> {
     config: DiagnosticsConfig,
     epochs: u64,
     nis: [NisAccumulator; Component::COUNT],
     white: [Autocorrelation; Component::COUNT],
     noise: [NoiseSums; Component::COUNT],
     held_out: HeldOut<N, A>,
+}
+
+impl<const N: usize, const A: usize> FitMonitor<N, A> {
+    /// Diagnostics for an estimator started with `prior_std` (the held-out filter uses it).
+    pub fn new(config: DiagnosticsConfig, prior_std: SVector<f64, N>) -> Self {
+        Self {
+            config,
+            epochs: 0,
+            nis: Default::default(),
+            white: Default::default(),
+            noise: Default::default(),
+            held_out: HeldOut::new(2 * config.burn_in_epochs.max(1), prior_std),
+        }
+    }
+
+    /// Epochs seen.
+    pub fn epochs(&self) -> u64 {
+        self.epochs
+    }
+
+    /// One epoch `estimator` accepted: the interval and feedback it got; its innovations and
+    /// (at the held-out checkpoints) its estimate and a frozen copy are read from it.
+    pub fn epoch(
+        &mut self,
+        interval: Option<&Interval<N, A>>,
+        obs: &Observation<N>,
+        estimator: &dyn VrwEstimator<N, A>,
+    ) {
+        self.epochs += 1;
+        self.held_out
+            .step_with_model(interval, obs, || estimator.s_v(), || estimator.frozen_copy());
+        let innovations = estimator.innovations();
+        if self.epochs <= self.config.burn_in_epochs {
+            return;
+        }
+        for row in innovations {
+            let Some(c) = row.state.and_then(Component::of_state) else {
+                continue;
+            };
+            let (e, s) = (row.innovation.e, row.innovation.s);
+            self.nis[c as usize].push(e, s);
+            self.white[c as usize].push(e / s.sqrt());
+            self.noise[c as usize].push(e, s, row.r);
+        }
+    }
+
+    /// The chain of epochs broke (the estimator restarts its state).
+    pub fn restart(&mut self) {
+        self.held_out.restart();
+        for w in &mut self.white {
+            w.break_sequence();
+        }
+    }
+}
+
+/// The diagnostics of the streams themselves, whatever the estimator does: the IMU samples of
+/// each source (noise floor, clock) and the feedback times.
+#[derive(Debug, Default)]
+pub struct StreamMonitor {
     /// Noise floor and clock check per IMU source (indexed as [`ImuSource::ALL`]): the
     /// assembler picks the source, the report uses its stream.
     imu: [Option<Box<ImuStream>>; ImuSource::ALL.len()],
@@ -204,21 +266,7 @@ struct ImuStream {
     clock: ClockCheck,
 }
 
-impl<const N: usize, const A: usize> Monitor<N, A> {
-    /// Diagnostics for an estimator started with `prior_std` (the held-out filter uses it).
-    pub fn new(config: DiagnosticsConfig, prior_std: SVector<f64, N>) -> Self {
-        Self {
-            config,
-            epochs: 0,
-            nis: Default::default(),
-            white: Default::default(),
-            noise: Default::default(),
-            held_out: HeldOut::new(2 * config.burn_in_epochs.max(1), prior_std),
-            imu: Default::default(),
-            feedback_rank: None,
-        }
-    }
-
+impl StreamMonitor {
     /// One IMU sample (any source; each is kept apart).
     pub fn imu(&mut self, sample: &ImuSample) {
         let Some(i) = ImuSource::ALL.iter().position(|s| *s == sample.source) else {
@@ -247,107 +295,131 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
             stream.clock.feedback(time_us);
         }
     }
+}
 
-    /// One epoch the estimator accepted: the interval and feedback it got, the innovations it
-    /// produced, and (asked when needed) its estimate after the step.
+/// The diagnostics now, of the fit `fit` on the streams `streams`, with the vehicle's
+/// parameters, the estimate per body axis and the IMU source the estimator used.
+pub fn diagnostics<const N: usize, const A: usize>(
+    fit: &FitMonitor<N, A>,
+    streams: &StreamMonitor,
+    params: &BTreeMap<String, f64>,
+    s_v_m2s3: Option<[f64; 3]>,
+    imu_source: Option<ImuSource>,
+) -> Diagnostics {
+    let config = &fit.config;
+    let stream = imu_source
+        .and_then(|src| ImuSource::ALL.iter().position(|s| *s == src))
+        .and_then(|i| streams.imu[i].as_deref());
+    let lags = config.lags.clamp(1, MAX_LAG);
+    let sum_r2 = |c: Component| fit.white[c as usize].sum_r2(lags);
+    // Count the tests first: Šidák needs their number.
+    let nis_comps: Vec<Component> = Component::ALL
+        .into_iter()
+        .filter(|c| fit.nis[*c as usize].samples() > 0)
+        .collect();
+    let white_comps: Vec<Component> = Component::ALL
+        .into_iter()
+        .filter(|c| fit.white[*c as usize].result(lags, 0.5).is_some())
+        .collect();
+    let held_out_tests = fit.held_out.result(0.5, sum_r2).map_or(0, |h| h.nis.len());
+    let tests = nis_comps.len() + white_comps.len() + held_out_tests;
+    let alpha = stats::sidak_alpha(config.family_alpha, tests);
+
+    let (cutoff_hz, origin) = ACCEL_FILTER_PARAMS
+        .iter()
+        .find_map(|name| {
+            params
+                .get(*name)
+                .map(|v| (*v, CutoffOrigin::VehicleParam(name.to_string())))
+        })
+        .unwrap_or((config.accel_filter_hz, CutoffOrigin::Configured));
+    // ArduPilot: INS_ACCEL_FILTER = 0 disables the filter.
+    let cutoff_hz = if cutoff_hz > 0.0 { cutoff_hz } else { f64::INFINITY };
+    let order = config.accel_filter_order;
+    let noise_floor = stream.and_then(|s| s.floor.result(cutoff_hz, order));
+    let floor_ratio = match (&noise_floor, s_v_m2s3) {
+        (Some(f), Some(s)) => Some(std::array::from_fn(|a| s[a] / f.s_v_floor_m2s3[a])),
+        _ => None,
+    };
+    let imu_sampling = noise_floor
+        .as_ref()
+        .map(|f| ImuSamplingCheck::new(f.rate_hz, cutoff_hz, order, origin));
+    Diagnostics {
+        epochs: fit.epochs,
+        burn_in_epochs: config.burn_in_epochs,
+        family_alpha: config.family_alpha,
+        tests,
+        per_test_alpha: alpha,
+        nis: nis_comps
+            .iter()
+            .filter_map(|&c| fit.nis[c as usize].result(sum_r2(c), alpha).map(|r| (c, r)))
+            .collect(),
+        whiteness: white_comps
+            .iter()
+            .filter_map(|&c| fit.white[c as usize].result(lags, alpha).map(|r| (c, r)))
+            .collect(),
+        held_out: fit.held_out.result(alpha, sum_r2),
+        noise_floor,
+        floor_ratio,
+        imu_sampling,
+        clock: stream.and_then(|s| s.clock.result()),
+        ekf_balance: balance::balance(&fit.noise, params),
+        selection: None,
+    }
+}
+
+/// A [`FitMonitor`] and a [`StreamMonitor`] together: the diagnostics of one estimator run on
+/// its own streams (tests, and any caller with a single estimator).
+#[derive(Debug)]
+pub struct Monitor<const N: usize, const A: usize> {
+    /// The fit.
+    pub fit: FitMonitor<N, A>,
+    /// The streams.
+    pub streams: StreamMonitor,
+}
+
+impl<const N: usize, const A: usize> Monitor<N, A> {
+    /// Diagnostics for an estimator started with `prior_std` (the held-out filter uses it).
+    pub fn new(config: DiagnosticsConfig, prior_std: SVector<f64, N>) -> Self {
+        Self {
+            fit: FitMonitor::new(config, prior_std),
+            streams: StreamMonitor::default(),
+        }
+    }
+
+    /// One IMU sample (see [`StreamMonitor::imu`]).
+    pub fn imu(&mut self, sample: &ImuSample) {
+        self.streams.imu(sample);
+    }
+
+    /// One feedback sample (see [`StreamMonitor::feedback`]).
+    pub fn feedback(&mut self, source: FeedbackSource, time_us: u64) {
+        self.streams.feedback(source, time_us);
+    }
+
+    /// One epoch (see [`FitMonitor::epoch`]).
     pub fn epoch(
         &mut self,
         interval: Option<&Interval<N, A>>,
         obs: &Observation<N>,
-        innovations: &[RowInnovation],
-        estimate: impl FnOnce() -> [SvEstimate; A],
+        estimator: &dyn VrwEstimator<N, A>,
     ) {
-        self.epochs += 1;
-        self.held_out.step(interval, obs, estimate);
-        if self.epochs <= self.config.burn_in_epochs {
-            return;
-        }
-        for row in innovations {
-            let Some(c) = row.state.and_then(Component::of_state) else {
-                continue;
-            };
-            let (e, s) = (row.innovation.e, row.innovation.s);
-            self.nis[c as usize].push(e, s);
-            self.white[c as usize].push(e / s.sqrt());
-            self.noise[c as usize].push(e, s, row.r);
-        }
+        self.fit.epoch(interval, obs, estimator);
     }
 
-    /// The chain of epochs broke (the estimator restarts its state).
+    /// The chain of epochs broke (see [`FitMonitor::restart`]).
     pub fn restart(&mut self) {
-        self.held_out.restart();
-        for w in &mut self.white {
-            w.break_sequence();
-        }
+        self.fit.restart();
     }
 
-    /// The diagnostics now, with the vehicle's parameters, the estimate per body axis and the IMU
-    /// source the estimator used.
+    /// The diagnostics now (see [`diagnostics`]).
     pub fn diagnostics(
         &self,
         params: &BTreeMap<String, f64>,
         s_v_m2s3: Option<[f64; 3]>,
         imu_source: Option<ImuSource>,
     ) -> Diagnostics {
-        let stream = imu_source
-            .and_then(|src| ImuSource::ALL.iter().position(|s| *s == src))
-            .and_then(|i| self.imu[i].as_deref());
-        let lags = self.config.lags.clamp(1, MAX_LAG);
-        let sum_r2 = |c: Component| self.white[c as usize].sum_r2(lags);
-        // Count the tests first: Šidák needs their number.
-        let nis_comps: Vec<Component> = Component::ALL
-            .into_iter()
-            .filter(|c| self.nis[*c as usize].samples() > 0)
-            .collect();
-        let white_comps: Vec<Component> = Component::ALL
-            .into_iter()
-            .filter(|c| self.white[*c as usize].result(lags, 0.5).is_some())
-            .collect();
-        let held_out_tests = self.held_out.result(0.5, sum_r2).map_or(0, |h| h.nis.len());
-        let tests = nis_comps.len() + white_comps.len() + held_out_tests;
-        let alpha = stats::sidak_alpha(self.config.family_alpha, tests);
-
-        let (cutoff_hz, origin) = ACCEL_FILTER_PARAMS
-            .iter()
-            .find_map(|name| {
-                params
-                    .get(*name)
-                    .map(|v| (*v, CutoffOrigin::VehicleParam(name.to_string())))
-            })
-            .unwrap_or((self.config.accel_filter_hz, CutoffOrigin::Configured));
-        // ArduPilot: INS_ACCEL_FILTER = 0 disables the filter.
-        let cutoff_hz = if cutoff_hz > 0.0 { cutoff_hz } else { f64::INFINITY };
-        let order = self.config.accel_filter_order;
-        let noise_floor = stream.and_then(|s| s.floor.result(cutoff_hz, order));
-        let floor_ratio = match (&noise_floor, s_v_m2s3) {
-            (Some(f), Some(s)) => Some(std::array::from_fn(|a| s[a] / f.s_v_floor_m2s3[a])),
-            _ => None,
-        };
-        let imu_sampling = noise_floor
-            .as_ref()
-            .map(|f| ImuSamplingCheck::new(f.rate_hz, cutoff_hz, order, origin));
-        Diagnostics {
-            epochs: self.epochs,
-            burn_in_epochs: self.config.burn_in_epochs,
-            family_alpha: self.config.family_alpha,
-            tests,
-            per_test_alpha: alpha,
-            nis: nis_comps
-                .iter()
-                .filter_map(|&c| self.nis[c as usize].result(sum_r2(c), alpha).map(|r| (c, r)))
-                .collect(),
-            whiteness: white_comps
-                .iter()
-                .filter_map(|&c| self.white[c as usize].result(lags, alpha).map(|r| (c, r)))
-                .collect(),
-            held_out: self.held_out.result(alpha, sum_r2),
-            noise_floor,
-            floor_ratio,
-            imu_sampling,
-            clock: stream.and_then(|s| s.clock.result()),
-            ekf_balance: balance::balance(&self.noise, params),
-            selection: None,
-        }
+        diagnostics(&self.fit, &self.streams, params, s_v_m2s3, imu_source)
     }
 }
 

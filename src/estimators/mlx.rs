@@ -970,6 +970,12 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         })
     }
 
+    fn frozen_copy(&self) -> Option<Box<dyn VrwEstimator<N, A> + Send>> {
+        let mut copy = self.clone();
+        copy.options.frozen = true;
+        Some(Box::new(copy))
+    }
+
     fn innovations(&self) -> &[RowInnovation] {
         &self.innovations
     }

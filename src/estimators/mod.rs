@@ -140,6 +140,13 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
     fn log_likelihood(&self) -> Option<f64> {
         None
     }
+    /// A copy that no longer learns: its parameters stay where they are now while its filter
+    /// runs on from the current state (the held-out check, [`crate::diagnostics::held_out`]).
+    /// `None` for a method without one (the white-model filter is used then).
+    fn frozen_copy(&self) -> Option<Box<dyn VrwEstimator<N, A> + Send>> {
+        None
+    }
+
     /// The innovations of the last epoch's updates, in row order (empty after the first epoch of
     /// a stack, which only initialises the state); what [`crate::diagnostics`] tests.
     fn innovations(&self) -> &[RowInnovation];

@@ -39,8 +39,10 @@
 //! position alike), so with the tilt-leak states in the model the curvature alone measured
 //! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine profile's vertex once it has settled (else the
 //! coarse one's); the S_v reported is
-//! that of the chain nearest it (a fine chain once placed, so the latency is compensated to
-//! within half the fine spacing, where its effect on S_v is below a few per cent).
+//! that of the fine centre chain once placed (the latency is then compensated to within
+//! max(spacing, 3σ), where its effect on S_v is below a few per cent), before that of the
+//! coarse chain nearest it. That chain is the one diagnosed ([`crate::diagnostics`]): the
+//! coarse chains until the fine ones are placed, then the fine centre chain.
 //!
 //! **Cost.** K + 3 assemblers and estimators per event (8 by default). With a fixed latency
 //! ([`LatencyMode::Fixed`]) there is one chain and no overhead.
@@ -55,18 +57,24 @@
 use std::collections::VecDeque;
 
 use crate::config::IngestConfig;
+use crate::diagnostics::{DiagnosticsConfig, FitMonitor};
 use crate::estimators::cm::CovarianceMatching;
 use crate::estimators::ml::MaximumLikelihood;
 use crate::estimators::mlx::ExtendedMl;
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
-use crate::ingest::assemble::{Action, Assembler, IngestStats, NoiseOverride};
+use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
 use crate::ingest::event::Event;
-use crate::ingest::reason::SkipReason;
+use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::strapdown::{AXES, STATES};
 use crate::model::BiasModel;
 
 /// Largest number of keyed log-likelihood terms a chain holds while waiting for the others.
 const MAX_PENDING: usize = 4096;
+/// Largest number of restarts held between two [`LatencyTracker::drain_restarts`] calls.
+const MAX_RESTARTS: usize = 256;
+
+/// A callback that sees every epoch fed to an estimator (tests and diagnostics).
+pub type EpochObserver = Box<dyn FnMut(&Epoch) + Send>;
 
 /// Whether the latency is estimated or given.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -135,6 +143,8 @@ pub struct ProfilePoint {
 /// The latency estimate.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct LatencyEstimate {
+    /// Whether it was estimated (else fixed by the configuration).
+    pub estimated: bool,
     /// The estimated latency (s): the vertex of the fine profile once it has settled, else of
     /// the coarse one.
     pub delay_s: f64,
@@ -150,6 +160,31 @@ pub struct LatencyEstimate {
     pub coarse: Vec<ProfilePoint>,
     /// The fine profile (since the fine chains were last placed); empty before.
     pub fine: Vec<ProfilePoint>,
+}
+
+impl std::fmt::Display for LatencyEstimate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if !self.estimated {
+            return write!(
+                f,
+                "feedback latency: {:.3} s (fixed by the configuration)",
+                self.delay_s
+            );
+        }
+        if self.std_s.is_finite() {
+            write!(
+                f,
+                "feedback latency: {:.3} ± {:.3} s (estimated; S_v from the chain at {:.3} s)",
+                self.delay_s, self.std_s, self.compensated_s
+            )
+        } else {
+            write!(
+                f,
+                "feedback latency: not yet determined (profile not concave; S_v from the chain at {:.3} s)",
+                self.compensated_s
+            )
+        }
+    }
 }
 
 /// An estimator a chain can hold, copy and make forget.
@@ -204,6 +239,12 @@ struct Chain {
     pending: VecDeque<(u64, f64)>,
     /// ℓ over the group's common epochs.
     ll: f64,
+    /// The diagnostics of this chain's fit, while it may be reported.
+    fit: Option<FitMonitor<STATES, AXES>>,
+    /// Sees every epoch before the estimator does (installed on one chain).
+    observer: Option<EpochObserver>,
+    /// Restarts (reason, stream time µs) since the last drain, kept by one chain.
+    restarts: Option<VecDeque<(RestartReason, u64)>>,
 }
 
 impl Chain {
@@ -226,6 +267,18 @@ impl Chain {
             actions: Vec::new(),
             pending: VecDeque::new(),
             ll: 0.0,
+            fit: None,
+            observer: None,
+            restarts: None,
+        }
+    }
+
+    fn note_restart(&mut self, reason: RestartReason, time_us: u64) {
+        if let Some(r) = self.restarts.as_mut() {
+            if r.len() >= MAX_RESTARTS {
+                r.pop_front();
+            }
+            r.push_back((reason, time_us));
         }
     }
 
@@ -234,12 +287,16 @@ impl Chain {
         self.apply();
     }
 
-    /// Feeds the actions to the estimator (an epoch it refuses restarts it) and keys the
-    /// log-likelihood each epoch added.
+    /// Feeds the actions to the estimator (an epoch it refuses restarts it), keys the
+    /// log-likelihood each epoch added, and shows each accepted epoch to the diagnostics.
     fn apply(&mut self) {
-        for action in self.actions.drain(..) {
+        let mut actions = std::mem::take(&mut self.actions);
+        for action in actions.drain(..) {
             match action {
                 Action::Epoch(ep) => {
+                    if let Some(obs) = self.observer.as_mut() {
+                        obs(&ep);
+                    }
                     let before = self.est.log_likelihood();
                     match self.est.step(ep.interval.as_ref(), &ep.obs) {
                         Ok(()) => {
@@ -250,17 +307,32 @@ impl Chain {
                                     self.pending.pop_front();
                                 }
                             }
+                            if let Some(fit) = self.fit.as_mut() {
+                                let est = &self.est;
+                                fit.epoch(ep.interval.as_ref(), &ep.obs, est.as_estimator());
+                            }
                         }
                         Err(e) => {
                             tracing::debug!(error = %e, time_us = ep.time_us, delay_s = self.delay_s, "estimator refused an epoch; restarting it");
                             self.est.restart();
+                            if let Some(fit) = self.fit.as_mut() {
+                                fit.restart();
+                            }
                             self.asm.estimator_failed();
+                            self.note_restart(RestartReason::EstimatorError, ep.time_us);
                         }
                     }
                 }
-                Action::Restart { .. } => self.est.restart(),
+                Action::Restart { reason, time_us } => {
+                    self.est.restart();
+                    if let Some(fit) = self.fit.as_mut() {
+                        fit.restart();
+                    }
+                    self.note_restart(reason, time_us);
+                }
             }
         }
+        self.actions = actions;
     }
 }
 
@@ -419,6 +491,9 @@ pub struct LatencyTracker {
     retired: IngestStats,
     /// Fine groups placed so far.
     placements: usize,
+    /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
+    /// filters).
+    fit_template: Option<(DiagnosticsConfig, nalgebra::SVector<f64, STATES>)>,
 }
 
 impl std::fmt::Debug for LatencyTracker {
@@ -473,10 +548,13 @@ impl LatencyTracker {
                 (0..options.chains).map(|i| lo + i as f64 * h).collect()
             }
         };
-        let chains = delays
+        let mut chains: Vec<Chain> = delays
             .iter()
             .map(|d| Chain::new(ingest, *d, bias, noise, est.clone_box()))
             .collect();
+        // The first chain sees every event from the start and never retires: it reports the
+        // restarts (they come from the stream, the same in every chain).
+        chains[0].restarts = Some(VecDeque::new());
         Ok(Self {
             ingest: ingest.clone(),
             bias,
@@ -487,7 +565,46 @@ impl LatencyTracker {
             fine_centre_s: delays[0],
             retired: IngestStats::default(),
             placements: 0,
+            fit_template: None,
         })
+    }
+
+    /// Diagnoses the fit of every chain that may be reported ([`FitMonitor`] with `config`,
+    /// held-out filters started from `prior_std`): the coarse chains until the fine ones are
+    /// placed, then the fine centre chain from its placement on.
+    pub fn with_diagnostics(mut self, config: DiagnosticsConfig, prior_std: nalgebra::SVector<f64, STATES>) -> Self {
+        match self.fine.as_mut() {
+            Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
+            None => {
+                for c in &mut self.coarse.chains {
+                    c.fit = Some(FitMonitor::new(config, prior_std));
+                }
+            }
+        }
+        self.fit_template = Some((config, prior_std));
+        self
+    }
+
+    /// Calls `observer` with every epoch before the estimator sees it, on the first coarse
+    /// chain (the fixed latency, or the lower end of the search range).
+    pub fn observe_epochs(&mut self, observer: EpochObserver) {
+        self.coarse.chains[0].observer = Some(observer);
+    }
+
+    /// The restarts (reason, stream time µs) since the last call, oldest first.
+    pub fn drain_restarts(&mut self) -> impl Iterator<Item = (RestartReason, u64)> + '_ {
+        self.coarse.chains[0].restarts.iter_mut().flat_map(|r| r.drain(..))
+    }
+
+    /// The diagnostics of the reported chain's fit, when diagnosed.
+    pub fn fit(&self) -> Option<&FitMonitor<STATES, AXES>> {
+        self.reported().fit.as_ref()
+    }
+
+    /// Events waiting in the reported chain's reorder queue and the attitude samples it holds.
+    pub fn buffered(&self) -> (usize, usize) {
+        let c = self.reported();
+        (c.asm.queued_events(), c.asm.attitude_samples_held())
     }
 
     /// Takes one event, in the order received (as [`Assembler::push`]), and runs every chain's
@@ -550,6 +667,7 @@ impl LatencyTracker {
     pub fn latency(&self) -> LatencyEstimate {
         let (delay_s, std_s) = self.delay_estimate();
         LatencyEstimate {
+            estimated: self.options.mode == LatencyMode::Estimate,
             delay_s,
             std_s,
             compensated_s: self.reported().delay_s,
@@ -588,13 +706,16 @@ impl LatencyTracker {
         }
     }
 
-    /// The chain whose estimate is reported: the fine chain (once placed, else the coarse chain)
-    /// nearest the latency estimate.
+    /// The chain whose estimate is reported: the fine centre chain once placed (the fine
+    /// chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else the
+    /// coarse chain nearest the latency estimate.
     fn reported(&self) -> &Chain {
+        if let Some(f) = &self.fine {
+            return &f.chains[1];
+        }
         let v = self.delay_estimate().0;
         let dist = |c: &Chain| (c.delay_s - v).abs();
-        let group = self.fine.as_ref().unwrap_or(&self.coarse);
-        group
+        self.coarse
             .chains
             .iter()
             .min_by(|a, b| dist(a).total_cmp(&dist(b)))
@@ -659,7 +780,7 @@ impl LatencyTracker {
             feedback_source: sources.1.or(self.ingest.feedback_source),
             ..self.ingest.clone()
         };
-        let chains = [centre - h, centre, centre + h]
+        let mut chains: Vec<Chain> = [centre - h, centre, centre + h]
             .iter()
             .map(|d| {
                 let mut est = template.clone_box();
@@ -667,6 +788,11 @@ impl LatencyTracker {
                 Chain::new(&ingest, *d, self.bias, self.noise, est)
             })
             .collect();
+        chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+        // Only fine chains are reported from now on.
+        for c in &mut self.coarse.chains {
+            c.fit = None;
+        }
         tracing::debug!(centre_s = centre, spacing_s = h, "latency fine chains placed");
         self.fine = Some(Group::new(chains));
         self.fine_centre_s = centre;

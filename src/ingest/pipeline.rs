@@ -36,18 +36,19 @@ use std::path::{Path, PathBuf};
 use mavlink::MavHeader;
 use mavlink::Message;
 use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
-use tracing::debug;
 
 use crate::config::{Checked, ConfigError, Scenario};
 use crate::diagnostics::selection::{DataSelector, SelectionConfig};
 use crate::diagnostics::verdict::judge;
-use crate::diagnostics::{DiagnosticsConfig, Monitor};
-use crate::estimators::{Method, SvEstimate, VrwEstimator, build};
-use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
+use crate::diagnostics::{DiagnosticsConfig, FitMonitor, StreamMonitor, diagnostics};
+use crate::estimators::{Method, SvEstimate};
+use crate::ingest::assemble::{IngestStats, NoiseOverride};
 use crate::ingest::decode::{DecodeOptions, Decoded, decode};
 use crate::ingest::event::{Event, FlightState, LandedState};
+pub use crate::ingest::latency::EpochObserver;
+use crate::ingest::latency::{LatencyMode, LatencyOptions, LatencyTracker};
 use crate::ingest::reason::{RestartReason, SkipReason};
-use crate::ingest::strapdown::{AXES, STATES};
+use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, EkfConfig, ekf_param};
 use crate::report::{MAX_TRUSTED_REL_STD, Recommendation, Sources, Summary};
 
@@ -87,6 +88,9 @@ pub struct PipelineConfig {
     noise: NoiseOverride,
     selection: SelectionConfig,
     diagnostics: DiagnosticsConfig,
+    latency: LatencyOptions,
+    /// Why the latency options differ from the scenario's, when they do.
+    latency_note: Option<String>,
 }
 
 impl PipelineConfig {
@@ -103,7 +107,9 @@ impl PipelineConfig {
             Some(Autopilot::Px4) => 30.0,
             _ => 20.0,
         };
-        Ok(Self {
+        let mut config = Self {
+            latency: scenario.ingest.latency_options(),
+            latency_note: None,
             scenario,
             checked,
             origin,
@@ -114,7 +120,22 @@ impl PipelineConfig {
                 accel_filter_hz,
                 ..DiagnosticsConfig::default()
             },
-        })
+        };
+        config.fit_latency_to_method();
+        Ok(config)
+    }
+
+    /// Covariance matching has no likelihood to profile: its latency stays fixed at the
+    /// configured `feedback_delay_s`, and the summary says so.
+    fn fit_latency_to_method(&mut self) {
+        if self.method == Method::Cm && self.latency.mode == LatencyMode::Estimate {
+            let d = self.scenario.ingest.feedback_delay_s;
+            self.latency.mode = LatencyMode::Fixed(d);
+            self.latency_note = Some(format!(
+                "method cm has no likelihood, so the feedback latency is not estimated: fixed at {d} s \
+                 (ingest.feedback_delay_s); use ml or mlx to estimate it"
+            ));
+        }
     }
 
     /// The configuration compiled in for `autopilot`.
@@ -138,6 +159,19 @@ impl PipelineConfig {
     pub fn with_selection(mut self, selection: SelectionConfig) -> Self {
         self.selection = selection;
         self
+    }
+
+    /// Sets how the feedback latency is found (overriding the scenario's `[ingest]` keys).
+    pub fn with_latency(mut self, latency: LatencyOptions) -> Self {
+        self.latency = latency;
+        self.latency_note = None;
+        self.fit_latency_to_method();
+        self
+    }
+
+    /// How the feedback latency is found.
+    pub fn latency(&self) -> &LatencyOptions {
+        &self.latency
     }
 
     /// Sets the diagnostics' levels and limits.
@@ -231,17 +265,13 @@ pub enum IngestError {
     },
 }
 
-/// A callback that sees every epoch fed to the estimator (tests and diagnostics).
-pub type EpochObserver = Box<dyn FnMut(&Epoch) + Send>;
-
 /// The ingestion pipeline: see the module documentation.
 pub struct Pipeline {
     config: PipelineConfig,
     input: String,
     decode: DecodeOptions,
-    assembler: Assembler,
-    estimator: Box<dyn VrwEstimator<STATES, AXES> + Send>,
-    actions: Vec<Action>,
+    /// The assemblers and estimators, one per latency tried (one for a fixed latency).
+    tracker: LatencyTracker,
     vehicle_system_id: Option<u32>,
     autopilot: Option<Autopilot>,
     messages: u64,
@@ -250,9 +280,8 @@ pub struct Pipeline {
     vehicle_params: BTreeMap<String, f64>,
     flight: FlightState,
     notes: VecDeque<Note>,
-    observer: Option<EpochObserver>,
     selector: DataSelector,
-    monitor: Monitor<STATES, AXES>,
+    streams: StreamMonitor,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -260,7 +289,7 @@ impl std::fmt::Debug for Pipeline {
         f.debug_struct("Pipeline")
             .field("input", &self.input)
             .field("messages", &self.messages)
-            .field("epochs", &self.assembler.stats().epochs)
+            .field("epochs", &self.tracker.stats().epochs)
             .finish_non_exhaustive()
     }
 }
@@ -273,10 +302,18 @@ impl Pipeline {
             .ekf
             .as_ref()
             .is_none_or(|e| e.autopilot == Autopilot::Ardupilot);
-        let assembler = Assembler::new(&config.scenario.ingest, config.checked.bias, config.noise);
-        let estimator = build::<STATES, AXES>(config.method, &config.checked.setup());
+        let setup = config.checked.setup();
+        let tracker = LatencyTracker::new(
+            &config.scenario.ingest,
+            config.checked.bias,
+            config.noise,
+            config.method,
+            &setup,
+            config.latency,
+        )
+        .expect("PipelineConfig checks the latency search against the method")
+        .with_diagnostics(config.diagnostics, setup.prior_std);
         let selector = DataSelector::new(config.selection);
-        let monitor = Monitor::new(config.diagnostics, config.checked.setup().prior_std);
         Self {
             config,
             input: input.into(),
@@ -284,9 +321,7 @@ impl Pipeline {
                 raw_imu_is_milli_g,
                 ..DecodeOptions::default()
             },
-            assembler,
-            estimator,
-            actions: Vec::new(),
+            tracker,
             vehicle_system_id: None,
             autopilot: None,
             messages: 0,
@@ -299,15 +334,15 @@ impl Pipeline {
                 landed: None,
             },
             notes: VecDeque::new(),
-            observer: None,
             selector,
-            monitor,
+            streams: StreamMonitor::default(),
         }
     }
 
-    /// Calls `observer` with every epoch before the estimator sees it.
+    /// Calls `observer` with every epoch before the estimator sees it; with the latency
+    /// estimated, those of the chain at the lower end of the search range.
     pub fn observe_epochs(&mut self, observer: EpochObserver) {
-        self.observer = Some(observer);
+        self.tracker.observe_epochs(observer);
     }
 
     /// One MAVLink message as received. `rx_unix_us` is the receive time in Unix µs (the tlog's
@@ -417,12 +452,12 @@ impl Pipeline {
             return;
         }
         match &event {
-            Event::Imu(s) => self.monitor.imu(s),
-            Event::Feedback(f) => self.monitor.feedback(f.source, f.time_us),
+            Event::Imu(s) => self.streams.imu(s),
+            Event::Feedback(f) => self.streams.feedback(f.source, f.time_us),
             _ => {}
         }
-        self.assembler.push(event, &mut self.actions);
-        self.apply_actions();
+        self.tracker.push(event);
+        self.take_restarts();
     }
 
     /// A vehicle parameter learned from the stream (PARAM_VALUE) or elsewhere (a log's PARM).
@@ -442,53 +477,27 @@ impl Pipeline {
 
     /// Counts `n` frames or messages not used for `reason` (a log reader's corrupt frames).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
-        self.assembler.count_skipped(reason, n);
+        self.tracker.count_skipped(reason, n);
     }
 
     /// The link went quiet: releases everything waiting in the reorder queue and breaks the
     /// chain; what was learned of S_v is kept and the next feedback starts a new chain.
     pub fn flush(&mut self) {
-        self.assembler.flush(&mut self.actions);
-        self.apply_actions();
+        self.tracker.flush();
+        self.take_restarts();
     }
 
     /// End of input: processes everything queued.
     pub fn finish(&mut self) {
-        self.assembler.finish(&mut self.actions);
-        self.apply_actions();
+        self.tracker.finish();
+        self.take_restarts();
     }
 
-    /// Feeds the assembler's actions to the estimator; an epoch the estimator refuses restarts it.
-    fn apply_actions(&mut self) {
-        for action in std::mem::take(&mut self.actions) {
-            match action {
-                Action::Epoch(ep) => {
-                    if let Some(obs) = self.observer.as_mut() {
-                        obs(&ep);
-                    }
-                    if let Err(e) = self.estimator.step(ep.interval.as_ref(), &ep.obs) {
-                        debug!(error = %e, time_us = ep.time_us, "estimator refused an epoch; restarting it");
-                        self.estimator.restart();
-                        self.monitor.restart();
-                        self.assembler.estimator_failed();
-                        self.note(Note::Restart {
-                            reason: RestartReason::EstimatorError,
-                            time_us: ep.time_us,
-                        });
-                    } else {
-                        let estimator = &self.estimator;
-                        self.monitor
-                            .epoch(ep.interval.as_ref(), &ep.obs, estimator.innovations(), || {
-                                estimator.s_v()
-                            });
-                    }
-                }
-                Action::Restart { reason, time_us } => {
-                    self.estimator.restart();
-                    self.monitor.restart();
-                    self.note(Note::Restart { reason, time_us });
-                }
-            }
+    /// Turns the chains' restarts into notes.
+    fn take_restarts(&mut self) {
+        let restarts: Vec<_> = self.tracker.drain_restarts().collect();
+        for (reason, time_us) in restarts {
+            self.note(Note::Restart { reason, time_us });
         }
     }
 
@@ -506,7 +515,7 @@ impl Pipeline {
 
     /// The current estimate per body axis; `None` before the first epoch reached the estimator.
     pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
-        (self.assembler.stats().epochs > 0).then(|| self.estimator.s_v())
+        self.tracker.estimate()
     }
 
     /// Vehicle parameters seen, by name.
@@ -527,7 +536,7 @@ impl Pipeline {
     /// Events waiting in the assembler's reorder queue and attitude samples held: both bounded
     /// (for memory checks).
     pub fn buffered(&self) -> (usize, usize) {
-        (self.assembler.queued_events(), self.assembler.attitude_samples_held())
+        self.tracker.buffered()
     }
 
     /// The configuration in use.
@@ -537,7 +546,7 @@ impl Pipeline {
 
     /// The assembler's counters, with the pipeline's own skips added.
     pub fn ingest_stats(&self) -> IngestStats {
-        let mut stats = self.assembler.stats();
+        let mut stats = self.tracker.stats();
         if self.other_system > 0 {
             *stats.skipped.entry(SkipReason::OtherSystem).or_default() += self.other_system;
         }
@@ -654,7 +663,17 @@ impl Pipeline {
             _ => None,
         };
         // Issue 10: every diagnostic must pass as well (the verdict's reasons say what failed).
-        let mut diagnostics = self.monitor.diagnostics(
+        let empty_fit;
+        let fit = match self.tracker.fit() {
+            Some(fit) => fit,
+            None => {
+                empty_fit = FitMonitor::new(self.config.diagnostics, self.config.checked.setup().prior_std);
+                &empty_fit
+            }
+        };
+        let mut diagnostics = diagnostics(
+            fit,
+            &self.streams,
             &self.vehicle_params,
             estimate.map(|e| e.map(|e| e.s_v_m2s3)),
             stats.imu_source,
@@ -698,13 +717,14 @@ impl Pipeline {
             epochs: stats.epochs,
             duration_s: stats.epoch_time_range_us.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-6),
             skipped: stats.skipped.clone(),
-            method: self.estimator.method(),
+            method: self.config.method,
             sources: Sources {
                 imu: stats.imu_source.map(|s| s.name()),
                 feedback: stats.feedback_source.map(|s| s.name()),
                 feedback_is_autopilot_output: stats.used_autopilot_output,
             },
             restarts: stats.restarts.clone(),
+            latency: self.tracker.latency(),
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),
             vrw: per_axis(&|e| crate::units::vrw_mps_per_rthour(e.s_v_m2s3)),
