@@ -47,12 +47,13 @@
 //! **Cost.** K + 3 assemblers and estimators per event (8 by default). With a fixed latency
 //! ([`LatencyMode::Fixed`]) there is one chain and no overhead.
 //!
-//! **Counts.** Fine chains are replaced when they move; [`LatencyTracker::stats`] adds the
-//! counts of the fine centre chains retired so far to the current one's, so a summary counts
-//! every message once from the first placement on (before it, the reported coarse chain's). The
-//! samples in flight in a retired assembler's reorder queue (at most `reorder_window_s` + d of
-//! data) are finished there and not seen by the new chains. The fine chains have their sources
-//! fixed to those the coarse chain had chosen, so a later source upgrade is not followed.
+//! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
+//! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
+//! and never retires. Fine chains are replaced when they move: the samples in flight in a
+//! retired chain's reorder queue (at most `reorder_window_s` + d of data) are finished there
+//! and not seen by the new chains. The fine chains have their sources fixed to those the coarse
+//! chain had chosen, so a later source upgrade is not followed by the estimate (the counts
+//! follow it).
 
 use std::collections::VecDeque;
 
@@ -487,8 +488,6 @@ pub struct LatencyTracker {
     /// Three chains at `fine_centre_s` and ± the fine spacing, once placed.
     fine: Option<Group>,
     fine_centre_s: f64,
-    /// Counts of the fine centre chains retired at re-centring.
-    retired: IngestStats,
     /// Fine groups placed so far.
     placements: usize,
     /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
@@ -563,7 +562,6 @@ impl LatencyTracker {
             coarse: Group::new(chains),
             fine: None,
             fine_centre_s: delays[0],
-            retired: IngestStats::default(),
             placements: 0,
             fit_template: None,
         })
@@ -653,14 +651,10 @@ impl LatencyTracker {
         self.reported().est.as_estimator()
     }
 
-    /// What ingestion saw, used, skipped and restarted, counted by the chain whose estimate is
-    /// reported (plus, for a fine chain, the fine chains it replaced, and the coarse counts
-    /// before the first placement).
+    /// What ingestion saw, used, skipped and restarted, counted by the first coarse chain: it
+    /// sees the whole stream and never retires, and every chain gets the same events.
     pub fn stats(&self) -> IngestStats {
-        match &self.fine {
-            Some(f) => merge_stats(&self.retired, &f.chains[1].asm.stats()),
-            None => self.reported().asm.stats(),
-        }
+        self.coarse.chains[0].asm.stats()
     }
 
     /// The latency estimate and the profiles.
@@ -770,10 +764,11 @@ impl LatencyTracker {
             (source.est.clone_box(), (st.imu_source, st.feedback_source))
         };
         if let Some(mut old) = self.fine.take() {
+            // What is in flight in the old centre chain's reorder queue goes to its estimator
+            // (it no longer counts towards the profile).
             let mut c = old.chains.swap_remove(1);
             c.asm.finish(&mut c.actions);
             c.apply();
-            self.retired = merge_stats(&self.retired, &c.asm.stats());
         }
         let ingest = IngestConfig {
             imu_source: sources.0.or(self.ingest.imu_source),
@@ -798,35 +793,6 @@ impl LatencyTracker {
         self.fine_centre_s = centre;
         self.placements += 1;
     }
-}
-
-/// The counts of two assemblers that saw consecutive parts of one stream.
-fn merge_stats(a: &IngestStats, b: &IngestStats) -> IngestStats {
-    let mut s = b.clone();
-    s.imu_samples += a.imu_samples;
-    s.feedback_samples += a.feedback_samples;
-    s.attitude_samples += a.attitude_samples;
-    s.epochs += a.epochs;
-    for (k, v) in &a.skipped {
-        *s.skipped.entry(*k).or_default() += v;
-    }
-    for (k, v) in &a.restarts {
-        *s.restarts.entry(*k).or_default() += v;
-    }
-    for (k, v) in &a.seen_imu {
-        *s.seen_imu.entry(k).or_default() += v;
-    }
-    for (k, v) in &a.seen_feedback {
-        *s.seen_feedback.entry(k).or_default() += v;
-    }
-    s.imu_source = b.imu_source.or(a.imu_source);
-    s.feedback_source = b.feedback_source.or(a.feedback_source);
-    s.used_autopilot_output |= a.used_autopilot_output;
-    s.epoch_time_range_us = match (a.epoch_time_range_us, b.epoch_time_range_us) {
-        (Some((a0, a1)), Some((b0, b1))) => Some((a0.min(b0), a1.max(b1))),
-        (x, y) => x.or(y),
-    };
-    s
 }
 
 #[cfg(test)]

@@ -46,7 +46,7 @@ use crate::ingest::assemble::{IngestStats, NoiseOverride};
 use crate::ingest::decode::{DecodeOptions, Decoded, decode};
 use crate::ingest::event::{Event, FlightState, LandedState};
 pub use crate::ingest::latency::EpochObserver;
-use crate::ingest::latency::{LatencyMode, LatencyOptions, LatencyTracker};
+use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, EkfConfig, ekf_param};
@@ -679,13 +679,21 @@ impl Pipeline {
             stats.imu_source,
         );
         diagnostics.selection = Some(self.selector.report());
-        let verdict = judge(
+        let mut verdict = judge(
             estimate.as_ref(),
             &self.config.checked.initial_s_v_m2s3,
             params.as_ref(),
             diagnostics,
             &self.config.diagnostics,
         );
+        let latency = self.tracker.latency();
+        if let Some(reason) = latency_at_range_end(&latency, &self.config.latency) {
+            verdict.reasons.push(reason);
+            verdict.ok = false;
+        }
+        if let Some(note) = &self.config.latency_note {
+            warnings.push(note.clone());
+        }
         let s_v_interval = axes
             .iter()
             .zip(&verdict.axes)
@@ -724,7 +732,7 @@ impl Pipeline {
                 feedback_is_autopilot_output: stats.used_autopilot_output,
             },
             restarts: stats.restarts.clone(),
-            latency: self.tracker.latency(),
+            latency,
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),
             vrw: per_axis(&|e| crate::units::vrw_mps_per_rthour(e.s_v_m2s3)),
@@ -765,6 +773,20 @@ fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -
         Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
         _ => Some(candidate),
     }
+}
+
+/// A reason when the estimated latency sits at the upper end of its search range: the profile
+/// then only says "at least this", and S_v from the chain there is still inflated by the rest.
+fn latency_at_range_end(latency: &LatencyEstimate, options: &LatencyOptions) -> Option<String> {
+    let hi = options.range_s.1;
+    (latency.estimated && latency.std_s.is_finite() && latency.delay_s >= hi - options.fine_spacing_s).then(|| {
+        format!(
+            "the feedback latency estimate {:.3} s sits at the upper end of its search range ({hi} s): the true \
+             latency may be larger, and what is left of it is read as accelerometer noise; widen \
+             ingest.latency_range_s",
+            latency.delay_s
+        )
+    })
 }
 
 #[cfg(test)]
