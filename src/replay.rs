@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
+use crate::ingest::latency::LatencyMode;
 use crate::ingest::pipeline::{IngestError, Pipeline, PipelineConfig, autopilot_of};
 use crate::ingest::reason::SkipReason;
 use crate::params::Autopilot;
@@ -59,6 +60,8 @@ pub struct ReplayOptions {
     pub noise: NoiseOverride,
     /// Which data count (`--from/--to`, attitude limit); applied to either configuration.
     pub selection: SelectionConfig,
+    /// `--latency` (used when `config` is `None`; an explicit config carries its own).
+    pub latency: Option<LatencyMode>,
 }
 
 /// The autopilot named by the first autopilot HEARTBEAT of a tlog, reading no further.
@@ -99,7 +102,9 @@ pub fn replay_tlog(path: &Path, options: ReplayOptions, progress: &dyn Fn(u64, u
                 );
                 Autopilot::Ardupilot
             });
-            PipelineConfig::embedded(ap, options.method).with_noise(options.noise)
+            PipelineConfig::embedded(ap, options.method)
+                .with_noise(options.noise)
+                .with_latency_mode(options.latency)
         }
     }
     .with_selection(options.selection);

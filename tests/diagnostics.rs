@@ -281,6 +281,7 @@ fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
         method: Method::Ml,
         noise: Default::default(),
         selection: Default::default(),
+        latency: None,
     };
     vrwcal::replay::replay_tlog(&tlog, options, &|_, _| {}).expect("the log replays")
 }

@@ -585,10 +585,7 @@ fn noise_override_beats_the_source_accuracy() {
     let mut asm = Assembler::new(
         &IngestConfig::default(),
         bias3(),
-        NoiseOverride {
-            pos_std_m: Some(2.0),
-            vel_std_mps: Some(0.2),
-        },
+        NoiseOverride::every_axis(Some(2.0), Some(0.2)),
     );
     let mut out = Vec::new();
     for e in Stream::new(T0_US, 3.0).events() {

@@ -17,6 +17,7 @@ macro_rules! for_axis_count {
 pub mod accuracy;
 pub mod demo;
 pub mod estimate;
+pub mod ingest_args;
 pub mod logs;
 pub mod ports;
 pub mod replay;

@@ -6,7 +6,6 @@ use std::path::PathBuf;
 
 use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
-use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::PipelineConfig;
 use crate::replay::{ReplayOptions, replay_tlog};
 
@@ -32,17 +31,14 @@ pub struct Args {
     /// Default: the configuration compiled in for the autopilot the log's HEARTBEAT names.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Estimation method; ml is near the Cramér–Rao bound, cm is the published covariance matching.
-    #[arg(long, value_enum, default_value_t = super::MethodArg::Ml)]
+    /// Estimation method: mlx models real feedback (estimated GPS noise, Gauss–Markov GPS
+    /// errors, attitude-error leak); ml is the white model on the Cramér–Rao bound (4× faster);
+    /// cm is the published covariance matching.
+    #[arg(long, value_enum, default_value_t = super::MethodArg::Mlx)]
     pub method: super::MethodArg,
-    /// Position noise standard deviation (m) for every axis, overriding the source's own accuracy
-    /// and the config.
-    #[arg(long, value_name = "M")]
-    pub pos_std: Option<f64>,
-    /// Velocity noise standard deviation (m/s) for every axis, overriding the source's own
-    /// accuracy and the config.
-    #[arg(long, value_name = "M/S")]
-    pub vel_std: Option<f64>,
+    /// Noise and latency.
+    #[command(flatten)]
+    pub ingest: super::ingest_args::IngestArgs,
     /// Print JSON on stdout instead of a table: one object, or an array for several files.
     #[arg(long)]
     pub json: bool,
@@ -61,26 +57,12 @@ pub struct Args {
     pub all_data: bool,
 }
 
-/// A positive, finite standard deviation, or an error naming the flag.
-pub fn check_std(flag: &str, v: Option<f64>) -> anyhow::Result<()> {
-    match v {
-        Some(x) if !(x.is_finite() && x > 0.0) => {
-            anyhow::bail!("--{flag} is {x}; a standard deviation must be positive")
-        }
-        _ => Ok(()),
-    }
-}
-
 /// Runs `vrwcal replay`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     // Stage 1: arguments and config, no other I/O.
-    check_std("pos-std", args.pos_std)?;
-    check_std("vel-std", args.vel_std)?;
     let method = Method::from(args.method);
-    let noise = NoiseOverride {
-        pos_std_m: args.pos_std,
-        vel_std_mps: args.vel_std,
-    };
+    let noise = args.ingest.noise()?;
+    let latency = args.ingest.latency_mode();
     if let (Some(from), Some(to)) = (args.from, args.to)
         && from.partial_cmp(&to) != Some(std::cmp::Ordering::Less)
     {
@@ -99,7 +81,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let config = args
         .config
         .as_deref()
-        .map(|p| PipelineConfig::from_file(p, method).map(|c| c.with_noise(noise)))
+        .map(|p| PipelineConfig::from_file(p, method).map(|c| c.with_noise(noise).with_latency_mode(latency)))
         .transpose()?;
     let single_tlog = args.files.len() == 1
         && args.files[0].is_file()
@@ -110,6 +92,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             config,
             method,
             noise,
+            latency,
             imu_instance: args.imu,
             force_at_rest: args.at_rest,
             selection,
@@ -129,6 +112,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             method,
             noise,
             selection,
+            latency,
         },
         &progress,
     )?;

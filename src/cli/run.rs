@@ -241,10 +241,7 @@ impl Args {
     pub fn check(&self) -> anyhow::Result<Checked> {
         let link = self.link.check()?;
         let duration = positive("duration", self.duration)?.map(Duration::from_secs_f64);
-        let noise = NoiseOverride {
-            pos_std_m: positive("pos-std", self.pos_std)?,
-            vel_std_mps: positive("vel-std", self.vel_std)?,
-        };
+        let noise = NoiseOverride::every_axis(positive("pos-std", self.pos_std)?, positive("vel-std", self.vel_std)?);
         let method = Method::from(self.method);
         let pipeline = match &self.config {
             Some(path) => {

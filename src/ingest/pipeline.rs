@@ -169,6 +169,18 @@ impl PipelineConfig {
         self
     }
 
+    /// Sets only whether the latency is estimated or fixed (`--latency`), keeping the search
+    /// range; `None` leaves it as it is.
+    pub fn with_latency_mode(self, mode: Option<LatencyMode>) -> Self {
+        match mode {
+            Some(mode) => {
+                let latency = LatencyOptions { mode, ..self.latency };
+                self.with_latency(latency)
+            }
+            None => self,
+        }
+    }
+
     /// How the feedback latency is found.
     pub fn latency(&self) -> &LatencyOptions {
         &self.latency

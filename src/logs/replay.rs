@@ -29,6 +29,8 @@ pub struct FileOptions {
     pub method: Method,
     /// Noise overrides (without `config`).
     pub noise: NoiseOverride,
+    /// `--latency` (without `config`).
+    pub latency: Option<crate::ingest::latency::LatencyMode>,
     /// Which IMU instance of an onboard log (`--imu N`).
     pub imu_instance: u8,
     /// Take the whole recording as at rest (`--at-rest`, a bench recording).
@@ -165,6 +167,7 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
                 method: options.method,
                 noise: options.noise,
                 selection: options.selection,
+                latency: options.latency,
             },
             progress,
         )?;
@@ -197,7 +200,11 @@ fn replay_onboard(
     let config = options
         .config
         .clone()
-        .unwrap_or_else(|| PipelineConfig::embedded(autopilot, options.method).with_noise(options.noise))
+        .unwrap_or_else(|| {
+            PipelineConfig::embedded(autopilot, options.method)
+                .with_noise(options.noise)
+                .with_latency_mode(options.latency)
+        })
         .with_selection(options.selection);
     let log_options = LogOptions {
         imu_instance: options.imu_instance,

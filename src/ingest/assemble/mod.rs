@@ -153,13 +153,41 @@ pub enum Action {
     },
 }
 
-/// Measurement-noise standard deviations that override every other source (command-line flags).
+/// Measurement-noise standard deviations that override every other source (command-line flags),
+/// horizontal (north, east) and vertical (down) apart: a GPS's vertical error is 1.5–2× its
+/// horizontal one, and one number for both makes the vertical S_v absorb the difference.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct NoiseOverride {
-    /// Position noise standard deviation for every axis (m).
-    pub pos_std_m: Option<f64>,
-    /// Velocity noise standard deviation for every axis (m/s).
-    pub vel_std_mps: Option<f64>,
+    /// Horizontal position noise standard deviation (m).
+    pub pos_h_std_m: Option<f64>,
+    /// Vertical position noise standard deviation (m).
+    pub pos_v_std_m: Option<f64>,
+    /// Horizontal velocity noise standard deviation (m/s).
+    pub vel_h_std_mps: Option<f64>,
+    /// Vertical velocity noise standard deviation (m/s).
+    pub vel_v_std_mps: Option<f64>,
+}
+
+impl NoiseOverride {
+    /// The same position and velocity noise on every axis.
+    pub fn every_axis(pos_std_m: Option<f64>, vel_std_mps: Option<f64>) -> Self {
+        Self {
+            pos_h_std_m: pos_std_m,
+            pos_v_std_m: pos_std_m,
+            vel_h_std_mps: vel_std_mps,
+            vel_v_std_mps: vel_std_mps,
+        }
+    }
+
+    /// Position σ north, east, down where overridden.
+    pub fn pos_ned_m(&self) -> [Option<f64>; 3] {
+        [self.pos_h_std_m, self.pos_h_std_m, self.pos_v_std_m]
+    }
+
+    /// Velocity σ north, east, down where overridden.
+    pub fn vel_ned_mps(&self) -> [Option<f64>; 3] {
+        [self.vel_h_std_mps, self.vel_h_std_mps, self.vel_v_std_mps]
+    }
 }
 
 /// Counts of what the assembler saw, used, skipped and restarted.

@@ -15,19 +15,17 @@ impl Assembler {
     /// Standard deviations (m, m/s) of the rows of a feedback sample, north, east, down.
     pub(super) fn row_std(&self, f: &FeedbackSample) -> ([f64; 3], [f64; 3]) {
         let good = |v: &[f64; 3]| v.iter().all(|x| x.is_finite() && *x > 0.0);
-        let pos = match self.noise.pos_std_m {
-            Some(s) => [s; 3],
-            None => f.pos_std_m.filter(good).unwrap_or(self.config.default_pos_std_m),
-        };
-        let vel = match self.noise.vel_std_mps {
-            Some(s) => [s; 3],
-            None => f
-                .vel_std_mps
-                .map(|s| [s; 3])
-                .filter(good)
-                .unwrap_or(self.config.default_vel_std_mps),
-        };
-        (pos, vel)
+        let pos = f.pos_std_m.filter(good).unwrap_or(self.config.default_pos_std_m);
+        let vel = f
+            .vel_std_mps
+            .map(|s| [s; 3])
+            .filter(good)
+            .unwrap_or(self.config.default_vel_std_mps);
+        let overridden = |base: [f64; 3], over: [Option<f64>; 3]| std::array::from_fn(|j| over[j].unwrap_or(base[j]));
+        (
+            overridden(pos, self.noise.pos_ned_m()),
+            overridden(vel, self.noise.vel_ned_mps()),
+        )
     }
 
     /// The observation rows of a feedback sample: NED position and the velocity components it
