@@ -224,6 +224,12 @@ fn optimistic_accuracy_claims_are_caught() {
 /// A tlog from the independent vehicle `sitl/make_tlog.py` (GPS 10 Hz, σ 0.05 m / 0.03 m/s,
 /// S_v 6e-4, manoeuvres with thrust attitude, ground segments), replayed through the pipeline.
 fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
+    replay_sim_with(name, Method::Ml, extra)
+}
+
+/// A 5-minute `sitl/make_tlog.py` flight (GPS 10 Hz, σ 0.05 m / 0.03 m/s, S_v 6e-4, 15 s on the
+/// ground at each end; `extra` overrides), replayed with `method` and the embedded config.
+fn replay_sim_with(name: &str, method: Method, extra: &[&str]) -> vrwcal::report::Summary {
     use std::process::Command;
     let ok = Command::new("python3")
         .args(["-c", "import pymavlink, numpy"])
@@ -278,7 +284,7 @@ fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
     );
     let options = vrwcal::replay::ReplayOptions {
         config: None,
-        method: Method::Ml,
+        method,
         noise: Default::default(),
         selection: Default::default(),
         latency: None,
@@ -311,5 +317,62 @@ fn a_filtered_imu_streamed_below_its_cutoff_is_refused_with_its_rate_named() {
             .any(|r| r.contains("25.0 Hz") && r.contains("20 Hz")),
         "{:?}",
         s.verdict.reasons
+    );
+}
+
+/// Issue 10's acceptance through the whole chain (an independent vehicle, `replay`'s
+/// configuration with the latency estimated): every real-feedback effect at once for 20
+/// minutes. The white model refuses it; `mlx` models it: x and y within 3 reported σ (in
+/// ln S_v), relative σ ≤ 25 %, the recommended EK3_ACC_P_NSE within 15 % of the truth's.
+#[test]
+fn every_effect_at_once_is_refused_by_the_white_model_and_modelled_by_mlx() {
+    let effects = [
+        "--duration-s",
+        "1200",
+        "--ground-s",
+        "0",
+        "--seed",
+        "16",
+        "--gps-latency-s",
+        "0.12",
+        "--gps-vel-gm-sigma",
+        "0.08",
+        "--gps-vel-gm-tau",
+        "1.0",
+        "--acc-claim-factor",
+        "0.5",
+        "--attitude-error-deg",
+        "0.3",
+        "--attitude-error-tau-s",
+        "30",
+    ];
+    let white = replay_sim_with("combined-ml", Method::Ml, &effects);
+    assert!(white.recommendation.is_none() && !white.verdict.ok);
+    let s = replay_sim_with("combined-mlx", Method::Mlx, &effects);
+    assert!(s.verdict.ok, "{:?}", s.verdict.reasons);
+    let truth = 6e-4;
+    for axis in ["x", "y"] {
+        let (v, sd) = (s.s_v[axis], s.s_v_std[axis]);
+        let rel = sd / v;
+        assert!(rel <= 0.25, "{axis}: relative σ {rel:.2}");
+        assert!(
+            (v / truth).ln().abs() <= 3.0 * rel,
+            "{axis}: {v:.2e} ± {sd:.1e} vs {truth:.1e}"
+        );
+    }
+    let rec = s.recommendation.expect("a recommendation");
+    let truth_param = (truth / rec.dt_s).sqrt();
+    assert!(
+        (rec.value / truth_param - 1.0).abs() <= 0.15,
+        "{} = {:.3} vs the truth's {truth_param:.3}",
+        rec.name,
+        rec.value
+    );
+    // The latency (0.12 s) is found: within 3σ, or 10 ms when its σ is smaller.
+    assert!(s.latency.estimated);
+    assert!(
+        (s.latency.delay_s - 0.12).abs() <= (3.0 * s.latency.std_s).max(0.01),
+        "{:?}",
+        s.latency
     );
 }
