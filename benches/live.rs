@@ -52,7 +52,10 @@ fn live_per_message(c: &mut Criterion) {
     group.sample_size(10);
     group.bench_function("per_message_400hz_60s", |b| {
         b.iter(|| {
-            let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "recorded");
+            let mut pipeline = Pipeline::new(
+                single_chain(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml)),
+                "recorded",
+            );
             let mut reader = MavlinkReader::new(&bytes[..]);
             let mut rx_us = 1_700_000_000_000_000u64;
             let mut last = None;
@@ -67,7 +70,10 @@ fn live_per_message(c: &mut Criterion) {
     group.finish();
     // One timed pass for a plain number.
     let t = Instant::now();
-    let mut pipeline = Pipeline::new(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml), "recorded");
+    let mut pipeline = Pipeline::new(
+        single_chain(PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml)),
+        "recorded",
+    );
     let mut reader = MavlinkReader::new(&bytes[..]);
     let mut count = 0u64;
     while let Ok((header, msg)) = reader.read_any_message::<MavMessage>() {
@@ -188,4 +194,14 @@ fn main() {
         cpu_of_a_live_run(s);
     }
     Criterion::default().configure_from_args().final_summary();
+}
+
+/// The per-message path with one estimator chain (the latency fixed, as `--latency 0`): what the
+/// README's performance table measures. The default estimates the latency with 8 chains; its
+/// cost per feedback epoch is in the README's real-data section.
+fn single_chain(config: PipelineConfig) -> PipelineConfig {
+    config.with_latency(vrwcal::ingest::latency::LatencyOptions {
+        mode: vrwcal::ingest::latency::LatencyMode::Fixed(0.0),
+        ..Default::default()
+    })
 }

@@ -225,7 +225,7 @@ fn bench(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let cfg_path = root.join("config/ardupilot.toml");
     let method = Method::Ml;
-    let config = PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid");
+    let config = single_chain(PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid"));
 
     let (bytes, label) = match std::env::var("VRWCAL_BENCH_TLOG") {
         Ok(p) => (std::fs::read(&p).expect("VRWCAL_BENCH_TLOG readable"), p),
@@ -283,3 +283,13 @@ fn bench(c: &mut Criterion) {
 
 criterion_group!(benches, bench);
 criterion_main!(benches);
+
+/// The per-message path with one estimator chain (the latency fixed, as `--latency 0`): what the
+/// README's performance table measures. The default estimates the latency with 8 chains; its
+/// cost per feedback epoch is in the README's real-data section.
+fn single_chain(config: PipelineConfig) -> PipelineConfig {
+    config.with_latency(vrwcal::ingest::latency::LatencyOptions {
+        mode: vrwcal::ingest::latency::LatencyMode::Fixed(0.0),
+        ..Default::default()
+    })
+}

@@ -2,11 +2,18 @@
 //! the benches.
 //!
 //! ```text
-//! (rx time, header, message) ─▶ vehicle filter ─▶ decode ─▶ Assembler ─▶ estimator ─▶ Summary
-//!          │                     (system id)      (SI)      (epochs,      (3 body     (+ EKF
-//!          ├─▶ PARAM_VALUE ─▶ vehicle parameters             restarts)     axes)       parameter)
+//! (rx time, header, message) ─▶ vehicle filter ─▶ decode ─▶ selection ─▶ LatencyTracker ─▶ Summary
+//!          │                     (system id)      (SI)     (in air,     (per latency tried:  (+ verdict,
+//!          │                                               window,       Assembler ─▶         EKF
+//!          │                                               tilt)         estimator ─▶ fit     parameter)
+//!          │                                                             diagnostics)
+//!          ├─▶ PARAM_VALUE ─▶ vehicle parameters
 //!          └─▶ HEARTBEAT / EXTENDED_SYS_STATE ─▶ autopilot, flight state
 //! ```
+//!
+//! The [`LatencyTracker`] holds one assembler + estimator chain for a fixed latency, or the
+//! chains of the latency search ([`crate::ingest::latency`]); the summary reports the chain at
+//! the estimated latency, with its diagnostics.
 //!
 //! [`Pipeline`] is sans-IO: it takes one message at a time in the order received, holds bounded
 //! state (the assembler's queues, a fixed estimator, counters keyed by message type and reason,
