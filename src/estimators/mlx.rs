@@ -973,6 +973,9 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     fn frozen_copy(&self) -> Option<Box<dyn VrwEstimator<N, A> + Send>> {
         let mut copy = self.clone();
         copy.options.frozen = true;
+        // No parameter moves, so no sensitivity is needed: the copy runs the 17-state filter
+        // alone (its own σ are then not reported; the held-out check reads the live ones).
+        copy.active = [false; PARAMS];
         Some(Box::new(copy))
     }
 
