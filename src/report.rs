@@ -9,8 +9,10 @@ use std::fmt;
 
 use serde::Serialize;
 
+use crate::diagnostics::effects::Effect;
 use crate::diagnostics::verdict::Verdict;
 use crate::estimators::Method;
+use crate::estimators::mlx::FeedbackModelEstimate;
 use crate::ingest::latency::LatencyEstimate;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::params::{Autopilot, EkfParam};
@@ -80,6 +82,11 @@ pub struct Summary {
     pub restarts: BTreeMap<RestartReason, u64>,
     /// The feedback latency: estimated with its profile, or the fixed value (σ 0).
     pub latency: LatencyEstimate,
+    /// What `mlx` estimated of the feedback besides S_v (noise factors, Gauss–Markov errors,
+    /// attitude-error leak); null for other methods.
+    pub feedback_model: Option<FeedbackModelEstimate>,
+    /// Which real-feedback effects the data show, with their evidence.
+    pub effects: Vec<Effect>,
     /// S_v per body axis (m²/s³); empty before the first epoch.
     pub s_v: BTreeMap<String, f64>,
     /// Standard error of S_v per body axis (m²/s³); infinite (null in JSON) while unknown.
@@ -131,6 +138,13 @@ impl fmt::Display for Summary {
         writeln!(f, "skipped: {}", join_counts(&self.skipped))?;
         writeln!(f, "restarts: {}", join_counts(&self.restarts))?;
         writeln!(f, "{}", self.latency)?;
+        for e in self.effects.iter().filter(|e| e.significant) {
+            writeln!(
+                f,
+                "effect: {} = {:.3} ± {:.3} ({} {:.1}, p = {:.1e})",
+                e.effect, e.value, e.std, e.test, e.statistic, e.p_value
+            )?;
+        }
         writeln!(
             f,
             "{:<6} {:>14} {:>14} {:>16}",

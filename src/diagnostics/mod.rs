@@ -17,6 +17,7 @@
 //! - [`imu_sampling`]: the IMU rate against the accelerometer's low-pass cutoff (aliasing).
 //! - [`selection`]: which data count (in air, `--from/--to`, attitude limits).
 //! - [`balance`]: measured feedback noise beside the EKF's configured measurement noise.
+//! - [`effects`]: which real-feedback effects the data show (likelihood ratio, Wald).
 //! - [`verdict`]: the verdict, its reasons and the per-axis report.
 //! - [`stats`]: the chi-square distribution and Šidák's correction.
 //!
@@ -27,6 +28,7 @@
 
 pub mod balance;
 pub mod clock;
+pub mod effects;
 pub mod held_out;
 pub mod imu_sampling;
 pub mod nis;

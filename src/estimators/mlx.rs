@@ -979,6 +979,10 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         Some(Box::new(copy))
     }
 
+    fn feedback_model(&self) -> Option<FeedbackModelEstimate> {
+        Some(ExtendedMl::feedback_model(self))
+    }
+
     fn innovations(&self) -> &[RowInnovation] {
         &self.innovations
     }

@@ -147,6 +147,11 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
         None
     }
 
+    /// What the method estimates of the feedback besides S_v (`mlx`), with standard errors.
+    fn feedback_model(&self) -> Option<mlx::FeedbackModelEstimate> {
+        None
+    }
+
     /// The innovations of the last epoch's updates, in row order (empty after the first epoch of
     /// a stack, which only initialises the state); what [`crate::diagnostics`] tests.
     fn innovations(&self) -> &[RowInnovation];

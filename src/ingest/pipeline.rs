@@ -706,6 +706,7 @@ impl Pipeline {
             &self.config.diagnostics,
         );
         let latency = self.tracker.latency();
+        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
         if let Some(reason) = latency_at_range_end(&latency, &self.config.latency) {
             verdict.reasons.push(reason);
             verdict.ok = false;
@@ -751,6 +752,8 @@ impl Pipeline {
                 feedback_is_autopilot_output: stats.used_autopilot_output,
             },
             restarts: stats.restarts.clone(),
+            effects: crate::diagnostics::effects::effects(&latency, feedback_model.as_ref()),
+            feedback_model,
             latency,
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),
