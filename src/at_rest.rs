@@ -325,7 +325,13 @@ pub enum AtRestError {
 /// The pipeline configuration for at-rest calibration: the embedded one of `autopilot` with the
 /// published covariance matching (see the module doc for `ml` at rest).
 pub fn at_rest_config(autopilot: crate::params::Autopilot) -> PipelineConfig {
-    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
+    // Zero-velocity feedback is synthesised at the IMU's own time: it has no latency.
+    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm).with_latency(
+        crate::ingest::latency::LatencyOptions {
+            mode: crate::ingest::latency::LatencyMode::Fixed(0.0),
+            ..Default::default()
+        },
+    )
 }
 
 /// Feeds one segment to a zero-velocity pipeline and keeps its samples for the Allan deviation.

@@ -2,11 +2,18 @@
 //! the benches.
 //!
 //! ```text
-//! (rx time, header, message) ─▶ vehicle filter ─▶ decode ─▶ Assembler ─▶ estimator ─▶ Summary
-//!          │                     (system id)      (SI)      (epochs,      (3 body     (+ EKF
-//!          ├─▶ PARAM_VALUE ─▶ vehicle parameters             restarts)     axes)       parameter)
+//! (rx time, header, message) ─▶ vehicle filter ─▶ decode ─▶ selection ─▶ LatencyTracker ─▶ Summary
+//!          │                     (system id)      (SI)     (in air,     (per latency tried:  (+ verdict,
+//!          │                                               window,       Assembler ─▶         EKF
+//!          │                                               tilt)         estimator ─▶ fit     parameter)
+//!          │                                                             diagnostics)
+//!          ├─▶ PARAM_VALUE ─▶ vehicle parameters
 //!          └─▶ HEARTBEAT / EXTENDED_SYS_STATE ─▶ autopilot, flight state
 //! ```
+//!
+//! The [`LatencyTracker`] holds one assembler + estimator chain for a fixed latency, or the
+//! chains of the latency search ([`crate::ingest::latency`]); the summary reports the chain at
+//! the estimated latency, with its diagnostics.
 //!
 //! [`Pipeline`] is sans-IO: it takes one message at a time in the order received, holds bounded
 //! state (the assembler's queues, a fixed estimator, counters keyed by message type and reason,
@@ -36,18 +43,19 @@ use std::path::{Path, PathBuf};
 use mavlink::MavHeader;
 use mavlink::Message;
 use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
-use tracing::debug;
 
 use crate::config::{Checked, ConfigError, Scenario};
 use crate::diagnostics::selection::{DataSelector, SelectionConfig};
 use crate::diagnostics::verdict::judge;
-use crate::diagnostics::{DiagnosticsConfig, Monitor};
-use crate::estimators::{Method, SvEstimate, VrwEstimator, build};
-use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
+use crate::diagnostics::{DiagnosticsConfig, FitMonitor, StreamMonitor, diagnostics};
+use crate::estimators::{Method, SvEstimate};
+use crate::ingest::assemble::{IngestStats, NoiseOverride};
 use crate::ingest::decode::{DecodeOptions, Decoded, decode};
 use crate::ingest::event::{Event, FlightState, LandedState};
+pub use crate::ingest::latency::EpochObserver;
+use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
 use crate::ingest::reason::{RestartReason, SkipReason};
-use crate::ingest::strapdown::{AXES, STATES};
+use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, EkfConfig, ekf_param};
 use crate::report::{MAX_TRUSTED_REL_STD, Recommendation, Sources, Summary};
 
@@ -87,6 +95,9 @@ pub struct PipelineConfig {
     noise: NoiseOverride,
     selection: SelectionConfig,
     diagnostics: DiagnosticsConfig,
+    latency: LatencyOptions,
+    /// Why the latency options differ from the scenario's, when they do.
+    latency_note: Option<String>,
 }
 
 impl PipelineConfig {
@@ -103,7 +114,9 @@ impl PipelineConfig {
             Some(Autopilot::Px4) => 30.0,
             _ => 20.0,
         };
-        Ok(Self {
+        let mut config = Self {
+            latency: scenario.ingest.latency_options(),
+            latency_note: None,
             scenario,
             checked,
             origin,
@@ -114,7 +127,22 @@ impl PipelineConfig {
                 accel_filter_hz,
                 ..DiagnosticsConfig::default()
             },
-        })
+        };
+        config.fit_latency_to_method();
+        Ok(config)
+    }
+
+    /// Covariance matching has no likelihood to profile: its latency stays fixed at the
+    /// configured `feedback_delay_s`, and the summary says so.
+    fn fit_latency_to_method(&mut self) {
+        if self.method == Method::Cm && self.latency.mode == LatencyMode::Estimate {
+            let d = self.scenario.ingest.feedback_delay_s;
+            self.latency.mode = LatencyMode::Fixed(d);
+            self.latency_note = Some(format!(
+                "method cm has no likelihood, so the feedback latency is not estimated: fixed at {d} s \
+                 (ingest.feedback_delay_s); use ml or mlx to estimate it"
+            ));
+        }
     }
 
     /// The configuration compiled in for `autopilot`.
@@ -138,6 +166,31 @@ impl PipelineConfig {
     pub fn with_selection(mut self, selection: SelectionConfig) -> Self {
         self.selection = selection;
         self
+    }
+
+    /// Sets how the feedback latency is found (overriding the scenario's `[ingest]` keys).
+    pub fn with_latency(mut self, latency: LatencyOptions) -> Self {
+        self.latency = latency;
+        self.latency_note = None;
+        self.fit_latency_to_method();
+        self
+    }
+
+    /// Sets only whether the latency is estimated or fixed (`--latency`), keeping the search
+    /// range; `None` leaves it as it is.
+    pub fn with_latency_mode(self, mode: Option<LatencyMode>) -> Self {
+        match mode {
+            Some(mode) => {
+                let latency = LatencyOptions { mode, ..self.latency };
+                self.with_latency(latency)
+            }
+            None => self,
+        }
+    }
+
+    /// How the feedback latency is found.
+    pub fn latency(&self) -> &LatencyOptions {
+        &self.latency
     }
 
     /// Sets the diagnostics' levels and limits.
@@ -231,17 +284,13 @@ pub enum IngestError {
     },
 }
 
-/// A callback that sees every epoch fed to the estimator (tests and diagnostics).
-pub type EpochObserver = Box<dyn FnMut(&Epoch) + Send>;
-
 /// The ingestion pipeline: see the module documentation.
 pub struct Pipeline {
     config: PipelineConfig,
     input: String,
     decode: DecodeOptions,
-    assembler: Assembler,
-    estimator: Box<dyn VrwEstimator<STATES, AXES> + Send>,
-    actions: Vec<Action>,
+    /// The assemblers and estimators, one per latency tried (one for a fixed latency).
+    tracker: LatencyTracker,
     vehicle_system_id: Option<u32>,
     autopilot: Option<Autopilot>,
     messages: u64,
@@ -250,9 +299,8 @@ pub struct Pipeline {
     vehicle_params: BTreeMap<String, f64>,
     flight: FlightState,
     notes: VecDeque<Note>,
-    observer: Option<EpochObserver>,
     selector: DataSelector,
-    monitor: Monitor<STATES, AXES>,
+    streams: StreamMonitor,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -260,7 +308,7 @@ impl std::fmt::Debug for Pipeline {
         f.debug_struct("Pipeline")
             .field("input", &self.input)
             .field("messages", &self.messages)
-            .field("epochs", &self.assembler.stats().epochs)
+            .field("epochs", &self.tracker.stats().epochs)
             .finish_non_exhaustive()
     }
 }
@@ -273,10 +321,18 @@ impl Pipeline {
             .ekf
             .as_ref()
             .is_none_or(|e| e.autopilot == Autopilot::Ardupilot);
-        let assembler = Assembler::new(&config.scenario.ingest, config.checked.bias, config.noise);
-        let estimator = build::<STATES, AXES>(config.method, &config.checked.setup());
+        let setup = config.checked.setup();
+        let tracker = LatencyTracker::new(
+            &config.scenario.ingest,
+            config.checked.bias,
+            config.noise,
+            config.method,
+            &setup,
+            config.latency,
+        )
+        .expect("PipelineConfig checks the latency search against the method")
+        .with_diagnostics(config.diagnostics, setup.prior_std);
         let selector = DataSelector::new(config.selection);
-        let monitor = Monitor::new(config.diagnostics, config.checked.setup().prior_std);
         Self {
             config,
             input: input.into(),
@@ -284,9 +340,7 @@ impl Pipeline {
                 raw_imu_is_milli_g,
                 ..DecodeOptions::default()
             },
-            assembler,
-            estimator,
-            actions: Vec::new(),
+            tracker,
             vehicle_system_id: None,
             autopilot: None,
             messages: 0,
@@ -299,15 +353,15 @@ impl Pipeline {
                 landed: None,
             },
             notes: VecDeque::new(),
-            observer: None,
             selector,
-            monitor,
+            streams: StreamMonitor::default(),
         }
     }
 
-    /// Calls `observer` with every epoch before the estimator sees it.
+    /// Calls `observer` with every epoch before the estimator sees it; with the latency
+    /// estimated, those of the chain at the lower end of the search range.
     pub fn observe_epochs(&mut self, observer: EpochObserver) {
-        self.observer = Some(observer);
+        self.tracker.observe_epochs(observer);
     }
 
     /// One MAVLink message as received. `rx_unix_us` is the receive time in Unix µs (the tlog's
@@ -417,12 +471,12 @@ impl Pipeline {
             return;
         }
         match &event {
-            Event::Imu(s) => self.monitor.imu(s),
-            Event::Feedback(f) => self.monitor.feedback(f.source, f.time_us),
+            Event::Imu(s) => self.streams.imu(s),
+            Event::Feedback(f) => self.streams.feedback(f.source, f.time_us),
             _ => {}
         }
-        self.assembler.push(event, &mut self.actions);
-        self.apply_actions();
+        self.tracker.push(event);
+        self.take_restarts();
     }
 
     /// A vehicle parameter learned from the stream (PARAM_VALUE) or elsewhere (a log's PARM).
@@ -442,53 +496,27 @@ impl Pipeline {
 
     /// Counts `n` frames or messages not used for `reason` (a log reader's corrupt frames).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
-        self.assembler.count_skipped(reason, n);
+        self.tracker.count_skipped(reason, n);
     }
 
     /// The link went quiet: releases everything waiting in the reorder queue and breaks the
     /// chain; what was learned of S_v is kept and the next feedback starts a new chain.
     pub fn flush(&mut self) {
-        self.assembler.flush(&mut self.actions);
-        self.apply_actions();
+        self.tracker.flush();
+        self.take_restarts();
     }
 
     /// End of input: processes everything queued.
     pub fn finish(&mut self) {
-        self.assembler.finish(&mut self.actions);
-        self.apply_actions();
+        self.tracker.finish();
+        self.take_restarts();
     }
 
-    /// Feeds the assembler's actions to the estimator; an epoch the estimator refuses restarts it.
-    fn apply_actions(&mut self) {
-        for action in std::mem::take(&mut self.actions) {
-            match action {
-                Action::Epoch(ep) => {
-                    if let Some(obs) = self.observer.as_mut() {
-                        obs(&ep);
-                    }
-                    if let Err(e) = self.estimator.step(ep.interval.as_ref(), &ep.obs) {
-                        debug!(error = %e, time_us = ep.time_us, "estimator refused an epoch; restarting it");
-                        self.estimator.restart();
-                        self.monitor.restart();
-                        self.assembler.estimator_failed();
-                        self.note(Note::Restart {
-                            reason: RestartReason::EstimatorError,
-                            time_us: ep.time_us,
-                        });
-                    } else {
-                        let estimator = &self.estimator;
-                        self.monitor
-                            .epoch(ep.interval.as_ref(), &ep.obs, estimator.innovations(), || {
-                                estimator.s_v()
-                            });
-                    }
-                }
-                Action::Restart { reason, time_us } => {
-                    self.estimator.restart();
-                    self.monitor.restart();
-                    self.note(Note::Restart { reason, time_us });
-                }
-            }
+    /// Turns the chains' restarts into notes.
+    fn take_restarts(&mut self) {
+        let restarts: Vec<_> = self.tracker.drain_restarts().collect();
+        for (reason, time_us) in restarts {
+            self.note(Note::Restart { reason, time_us });
         }
     }
 
@@ -506,7 +534,7 @@ impl Pipeline {
 
     /// The current estimate per body axis; `None` before the first epoch reached the estimator.
     pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
-        (self.assembler.stats().epochs > 0).then(|| self.estimator.s_v())
+        self.tracker.estimate()
     }
 
     /// Vehicle parameters seen, by name.
@@ -527,7 +555,7 @@ impl Pipeline {
     /// Events waiting in the assembler's reorder queue and attitude samples held: both bounded
     /// (for memory checks).
     pub fn buffered(&self) -> (usize, usize) {
-        (self.assembler.queued_events(), self.assembler.attitude_samples_held())
+        self.tracker.buffered()
     }
 
     /// The configuration in use.
@@ -537,7 +565,7 @@ impl Pipeline {
 
     /// The assembler's counters, with the pipeline's own skips added.
     pub fn ingest_stats(&self) -> IngestStats {
-        let mut stats = self.assembler.stats();
+        let mut stats = self.tracker.stats();
         if self.other_system > 0 {
             *stats.skipped.entry(SkipReason::OtherSystem).or_default() += self.other_system;
         }
@@ -654,19 +682,38 @@ impl Pipeline {
             _ => None,
         };
         // Issue 10: every diagnostic must pass as well (the verdict's reasons say what failed).
-        let mut diagnostics = self.monitor.diagnostics(
+        let empty_fit;
+        let fit = match self.tracker.fit() {
+            Some(fit) => fit,
+            None => {
+                empty_fit = FitMonitor::new(self.config.diagnostics, self.config.checked.setup().prior_std);
+                &empty_fit
+            }
+        };
+        let mut diagnostics = diagnostics(
+            fit,
+            &self.streams,
             &self.vehicle_params,
             estimate.map(|e| e.map(|e| e.s_v_m2s3)),
             stats.imu_source,
         );
         diagnostics.selection = Some(self.selector.report());
-        let verdict = judge(
+        let mut verdict = judge(
             estimate.as_ref(),
             &self.config.checked.initial_s_v_m2s3,
             params.as_ref(),
             diagnostics,
             &self.config.diagnostics,
         );
+        let latency = self.tracker.latency();
+        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
+        if let Some(reason) = latency_at_range_end(&latency, &self.config.latency) {
+            verdict.reasons.push(reason);
+            verdict.ok = false;
+        }
+        if let Some(note) = &self.config.latency_note {
+            warnings.push(note.clone());
+        }
         let s_v_interval = axes
             .iter()
             .zip(&verdict.axes)
@@ -698,13 +745,16 @@ impl Pipeline {
             epochs: stats.epochs,
             duration_s: stats.epoch_time_range_us.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-6),
             skipped: stats.skipped.clone(),
-            method: self.estimator.method(),
+            method: self.config.method,
             sources: Sources {
                 imu: stats.imu_source.map(|s| s.name()),
                 feedback: stats.feedback_source.map(|s| s.name()),
                 feedback_is_autopilot_output: stats.used_autopilot_output,
             },
             restarts: stats.restarts.clone(),
+            effects: crate::diagnostics::effects::effects(&latency, feedback_model.as_ref()),
+            feedback_model,
+            latency,
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),
             vrw: per_axis(&|e| crate::units::vrw_mps_per_rthour(e.s_v_m2s3)),
@@ -745,6 +795,20 @@ fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -
         Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
         _ => Some(candidate),
     }
+}
+
+/// A reason when the estimated latency sits at the upper end of its search range: the profile
+/// then only says "at least this", and S_v from the chain there is still inflated by the rest.
+fn latency_at_range_end(latency: &LatencyEstimate, options: &LatencyOptions) -> Option<String> {
+    let hi = options.range_s.1;
+    (latency.estimated && latency.std_s.is_finite() && latency.delay_s >= hi - options.fine_spacing_s).then(|| {
+        format!(
+            "the feedback latency estimate {:.3} s sits at the upper end of its search range ({hi} s): the true \
+             latency may be larger, and what is left of it is read as accelerometer noise; widen \
+             ingest.latency_range_s",
+            latency.delay_s
+        )
+    })
 }
 
 #[cfg(test)]
