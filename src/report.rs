@@ -145,9 +145,16 @@ impl fmt::Display for Summary {
             } else {
                 String::new()
             };
+            // Without a recommendation this is only what the estimate converts to: say so, so
+            // nobody reads it as a value to write.
+            let implied = if self.recommendation.is_none() {
+                "implied (not recommended): "
+            } else {
+                ""
+            };
             writeln!(
                 f,
-                "{} = {:.4}{note}  (S_v {:.4e} m²/s³, dt {} s)",
+                "{implied}{} = {:.4}{note}  (S_v {:.4e} m²/s³, dt {} s)",
                 p.name, p.value, p.s_v_m2s3, p.dt_s
             )?;
         }

@@ -20,8 +20,9 @@ use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VEHICLE_COMPONE
 use vrwcal::link::session::{SessionConfig, WriteMode};
 use vrwcal::link::state_file::{self, RevertConfig};
 
-/// Simulated seconds per wall second in the tests that need a converged estimate.
-const FAST: f64 = 25.0;
+/// Simulated seconds per wall second in the tests that need a converged estimate: the write
+/// bound (±10 % in S_v) takes about 1000 s simulated on the fake vehicle, 25 s of wall time.
+const FAST: f64 = 40.0;
 /// Upper bound on any one test's run (CI must never hang).
 const RUN_LIMIT: Duration = Duration::from_secs(150);
 
@@ -167,6 +168,10 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
     let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &state))
         .await
         .unwrap();
+    note(
+        "auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restores_it",
+        &report,
+    );
 
     let log = v.log();
     assert_eq!(log.param_sets.len(), 1, "one PARAM_SET: {:?}", log.param_sets);
@@ -230,11 +235,44 @@ async fn auto_write_is_confirmed_within_the_reported_accuracy_and_revert_restore
     );
 }
 
+/// One line on stderr per converging run (wall time, frames lost, how the recommendation stood),
+/// so a slow or lossy CI run says so.
+fn note(name: &str, report: &RunReport) {
+    eprintln!(
+        "{name}: {:.1} s wall, {} frames lost, {} ticks ready to write, {:?}",
+        report.elapsed_s, report.link.frames_lost, report.session.write_ready_ticks, report.recommendation_history
+    );
+}
+
+/// The pipeline summary's verdict reasons and warnings, and how the recommendation stood, for
+/// failure messages.
+fn why_no_recommendation(report: &RunReport) -> String {
+    let e = report.estimate.as_ref();
+    format!(
+        "verdict reasons: {}; warnings: {}; history: {:?}; link: {:?}; final S_v ± σ: {:?}",
+        e.map_or(serde_json::Value::Null, |e| e["verdict"]["reasons"].clone()),
+        e.map_or(serde_json::Value::Null, |e| e["warnings"].clone()),
+        report.recommendation_history,
+        report.link,
+        report.final_s_v,
+    )
+}
+
+/// Guard ticks (100 ms) a value must have stood ready to be written, in a run that must not write,
+/// for "nothing was written" to mean something: 5 s of wall time, 200 s simulated at [`FAST`],
+/// 50 chances for a wrong guard to write.
+const MIN_READY_TICKS: u64 = 50;
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn write_off_and_armed_never_write_even_with_a_recommendation() {
+    // Regression: this asserted a recommendation at the very end of the run, which the verdict
+    // (re-judged on all data at every tick, 1 % family-wise false refusals by design, 2.5 %
+    // measured on the fake vehicle's data) can withdraw at that moment; CI failed so. What it
+    // proves is that a value stood ready to be written for many ticks and nothing was written.
     let dir = tempfile::tempdir().unwrap();
-    // Both cases side by side; each runs long enough for a recommendation to exist (the auto-write
-    // test converges in well under half of it) and then for many write-guard ticks.
+    // Both cases side by side; each runs long enough for the estimate to pass the write bound
+    // (±10 %, about 1000 s simulated, 25 s wall) and then for many write-guard ticks: 1600 s
+    // simulated.
     let case = |armed: bool, mode: WriteMode, state: std::path::PathBuf| async move {
         let (v, addr) = vehicle(
             fast(FakeVehicleConfig {
@@ -245,7 +283,7 @@ async fn write_off_and_armed_never_write_even_with_a_recommendation() {
         )
         .await;
         let link = calibrator(addr, None).await;
-        let report = run_until(link, std::future::pending(), options(mode, 60.0, &state))
+        let report = run_until(link, std::future::pending(), options(mode, 40.0, &state))
             .await
             .unwrap();
         (report, v.stop().await.unwrap(), state)
@@ -255,11 +293,17 @@ async fn write_off_and_armed_never_write_even_with_a_recommendation() {
         case(true, WriteMode::Auto, dir.path().join("armed.json"))
     );
     for (name, (report, log, state)) in [("write off", off), ("armed", armed)] {
-        assert!(
-            report.recommendation.is_some(),
-            "{name}: the estimate converged: {:?}",
-            report.final_s_v
+        let ready = report.session.write_ready_ticks;
+        eprintln!(
+            "{name}: {ready} ticks ready to write, {:?}, {} frames lost",
+            report.recommendation_history, report.link.frames_lost
         );
+        assert!(
+            ready >= MIN_READY_TICKS,
+            "{name}: a value stood ready to be written for only {ready} ticks; {}",
+            why_no_recommendation(&report)
+        );
+        assert!(report.recommendation_history.first_s.is_some());
         assert!(log.param_sets.is_empty(), "{name}: {:?}", log.param_sets);
         assert!(report.session.writes.is_empty(), "{name}");
         assert!(!state.exists(), "{name}: nothing saved when nothing is written");
@@ -282,6 +326,7 @@ async fn a_vehicle_that_never_echoes_gets_at_most_three_tries() {
     let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
         .await
         .unwrap();
+    note("a_vehicle_that_never_echoes_gets_at_most_three_tries", &report);
     let log = v.stop().await.unwrap();
     assert!(
         !log.param_sets.is_empty() && log.param_sets.len() <= 3,
@@ -307,6 +352,7 @@ async fn a_rejected_value_is_not_retried() {
     let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
         .await
         .unwrap();
+    note("a_rejected_value_is_not_retried", &report);
     let log = v.stop().await.unwrap();
     assert!(log.param_sets.len() <= 3, "{:?}", log.param_sets);
     assert_eq!(log.params["EK3_ACC_P_NSE"], 0.35f32);
@@ -333,6 +379,7 @@ async fn a_link_cut_pauses_writing_and_the_write_comes_after() {
     let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
         .await
         .unwrap();
+    note("a_link_cut_pauses_writing_and_the_write_comes_after", &report);
     let log = v.stop().await.unwrap();
     assert!(report.session.link_losses >= 1, "the cut was seen as a lost link");
     assert!(

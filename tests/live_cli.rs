@@ -113,3 +113,23 @@ fn demo_writes_a_confirmed_value_within_15_percent_of_its_truth_in_under_3_minut
     );
     assert!(out.join("demo.png").exists());
 }
+
+#[test]
+fn a_value_without_a_recommendation_is_labelled_implied_not_recommended() {
+    // Regression: with no recommendation the table still printed `EK3_ACC_P_NSE = …` beside
+    // "recommendation: none", which reads like a value to write. Ten seconds of a real log on
+    // its side (tests/fixtures/tlog/): an estimate, far too uncertain to recommend.
+    let log = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/tlog/rust-mavlink-log.tlog");
+    let o = vrwcal(&["replay", log, "--all-data"], Duration::from_secs(30));
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("recommendation: none"), "{stdout}");
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("EK3_ACC_P_NSE = "))
+        .unwrap_or_else(|| panic!("the implied value is still shown: {stdout}"));
+    assert!(
+        line.starts_with("implied (not recommended): EK3_ACC_P_NSE = "),
+        "{line}"
+    );
+}

@@ -184,9 +184,9 @@ pub struct Args {
     #[arg(long)]
     pub allow_armed: bool,
     /// Write only once the estimate has converged: the largest relative standard error of S_v
-    /// over the axes at most this fraction (0.25 gives ±12.5 % in the parameter at 1σ; 0.1 gives
-    /// ±5 % and waits about six times longer).
-    #[arg(long, value_name = "FRACTION", default_value_t = crate::report::MAX_TRUSTED_REL_STD)]
+    /// over the axes at most this fraction (0.1 gives ±5 % in the parameter at 1σ; at most 0.25,
+    /// ±12.5 %, which is reached about six times sooner).
+    #[arg(long, value_name = "FRACTION", default_value_t = crate::link::write_guard::DEFAULT_MAX_REL_STD)]
     pub max_rel_std: f64,
     /// A write needs the new value to differ from the vehicle's by more than this fraction.
     #[arg(long, value_name = "FRACTION", default_value_t = 0.10)]
@@ -194,6 +194,27 @@ pub struct Args {
     /// Seconds of wall-clock time between two writes of a parameter.
     #[arg(long, value_name = "S", default_value_t = 30.0)]
     pub write_interval: f64,
+    /// One write changes the value by at most this factor (new within [old/F, old·F]); a larger
+    /// change goes in steps, --write-interval apart.
+    #[arg(long, value_name = "F", default_value_t = 2.0)]
+    pub max_step: f64,
+    /// IMU rate to ask for (RAW_IMU / HIGHRES_IMU, Hz); raised to 4 × the vehicle's accelerometer
+    /// filter cutoff, capped at 0.8 × SCHED_LOOP_RATE on ArduPilot. 0: do not ask.
+    #[arg(long, value_name = "HZ", default_value_t = 100.0)]
+    pub imu_rate: f64,
+    /// ATTITUDE_QUATERNION rate to ask for (Hz; 0: do not ask).
+    #[arg(long, value_name = "HZ", default_value_t = 50.0)]
+    pub attitude_rate: f64,
+    /// GPS_RAW_INT rate to ask for (Hz; 0: do not ask).
+    #[arg(long, value_name = "HZ", default_value_t = 10.0)]
+    pub gps_rate: f64,
+    /// Also ask for ArduPilot's second IMU (SCALED_IMU2) at the IMU rate.
+    #[arg(long)]
+    pub secondary_imu: bool,
+    /// The link is lost when no vehicle HEARTBEAT came for this many seconds (at least 2):
+    /// estimation pauses and nothing is written until it is back.
+    #[arg(long, value_name = "S", default_value_t = 3.0)]
+    pub link_timeout: f64,
     /// Event log: one JSON line per estimate update and per event.
     #[arg(long, value_name = "FILE.jsonl")]
     pub log: Option<PathBuf>,
@@ -225,6 +246,20 @@ pub struct Checked {
     /// JSON output.
     pub json: bool,
 }
+
+/// A stream rate flag: 0 (not asked for) to [`MAX_STREAM_RATE_HZ`].
+fn stream_rate(flag: &str, hz: f64) -> anyhow::Result<f64> {
+    if hz.is_finite() && (0.0..=MAX_STREAM_RATE_HZ).contains(&hz) {
+        Ok(hz)
+    } else {
+        Err(bad_args(anyhow::anyhow!(
+            "--{flag} is {hz}; give a rate in Hz from 0 (do not ask for it) to {MAX_STREAM_RATE_HZ}"
+        )))
+    }
+}
+
+/// Highest stream rate accepted on the command line (Hz; the session refuses more).
+pub const MAX_STREAM_RATE_HZ: f64 = 2000.0;
 
 fn positive(flag: &str, v: Option<f64>) -> anyhow::Result<Option<f64>> {
     match v {
@@ -276,6 +311,30 @@ impl Args {
             };
             (Some(path), saved)
         };
+        let guard = crate::link::write_guard::GuardConfig {
+            max_rel_std: self.max_rel_std,
+            min_rel_change: self.min_change,
+            min_interval_us: self.write_interval_us()?,
+            max_factor: self.max_step,
+            ..Default::default()
+        };
+        guard
+            .check()
+            .map_err(|why| bad_args(anyhow::anyhow!("{}", guard_flag_message(&why))))?;
+        let stream_rates_hz = crate::link::streams::StreamRates {
+            imu_hz: stream_rate("imu-rate", self.imu_rate)?,
+            attitude_hz: stream_rate("attitude-rate", self.attitude_rate)?,
+            gps_hz: stream_rate("gps-rate", self.gps_rate)?,
+            secondary_imu: self.secondary_imu,
+            ..Default::default()
+        };
+        let min_timeout_s = 2.0 * crate::link::session::HEARTBEAT_PERIOD_US as f64 * 1e-6;
+        if !(self.link_timeout.is_finite() && self.link_timeout >= min_timeout_s && self.link_timeout <= 3600.0) {
+            return Err(bad_args(anyhow::anyhow!(
+                "--link-timeout is {}; give seconds from {min_timeout_s} (HEARTBEATs come once a second) to 3600",
+                self.link_timeout
+            )));
+        }
         if let Some(dir) = &self.out {
             std::fs::create_dir_all(dir).with_context(|| format!("cannot create --out {}", dir.display()))?;
         }
@@ -286,14 +345,13 @@ impl Args {
             write_mode,
             allow_armed: self.allow_armed,
             saved,
-            guard: crate::link::write_guard::GuardConfig {
-                max_rel_std: self.max_rel_std,
-                min_rel_change: self.min_change,
-                min_interval_us: (self.write_interval.max(0.0) * 1e6) as u64,
-                ..Default::default()
-            },
+            guard,
+            stream_rates_hz,
+            link_timeout_us: (self.link_timeout * 1e6).round() as u64,
             ..SessionConfig::default()
         };
+        // Everything above was checked flag by flag; this is the session's own check of the whole.
+        session.check().map_err(|e| bad_args(anyhow::Error::new(e)))?;
         let asker: Option<Asker> = (write_mode == WriteMode::Ask).then(|| Arc::new(ask_on_terminal) as Asker);
         let options = RunOptions {
             input: link.address.to_string(),
@@ -313,6 +371,26 @@ impl Args {
             json: self.json,
         })
     }
+}
+
+impl Args {
+    fn write_interval_us(&self) -> anyhow::Result<u64> {
+        if self.write_interval.is_finite() && (0.0..=86_400.0).contains(&self.write_interval) {
+            Ok((self.write_interval * 1e6).round() as u64)
+        } else {
+            Err(bad_args(anyhow::anyhow!(
+                "--write-interval is {}; give seconds from 0 to 86400",
+                self.write_interval
+            )))
+        }
+    }
+}
+
+/// The guard's message with its field names as the flags that set them.
+fn guard_flag_message(why: &str) -> String {
+    why.replace("max_rel_std", "--max-rel-std")
+        .replace("min_rel_change", "--min-change")
+        .replace("max_factor", "--max-step")
 }
 
 /// Asks on the terminal (stderr prompt, stdin answer); anything but y/yes is a no.
@@ -395,6 +473,11 @@ pub struct RunSummary<'a> {
     pub s_v_std: Option<[Option<f64>; 3]>,
     /// What would be written (as `replay` gives it).
     pub recommendation: &'a Option<crate::link::write_guard::Recommendation>,
+    /// How the recommendation stood during the run (ticks, since when, withdrawals and why).
+    pub recommendation_history: &'a driver::RecommendationHistory,
+    /// Ticks (100 ms) on which a write was let through, or would have been but for `--write` or
+    /// the vehicle being armed.
+    pub write_ready_ticks: u64,
     /// Every write: name, old, new, tries, confirmed or why not.
     pub writes: &'a [crate::link::session::WriteRecord],
     /// Parameters not written again in this run, and why.
@@ -426,6 +509,8 @@ pub fn summary_of(report: &RunReport) -> RunSummary<'_> {
         s_v: report.final_s_v.map(|e| e.map(|a| a.0)),
         s_v_std: report.final_s_v.map(|e| e.map(|a| a.1.is_finite().then_some(a.1))),
         recommendation: &report.recommendation,
+        recommendation_history: &report.recommendation_history,
+        write_ready_ticks: report.session.write_ready_ticks,
         writes: &report.session.writes,
         refusals: &report.session.refusals,
         writing_disabled: &report.session.writing_disabled,
@@ -471,6 +556,20 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
     match s.recommendation {
         Some(r) => println!("recommend    {} = {:.4} (dt {:.4} s)", r.name, r.value, r.dt_s),
         None => println!("recommend    nothing yet (estimate not converged, or the value would need clamping)"),
+    }
+    let h = s.recommendation_history;
+    match (h.recommended_since_s, h.first_s) {
+        (Some(since), _) => println!(
+            "recommended  since {since:.1} s ({} ticks in all, {} withdrawn; {} ticks ready to write)",
+            h.ticks, h.withdrawals, s.write_ready_ticks
+        ),
+        (None, Some(first)) => println!(
+            "recommended  first at {first:.1} s, {} ticks in all, withdrawn {} times; last because: {}",
+            h.ticks,
+            h.withdrawals,
+            h.last_withdrawal_reasons.join("; ")
+        ),
+        (None, None) => {}
     }
     if let Some(why) = s.writing_disabled {
         println!("writing      off: {why}");

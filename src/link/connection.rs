@@ -241,6 +241,19 @@ pub struct LinkCounts {
     pub frames_undecodable: u64,
     /// Frames sent.
     pub frames_sent: u64,
+    /// Frames lost on the way in: gaps in each sender's sequence numbers (a lossy radio, a full
+    /// socket buffer). Counted for up to [`MAX_SEQUENCE_SENDERS`] senders.
+    pub frames_lost: u64,
+}
+
+/// Senders (system, component) whose sequence numbers are followed for [`LinkCounts::frames_lost`].
+pub const MAX_SEQUENCE_SENDERS: usize = 64;
+
+/// The frames missing between a sender's last sequence number and this one: MAVLink's sequence is
+/// a u8 that each sender increments per frame, so a jump of k > 1 means k − 1 frames lost (a
+/// repeat, k = 0, loses none).
+fn sequence_gap(last: u8, now: u8) -> u64 {
+    u64::from(now.wrapping_sub(last).saturating_sub(1))
 }
 
 impl LinkCounts {
@@ -264,6 +277,8 @@ pub struct Link {
     refused_bad_signature: AtomicU64,
     undecodable: AtomicU64,
     sent: AtomicU64,
+    lost: AtomicU64,
+    last_sequence: std::sync::Mutex<std::collections::BTreeMap<(u8, u8), u8>>,
 }
 
 impl fmt::Debug for Link {
@@ -363,6 +378,8 @@ impl Link {
             refused_bad_signature: AtomicU64::new(0),
             undecodable: AtomicU64::new(0),
             sent: AtomicU64::new(0),
+            lost: AtomicU64::new(0),
+            last_sequence: std::sync::Mutex::new(std::collections::BTreeMap::new()),
         }
     }
 
@@ -384,6 +401,7 @@ impl Link {
             frames_refused_bad_signature: self.refused_bad_signature.load(Ordering::Relaxed),
             frames_undecodable: self.undecodable.load(Ordering::Relaxed),
             frames_sent: self.sent.load(Ordering::Relaxed),
+            frames_lost: self.lost.load(Ordering::Relaxed),
         }
     }
 
@@ -405,6 +423,7 @@ impl Link {
                 component_id: raw.component_id(),
                 sequence: raw.sequence(),
             };
+            self.follow_sequence(&header);
             match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
                 Ok(msg) => {
                     self.accepted.fetch_add(1, Ordering::Relaxed);
@@ -414,6 +433,21 @@ impl Link {
                     self.undecodable.fetch_add(1, Ordering::Relaxed);
                 }
             }
+        }
+    }
+
+    /// Counts the frames lost since this sender's previous frame (see [`LinkCounts::frames_lost`]).
+    fn follow_sequence(&self, header: &MavHeader) {
+        let sender = (header.system_id as u8, header.component_id);
+        let mut last = self.last_sequence.lock().unwrap_or_else(|e| e.into_inner());
+        let gap = match last.get(&sender) {
+            Some(&prev) => sequence_gap(prev, header.sequence),
+            None if last.len() >= MAX_SEQUENCE_SENDERS => return,
+            None => 0,
+        };
+        last.insert(sender, header.sequence);
+        if gap > 0 {
+            self.lost.fetch_add(gap, Ordering::Relaxed);
         }
     }
 
@@ -467,6 +501,15 @@ impl Link {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sequence_gaps_count_the_frames_lost_across_the_wrap() {
+        assert_eq!(sequence_gap(7, 8), 0);
+        assert_eq!(sequence_gap(7, 7), 0, "a repeat loses nothing");
+        assert_eq!(sequence_gap(7, 10), 2);
+        assert_eq!(sequence_gap(254, 1), 2, "254 → 1 misses 255 and 0");
+        assert_eq!(sequence_gap(255, 0), 0);
+    }
 
     #[test]
     fn serial_device_with_colons_splits_at_the_last_colon() {

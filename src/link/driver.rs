@@ -205,6 +205,58 @@ pub struct WriteMark {
     pub confirmed: bool,
 }
 
+/// How the pipeline's recommendation stood over a run: the verdict is re-judged at every tick on
+/// all data so far, so a recommendation can come, go (a diagnostic refuses) and come back.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct RecommendationHistory {
+    /// Ticks on which the pipeline recommended a value.
+    pub ticks: u64,
+    /// When the first recommendation came (s since the run started).
+    pub first_s: Option<f64>,
+    /// Since when the recommendation in force at the end has stood without a break (s since the
+    /// run started); `None` when there is none at the end.
+    pub recommended_since_s: Option<f64>,
+    /// Times a recommendation was withdrawn (the verdict refused, or the estimate's σ grew).
+    pub withdrawals: u32,
+    /// The verdict's reasons and the summary's warnings at the last withdrawal.
+    pub last_withdrawal_reasons: Vec<String>,
+    /// Ticks without a recommendation once an estimate existed, per reason (its text up to the
+    /// first colon; at most [`MAX_REASON_KINDS`] kinds, the rest under "other").
+    pub refused_ticks: std::collections::BTreeMap<String, u64>,
+}
+
+/// Kinds of reasons [`RecommendationHistory::refused_ticks`] keeps apart.
+pub const MAX_REASON_KINDS: usize = 32;
+
+impl RecommendationHistory {
+    /// One tick at `t_s` with an estimate: a recommendation stands or not; `reasons` (asked only
+    /// when there is none) say why not.
+    pub fn observe(&mut self, t_s: f64, recommended: bool, reasons: impl FnOnce() -> Vec<String>) {
+        if recommended {
+            self.ticks += 1;
+            if self.recommended_since_s.is_none() {
+                self.first_s.get_or_insert(t_s);
+                self.recommended_since_s = Some(t_s);
+            }
+            return;
+        }
+        let reasons = reasons();
+        for reason in &reasons {
+            let kind = reason.split(':').next().unwrap_or(reason);
+            let key = if self.refused_ticks.len() < MAX_REASON_KINDS || self.refused_ticks.contains_key(kind) {
+                kind
+            } else {
+                "other"
+            };
+            *self.refused_ticks.entry(key.to_string()).or_default() += 1;
+        }
+        if self.recommended_since_s.take().is_some() {
+            self.withdrawals += 1;
+            self.last_withdrawal_reasons = reasons;
+        }
+    }
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
@@ -218,6 +270,8 @@ pub struct RunReport {
     pub estimate: Option<serde_json::Value>,
     /// The recommendation at the end, if any.
     pub recommendation: Option<Recommendation>,
+    /// How the recommendation stood during the run.
+    pub recommendation_history: RecommendationHistory,
     /// Ŝ_v and its standard error per body axis at the end (m²/s³), once estimated.
     pub final_s_v: Option<[(f64, f64); 3]>,
     /// Frame counts of the link.
@@ -285,6 +339,7 @@ struct Driver {
     answers_tx: mpsc::UnboundedSender<bool>,
     refused_at_loss: Option<u64>,
     status: StatusLine,
+    recommendation_history: RecommendationHistory,
 }
 
 impl Driver {
@@ -306,7 +361,13 @@ impl Driver {
     }
 
     fn on_tick(&mut self, link: &Link) -> Result<(), RunError> {
-        let recommendation = self.recommendation();
+        let summary = self.pipeline.as_ref().map(Pipeline::summary);
+        let recommendation = summary.as_ref().and_then(|s| s.recommendation.clone());
+        if let Some(summary) = summary.as_ref().filter(|s| !s.s_v.is_empty()) {
+            let t_s = self.t_s();
+            self.recommendation_history
+                .observe(t_s, recommendation.is_some(), || withdrawal_reasons(summary));
+        }
         let mut actions = Vec::new();
         self.session
             .on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
@@ -433,6 +494,20 @@ impl Driver {
                 });
             }
             SessionEvent::LinkLost { silent_s } => warn!(silent_s, "link lost"),
+            SessionEvent::RateRerequest {
+                message,
+                requested_hz,
+                measured_hz,
+                next_in_s,
+            } => warn!(
+                message,
+                requested_hz, measured_hz, next_in_s, "stream below its rate; asked for again"
+            ),
+            SessionEvent::RateRestored {
+                message,
+                measured_hz,
+                rerequests,
+            } => info!(message, measured_hz, rerequests, "stream rate restored"),
             SessionEvent::LinkBack { lost_s } => info!(lost_s, "link back"),
             other => debug!(event = ?other, "session event"),
         }
@@ -555,6 +630,17 @@ impl Driver {
     }
 }
 
+/// Why a summary has no recommendation: the verdict's reasons, then the summary's warnings.
+fn withdrawal_reasons(summary: &crate::report::Summary) -> Vec<String> {
+    summary
+        .verdict
+        .reasons
+        .iter()
+        .chain(&summary.warnings)
+        .cloned()
+        .collect()
+}
+
 fn finite_or_null(x: f64) -> serde_json::Value {
     if x.is_finite() {
         serde_json::json!(x)
@@ -601,6 +687,7 @@ pub async fn run(
         answers_tx,
         refused_at_loss: None,
         status: StatusLine::default(),
+        recommendation_history: RecommendationHistory::default(),
         options,
     };
     let mut ticker = tokio::time::interval(TICK);
@@ -706,6 +793,7 @@ pub async fn run(
             session: d.session.report(),
             estimate,
             recommendation,
+            recommendation_history: std::mem::take(&mut d.recommendation_history),
             final_s_v,
             link: link.counts(),
             history: std::mem::take(&mut d.history),
@@ -752,9 +840,12 @@ impl StatusLine {
         let rates: Vec<String> = report
             .rates
             .iter()
-            .map(|r| match r.measured_hz {
-                Some(hz) => format!("{} {hz:.0}/{:.0} Hz", r.measured_message, r.requested_hz),
-                None => format!("{} -/{:.0} Hz", r.measured_message, r.requested_hz),
+            .map(|r| {
+                let measured = r.measured_hz.map_or("-".to_string(), |hz| format!("{hz:.0}"));
+                let again = r
+                    .rerequest_interval_s
+                    .map_or(String::new(), |s| format!(" (asking again every {s:.0} s)"));
+                format!("{} {measured}/{:.0} Hz{again}", r.measured_message, r.requested_hz)
             })
             .collect();
         let estimate = pipeline.and_then(Pipeline::estimate).map_or_else(
@@ -884,4 +975,30 @@ pub async fn revert(
         })?;
     }
     Ok(session.report())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recommendation_history_tracks_since_when_it_stands_and_why_it_went() {
+        let mut h = RecommendationHistory::default();
+        let never = || -> Vec<String> { panic!("reasons asked while recommended") };
+        h.observe(0.1, false, || vec!["too uncertain: 40 %".to_string()]);
+        assert_eq!((h.ticks, h.first_s, h.withdrawals), (0, None, 0));
+        assert_eq!(h.refused_ticks["too uncertain"], 1);
+        h.observe(0.2, true, never);
+        h.observe(0.3, true, never);
+        assert_eq!((h.ticks, h.first_s, h.recommended_since_s), (2, Some(0.2), Some(0.2)));
+        h.observe(0.4, false, || vec!["the verdict refused".to_string()]);
+        assert_eq!(h.recommended_since_s, None);
+        assert_eq!(h.withdrawals, 1);
+        assert_eq!(h.last_withdrawal_reasons, ["the verdict refused"]);
+        h.observe(0.5, false, || vec!["the verdict refused".to_string()]);
+        assert_eq!(h.refused_ticks["the verdict refused"], 2);
+        h.observe(0.6, true, never);
+        assert_eq!((h.ticks, h.first_s, h.recommended_since_s), (3, Some(0.2), Some(0.6)));
+        assert_eq!(h.withdrawals, 1);
+    }
 }

@@ -311,7 +311,8 @@ pub enum SessionEvent {
         /// This measurement (Hz).
         to_hz: f64,
     },
-    /// A rate fell below the request and was asked for again.
+    /// A rate fell (or stays) below the request and was asked for again; sent when the interval
+    /// between re-requests changes (it doubles while the rate stays low), not at every one.
     RateRerequest {
         /// Message.
         message: &'static str,
@@ -319,15 +320,17 @@ pub enum SessionEvent {
         requested_hz: f64,
         /// Measured (Hz).
         measured_hz: f64,
+        /// Seconds until the next re-request if the rate stays low.
+        next_in_s: f64,
     },
-    /// A rate stays below the request after every re-request.
-    RateBelowRequest {
+    /// A rate that was below the request is back.
+    RateRestored {
         /// Message.
         message: &'static str,
-        /// Requested (Hz).
-        requested_hz: f64,
         /// Measured (Hz).
         measured_hz: f64,
+        /// Re-requests it took (in this run).
+        rerequests: u32,
     },
     /// The user was asked.
     WriteAsked {
@@ -494,6 +497,9 @@ pub struct SessionReport {
     pub reboots: u32,
     /// Events emitted.
     pub events: u64,
+    /// Ticks on which the guard let a write through, or would have but for `--write off`/`ask`
+    /// or the vehicle being armed: how long a value stood ready to be written.
+    pub write_ready_ticks: u64,
 }
 
 #[derive(Debug, Clone)]
@@ -530,6 +536,7 @@ pub struct Session {
     link_losses: u32,
     reboots: u32,
     events: u64,
+    write_ready_ticks: u64,
 }
 
 fn autopilot_of(a: MavAutopilot) -> Option<Autopilot> {
@@ -570,6 +577,7 @@ impl Session {
             link_losses: 0,
             reboots: 0,
             events: 0,
+            write_ready_ticks: 0,
         }
     }
 
@@ -895,7 +903,16 @@ impl Session {
                 self.finish_write(now_us, o, out);
             }
         }
-        match self.decide(now_us, recommendation) {
+        let decision = self.decide(now_us, recommendation, self.config.allow_armed);
+        let ready = match &decision {
+            Ok(_) => true,
+            Err(WaitReason::Armed) => self.decide(now_us, recommendation, true).is_ok(),
+            Err(_) => false,
+        };
+        if ready {
+            self.write_ready_ticks += 1;
+        }
+        match decision {
             Ok(p) => {
                 self.waiting = None;
                 match self.config.write_mode {
@@ -982,8 +999,14 @@ impl Session {
         })
     }
 
-    /// Session-level reasons first, then the pure guard.
-    fn decide(&self, now_us: u64, recommendation: Option<&Recommendation>) -> Result<Proposal, WaitReason> {
+    /// Session-level reasons first, then the pure guard (with `allow_armed` as given: the
+    /// configured one, or `true` to ask whether only the arming state holds a write back).
+    fn decide(
+        &self,
+        now_us: u64,
+        recommendation: Option<&Recommendation>,
+        allow_armed: bool,
+    ) -> Result<Proposal, WaitReason> {
         let vehicle = self.vehicle.ok_or(WaitReason::NoVehicle)?;
         if self.shutting_down {
             return Err(WaitReason::ShuttingDown);
@@ -1014,7 +1037,7 @@ impl Session {
                 current: self.params.get(name).copied(),
                 vehicle_dt_s: vehicle_prediction_dt_s(vehicle.autopilot, &self.params),
                 armed: self.armed,
-                allow_armed: self.config.allow_armed,
+                allow_armed,
                 allow_list: &self.config.allow_list,
                 blocked: self.blocked.get(name),
                 last_write_us: self.last_write_us,
@@ -1196,6 +1219,7 @@ impl Session {
             link_losses: self.link_losses,
             reboots: self.reboots,
             events: self.events,
+            write_ready_ticks: self.write_ready_ticks,
         }
     }
 }
@@ -1529,6 +1553,11 @@ mod tests {
         rig.run(10, Some(&rec(0.5)));
         assert!(rig.param_sets().is_empty());
         assert_eq!(rig.s.state().waiting, Some(WaitReason::WriteOff));
+        // Every one of those ticks would have written in auto mode.
+        assert_eq!(rig.s.report().write_ready_ticks, 10);
+        // Without a recommendation nothing is ready.
+        rig.run(5, None);
+        assert_eq!(rig.s.report().write_ready_ticks, 10);
     }
 
     #[test]
@@ -1539,6 +1568,11 @@ mod tests {
         rig.run(100, Some(&rec(0.5)));
         assert!(rig.param_sets().is_empty());
         assert_eq!(rig.s.state().waiting, Some(WaitReason::Armed));
+        // only the arming state held the write back, at every tick once connected
+        assert_eq!(rig.s.report().write_ready_ticks, 100);
+        // a change too small is not "ready" even though armed would also refuse it
+        rig.run(10, Some(&rec(0.36)));
+        assert_eq!(rig.s.report().write_ready_ticks, 100);
         // disarming lets it through
         rig.armed = false;
         rig.run(20, Some(&rec(0.5)));

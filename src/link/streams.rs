@@ -17,8 +17,12 @@
 //! - Measured rates: every [`StreamRates::measure_window_us`], from the messages' own timestamps
 //!   (vehicle time, so link buffering does not distort them): (count − 1) / (last − first).
 //!   Another ground station can reset the rates (Mission Planner's REQUEST_DATA_STREAM resets whole
-//!   groups): a measured rate below [`StreamRates::low_fraction`] × the request is asked for again,
-//!   at most [`StreamRates::max_rerequests`] times in a row, each with an event.
+//!   groups, and MAVProxy asks for its own rates): a measured rate below
+//!   [`StreamRates::low_fraction`] × the request is asked for again, and again for as long as it
+//!   stays low, with the interval between re-requests doubling from one measurement window up to
+//!   [`StreamRates::max_rerequest_interval_us`]. An event says so when the interval changes
+//!   ([`SessionEvent::RateRerequest`]) and when the rate is back ([`SessionEvent::RateRestored`]),
+//!   not at every re-request.
 
 // REQUEST_DATA_STREAM is deprecated in common.xml; it is used here on purpose, only as the fallback
 // for autopilots that answer SET_MESSAGE_INTERVAL with UNSUPPORTED.
@@ -61,8 +65,9 @@ pub struct StreamRates {
     pub measure_window_us: u64,
     /// A measured rate below this fraction of the request is asked for again (default 0.8).
     pub low_fraction: f64,
-    /// Re-requests of one message in a row without the rate recovering (default 3).
-    pub max_rerequests: u32,
+    /// Longest interval between two re-requests of a stream whose rate stays low (µs, default
+    /// 30 s); the first comes after one measurement window and each next one doubles it.
+    pub max_rerequest_interval_us: u64,
 }
 
 impl Default for StreamRates {
@@ -77,7 +82,7 @@ impl Default for StreamRates {
             command_tries: 3,
             measure_window_us: 5_000_000,
             low_fraction: 0.8,
-            max_rerequests: 3,
+            max_rerequest_interval_us: 30_000_000,
         }
     }
 }
@@ -125,6 +130,9 @@ pub struct StreamStatus {
     pub result: Option<String>,
     /// Re-requests after a rate drop.
     pub rerequests: u32,
+    /// While the rate is low: seconds between re-requests now (doubling up to the configured
+    /// maximum).
+    pub rerequest_interval_s: Option<f64>,
 }
 
 /// The IMU rate to ask for (Hz) and, when the autopilot's cap is below 4 × the accelerometer
@@ -213,7 +221,10 @@ struct Stream {
     meter: Meter,
     measured_hz: Option<f64>,
     rerequests: u32,
-    gave_up: bool,
+    /// Interval between re-requests while the rate is low (µs; 0: the rate is fine).
+    backoff_us: u64,
+    /// No re-request before this (µs).
+    next_rerequest_us: u64,
     last_request_us: Option<u64>,
 }
 
@@ -291,7 +302,8 @@ impl Streams {
                 meter: Meter::default(),
                 measured_hz: None,
                 rerequests: 0,
-                gave_up: false,
+                backoff_us: 0,
+                next_rerequest_us: 0,
                 last_request_us: None,
             })
             .collect::<Vec<_>>();
@@ -316,7 +328,8 @@ impl Streams {
         for s in &mut self.streams {
             s.state = RequestState::Queued;
             s.rerequests = 0;
-            s.gave_up = false;
+            s.backoff_us = 0;
+            s.next_rerequest_us = 0;
         }
     }
 
@@ -333,6 +346,7 @@ impl Streams {
                 state: s.state,
                 result: s.result.clone(),
                 rerequests: s.rerequests,
+                rerequest_interval_s: (s.backoff_us > 0).then(|| s.backoff_us as f64 * 1e-6),
             })
             .collect()
     }
@@ -482,11 +496,7 @@ impl Streams {
             && now_us.saturating_sub(self.streams[i].sent_us) >= self.config.ack_timeout_us
         {
             if self.streams[i].sends < self.config.command_tries {
-                let s = &mut self.streams[i];
-                s.confirmation = s.confirmation.wrapping_add(1);
-                s.sends += 1;
-                s.sent_us = now_us;
-                out.push(self.command(&self.streams[i]));
+                self.send_command(i, now_us, Send::Again, out);
             } else {
                 let s = &mut self.streams[i];
                 s.state = RequestState::Refused;
@@ -504,17 +514,63 @@ impl Streams {
                 self.send_fallback(i, now_us, out, events);
                 continue;
             }
-            let s = &mut self.streams[i];
-            s.state = RequestState::AwaitingAck;
-            s.confirmation = 0;
-            s.sends = 1;
-            s.sent_us = now_us;
-            s.last_request_us = Some(now_us);
-            s.method = RequestMethod::SetMessageInterval;
-            out.push(self.command(&self.streams[i]));
+            self.send_command(i, now_us, Send::First, out);
             self.in_flight = Some(i);
         }
         self.check_rates(now_us, link_ok, events);
+    }
+
+    /// Sends stream `i`'s SET_MESSAGE_INTERVAL: a new request (confirmation 0, one send), or the
+    /// same again after an ACK timeout (confirmation and sends counted up).
+    fn send_command(&mut self, i: usize, now_us: u64, send: Send, out: &mut Vec<MavMessage>) {
+        let s = &mut self.streams[i];
+        match send {
+            Send::First => {
+                s.state = RequestState::AwaitingAck;
+                s.confirmation = 0;
+                s.sends = 1;
+                s.last_request_us = Some(now_us);
+                s.method = RequestMethod::SetMessageInterval;
+            }
+            Send::Again => {
+                s.confirmation = s.confirmation.wrapping_add(1);
+                s.sends += 1;
+            }
+        }
+        s.sent_us = now_us;
+        out.push(self.command(&self.streams[i]));
+    }
+
+    /// A stream whose measured rate is below the request: re-requested now if its backoff has
+    /// passed, and the next re-request put one (doubled) interval later. Says so when the
+    /// interval changes.
+    fn rerequest_low(&mut self, i: usize, now_us: u64, measured_hz: f64, events: &mut Vec<SessionEvent>) {
+        let (window_us, max_us) = (
+            self.config.measure_window_us,
+            self.config.max_rerequest_interval_us.max(self.config.measure_window_us),
+        );
+        let s = &mut self.streams[i];
+        if now_us < s.next_rerequest_us {
+            return;
+        }
+        let interval_us = if s.backoff_us == 0 {
+            window_us
+        } else {
+            s.backoff_us.saturating_mul(2).min(max_us)
+        };
+        if interval_us != s.backoff_us {
+            events.push(SessionEvent::RateRerequest {
+                message: s.message,
+                requested_hz: s.rate_hz,
+                measured_hz,
+                next_in_s: interval_us as f64 * 1e-6,
+            });
+        }
+        s.backoff_us = interval_us;
+        s.next_rerequest_us = now_us.saturating_add(interval_us);
+        s.rerequests += 1;
+        s.state = RequestState::Queued;
+        self.queue.push_back(i);
     }
 
     fn check_rates(&mut self, now_us: u64, link_ok: bool, events: &mut Vec<SessionEvent>) {
@@ -553,29 +609,27 @@ impl Streams {
                 continue;
             }
             if rate_hz >= self.config.low_fraction * s.rate_hz {
-                s.rerequests = 0;
-                s.gave_up = false;
+                if s.backoff_us > 0 {
+                    events.push(SessionEvent::RateRestored {
+                        message: s.message,
+                        measured_hz: rate_hz,
+                        rerequests: s.rerequests,
+                    });
+                }
+                s.backoff_us = 0;
+                s.next_rerequest_us = 0;
                 continue;
             }
-            if s.rerequests < self.config.max_rerequests {
-                s.rerequests += 1;
-                events.push(SessionEvent::RateRerequest {
-                    message: s.message,
-                    requested_hz: s.rate_hz,
-                    measured_hz: rate_hz,
-                });
-                s.state = RequestState::Queued;
-                self.queue.push_back(i);
-            } else if !s.gave_up {
-                s.gave_up = true;
-                events.push(SessionEvent::RateBelowRequest {
-                    message: s.message,
-                    requested_hz: s.rate_hz,
-                    measured_hz: rate_hz,
-                });
-            }
+            self.rerequest_low(i, now_us, rate_hz, events);
         }
     }
+}
+
+/// Which send of a SET_MESSAGE_INTERVAL: the first of a request, or a resend after a timeout.
+#[derive(Debug, Clone, Copy)]
+enum Send {
+    First,
+    Again,
 }
 
 #[cfg(test)]
@@ -749,6 +803,7 @@ mod tests {
                     message: "RAW_IMU",
                     requested_hz,
                     measured_hz,
+                    ..
                 } => {
                     assert_eq!(*requested_hz, 100.0);
                     Some(*measured_hz)
@@ -766,6 +821,58 @@ mod tests {
             .count();
         assert_eq!(imu_requests, 1 + imu.len());
         assert!(s.status()[0].rerequests >= 1);
+    }
+
+    /// Accepts every queued request at `t` and feeds `hz` of RAW_IMU for one 100 ms tick.
+    fn tick_with_imu(s: &mut Streams, t: u64, hz: u64, out: &mut Vec<MavMessage>, ev: &mut Vec<SessionEvent>) {
+        for j in 0..(hz / 10) {
+            s.on_message(t, &hdr(1, 1), &raw_imu(t + j * (1_000_000 / hz)), out, ev);
+        }
+        s.on_tick(t, true, out, ev);
+        s.on_message(t, &hdr(1, 1), &ack(MavResult::MAV_RESULT_ACCEPTED), out, ev);
+    }
+
+    #[test]
+    fn a_rate_that_stays_low_is_asked_for_again_and_again_with_doubling_intervals() {
+        // Regression: after three re-requests the stream was given up, so behind MAVProxy (which
+        // keeps asking for its own lower rates) the IMU stayed low for the rest of the run.
+        let (mut s, mut out, mut ev) = ardupilot();
+        // 10 s at 100 Hz, then 150 s at 20 Hz, then 20 s at 100 Hz again.
+        let mut t = 0u64;
+        while t < 180 * S {
+            let hz = if (10 * S..160 * S).contains(&t) { 20 } else { 100 };
+            tick_with_imu(&mut s, t, hz, &mut out, &mut ev);
+            t += S / 10;
+        }
+        let imu_requests = commands(&out)
+            .iter()
+            .filter(|c| c.param1 == 27.0 && c.confirmation == 0)
+            .count();
+        let intervals: Vec<f64> = ev
+            .iter()
+            .filter_map(|e| match e {
+                SessionEvent::RateRerequest {
+                    message: "RAW_IMU",
+                    next_in_s,
+                    ..
+                } => Some(*next_in_s),
+                _ => None,
+            })
+            .collect();
+        // One event per change of the interval: 5, 10, 20, then 30 s (the cap) from then on.
+        assert_eq!(intervals, [5.0, 10.0, 20.0, 30.0], "{ev:?}");
+        // Re-requests went on at the cap: 150 s low = 5 + 10 + 20 + 30 + 30 + 30 + … , more than
+        // the three of the old rule.
+        let rerequests = imu_requests - 1;
+        assert!((6..=9).contains(&rerequests), "{rerequests} re-requests");
+        assert_eq!(s.status()[0].rerequests as usize, rerequests);
+        // The recovery is said once, and the backoff is over.
+        let restored: Vec<_> = ev
+            .iter()
+            .filter(|e| matches!(e, SessionEvent::RateRestored { message: "RAW_IMU", .. }))
+            .collect();
+        assert_eq!(restored.len(), 1, "{ev:?}");
+        assert_eq!(s.status()[0].rerequest_interval_s, None);
     }
 
     #[test]

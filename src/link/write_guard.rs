@@ -22,13 +22,17 @@ use crate::report::MAX_TRUSTED_REL_STD;
 /// The value the pipeline would write (the summary's `recommendation`).
 pub use crate::report::Recommendation;
 
+/// The write guard's default convergence bound: largest relative standard error of S_v (issue 8:
+/// 10 %, so the parameter √(S_v/dt) is within ±5 % at 1σ).
+pub const DEFAULT_MAX_REL_STD: f64 = 0.10;
+
 /// Thresholds of the write guard.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GuardConfig {
     /// A write needs the estimate converged: the largest relative standard error of S_v over
-    /// the axes at most this (default [`MAX_TRUSTED_REL_STD`], 0.25: ±12.5 % in the parameter
-    /// √(S_v/dt); `vrwcal run --max-rel-std 0.1` waits for ±5 %).
+    /// the axes at most this (default [`DEFAULT_MAX_REL_STD`], 0.10: ±5 % in the parameter
+    /// √(S_v/dt) at 1σ; at most the pipeline's readiness rule [`MAX_TRUSTED_REL_STD`], 0.25).
     pub max_rel_std: f64,
     /// A write needs |target − current| / current above this (default 0.10).
     pub min_rel_change: f64,
@@ -44,7 +48,7 @@ pub struct GuardConfig {
 impl Default for GuardConfig {
     fn default() -> Self {
         Self {
-            max_rel_std: MAX_TRUSTED_REL_STD,
+            max_rel_std: DEFAULT_MAX_REL_STD,
             min_rel_change: 0.10,
             min_interval_us: 30_000_000,
             max_factor: 2.0,
@@ -401,14 +405,11 @@ mod tests {
 
     #[test]
     fn an_estimate_short_of_the_convergence_bound_is_not_written() {
-        // Regression: the guard had no convergence bound of its own, so a stricter bound
-        // (`vrwcal run --max-rel-std 0.1`) could not hold a write back from the pipeline's 25 %
-        // readiness rule.
+        // Regression: writes started at the pipeline's 25 % readiness rule, so the first value
+        // written could be 16 % off the truth; issue 8 wants 10 % by default.
         let a = allow();
-        let strict = GuardConfig {
-            max_rel_std: 0.10,
-            ..GuardConfig::default()
-        };
+        let strict = GuardConfig::default();
+        assert_eq!(strict.max_rel_std, 0.10);
         for rel_std in [0.11, 0.25, f64::NAN] {
             let r = Recommendation {
                 s_v_rel_std_max: rel_std,
@@ -424,12 +425,18 @@ mod tests {
             ..rec(0.5)
         };
         assert!(decide(&strict, &open(&r, &a)).is_ok());
-        let loose = Recommendation {
-            s_v_rel_std_max: 0.3,
+        // A looser bound (up to the readiness rule) writes sooner.
+        let loose = GuardConfig {
+            max_rel_std: 0.25,
+            ..GuardConfig::default()
+        };
+        let r = Recommendation {
+            s_v_rel_std_max: 0.2,
             ..rec(0.5)
         };
+        assert!(decide(&loose, &open(&r, &a)).is_ok());
         assert!(matches!(
-            decide(&GuardConfig::default(), &open(&loose, &a)),
+            decide(&strict, &open(&r, &a)),
             Err(WaitReason::NotConverged { .. })
         ));
     }
