@@ -34,6 +34,20 @@ const SPEED: &str = "20";
 /// Standard errors allowed between the written parameter and the truth. With a fixed seed the
 /// outcome is nearly deterministic; 3σ keeps a correct estimator's false-failure rate at 0.3 %.
 const K_SIGMA: f64 = 3.0;
+/// GPS noise of the scenarios that check the written value against the truth at the default
+/// write bound (±10 % in S_v): with the mock's default receiver (0.5 m, 0.1 m/s) the bound takes
+/// about 1500 s simulated, with this one about 650 s (measured at seeds 11 and 12).
+const GOOD_GPS: [&str; 4] = ["--pos-std", "0.1", "--vel-std", "0.03"];
+/// The write bound of the scenarios about something else than accuracy (arming, retries,
+/// faults, routing): the loosest allowed, reached in about 250 s simulated, so each stays short.
+const LOOSE_BOUND: [&str; 2] = ["--max-rel-std", "0.25"];
+/// Guard ticks (100 ms) a value must stand ready to be written in a run that must not write it.
+const MIN_READY_TICKS: f64 = 50.0;
+
+/// `vehicle_args` with `extra` appended.
+fn with(vehicle_args: &[&'static str], extra: &[&'static str]) -> Vec<&'static str> {
+    vehicle_args.iter().chain(extra).copied().collect()
+}
 
 /// One live run: the vehicle started with `vehicle_args`, `vrwcal run` against it with
 /// `run_args`, both stopped; returns the truth, the summary and the event log.
@@ -179,6 +193,10 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                         "11",
                         "--tlog",
                         tlog.to_str().unwrap(),
+                        GOOD_GPS[0],
+                        GOOD_GPS[1],
+                        GOOD_GPS[2],
+                        GOOD_GPS[3],
                     ],
                     &["--write", "auto"],
                 );
@@ -194,16 +212,19 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                     &d2,
                     "px4",
                     "mock_vehicle.py",
-                    &[
-                        "--autopilot",
-                        "px4",
-                        "--speed",
-                        SPEED,
-                        "--duration",
-                        "1000",
-                        "--seed",
-                        "12",
-                    ],
+                    &with(
+                        &[
+                            "--autopilot",
+                            "px4",
+                            "--speed",
+                            SPEED,
+                            "--duration",
+                            "1000",
+                            "--seed",
+                            "12",
+                        ],
+                        &GOOD_GPS,
+                    ),
                     &["--write", "auto"],
                 );
                 assert_eq!(o.truth["param"]["name"], "EKF2_ACC_NOISE");
@@ -271,11 +292,15 @@ fn an_armed_vehicle_is_never_written() {
                     "armed",
                     "mock_vehicle.py",
                     &["--speed", SPEED, "--duration", "600", "--seed", "21", "--armed"],
-                    &["--write", "auto"],
+                    &with(&["--write", "auto"], &LOOSE_BOUND),
                 );
+                // Regression: this asserted a recommendation at the last tick, which the verdict
+                // (re-judged at every tick) may withdraw right then. What proves something is a
+                // value ready to be written, and held back only by the arming, for many ticks.
+                let ready = num(&o.summary["write_ready_ticks"], "write_ready_ticks");
                 assert!(
-                    !o.summary["recommendation"].is_null(),
-                    "a value was ready to be written (else the test proves nothing): {:#}",
+                    ready >= MIN_READY_TICKS,
+                    "a value stood ready to be written for {ready} ticks only (else the test proves nothing): {:#}",
                     o.summary
                 );
                 assert!(
@@ -305,10 +330,15 @@ fn an_armed_vehicle_is_never_written() {
                         "--arm-at",
                         "350",
                     ],
-                    &["--write", "auto"],
+                    &with(&["--write", "auto"], &LOOSE_BOUND),
                 );
                 assert_eq!(o.truth["armed"]["at_end"], true);
-                assert!(!o.summary["recommendation"].is_null(), "{:#}", o.summary);
+                let stood = num(&o.summary["recommendation_history"]["ticks"], "ticks");
+                assert!(
+                    stood >= MIN_READY_TICKS,
+                    "a recommendation stood {stood} ticks: {:#}",
+                    o.summary
+                );
                 for set in param_sets(&o.truth) {
                     assert!(
                         num(&set["t_sim_s"], "t_sim_s") < arm_at_s,
@@ -345,7 +375,7 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                         "31",
                         "--ignore-param-set",
                     ],
-                    &["--write", "auto"],
+                    &with(&["--write", "auto"], &LOOSE_BOUND),
                 );
                 let sets = param_sets(&o.truth);
                 assert!(
@@ -382,7 +412,7 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                         "--reject-param",
                         "EK3_ACC_P_NSE",
                     ],
-                    &["--write", "auto"],
+                    &with(&["--write", "auto"], &LOOSE_BOUND),
                 );
                 let sets = param_sets(&o.truth);
                 assert_eq!(sets.len(), 1, "rejected once, not retried: {:#}", o.truth["param_sets"]);
@@ -450,6 +480,8 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
             state.to_str().unwrap(),
             "--log",
             log_path.to_str().unwrap(),
+            LOOSE_BOUND[0],
+            LOOSE_BOUND[1],
         ]),
         d,
         "faults.vrwcal",
@@ -594,6 +626,8 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
             "90",
             "--connect-timeout",
             "40",
+            LOOSE_BOUND[0],
+            LOOSE_BOUND[1],
             "--state",
             d.join("mavproxy.state.json").to_str().unwrap(),
             "--log",
@@ -656,7 +690,7 @@ fn mavsdk_parameter_server_confirms_the_write() {
             "--vel-std",
             "0.03",
         ],
-        &["--write", "auto"],
+        &with(&["--write", "auto"], &LOOSE_BOUND),
     );
     let (name, _) = truth_param(&o.truth);
     assert_eq!(name, "EKF2_ACC_NOISE");

@@ -85,6 +85,10 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             d.join("soak.state.json").to_str().unwrap(),
             "--log",
             log_path.to_str().unwrap(),
+            // The write bound at its loosest (25 %): at the default 10 % the mock's receiver
+            // needs about 1500 s simulated, more than the 20-minute flight with its 5-minute cut.
+            "--max-rel-std",
+            "0.25",
         ]),
         d,
         "soak.vrwcal",

@@ -220,8 +220,8 @@ pub struct RecommendationHistory {
     pub withdrawals: u32,
     /// The verdict's reasons and the summary's warnings at the last withdrawal.
     pub last_withdrawal_reasons: Vec<String>,
-    /// Ticks without a recommendation once an estimate existed, per reason (its text up to the
-    /// first colon; at most [`MAX_REASON_KINDS`] kinds, the rest under "other").
+    /// Ticks without a recommendation once an estimate existed, per kind of reason (see
+    /// [`reason_kind`]; at most [`MAX_REASON_KINDS`] kinds, the rest under "other").
     pub refused_ticks: std::collections::BTreeMap<String, u64>,
 }
 
@@ -242,13 +242,13 @@ impl RecommendationHistory {
         }
         let reasons = reasons();
         for reason in &reasons {
-            let kind = reason.split(':').next().unwrap_or(reason);
-            let key = if self.refused_ticks.len() < MAX_REASON_KINDS || self.refused_ticks.contains_key(kind) {
+            let kind = reason_kind(reason);
+            let key = if self.refused_ticks.len() < MAX_REASON_KINDS || self.refused_ticks.contains_key(&kind) {
                 kind
             } else {
-                "other"
+                "other".to_string()
             };
-            *self.refused_ticks.entry(key.to_string()).or_default() += 1;
+            *self.refused_ticks.entry(key).or_default() += 1;
         }
         if self.recommended_since_s.take().is_some() {
             self.withdrawals += 1;
@@ -630,6 +630,29 @@ impl Driver {
     }
 }
 
+/// A reason without its measurements, so that ticks group by kind: the text up to its first
+/// colon with every number in it written `#` ("S_v,x is uncertain (±# % at #σ)"); digits inside
+/// a name (EK3_ACC_P_NSE) stay.
+pub fn reason_kind(reason: &str) -> String {
+    let head = reason.split(':').next().unwrap_or(reason);
+    let mut kind = String::with_capacity(head.len());
+    let mut prev: Option<char> = None;
+    for c in head.chars() {
+        let in_number = c.is_ascii_digit() || (c == '.' && prev == Some('#'));
+        let starts_number = c.is_ascii_digit() && !prev.is_some_and(|p| p.is_alphanumeric() || p == '_');
+        if in_number && (starts_number || prev == Some('#')) {
+            if prev != Some('#') {
+                kind.push('#');
+            }
+            prev = Some('#');
+            continue;
+        }
+        kind.push(c);
+        prev = Some(c);
+    }
+    kind
+}
+
 /// Why a summary has no recommendation: the verdict's reasons, then the summary's warnings.
 fn withdrawal_reasons(summary: &crate::report::Summary) -> Vec<String> {
     summary
@@ -980,6 +1003,19 @@ pub async fn revert(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reason_kinds_drop_the_numbers_but_keep_names() {
+        assert_eq!(
+            reason_kind("S_v,x is uncertain (±102 % at 1σ): record longer"),
+            "S_v,x is uncertain (±# % at #σ)"
+        );
+        assert_eq!(
+            reason_kind("EK3_ACC_P_NSE would be 1.036 m/s², outside its range: check"),
+            "EK3_ACC_P_NSE would be # m/s², outside its range"
+        );
+        assert_eq!(reason_kind("no colon here"), "no colon here");
+    }
 
     #[test]
     fn recommendation_history_tracks_since_when_it_stands_and_why_it_went() {
