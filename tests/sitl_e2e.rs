@@ -458,14 +458,21 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
             "100:220",
             "--reboot-at",
             "520",
+            GOOD_GPS[0],
+            GOOD_GPS[1],
+            GOOD_GPS[2],
+            GOOD_GPS[3],
         ]),
         d,
         "faults",
     );
     let state = d.join("faults.state.json");
     let log_path = d.join("faults.jsonl");
-    // 40 s wall = 800 s simulated: past the cut, the outage and the reboot, and shorter than the
-    // first write plus the guard's 30 s between writes, so one write is all a correct run makes.
+    // 60 s wall = 1200 s simulated: past the cut, the outage and the reboot and the default write
+    // bound (±10 %, about 900 s simulated with these faults), and shorter than the first write
+    // plus the guard's 30 s (600 s simulated) between writes, so one write is all a correct run
+    // makes. (At the loosest bound, 25 %, a write 40 % off the truth was seen here: frame loss
+    // and the gaps skew an early estimate more than its σ says.)
     let run = vrwcal(
         &strings(&[
             "run",
@@ -475,17 +482,15 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
             "auto",
             "--json",
             "--duration",
-            "40",
+            "60",
             "--state",
             state.to_str().unwrap(),
             "--log",
             log_path.to_str().unwrap(),
-            LOOSE_BOUND[0],
-            LOOSE_BOUND[1],
         ]),
         d,
         "faults.vrwcal",
-        Duration::from_secs(60),
+        Duration::from_secs(80),
     );
     assert_eq!(run.code, Some(0), "{}", run.stderr);
     let summary = run.json();
@@ -529,7 +534,7 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         revert.stdout,
         revert.stderr
     );
-    assert!(started.elapsed() < SCENARIO_LIMIT + Duration::from_secs(10));
+    assert!(started.elapsed() < SCENARIO_LIMIT + Duration::from_secs(20));
     let truth = vehicle.finish();
     let name = truth["param"]["name"].as_str().unwrap();
 

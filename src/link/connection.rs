@@ -27,6 +27,13 @@ pub const DEFAULT_SYSTEM_ID: u8 = 255;
 /// Default own component id: 191, MAV_COMP_ID_ONBOARD_COMPUTER's neighbour used by companion
 /// tools (MAVProxy's default component is 230; 191 keeps us apart from it).
 pub const DEFAULT_COMPONENT_ID: u8 = 191;
+/// Receive buffer asked for on UDP links (bytes; the kernel caps it at `net.core.rmem_max`).
+/// The default (about 200 kB, some 250 small datagrams on Linux) overflows when the calibrator
+/// is descheduled for a few tens of milliseconds while a vehicle streams thousands of messages a
+/// second (SITL at a speed-up, a burst after a radio stall); every datagram lost there is an IMU
+/// sample or fix the estimator never sees.
+pub const UDP_RECV_BUFFER_BYTES: usize = 4 << 20;
+
 /// Length of a MAVLink 2 signing key (mavlink.io "Message Signing": a 32-byte secret key).
 pub const SIGNING_KEY_BYTES: usize = 32;
 
@@ -226,6 +233,17 @@ impl Default for LinkOptions {
     }
 }
 
+/// An open error named by the address the user gave rather than the socket's local one.
+fn with_address(e: LinkError, address: &Address) -> LinkError {
+    match e {
+        LinkError::Open { source, .. } => LinkError::Open {
+            address: address.to_string(),
+            source,
+        },
+        other => other,
+    }
+}
+
 /// Frame counts of a link since it was opened.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct LinkCounts {
@@ -300,15 +318,24 @@ impl Link {
             source,
         };
         let connection = match address {
+            // UDP sockets are made here (not by the crate) so their receive buffer can be set.
             Address::UdpIn(a) => {
-                UdpConfig::new(a.clone(), UdpMode::Udpin)
-                    .connect_async::<MavMessage>()
+                let socket = std::net::UdpSocket::bind(a.as_str()).map_err(open_err)?;
+                return Self::from_udp_socket(socket, UdpMode::Udpin, options)
                     .await
+                    .map_err(|e| with_address(e, address));
             }
             Address::UdpOut(a) => {
-                UdpConfig::new(a.clone(), UdpMode::Udpout)
-                    .connect_async::<MavMessage>()
+                let peer = std::net::ToSocketAddrs::to_socket_addrs(a.as_str())
+                    .map_err(open_err)?
+                    .next()
+                    .ok_or_else(|| open_err(io::Error::new(io::ErrorKind::NotFound, "no address for this host")))?;
+                let local = if peer.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" };
+                let socket = std::net::UdpSocket::bind(local).map_err(open_err)?;
+                socket.connect(peer).map_err(open_err)?;
+                return Self::from_udp_socket(socket, UdpMode::Udpout, options)
                     .await
+                    .map_err(|e| with_address(e, address));
             }
             Address::TcpIn(a) => {
                 TcpConfig::new(a.clone(), TcpMode::TcpIn)
@@ -351,6 +378,9 @@ impl Link {
             address: address.clone(),
             source,
         };
+        if let Err(e) = socket2::SockRef::from(&socket).set_recv_buffer_size(UDP_RECV_BUFFER_BYTES) {
+            tracing::debug!(error = %e, "UDP receive buffer left at the system default");
+        }
         let config = UdpConfig::from_socket(socket, mode).map_err(open_err)?;
         let connection = config.connect_async::<MavMessage>().await.map_err(open_err)?;
         Ok(Self::from_connection(connection, options))
