@@ -37,6 +37,8 @@ fn main() {
     };
     let mut reasons_tally: BTreeMap<String, u64> = BTreeMap::new();
     let (mut refused_at_end, mut refused_any) = (0, 0);
+    // Relative error of the recommended parameter when the estimate first met the 10 % bound.
+    let mut errors_at_10: Vec<f64> = Vec::new();
     let first_seed: u64 = args.get(4).map_or(1, |s| s.parse().expect("FIRST_SEED"));
     for seed in first_seed..first_seed + seeds {
         let base = FakeVehicleConfig::default();
@@ -94,8 +96,12 @@ fn main() {
                 if r <= 0.25 {
                     at_25.get_or_insert(t_s);
                 }
-                if r <= 0.10 {
-                    at_10.get_or_insert(t_s);
+                if r <= 0.10 && at_10.is_none() {
+                    at_10 = Some(t_s);
+                    let truth = vrwcal::link::fake_vehicle::ekf3_dt_s(400.0);
+                    let truth = (config.s_v_m2s3.iter().copied().fold(0.0, f64::max) / truth).sqrt();
+                    let value = s.recommendation.as_ref().map_or(f64::NAN, |r| r.value);
+                    errors_at_10.push((value - truth) / truth);
                 }
             }
             if first_rec.is_some() {
@@ -142,6 +148,18 @@ fn main() {
     println!(
         "refused at the end: {refused_at_end}/{seeds}; seeds with any refusal after the first recommendation: {refused_any}/{seeds}"
     );
+    if !errors_at_10.is_empty() {
+        let n = errors_at_10.len() as f64;
+        let mean = errors_at_10.iter().sum::<f64>() / n;
+        let sd = (errors_at_10.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+        let beyond = errors_at_10.iter().filter(|e| e.abs() > 0.10).count();
+        println!(
+            "parameter error at the first ≤10 % point: mean {:+.1} %, sd {:.1} %, |error| > 10 %: {beyond}/{}",
+            100.0 * mean,
+            100.0 * sd,
+            errors_at_10.len()
+        );
+    }
     for (r, n) in &reasons_tally {
         println!("{n:6}  {r}");
     }

@@ -346,7 +346,7 @@ impl Streams {
                 state: s.state,
                 result: s.result.clone(),
                 rerequests: s.rerequests,
-                rerequest_interval_s: (s.backoff_us > 0).then(|| s.backoff_us as f64 * 1e-6),
+                rerequest_interval_s: (s.backoff_us > 0).then_some(s.backoff_us as f64 * 1e-6),
             })
             .collect()
     }
