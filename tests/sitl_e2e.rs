@@ -244,9 +244,10 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
 /// Both are driven by message time, through the same library pipeline, over the same frames: the
 /// vehicle ran to its end before the live run was stopped, so the live run saw every frame it
 /// sent. The one difference is the start: the live pipeline exists from the vehicle's first
-/// HEARTBEAT (it picks the embedded configuration of the autopilot it names), the replay from the
-/// first frame, so the replay can hold up to one HEARTBEAT period (1 s simulated) more data out of
-/// 1000 s, a 0.1 % change in the sample. An estimate's dependence on one extra ‰ of the data is
+/// HEARTBEAT (it picks the embedded configuration of the autopilot it names) and takes IMU
+/// samples once the vehicle answered the IMU stream request, the replay everything from the
+/// first frame, so the replay holds a few simulated seconds more data out of 1000 s, a few ‰ of
+/// the sample. An estimate's dependence on one extra ‰ of the data is
 /// of order 10⁻³ of its σ·√N spread per sample, far below the tolerance used here: a tenth of the
 /// reported standard error per axis (anything systematic, such as the live path reading a clock
 /// the replay does not have, moves the estimate by much more).

@@ -15,6 +15,10 @@
 //! task, and each send there has its own timeout. The only blocking work, asking the user, runs in
 //! `spawn_blocking` and answers through a channel, so the link keeps being served meanwhile.
 //!
+//! IMU samples reach the pipeline only once the vehicle answered the IMU stream request
+//! ([`Session::imu_stream_in_force`]): before that they come at the vehicle's default rate, and a
+//! rate change inside the data misleads the diagnostics that measure the IMU's rate.
+//!
 //! Liveness is the session's business (no HEARTBEAT for its timeout = [`SessionAction::LinkQuiet`]);
 //! the driver adds what only it can see: frames arriving but refused by signing
 //! ([`LinkCounts::frames_refused`]), so a wrong key never looks like a dead link.
@@ -340,6 +344,8 @@ struct Driver {
     refused_at_loss: Option<u64>,
     status: StatusLine,
     recommendation_history: RecommendationHistory,
+    /// The IMU stream's request has been answered: IMU samples go to the pipeline.
+    imu_in_force: bool,
 }
 
 impl Driver {
@@ -352,7 +358,16 @@ impl Driver {
     }
 
     fn on_message(&mut self, header: &mavlink::MavHeader, msg: &MavMessage) -> Result<(), RunError> {
-        if let Some(p) = &mut self.pipeline {
+        if !self.imu_in_force && self.session.imu_stream_in_force() {
+            self.imu_in_force = true;
+            info!(t_s = self.t_s(), "IMU stream at the rate asked for; estimation starts");
+        }
+        // Until the vehicle streams the IMU at the rate asked for, its samples come at its own
+        // default rate: a rate change inside the data misleads the diagnostics that measure the
+        // IMU's rate (the clock and noise-floor checks refused whole runs for it), and that
+        // stretch is seconds long. Everything else (HEARTBEAT, parameters, landed state) goes in.
+        let held_back = !self.imu_in_force && crate::link::streams::is_imu_message(msg);
+        if let Some(p) = self.pipeline.as_mut().filter(|_| !held_back) {
             p.push_message(unix_now_us(), header, msg);
         }
         let mut actions = Vec::new();
@@ -711,6 +726,7 @@ pub async fn run(
         refused_at_loss: None,
         status: StatusLine::default(),
         recommendation_history: RecommendationHistory::default(),
+        imu_in_force: false,
         options,
     };
     let mut ticker = tokio::time::interval(TICK);

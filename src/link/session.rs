@@ -1169,6 +1169,12 @@ impl Session {
         self.finished
     }
 
+    /// True once the IMU arrives at the rate asked for (its stream request answered; see
+    /// [`Streams::imu_in_force`]); false before the vehicle's parameters are read.
+    pub fn imu_stream_in_force(&self) -> bool {
+        self.streams.as_ref().is_some_and(Streams::imu_in_force)
+    }
+
     /// Link phase and why the next write waits.
     pub fn state(&self) -> LinkState {
         LinkState {

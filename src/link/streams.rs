@@ -161,6 +161,16 @@ pub fn imu_request_hz(autopilot: Autopilot, configured_hz: f64, params: &BTreeMa
     }
 }
 
+/// RAW_IMU, SCALED_IMU2, SCALED_IMU3, HIGHRES_IMU.
+fn is_imu_id(id: u32) -> bool {
+    matches!(id, 27 | 116 | 129 | 105)
+}
+
+/// Whether `msg` is an IMU sample (the streams [`Streams::imu_in_force`] is about).
+pub fn is_imu_message(msg: &MavMessage) -> bool {
+    is_imu_id(message_id(msg))
+}
+
 /// The vehicle-time stamp of a message (µs), for rate measurement.
 fn vehicle_time_us(msg: &MavMessage) -> Option<u64> {
     Some(match msg {
@@ -331,6 +341,15 @@ impl Streams {
             s.backoff_us = 0;
             s.next_rerequest_us = 0;
         }
+    }
+
+    /// True once every IMU stream's request has been answered (accepted, or refused for good):
+    /// from then on the IMU arrives at the rate it will keep (see [`is_imu_message`]).
+    pub fn imu_in_force(&self) -> bool {
+        self.streams
+            .iter()
+            .filter(|s| is_imu_id(s.message_id))
+            .all(|s| matches!(s.state, RequestState::Accepted | RequestState::Refused))
     }
 
     /// The streams, for the report.
@@ -710,6 +729,24 @@ mod tests {
         let c = commands(&out);
         assert_eq!(c.len(), 2);
         assert_eq!((c[1].param1, c[1].param2), (31.0, 20_000.0));
+    }
+
+    #[test]
+    fn the_imu_is_in_force_once_its_request_is_answered() {
+        let (mut s, mut out, mut ev) = ardupilot();
+        assert!(!s.imu_in_force(), "queued");
+        s.on_tick(0, true, &mut out, &mut ev);
+        assert!(!s.imu_in_force(), "awaiting its ACK");
+        s.on_message(
+            1000,
+            &hdr(1, 1),
+            &ack(MavResult::MAV_RESULT_ACCEPTED),
+            &mut out,
+            &mut ev,
+        );
+        assert!(s.imu_in_force(), "RAW_IMU accepted (the other streams do not matter)");
+        assert!(is_imu_message(&raw_imu(0)));
+        assert!(!is_imu_message(&ack(MavResult::MAV_RESULT_ACCEPTED)));
     }
 
     #[test]
