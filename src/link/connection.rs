@@ -27,6 +27,13 @@ pub const DEFAULT_SYSTEM_ID: u8 = 255;
 /// Default own component id: 191, MAV_COMP_ID_ONBOARD_COMPUTER's neighbour used by companion
 /// tools (MAVProxy's default component is 230; 191 keeps us apart from it).
 pub const DEFAULT_COMPONENT_ID: u8 = 191;
+/// Receive buffer asked for on UDP links (bytes; the kernel caps it at `net.core.rmem_max`).
+/// The default (about 200 kB, some 250 small datagrams on Linux) overflows when the calibrator
+/// is descheduled for a few tens of milliseconds while a vehicle streams thousands of messages a
+/// second (SITL at a speed-up, a burst after a radio stall); every datagram lost there is an IMU
+/// sample or fix the estimator never sees.
+pub const UDP_RECV_BUFFER_BYTES: usize = 4 << 20;
+
 /// Length of a MAVLink 2 signing key (mavlink.io "Message Signing": a 32-byte secret key).
 pub const SIGNING_KEY_BYTES: usize = 32;
 
@@ -226,6 +233,17 @@ impl Default for LinkOptions {
     }
 }
 
+/// An open error named by the address the user gave rather than the socket's local one.
+fn with_address(e: LinkError, address: &Address) -> LinkError {
+    match e {
+        LinkError::Open { source, .. } => LinkError::Open {
+            address: address.to_string(),
+            source,
+        },
+        other => other,
+    }
+}
+
 /// Frame counts of a link since it was opened.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct LinkCounts {
@@ -241,6 +259,19 @@ pub struct LinkCounts {
     pub frames_undecodable: u64,
     /// Frames sent.
     pub frames_sent: u64,
+    /// Frames lost on the way in: gaps in each sender's sequence numbers (a lossy radio, a full
+    /// socket buffer). Counted for up to [`MAX_SEQUENCE_SENDERS`] senders.
+    pub frames_lost: u64,
+}
+
+/// Senders (system, component) whose sequence numbers are followed for [`LinkCounts::frames_lost`].
+pub const MAX_SEQUENCE_SENDERS: usize = 64;
+
+/// The frames missing between a sender's last sequence number and this one: MAVLink's sequence is
+/// a u8 that each sender increments per frame, so a jump of k > 1 means k − 1 frames lost (a
+/// repeat, k = 0, loses none).
+fn sequence_gap(last: u8, now: u8) -> u64 {
+    u64::from(now.wrapping_sub(last).saturating_sub(1))
 }
 
 impl LinkCounts {
@@ -264,6 +295,8 @@ pub struct Link {
     refused_bad_signature: AtomicU64,
     undecodable: AtomicU64,
     sent: AtomicU64,
+    lost: AtomicU64,
+    last_sequence: std::sync::Mutex<std::collections::BTreeMap<(u8, u8), u8>>,
 }
 
 impl fmt::Debug for Link {
@@ -285,15 +318,24 @@ impl Link {
             source,
         };
         let connection = match address {
+            // UDP sockets are made here (not by the crate) so their receive buffer can be set.
             Address::UdpIn(a) => {
-                UdpConfig::new(a.clone(), UdpMode::Udpin)
-                    .connect_async::<MavMessage>()
+                let socket = std::net::UdpSocket::bind(a.as_str()).map_err(open_err)?;
+                return Self::from_udp_socket(socket, UdpMode::Udpin, options)
                     .await
+                    .map_err(|e| with_address(e, address));
             }
             Address::UdpOut(a) => {
-                UdpConfig::new(a.clone(), UdpMode::Udpout)
-                    .connect_async::<MavMessage>()
+                let peer = std::net::ToSocketAddrs::to_socket_addrs(a.as_str())
+                    .map_err(open_err)?
+                    .next()
+                    .ok_or_else(|| open_err(io::Error::new(io::ErrorKind::NotFound, "no address for this host")))?;
+                let local = if peer.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" };
+                let socket = std::net::UdpSocket::bind(local).map_err(open_err)?;
+                socket.connect(peer).map_err(open_err)?;
+                return Self::from_udp_socket(socket, UdpMode::Udpout, options)
                     .await
+                    .map_err(|e| with_address(e, address));
             }
             Address::TcpIn(a) => {
                 TcpConfig::new(a.clone(), TcpMode::TcpIn)
@@ -336,6 +378,9 @@ impl Link {
             address: address.clone(),
             source,
         };
+        if let Err(e) = socket2::SockRef::from(&socket).set_recv_buffer_size(UDP_RECV_BUFFER_BYTES) {
+            tracing::debug!(error = %e, "UDP receive buffer left at the system default");
+        }
         let config = UdpConfig::from_socket(socket, mode).map_err(open_err)?;
         let connection = config.connect_async::<MavMessage>().await.map_err(open_err)?;
         Ok(Self::from_connection(connection, options))
@@ -363,6 +408,8 @@ impl Link {
             refused_bad_signature: AtomicU64::new(0),
             undecodable: AtomicU64::new(0),
             sent: AtomicU64::new(0),
+            lost: AtomicU64::new(0),
+            last_sequence: std::sync::Mutex::new(std::collections::BTreeMap::new()),
         }
     }
 
@@ -384,6 +431,7 @@ impl Link {
             frames_refused_bad_signature: self.refused_bad_signature.load(Ordering::Relaxed),
             frames_undecodable: self.undecodable.load(Ordering::Relaxed),
             frames_sent: self.sent.load(Ordering::Relaxed),
+            frames_lost: self.lost.load(Ordering::Relaxed),
         }
     }
 
@@ -405,6 +453,7 @@ impl Link {
                 component_id: raw.component_id(),
                 sequence: raw.sequence(),
             };
+            self.follow_sequence(&header);
             match MavMessage::parse(raw.version(), raw.message_id(), raw.payload()) {
                 Ok(msg) => {
                     self.accepted.fetch_add(1, Ordering::Relaxed);
@@ -414,6 +463,21 @@ impl Link {
                     self.undecodable.fetch_add(1, Ordering::Relaxed);
                 }
             }
+        }
+    }
+
+    /// Counts the frames lost since this sender's previous frame (see [`LinkCounts::frames_lost`]).
+    fn follow_sequence(&self, header: &MavHeader) {
+        let sender = (header.system_id as u8, header.component_id);
+        let mut last = self.last_sequence.lock().unwrap_or_else(|e| e.into_inner());
+        let gap = match last.get(&sender) {
+            Some(&prev) => sequence_gap(prev, header.sequence),
+            None if last.len() >= MAX_SEQUENCE_SENDERS => return,
+            None => 0,
+        };
+        last.insert(sender, header.sequence);
+        if gap > 0 {
+            self.lost.fetch_add(gap, Ordering::Relaxed);
         }
     }
 
@@ -467,6 +531,15 @@ impl Link {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sequence_gaps_count_the_frames_lost_across_the_wrap() {
+        assert_eq!(sequence_gap(7, 8), 0);
+        assert_eq!(sequence_gap(7, 7), 0, "a repeat loses nothing");
+        assert_eq!(sequence_gap(7, 10), 2);
+        assert_eq!(sequence_gap(254, 1), 2, "254 → 1 misses 255 and 0");
+        assert_eq!(sequence_gap(255, 0), 0);
+    }
 
     #[test]
     fn serial_device_with_colons_splits_at_the_last_colon() {
