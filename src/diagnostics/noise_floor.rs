@@ -46,6 +46,8 @@ pub struct NoiseFloorResult {
     pub segments: u64,
     /// Segments dropped because a sample spacing was irregular (a gap or a duplicate).
     pub broken_segments: u64,
+    /// Times the IMU stream changed rate; the floor is measured at the last rate only.
+    pub rate_changes: u64,
     /// Frequency band used (Hz).
     pub band_hz: [f64; 2],
     /// White-equivalent two-sided PSD per body axis before the accelerometer filter (m²/s³).
@@ -66,6 +68,12 @@ pub struct NoiseFloor {
     segments: u64,
     broken: u64,
     dt_sum_s: f64,
+    /// Consecutive samples spaced alike but off the nominal period (a new stream rate).
+    off_rate_run: usize,
+    /// The spacing of that run (s).
+    off_rate_dt_s: f64,
+    /// Times the stream rate changed and the estimate started again at the new one.
+    rate_changes: u64,
 }
 
 impl Default for NoiseFloor {
@@ -98,6 +106,9 @@ impl NoiseFloor {
             segments: 0,
             broken: 0,
             dt_sum_s: 0.0,
+            off_rate_run: 0,
+            off_rate_dt_s: 0.0,
+            rate_changes: 0,
         }
     }
 
@@ -110,6 +121,9 @@ impl NoiseFloor {
                     self.broken += 1;
                 }
                 self.clear();
+                self.note_off_rate(step_s);
+            } else {
+                self.off_rate_run = 0;
             }
         } else if let Some(&last) = self.times_us.last()
             && time_us <= last
@@ -130,6 +144,26 @@ impl NoiseFloor {
             for buf in &mut self.samples {
                 buf.drain(..half);
             }
+        }
+    }
+
+    /// A step off the nominal period: [`RATE_PROBE`] of them in a row, spaced alike, mean the
+    /// stream now runs at another rate (a rate request answered, another ground station's
+    /// change). The estimate then starts again at the new rate: the newest rate is the one the
+    /// estimator integrates, and a spectrum summed over two rates means neither.
+    fn note_off_rate(&mut self, step_s: f64) {
+        let alike = self.off_rate_run > 0 && step_s > 0.5 * self.off_rate_dt_s && step_s < 1.5 * self.off_rate_dt_s;
+        if !alike {
+            self.off_rate_run = 0;
+            self.off_rate_dt_s = step_s;
+        }
+        self.off_rate_run += 1;
+        if self.off_rate_run >= RATE_PROBE && step_s > 0.0 {
+            // The sample being pushed starts the new rate's probe.
+            let (broken, changes) = (self.broken, self.rate_changes + 1);
+            *self = Self::new();
+            self.broken = broken;
+            self.rate_changes = changes;
         }
     }
 
@@ -246,6 +280,7 @@ impl NoiseFloor {
             segment_samples: self.n,
             segments: self.segments,
             broken_segments: self.broken,
+            rate_changes: self.rate_changes,
             band_hz: band,
             s_v_floor_m2s3,
         })
@@ -255,6 +290,25 @@ impl NoiseFloor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_stream_that_changes_rate_is_measured_at_its_new_rate() {
+        // 50 Hz for 20 s (a vehicle's default), then 200 Hz (the request answered).
+        let mut floor = NoiseFloor::new();
+        let mut t_us = 0u64;
+        for _ in 0..1000 {
+            floor.push(t_us, [0.0, 0.0, -9.8]);
+            t_us += 20_000;
+        }
+        for i in 0..40_000u64 {
+            let x = if i % 2 == 0 { 0.01 } else { -0.01 };
+            floor.push(t_us, [x, 0.0, -9.8]);
+            t_us += 5_000;
+        }
+        let r = floor.result(f64::INFINITY, 2).expect("segments at 200 Hz");
+        assert!((r.rate_hz - 200.0).abs() < 1e-6, "{}", r.rate_hz);
+        assert_eq!(r.rate_changes, 1);
+    }
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
 
