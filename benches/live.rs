@@ -150,6 +150,7 @@ fn cpu_of_a_live_run(seconds: f64) {
                 pipeline: PipelineChoice::Embedded {
                     method: Method::Ml,
                     noise: NoiseOverride::default(),
+                    latency: Some(vrwcal::ingest::latency::LatencyMode::Fixed(0.0)), // one chain: what the README row measures
                 },
                 duration: Some(Duration::from_secs_f64(seconds)),
                 connect_timeout: Duration::from_secs(10),

@@ -68,6 +68,7 @@ fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {
         pipeline: PipelineChoice::Embedded {
             method: Method::Ml,
             noise: NoiseOverride::default(),
+            latency: None,
         },
         duration: Some(Duration::from_secs_f64(duration_s)),
         connect_timeout: Duration::from_secs(5),

@@ -121,6 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             pipeline: PipelineChoice::Embedded {
                 method: Method::Ml,
                 noise: NoiseOverride::default(),
+                latency: None,
             },
             duration: Some(Duration::from_secs_f64(args.max_duration)),
             connect_timeout: Duration::from_secs(10),

@@ -10,7 +10,6 @@ use serde::Serialize;
 
 use crate::cli::{Exit, MethodArg};
 use crate::estimators::Method;
-use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::PipelineConfig;
 use crate::link::connection::{Address, Link, LinkOptions, Signing, SigningKey};
 use crate::link::driver::{self, Asker, PipelineChoice, RunError, RunOptions, RunReport};
@@ -171,7 +170,10 @@ pub struct Args {
     /// autopilot the vehicle's HEARTBEAT names.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Estimation method.
+    /// Estimation method: ml (default) is the white model, the fastest to converge on good
+    /// feedback, and refused by the diagnostics when the feedback has latency it cannot find,
+    /// correlated error or optimistic accuracy; mlx models those (`replay`'s default); cm is the
+    /// published covariance matching.
     #[arg(long, value_enum, default_value_t = MethodArg::Ml)]
     pub method: MethodArg,
     /// Write the recommended EKF parameter back: off (report only), ask, auto.
@@ -224,14 +226,9 @@ pub struct Args {
     /// Print the final summary as one JSON object on stdout instead of a table.
     #[arg(long)]
     pub json: bool,
-    /// Position noise standard deviation (m) for every axis, overriding the source's own accuracy
-    /// and the config.
-    #[arg(long, value_name = "M")]
-    pub pos_std: Option<f64>,
-    /// Velocity noise standard deviation (m/s) for every axis, overriding the source's own
-    /// accuracy and the config.
-    #[arg(long, value_name = "M/S")]
-    pub vel_std: Option<f64>,
+    /// Noise and latency (as `replay`).
+    #[command(flatten)]
+    pub ingest: super::ingest_args::IngestArgs,
 }
 
 /// Everything `run` needs, validated.
@@ -276,17 +273,19 @@ impl Args {
     pub fn check(&self) -> anyhow::Result<Checked> {
         let link = self.link.check()?;
         let duration = positive("duration", self.duration)?.map(Duration::from_secs_f64);
-        let noise = NoiseOverride::every_axis(positive("pos-std", self.pos_std)?, positive("vel-std", self.vel_std)?);
+        let noise = self.ingest.noise().map_err(bad_args)?;
+        let latency = self.ingest.latency_mode();
         let method = Method::from(self.method);
         let pipeline = match &self.config {
             Some(path) => {
                 let config = PipelineConfig::from_file(path, method)
                     .with_context(|| format!("config {}", path.display()))
                     .map_err(bad_args)?
-                    .with_noise(noise);
+                    .with_noise(noise)
+                    .with_latency_mode(latency);
                 PipelineChoice::Given(Box::new(config))
             }
-            None => PipelineChoice::Embedded { method, noise },
+            None => PipelineChoice::Embedded { method, noise, latency },
         };
         let write_mode = WriteMode::from(self.write);
         let stdin_terminal = std::io::IsTerminal::is_terminal(&std::io::stdin());

@@ -64,6 +64,8 @@ pub enum PipelineChoice {
         method: Method,
         /// Feedback noise overrides (`--pos-std`, `--vel-std`).
         noise: NoiseOverride,
+        /// `--latency`, when given (else the configuration's).
+        latency: Option<crate::ingest::latency::LatencyMode>,
     },
     /// A configuration given by the user (`--config`), used from the first message.
     Given(Box<PipelineConfig>),
@@ -430,9 +432,11 @@ impl Driver {
                 }
                 SessionAction::Autopilot(autopilot) => {
                     if self.pipeline.is_none()
-                        && let PipelineChoice::Embedded { method, noise } = &self.options.pipeline
+                        && let PipelineChoice::Embedded { method, noise, latency } = &self.options.pipeline
                     {
-                        let config = PipelineConfig::embedded(autopilot, *method).with_noise(*noise);
+                        let config = PipelineConfig::embedded(autopilot, *method)
+                            .with_noise(*noise)
+                            .with_latency_mode(*latency);
                         info!(autopilot = ?autopilot, "embedded configuration chosen");
                         self.pipeline = Some(Pipeline::new(config, self.options.input.clone()));
                     }
