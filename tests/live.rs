@@ -369,17 +369,20 @@ async fn a_rejected_value_is_not_retried() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_link_cut_pauses_writing_and_the_write_comes_after() {
     let dir = tempfile::tempdir().unwrap();
-    // A 2-minute cut (simulated) starting 20 s in, before the estimate converges.
+    // A 2-minute cut (simulated) starting 20 s in, before the estimate converges. At 30× it
+    // lasts 4 s of wall time: twice the 2 s link timeout set here, so "lost" does not hinge on
+    // scheduling (at 40× and the default 3 s it lasted exactly the timeout and CI missed it).
     let config = FakeVehicleConfig {
         link_cut_s: Some((20.0, 140.0)),
-        ..FakeVehicleConfig::default()
+        speed: 30.0,
+        ..fast(FakeVehicleConfig::default())
     };
-    let (v, addr) = vehicle(fast(config), None).await;
+    let (v, addr) = vehicle(config, None).await;
     let link = calibrator(addr, None).await;
     let stop = after_applied_write(&v, Duration::from_secs(2));
-    let report = run_until(link, stop, options(WriteMode::Auto, 140.0, &dir.path().join("s.json")))
-        .await
-        .unwrap();
+    let mut run_options = options(WriteMode::Auto, 140.0, &dir.path().join("s.json"));
+    run_options.session.link_timeout_us = 2_000_000;
+    let report = run_until(link, stop, run_options).await.unwrap();
     note("a_link_cut_pauses_writing_and_the_write_comes_after", &report);
     let log = v.stop().await.unwrap();
     assert!(report.session.link_losses >= 1, "the cut was seen as a lost link");

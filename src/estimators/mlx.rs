@@ -479,7 +479,7 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
 /// Smallest and largest S_v (m²/s³), as in `ml`.
 const S_V_RANGE: (f64, f64) = (super::ml::MIN_S_V_M2S3, super::ml::MAX_S_V_M2S3);
 /// Range of the R scales κ.
-const KAPPA_RANGE: (f64, f64) = (1e-4, 1e4);
+pub const KAPPA_RANGE: (f64, f64) = (1e-4, 1e4);
 /// Range of the Gauss–Markov variances (relative to their start).
 const GM_VAR_RANGE: (f64, f64) = (1e-8, 1e4);
 

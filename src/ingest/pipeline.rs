@@ -706,9 +706,24 @@ impl Pipeline {
             &self.config.diagnostics,
         );
         let latency = self.tracker.latency();
-        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
         if let Some(reason) = latency_at_range_end(&latency, &self.config.latency) {
             verdict.reasons.push(reason);
+            verdict.ok = false;
+        }
+        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
+        if let Some(m) = &feedback_model {
+            for reason in noise_factors_at_limit(m) {
+                verdict.reasons.push(reason);
+                verdict.ok = false;
+            }
+        }
+        let d = &verdict.diagnostics;
+        if latency.placements > 1 && d.epochs <= 2 * d.burn_in_epochs {
+            verdict.reasons.push(format!(
+                "the latency estimate kept moving: the fine chains were placed {} times, the last only {} epochs \
+                 before the end, and the diagnostics start again with each placement; the feedback timing may be irregular",
+                latency.placements, d.epochs
+            ));
             verdict.ok = false;
         }
         if let Some(note) = &self.config.latency_note {
@@ -795,6 +810,30 @@ fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -
         Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
         _ => Some(candidate),
     }
+}
+
+/// Reasons for `mlx` noise factors stuck at the end of their range: the feedback noise the
+/// data show is more than 100× from the reported (or configured) σ, beyond what the model
+/// scales, so the other parameters absorb the rest.
+fn noise_factors_at_limit(m: &crate::estimators::mlx::FeedbackModelEstimate) -> Vec<String> {
+    let (lo, hi) = crate::estimators::mlx::KAPPA_RANGE;
+    let (lo, hi) = (lo.sqrt(), hi.sqrt());
+    [
+        ("position", "horizontal", m.pos_std_factor_h.value, "--pos-std-h"),
+        ("position", "vertical", m.pos_std_factor_v.value, "--pos-std-v"),
+        ("velocity", "horizontal", m.vel_std_factor_h.value, "--vel-std-h"),
+        ("velocity", "vertical", m.vel_std_factor_v.value, "--vel-std-v"),
+    ]
+    .into_iter()
+    .filter(|(_, _, f, _)| *f <= 1.01 * lo || *f >= 0.99 * hi)
+    .map(|(what, dir, f, flag)| {
+        format!(
+            "the {dir} {what} noise came out at the limit of its range, {f:.3}× the reported or configured σ: \
+             the real noise is further from it than the model scales, and the rest is absorbed elsewhere; give \
+             {flag} near the receiver's real noise (or the config's default_*_std)"
+        )
+    })
+    .collect()
 }
 
 /// A reason when the estimated latency sits at the upper end of its search range: the profile
