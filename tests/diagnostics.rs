@@ -11,6 +11,7 @@
 //! number of good flights; with p = 0.01 the chance of more than 1 refusal in 12 is 0.6 %, so
 //! the test allows 1. The measured rates over many runs are in the README.
 
+mod common;
 use nalgebra::SVector;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -231,15 +232,7 @@ fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
 /// ground at each end; `extra` overrides), replayed with `method` and the embedded config.
 fn replay_sim_with(name: &str, method: Method, extra: &[&str]) -> vrwcal::report::Summary {
     use std::process::Command;
-    let ok = Command::new("python3")
-        .args(["-c", "import pymavlink, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    assert!(
-        ok,
-        "python3 with pymavlink and numpy is required: pip install -r sitl/requirements.txt"
-    );
+    common::require_python();
     let dir = tempfile::tempdir().unwrap();
     let tlog = dir.path().join(format!("{name}.tlog"));
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));

@@ -1,6 +1,8 @@
 //! Onboard logs: the DataFlash and ULog readers against the reference readers (pymavlink's
 //! DFReader and pyulog) on the same files, and the conversion to ingestion events.
 
+mod common;
+use common::{Lcg, mutate};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -729,46 +731,6 @@ fn replay_of_the_px4_sample_ulog_reads_it_as_px4() {
 
 // The fuzz target's body, shared so CI exercises it on stable without cargo-fuzz.
 include!("../fuzz/fuzz_body.rs");
-
-/// A small deterministic generator (64-bit LCG, high bits).
-struct Lcg(u64);
-impl Lcg {
-    fn next_u32(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 33) as u32
-    }
-    fn below(&mut self, n: u32) -> u32 {
-        self.next_u32() % n
-    }
-}
-
-/// `valid` with 1-5 random mutations: bit flips, byte writes, deletions, insertions, truncation.
-fn mutate(valid: &[u8], rng: &mut Lcg) -> Vec<u8> {
-    let mut data = valid.to_vec();
-    for _ in 0..1 + rng.below(5) {
-        if data.is_empty() {
-            break;
-        }
-        let at = rng.below(data.len() as u32) as usize;
-        match rng.below(5) {
-            0 => data[at] ^= 1 << rng.below(8),
-            1 => data[at] = rng.next_u32() as u8,
-            2 => {
-                let n = (1 + rng.below(40) as usize).min(data.len() - at);
-                data.drain(at..at + n);
-            }
-            3 => {
-                let junk: Vec<u8> = (0..1 + rng.below(30)).map(|_| rng.next_u32() as u8).collect();
-                data.splice(at..at, junk);
-            }
-            _ => data.truncate(at),
-        }
-    }
-    data
-}
 
 #[test]
 fn log_readers_never_panic_on_random_truncated_or_mutated_input() {

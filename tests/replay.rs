@@ -7,6 +7,8 @@
 //! (the default method when it is built in). Durations are 10 min so that the file runs in about
 //! a minute in a debug build; the tolerances come from the reported σ, so they scale with it.
 
+mod common;
+use common::require_python;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -24,19 +26,6 @@ const AXES: [&str; 3] = ["x", "y", "z"];
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// Fails (never skips) when the simulator's Python dependencies are missing.
-fn require_python() {
-    let ok = Command::new("python3")
-        .args(["-c", "import pymavlink, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    assert!(
-        ok,
-        "python3 with pymavlink and numpy is required by these tests: run `pip install -r sitl/requirements.txt`"
-    );
 }
 
 /// Writes a simulated tlog with `extra` arguments into `dir`; returns its path.

@@ -1,6 +1,8 @@
 //! .tlog reader and writer: round trips, chunked input, corruption, parity with the `mavlink`
 //! crate's and pymavlink's parsers, and a hand-written byte fixture.
 
+mod common;
+use common::{Lcg, mutate, require_python};
 use std::io::{self, Read};
 
 use mavlink::dialects::ardupilotmega::{
@@ -15,21 +17,6 @@ include!("../fuzz/fuzz_body.rs");
 
 /// 2023-11-14T22:13:20Z in µs since the Unix epoch.
 const T0_UNIX_US: u64 = 1_700_000_000_000_000;
-
-/// A small deterministic generator (64-bit LCG, high bits), so tests need no RNG crate.
-struct Lcg(u64);
-impl Lcg {
-    fn next_u32(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 33) as u32
-    }
-    fn below(&mut self, n: u32) -> u32 {
-        self.next_u32() % n
-    }
-}
 
 fn header(seq: u8) -> MavHeader {
     MavHeader {
@@ -599,43 +586,14 @@ fn fuzz_body_on_random_and_mutated_inputs() {
     let valid = w.into_inner();
     tlog_fuzz_body(&valid);
     for _ in 0..2500 {
-        let mut data = valid.clone();
-        for _ in 0..1 + rng.below(5) {
-            if data.is_empty() {
-                break;
-            }
-            let at = rng.below(data.len() as u32) as usize;
-            match rng.below(5) {
-                0 => data[at] ^= 1 << rng.below(8),
-                1 => data[at] = rng.next_u32() as u8,
-                2 => {
-                    let n = (1 + rng.below(40) as usize).min(data.len() - at);
-                    data.drain(at..at + n);
-                }
-                3 => {
-                    let junk: Vec<u8> = (0..1 + rng.below(30)).map(|_| rng.next_u32() as u8).collect();
-                    data.splice(at..at, junk);
-                }
-                _ => data.truncate(at),
-            }
-        }
-        tlog_fuzz_body(&data);
+        tlog_fuzz_body(&mutate(&valid, &mut rng));
     }
 }
 
 /// Runs `sitl/make_tlog.py` (the independent Python vehicle); fails with the install command when
 /// python3 with pymavlink and numpy is missing.
 fn run_sim(args: &[&str]) -> (Vec<u8>, serde_json::Value) {
-    let have = std::process::Command::new("python3")
-        .args(["-c", "import pymavlink, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    assert!(
-        have,
-        "python3 with pymavlink and numpy is needed for the simulated-vehicle tests: \
-         run `python3 -m pip install -r sitl/requirements.txt`"
-    );
+    require_python();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sim.tlog");
     let truth = dir.path().join("sim.json");

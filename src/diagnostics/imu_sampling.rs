@@ -159,13 +159,7 @@ mod tests {
         use rand::SeedableRng;
         use rand_distr::{Distribution, StandardNormal};
         let (fs, fc, decim) = (2000.0_f64, 20.0_f64, 80usize);
-        let k = (std::f64::consts::PI * fc / fs).tan();
-        let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
-        let (b0, b1, b2) = (k * k * norm, 2.0 * k * k * norm, k * k * norm);
-        let (a1, a2) = (
-            2.0 * (k * k - 1.0) * norm,
-            (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm,
-        );
+        let ([b0, b1, b2], [a1, a2]) = crate::diagnostics::butterworth2_bilinear(fs, fc);
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let (mut x1, mut x2, mut y1, mut y2) = (0.0, 0.0, 0.0, 0.0);
         let window = 2000usize;

@@ -346,13 +346,7 @@ mod tests {
         // sampled at 50 Hz (every 20th value): the floor undoes the filter and its aliases.
         // Band 6.25–22.5 Hz, ~300 segments of 128: accept 6 %.
         let (fs, fc, decim, s_v) = (1000.0_f64, 20.0_f64, 20usize, 1e-3_f64);
-        let k = (std::f64::consts::PI * fc / fs).tan();
-        let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
-        let (b0, b1, b2) = (k * k * norm, 2.0 * k * k * norm, k * k * norm);
-        let (a1, a2) = (
-            2.0 * (k * k - 1.0) * norm,
-            (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm,
-        );
+        let ([b0, b1, b2], [a1, a2]) = crate::diagnostics::butterworth2_bilinear(fs, fc);
         let mut rng = rand::rngs::StdRng::seed_from_u64(6);
         let mut state = [[0.0_f64; 4]; 3];
         let mut floor = NoiseFloor::new();

@@ -63,15 +63,7 @@ pub fn axis_reports(
         .map(|a| {
             let axis = AXES[a];
             let Some(e) = estimates.map(|e| e[a]) else {
-                return AxisReport {
-                    axis,
-                    estimated: false,
-                    s_v_m2s3: None,
-                    std_m2s3: None,
-                    relative_std: None,
-                    s_v_interval: None,
-                    note: Some("no epoch reached the estimator".into()),
-                };
+                return AxisReport::no_estimate(axis, "no epoch reached the estimator".into());
             };
             let never_moved = e.s_v_m2s3 == initial_s_v_m2s3[a];
             let finite = e.s_v_m2s3.is_finite() && e.s_v_m2s3 > 0.0 && e.std_m2s3.is_finite();
@@ -84,15 +76,7 @@ pub fn axis_reports(
                 } else {
                     "the estimator has no finite standard error on this axis".to_string()
                 };
-                return AxisReport {
-                    axis,
-                    estimated: false,
-                    s_v_m2s3: None,
-                    std_m2s3: None,
-                    relative_std: None,
-                    s_v_interval: None,
-                    note: Some(note),
-                };
+                return AxisReport::no_estimate(axis, note);
             }
             let rel = e.std_m2s3 / e.s_v_m2s3;
             AxisReport {
@@ -107,6 +91,21 @@ pub fn axis_reports(
             }
         })
         .collect()
+}
+
+impl AxisReport {
+    /// An axis without an estimate, and why.
+    fn no_estimate(axis: &'static str, note: String) -> Self {
+        Self {
+            axis,
+            estimated: false,
+            s_v_m2s3: None,
+            std_m2s3: None,
+            relative_std: None,
+            s_v_interval: None,
+            note: Some(note),
+        }
+    }
 }
 
 /// The verdict from the estimate, the parameter it converts to, and the diagnostics.

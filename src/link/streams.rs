@@ -697,6 +697,20 @@ mod tests {
         (s, Vec::new(), ev)
     }
 
+    /// Five ticks, each request answered ACCEPTED.
+    fn accept_every_request(s: &mut Streams, out: &mut Vec<MavMessage>, ev: &mut Vec<SessionEvent>) {
+        for k in 0..5 {
+            s.on_tick(k * 1000, true, out, ev);
+            s.on_message(
+                k * 1000 + 500,
+                &hdr(1, 1),
+                &ack(MavResult::MAV_RESULT_ACCEPTED),
+                out,
+                ev,
+            );
+        }
+    }
+
     #[test]
     fn imu_rate_is_four_times_the_cutoff_capped_at_0_8_loop_rate() {
         let p = params(&[("INS_ACCEL_FILTER", 20.0), ("SCHED_LOOP_RATE", 400.0)]);
@@ -809,16 +823,7 @@ mod tests {
     fn measured_rate_drop_is_asked_for_again_with_an_event() {
         let (mut s, mut out, mut ev) = ardupilot();
         // accept every request
-        for k in 0..5 {
-            s.on_tick(k * 1000, true, &mut out, &mut ev);
-            s.on_message(
-                k * 1000 + 500,
-                &hdr(1, 1),
-                &ack(MavResult::MAV_RESULT_ACCEPTED),
-                &mut out,
-                &mut ev,
-            );
-        }
+        accept_every_request(&mut s, &mut out, &mut ev);
         assert_eq!(commands(&out).len(), 4);
         // 10 s of RAW_IMU at 100 Hz, then 10 s at 20 Hz (another GCS reset it); ticks every 100 ms
         let mut t = 10_000u64;
@@ -915,16 +920,7 @@ mod tests {
     #[test]
     fn no_rate_check_while_the_link_is_down() {
         let (mut s, mut out, mut ev) = ardupilot();
-        for k in 0..5 {
-            s.on_tick(k * 1000, true, &mut out, &mut ev);
-            s.on_message(
-                k * 1000 + 500,
-                &hdr(1, 1),
-                &ack(MavResult::MAV_RESULT_ACCEPTED),
-                &mut out,
-                &mut ev,
-            );
-        }
+        accept_every_request(&mut s, &mut out, &mut ev);
         for k in 1..200 {
             s.on_tick(k * S / 10, false, &mut out, &mut ev);
         }

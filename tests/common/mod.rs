@@ -1,0 +1,62 @@
+//! Helpers several test binaries share: a seeded generator and byte mutations for the fuzz-style
+//! tests, and the check that the simulated vehicles' Python dependencies are installed. Each
+//! binary uses a subset, hence `allow(dead_code)`.
+#![allow(dead_code)]
+
+/// A small seeded generator (PCG-style LCG) for reproducible mutations without a dependency.
+pub struct Lcg(pub u64);
+
+impl Lcg {
+    /// The next 32 random bits.
+    pub fn next_u32(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 33) as u32
+    }
+
+    /// Uniform in 0..n (modulo bias is irrelevant here).
+    pub fn below(&mut self, n: u32) -> u32 {
+        self.next_u32() % n
+    }
+}
+
+/// `valid` with 1-5 random mutations: bit flips, byte writes, deletions, insertions, truncation.
+pub fn mutate(valid: &[u8], rng: &mut Lcg) -> Vec<u8> {
+    let mut data = valid.to_vec();
+    for _ in 0..1 + rng.below(5) {
+        if data.is_empty() {
+            break;
+        }
+        let at = rng.below(data.len() as u32) as usize;
+        match rng.below(5) {
+            0 => data[at] ^= 1 << rng.below(8),
+            1 => data[at] = rng.next_u32() as u8,
+            2 => {
+                let n = (1 + rng.below(40) as usize).min(data.len() - at);
+                data.drain(at..at + n);
+            }
+            3 => {
+                let junk: Vec<u8> = (0..1 + rng.below(30)).map(|_| rng.next_u32() as u8).collect();
+                data.splice(at..at, junk);
+            }
+            _ => data.truncate(at),
+        }
+    }
+    data
+}
+
+/// Fails (never skips) when the simulator's Python dependencies are missing.
+pub fn require_python() {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import pymavlink, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    assert!(
+        ok,
+        "python3 with pymavlink and numpy is required by these tests: run `bash sitl/install.sh` \
+         (or `pip install -r sitl/requirements.txt`)"
+    );
+}
