@@ -139,11 +139,18 @@ impl fmt::Display for Summary {
         writeln!(f, "restarts: {}", join_counts(&self.restarts))?;
         writeln!(f, "{}", self.latency)?;
         for e in self.effects.iter().filter(|e| e.significant) {
-            writeln!(
-                f,
-                "effect: {} = {:.3} ± {:.3} ({} {:.1}, p = {:.1e})",
-                e.effect, e.value, e.std, e.test, e.statistic, e.p_value
-            )?;
+            match (e.statistic, e.p_value) {
+                (Some(statistic), Some(p)) => writeln!(
+                    f,
+                    "effect: {} = {:.3} ± {:.3} ({} {statistic:.1}, p = {p:.1e})",
+                    e.effect, e.value, e.std, e.test
+                )?,
+                _ => writeln!(
+                    f,
+                    "effect: {} = {:.3} (at the limit of its range: no test)",
+                    e.effect, e.value
+                )?,
+            }
         }
         writeln!(
             f,

@@ -198,8 +198,8 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                         GOOD_GPS[2],
                         GOOD_GPS[3],
                     ],
-                    // One chain (the mock has no latency): see `assert_replay_matches_live`.
-                    &["--write", "auto", "--latency", "0"],
+                    // One `ml` chain (the mock has no latency): see `assert_replay_matches_live`.
+                    &["--write", "auto", "--method", "ml", "--latency", "0"],
                 );
                 assert_eq!(o.truth["param"]["dt_s"], 0.0125, "ArduPilot at SCHED_LOOP_RATE 400");
                 assert_written_value_matches_truth("ardupilot", &o);
@@ -253,9 +253,8 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
 /// reported standard error per axis (anything systematic, such as the live path reading a clock
 /// the replay does not have, moves the estimate by much more).
 ///
-/// Both run one estimator chain, `ml` at a fixed latency 0 (`--method ml --latency 0`, `run`'s
-/// method): with the latency estimated the fine chains are placed after a count of common
-/// epochs and restart their state there, so a start a few seconds apart moves the placement and
+/// Both run one estimator chain, `ml` at a fixed latency 0 (`--method ml --latency 0`): with
+/// the latency estimated the fine chains are placed after a count of common epochs and restart their state there, so a start a few seconds apart moves the placement and
 /// the estimate by up to a σ (measured: 0.85 σ), which is not what this compares.
 fn assert_replay_matches_live(dir: &Path, tlog: &Path, live: &Outcome) {
     let f = vrwcal(

@@ -119,7 +119,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 ..SessionConfig::default()
             },
             pipeline: PipelineChoice::Embedded {
-                method: Method::Ml,
+                // `run`'s default method.
+                method: Method::Mlx,
                 noise: NoiseOverride::default(),
                 latency: None,
             },

@@ -170,11 +170,11 @@ pub struct Args {
     /// autopilot the vehicle's HEARTBEAT names.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Estimation method: ml (default) is the white model, the fastest to converge on good
-    /// feedback, and refused by the diagnostics when the feedback has latency it cannot find,
-    /// correlated error or optimistic accuracy; mlx models those (`replay`'s default); cm is the
-    /// published covariance matching.
-    #[arg(long, value_enum, default_value_t = MethodArg::Ml)]
+    /// Estimation method: mlx (default, as `replay`) models what real feedback does (latency,
+    /// its noise level, correlated GPS error, attitude error); ml is the white model, a little
+    /// faster to converge on ideal feedback and refused by the diagnostics when the feedback
+    /// is not white; cm is the published covariance matching.
+    #[arg(long, value_enum, default_value_t = MethodArg::Mlx)]
     pub method: MethodArg,
     /// Write the recommended EKF parameter back: off (report only), ask, auto.
     #[arg(long, value_enum, default_value_t = WriteArg::Off)]

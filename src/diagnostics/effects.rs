@@ -9,6 +9,9 @@
 //!   `z = (f − 1)/σ_f`; a Gauss–Markov error's σ against 0, `z = σ/σ_σ`. σ on the boundary of its
 //!   range makes the Wald statistic approximate (Self & Liang 1987); it is reported as a size with
 //!   its evidence, not as a test the verdict uses.
+//! - **A factor at the end of its range** ([`factor_at_limit`]) has no Wald statistic: the fit
+//!   stopped at the bound, so its σ says nothing about the distance to 1. It is reported with
+//!   `test = "at range limit"` and no statistic or p-value; the verdict names it.
 
 use serde::Serialize;
 
@@ -28,13 +31,13 @@ pub struct Effect {
     pub value: f64,
     /// Standard error of the size.
     pub std: f64,
-    /// "likelihood ratio" or "wald".
+    /// "likelihood ratio", "wald", or "at range limit" (no test possible).
     pub test: &'static str,
-    /// The statistic: Λ for a likelihood ratio, z for Wald.
-    pub statistic: f64,
-    /// p-value of "no such effect" (χ²₁ for Λ, two-sided normal for z).
-    pub p_value: f64,
-    /// Beyond [`SIGNIFICANT_Z`].
+    /// The statistic: Λ for a likelihood ratio, z for Wald; `None` at a range limit.
+    pub statistic: Option<f64>,
+    /// p-value of "no such effect" (χ²₁ for Λ, two-sided normal for z); `None` at a range limit.
+    pub p_value: Option<f64>,
+    /// Beyond [`SIGNIFICANT_Z`], or at a range limit (the data pushed the fit to its bound).
     pub significant: bool,
 }
 
@@ -56,15 +59,29 @@ pub fn effects(latency: &LatencyEstimate, model: Option<&FeedbackModelEstimate>)
             value: latency.delay_s,
             std: latency.std_s,
             test: "likelihood ratio",
-            statistic: lr,
-            p_value: chi2_sf(lr, 1.0),
+            statistic: Some(lr),
+            p_value: Some(chi2_sf(lr, 1.0)),
             significant: lr > SIGNIFICANT_Z * SIGNIFICANT_Z,
         });
     }
     let Some(m) = model else {
         return out;
     };
-    let factor = |effect, v: ValueStd| wald(effect, v, v.value - 1.0);
+    let factor = |effect, v: ValueStd| {
+        if factor_at_limit(v.value) {
+            Effect {
+                effect,
+                value: v.value,
+                std: v.std,
+                test: "at range limit",
+                statistic: None,
+                p_value: None,
+                significant: true,
+            }
+        } else {
+            wald(effect, v, v.value - 1.0)
+        }
+    };
     out.push(factor("position noise / reported, horizontal", m.pos_std_factor_h));
     out.push(factor("position noise / reported, vertical", m.pos_std_factor_v));
     out.push(factor("velocity noise / reported, horizontal", m.vel_std_factor_h));
@@ -76,6 +93,14 @@ pub fn effects(latency: &LatencyEstimate, model: Option<&FeedbackModelEstimate>)
     out
 }
 
+/// Whether an `mlx` noise-scale factor (σ true / σ reported) sits at the end of the range the
+/// model lets it take ([`crate::estimators::mlx::KAPPA_RANGE`] on the variance scale κ = f²),
+/// to within 1 %.
+pub fn factor_at_limit(factor: f64) -> bool {
+    let (lo, hi) = crate::estimators::mlx::KAPPA_RANGE;
+    factor <= 1.01 * lo.sqrt() || factor >= 0.99 * hi.sqrt()
+}
+
 fn wald(effect: &'static str, v: ValueStd, distance: f64) -> Effect {
     let z = if v.std > 0.0 { distance / v.std } else { 0.0 };
     Effect {
@@ -83,8 +108,8 @@ fn wald(effect: &'static str, v: ValueStd, distance: f64) -> Effect {
         value: v.value,
         std: v.std,
         test: "wald",
-        statistic: z,
-        p_value: chi2_sf(z * z, 1.0),
+        statistic: Some(z),
+        p_value: Some(chi2_sf(z * z, 1.0)),
         significant: z.abs() > SIGNIFICANT_Z,
     }
 }
@@ -116,12 +141,13 @@ mod tests {
     #[test]
     fn the_latency_ratio_is_twice_the_gain_over_zero_and_its_p_value_is_chi_square() {
         let e = &effects(&latency([-100.0, -90.0, -95.0]), None)[0];
-        assert_eq!(e.statistic, 20.0);
+        assert_eq!(e.statistic, Some(20.0));
         // χ²₁ survival at 20 = erfc(√10) = 7.74e-6 (closed form).
-        assert!((e.p_value - 7.744e-6).abs() < 1e-8, "{}", e.p_value);
+        let p = e.p_value.unwrap();
+        assert!((p - 7.744e-6).abs() < 1e-8, "{p}");
         assert!(e.significant);
         let flat = &effects(&latency([-100.0, -99.5, -101.0]), None)[0];
-        assert!(!flat.significant && (flat.statistic - 1.0).abs() < 1e-12);
+        assert!(!flat.significant && (flat.statistic.unwrap() - 1.0).abs() < 1e-12);
     }
 
     #[test]
@@ -143,8 +169,35 @@ mod tests {
         fixed.estimated = false;
         let e = effects(&fixed, Some(&model));
         assert_eq!(e.len(), 5);
-        assert!((e[0].statistic - 10.0).abs() < 1e-9 && e[0].significant);
-        assert!((e[1].statistic - 2.0).abs() < 1e-9 && !e[1].significant);
-        assert!((e[4].statistic - 8.0).abs() < 1e-9 && e[4].significant);
+        let z = |i: usize| e[i].statistic.unwrap();
+        assert!((z(0) - 10.0).abs() < 1e-9 && e[0].significant);
+        assert!((z(1) - 2.0).abs() < 1e-9 && !e[1].significant);
+        assert!((z(4) - 8.0).abs() < 1e-9 && e[4].significant);
+    }
+
+    #[test]
+    fn a_factor_at_its_range_limit_has_no_statistic() {
+        let one = ValueStd { value: 1.0, std: 0.01 };
+        let floor = crate::estimators::mlx::KAPPA_RANGE.0.sqrt();
+        let model = FeedbackModelEstimate {
+            pos_std_factor_h: ValueStd {
+                value: floor,
+                std: 1e-5,
+            },
+            pos_std_factor_v: one,
+            vel_std_factor_h: one,
+            vel_std_factor_v: one,
+            vel_gm: None,
+            pos_gm: None,
+            tilt: None,
+        };
+        let mut fixed = latency([0.0; 3]);
+        fixed.estimated = false;
+        let e = effects(&fixed, Some(&model));
+        assert_eq!(e[0].test, "at range limit");
+        assert_eq!((e[0].statistic, e[0].p_value), (None, None));
+        assert!(e[0].significant);
+        assert_eq!(e[1].test, "wald");
+        assert!(factor_at_limit(floor) && !factor_at_limit(10.0 * floor) && factor_at_limit(1.0 / floor));
     }
 }

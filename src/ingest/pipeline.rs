@@ -816,8 +816,6 @@ fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -
 /// data show is more than 100× from the reported (or configured) σ, beyond what the model
 /// scales, so the other parameters absorb the rest.
 fn noise_factors_at_limit(m: &crate::estimators::mlx::FeedbackModelEstimate) -> Vec<String> {
-    let (lo, hi) = crate::estimators::mlx::KAPPA_RANGE;
-    let (lo, hi) = (lo.sqrt(), hi.sqrt());
     [
         ("position", "horizontal", m.pos_std_factor_h.value, "--pos-std-h"),
         ("position", "vertical", m.pos_std_factor_v.value, "--pos-std-v"),
@@ -825,7 +823,7 @@ fn noise_factors_at_limit(m: &crate::estimators::mlx::FeedbackModelEstimate) -> 
         ("velocity", "vertical", m.vel_std_factor_v.value, "--vel-std-v"),
     ]
     .into_iter()
-    .filter(|(_, _, f, _)| *f <= 1.01 * lo || *f >= 0.99 * hi)
+    .filter(|(_, _, f, _)| crate::diagnostics::effects::factor_at_limit(*f))
     .map(|(what, dir, f, flag)| {
         format!(
             "the {dir} {what} noise came out at the limit of its range, {f:.3}× the reported or configured σ: \
