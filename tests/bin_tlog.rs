@@ -79,9 +79,15 @@ fn bin_and_its_tlog_agree(style: &str, seed: &str) {
     );
     python("sitl/bin_to_tlog.py", &[bin.to_str().unwrap(), tlog.to_str().unwrap()]);
     let (b, t) = (replay(&bin), replay(&tlog));
-    let (nb, nt) = (num(&b["imu_samples"], "imu_samples"), num(&t["imu_samples"], "imu_samples"));
+    let (nb, nt) = (
+        num(&b["imu_samples"], "imu_samples"),
+        num(&t["imu_samples"], "imu_samples"),
+    );
     assert!(nt > 0.9 * nb, "the tlog lost IMU samples: {nt} of {nb}");
-    assert!(nb >= nt, "the .bin replay saw fewer IMU samples ({nb}) than its tlog ({nt})");
+    assert!(
+        nb >= nt,
+        "the .bin replay saw fewer IMU samples ({nb}) than its tlog ({nt})"
+    );
     for axis in ["x", "y"] {
         let (sb, st) = (num(&b["s_v"][axis], "s_v"), num(&t["s_v"][axis], "s_v"));
         let (eb, et) = (num(&b["s_v_std"][axis], "s_v_std"), num(&t["s_v_std"][axis], "s_v_std"));

@@ -22,8 +22,10 @@
 //! - [`stats`]: the chi-square distribution and Šidák's correction.
 //!
 //! **Sizing.** The statistical tests share one family-wise false-refusal probability
-//! ([`DiagnosticsConfig::family_alpha`], 1 % per flight) by Šidák's correction over the number of
-//! tests actually run. The first [`DiagnosticsConfig::burn_in_epochs`] epochs are not tested: the
+//! ([`DiagnosticsConfig::family_alpha`], 0.5 % per flight) by Šidák's correction over the number
+//! of tests actually run. The level is half the 1 % aim because the tests' distributions
+//! are asymptotic: at a nominal 1 % the exact generator of `tests/diagnostics.rs` refused 8 of 600
+//! good flights (1.3 %), at 0.5 % it refused 3 of 600. The first [`DiagnosticsConfig::burn_in_epochs`] epochs are not tested: the
 //! estimator is still converging there and its innovations follow the estimate, not the data.
 
 pub mod balance;
@@ -136,7 +138,7 @@ pub struct DiagnosticsConfig {
 impl Default for DiagnosticsConfig {
     fn default() -> Self {
         Self {
-            family_alpha: 0.01,
+            family_alpha: 0.005,
             burn_in_epochs: 300,
             lags: MAX_LAG,
             max_floor_ratio: 30.0,
