@@ -10,7 +10,11 @@
 //! [`MAX_RELATIVE_DRIFT`] is a reason to refuse: intervals measured on one clock and integrated
 //! on the other mis-scale S_v by the same fraction and correlate the innovations.
 //!
-//! Runs are cut where either clock goes backwards (reboot) and summed.
+//! Runs are cut where either clock goes backwards (reboot) or the feedback pauses, and summed. A
+//! run starts at a feedback sample only once an IMU sample has arrived since the cut: the newest
+//! IMU time before a pause is stale (measured on a real ArduCopter 3.6 log whose in-air data
+//! began with a GPS sample after 10 minutes excluded on the ground: that stale mark made the IMU's
+//! own-clock rate 2.1 Hz against 25 Hz, a refusal).
 
 use serde::Serialize;
 
@@ -34,6 +38,8 @@ struct Mark {
 pub struct ClockCheck {
     imu_count: u64,
     last_imu_us: Option<u64>,
+    /// An IMU sample arrived since the last cut, so `last_imu_us` belongs to the current run.
+    imu_since_cut: bool,
     first: Option<Mark>,
     last: Option<Mark>,
     /// Closed runs: (IMU samples, feedback span s, IMU span s).
@@ -67,13 +73,11 @@ impl ClockCheck {
         }
         self.imu_count += 1;
         self.last_imu_us = Some(time_us);
+        self.imu_since_cut = true;
     }
 
     /// One feedback sample at its own time.
     pub fn feedback(&mut self, time_us: u64) {
-        let Some(imu_us) = self.last_imu_us else {
-            return;
-        };
         if self.last.is_some_and(|m| time_us < m.feedback_us) {
             self.close_run();
             return;
@@ -84,6 +88,9 @@ impl ClockCheck {
         {
             self.close_run();
         }
+        let Some(imu_us) = self.last_imu_us.filter(|_| self.imu_since_cut) else {
+            return;
+        };
         let mark = Mark {
             feedback_us: time_us,
             imu_count: self.imu_count,
@@ -103,6 +110,7 @@ impl ClockCheck {
         }
         self.first = None;
         self.last = None;
+        self.imu_since_cut = false;
     }
 
     /// The check; `None` until [`MIN_SPAN_S`] of feedback with IMU samples was seen.
@@ -190,10 +198,31 @@ mod tests {
             }
         }
         let r = c.result().unwrap();
+        // 19.9 s of marks, then 19.8 s: after the pause the first mark waits for an IMU sample
+        // newer than the cut, which here is the one of the next feedback tick.
         assert!(
-            (r.imu_rate_own_clock_hz - 100.0).abs() < 1e-9 && (r.feedback_span_s - 39.8).abs() < 1e-9,
+            (r.imu_rate_own_clock_hz - 100.0).abs() < 1e-9 && (r.feedback_span_s - 39.7).abs() < 1e-9,
             "{r:?}"
         );
+    }
+
+    #[test]
+    fn a_run_after_a_pause_starts_at_a_fresh_imu_sample() {
+        // 25 Hz IMU and 5 Hz feedback for 20 s, then 600 s with nothing (excluded on the
+        // ground), then both again, each feedback sample ahead of the IMU sample of its tick.
+        let mut c = ClockCheck::default();
+        for start in [0u64, 620_000_000] {
+            for i in 0..500u64 {
+                let t = start + i * 40_000;
+                if i % 5 == 0 {
+                    c.feedback(t);
+                }
+                c.imu(t);
+            }
+        }
+        let r = c.result().unwrap();
+        assert!(r.pass, "{r:?}");
+        assert!((r.imu_rate_own_clock_hz - 25.0).abs() < 0.1, "{r:?}");
     }
 
     #[test]
