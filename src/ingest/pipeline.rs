@@ -836,21 +836,64 @@ fn noise_factors_at_limit(m: &crate::estimators::mlx::FeedbackModelEstimate) -> 
 
 /// A reason when the estimated latency sits at the upper end of its search range: the profile
 /// then only says "at least this", and S_v from the chain there is still inflated by the rest.
+///
+/// Not when the profile cannot tell the end from no latency at all (its likelihood ratio against
+/// zero latency, [`crate::diagnostics::effects`], below the significance level): a flat profile's
+/// vertex wanders, to the end as anywhere, and where the data cannot see the latency it does not
+/// move S_v either. Measured on the fake vehicle (no latency, 1500 s, mlx): 2 of 60 good flights
+/// were refused for a vertex at 0.300 s before this rule.
 fn latency_at_range_end(latency: &LatencyEstimate, options: &LatencyOptions) -> Option<String> {
     let hi = options.range_s.1;
-    (latency.estimated && latency.std_s.is_finite() && latency.delay_s >= hi - options.fine_spacing_s).then(|| {
-        format!(
-            "the feedback latency estimate {:.3} s sits at the upper end of its search range ({hi} s): the true \
-             latency may be larger, and what is left of it is read as accelerometer noise; widen \
-             ingest.latency_range_s",
-            latency.delay_s
-        )
-    })
+    let indistinguishable_from_zero = crate::diagnostics::effects::effects(latency, None)
+        .first()
+        .is_some_and(|e| !e.significant);
+    (latency.estimated
+        && latency.std_s.is_finite()
+        && latency.delay_s >= hi - options.fine_spacing_s
+        && !indistinguishable_from_zero)
+        .then(|| {
+            format!(
+                "the feedback latency estimate {:.3} s sits at the upper end of its search range ({hi} s): the \
+                 true latency may be larger, and what is left of it is read as accelerometer noise; widen \
+                 ingest.latency_range_s",
+                latency.delay_s
+            )
+        })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn latency_at_end(coarse_ll: [f64; 4]) -> LatencyEstimate {
+        LatencyEstimate {
+            estimated: true,
+            delay_s: 0.3,
+            std_s: 0.02,
+            compensated_s: 0.3,
+            placements: 1,
+            coarse: [0.0, 0.1, 0.2, 0.3]
+                .iter()
+                .zip(coarse_ll)
+                .map(|(&delay_s, log_likelihood)| crate::ingest::latency::ProfilePoint {
+                    delay_s,
+                    log_likelihood,
+                })
+                .collect(),
+            fine: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_latency_at_the_range_end_refuses_only_when_the_profile_tells_it_from_zero() {
+        let options = LatencyOptions::default();
+        // Λ = 2 (ℓ(0.3) − ℓ(0)) = 40: the data see a latency of at least the range end.
+        let peaked = latency_at_end([-120.0, -110.0, -104.0, -100.0]);
+        assert!(latency_at_range_end(&peaked, &options).is_some_and(|r| r.contains("0.300 s")));
+        // Λ = 2: a flat profile whose vertex wandered to the end.
+        let flat = latency_at_end([-101.0, -100.6, -100.2, -100.0]);
+        assert_eq!(latency_at_range_end(&flat, &options), None);
+    }
 
     #[test]
     fn unix_time_at_boot_keeps_the_least_delayed_and_follows_a_reboot() {
