@@ -29,8 +29,10 @@
 //! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` is not explained yet.
 
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
-use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, LandedState, Position};
+use crate::estimators::SvEstimate;
+use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSource, LandedState, Position};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::params::{Autopilot, EkfConfig, EkfParam, ekf_param};
 
 /// Zero-velocity feedback period (µs): 10 Hz.
 pub const ZERO_VELOCITY_PERIOD_US: u64 = 100_000;
@@ -109,6 +111,52 @@ impl Segment {
     }
 }
 
+/// Which IMU stream the at-rest figures come from: a tlog or a link can carry several (RAW_IMU
+/// and SCALED_IMU2, say), and mixing two sensors' samples in one series would add their bias
+/// difference to the noise. The best-ranked source seen ([`ImuSource::rank`], as the
+/// assembler chooses) is kept; a better one appearing later replaces it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct ImuLock {
+    source: Option<ImuSource>,
+    /// Given by the caller: never replaced.
+    fixed: bool,
+}
+
+/// What [`ImuLock::admit`] says about a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Admit {
+    /// The locked source.
+    Yes,
+    /// A better source: the lock moved to it, what was gathered from the old one must go.
+    Switched,
+    /// Another source.
+    No,
+}
+
+impl ImuLock {
+    fn fixed(source: ImuSource) -> Self {
+        ImuLock {
+            source: Some(source),
+            fixed: true,
+        }
+    }
+
+    fn admit(&mut self, source: ImuSource) -> Admit {
+        match self.source {
+            Some(s) if s == source => Admit::Yes,
+            None => {
+                self.source = Some(source);
+                Admit::Yes
+            }
+            Some(s) if !self.fixed && source.rank() < s.rank() => {
+                self.source = Some(source);
+                Admit::Switched
+            }
+            Some(_) => Admit::No,
+        }
+    }
+}
+
 /// Finds at-rest segments in a time-ordered event stream (bounded memory: one window).
 #[derive(Debug, Clone)]
 pub struct RestDetector {
@@ -128,6 +176,7 @@ pub struct RestDetector {
     segments: Vec<Segment>,
     first_imu_us: Option<u64>,
     last_imu_us: u64,
+    imu: ImuLock,
 }
 
 impl RestDetector {
@@ -150,13 +199,27 @@ impl RestDetector {
             segments: Vec::new(),
             first_imu_us: None,
             last_imu_us: 0,
+            imu: ImuLock::default(),
         }
     }
 
-    /// One event (IMU samples of one instance, attitude, feedback, flight state).
+    /// One event (IMU samples, attitude, feedback, flight state). Of several IMU streams, the
+    /// best-ranked one is used; one appearing later starts the search afresh.
     pub fn push(&mut self, event: &Event) {
         match event {
             Event::Imu(s) => {
+                match self.imu.admit(s.source) {
+                    Admit::Yes => {}
+                    Admit::No => return,
+                    Admit::Switched => {
+                        *self = RestDetector {
+                            imu: self.imu,
+                            landed_known: self.landed_known,
+                            landed: self.landed,
+                            ..RestDetector::new(self.criteria)
+                        };
+                    }
+                }
                 let t = s.time_us;
                 self.first_imu_us.get_or_insert(t);
                 self.last_imu_us = self.last_imu_us.max(t);
@@ -260,6 +323,11 @@ impl RestDetector {
         self.segments
     }
 
+    /// The IMU stream the segments were found in, once one was seen.
+    pub fn imu_source(&self) -> Option<ImuSource> {
+        self.imu.source
+    }
+
     /// The whole span of IMU data seen (for a forced at-rest recording).
     pub fn imu_span(&self) -> Option<Segment> {
         self.first_imu_us.map(|s| Segment {
@@ -282,6 +350,13 @@ pub struct AtRest {
     pub imu_samples: u64,
     /// Their mean rate (Hz).
     pub imu_rate_hz: f64,
+    /// The IMU stream they came from.
+    pub imu_source: Option<ImuSource>,
+    /// For IMU messages in whole milli-g (RAW_IMU, SCALED_IMU*): the white noise the rounding
+    /// adds, LSB²/(12·rate) (m²/s³; Widrow's model, valid while the noise spans several LSB).
+    /// It is in `s_v` and the Allan figure alike: a good accelerometer read over MAVLink at
+    /// 100 Hz can be half quantisation.
+    pub quantisation_s_v: Option<f64>,
     /// S_v from the zero-velocity estimator (m²/s³).
     pub s_v: [f64; 3],
     /// Its standard error (m²/s³).
@@ -297,12 +372,60 @@ pub struct AtRest {
     pub allan_s_v: [Option<f64>; 3],
     /// Allan deviation / estimator S_v ratio, per axis, as √(S_v,Allan / S_v).
     pub allan_to_estimate_ratio: [Option<f64>; 3],
+    /// For information only: the EKF parameter √(S_v/dt) this intrinsic noise would give
+    /// (with the vehicle's loop rate / prediction interval when it was seen). It is **not** the
+    /// value to give the EKF: in flight, vibration makes the effective S_v 10-100× larger;
+    /// at-rest calibration never writes it.
+    pub implied_ekf_param: Option<EkfParam>,
     /// The Allan curves (for `allan.png`).
     #[serde(skip)]
     pub allan_curves: [Vec<AllanPoint>; 3],
     /// The white-noise lines fitted to them (for `allan.png`).
     #[serde(skip)]
     pub allan_fits: [Option<WhiteNoiseFit>; 3],
+}
+
+/// What the at-rest EKF parameter means, said wherever it is printed.
+pub const IMPLIED_PARAM_NOTE: &str = "information only: the sensor's own noise at rest, not the in-flight value \
+     (vibration makes that 10-100x larger); at-rest calibration never writes it";
+
+impl std::fmt::Display for AtRest {
+    /// The summary table's at-rest lines (`replay` and `run --at-rest` print the same).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "at rest: {:.0} s ({} IMU samples at {:.0} Hz{}{})",
+            self.duration_s,
+            self.imu_samples,
+            self.imu_rate_hz,
+            self.imu_source.map_or(String::new(), |s| format!(" from {}", s.name())),
+            if self.forced { ", forced" } else { "" }
+        )?;
+        for (j, axis) in ["x", "y", "z"].iter().enumerate() {
+            let allan = self.allan_vrw[j].map_or("-".into(), |v| format!("{v:.4}"));
+            let ratio = self.allan_to_estimate_ratio[j].map_or(String::new(), |r| format!(" (Allan/estimate {r:.2})"));
+            writeln!(
+                f,
+                "  {axis}: S_v {:.3e} ± {:.1e} m²/s³, VRW {:.4} m/s/√h, {:.0} µg/√Hz; Allan VRW {allan} m/s/√h{ratio}",
+                self.s_v[j], self.s_v_std[j], self.vrw_mps_per_rth[j], self.density_ug_per_rthz[j]
+            )?;
+        }
+        if let Some(q) = self.quantisation_s_v {
+            let share = 100.0 * q / self.s_v.iter().copied().fold(f64::INFINITY, f64::min);
+            writeln!(
+                f,
+                "  the IMU messages' 1 mg steps add {q:.1e} m²/s³ per axis (up to {share:.0} % of the figures above, included in them)"
+            )?;
+        }
+        if let Some(p) = &self.implied_ekf_param {
+            writeln!(
+                f,
+                "  implies {} = {:.4} (dt {:.4} s): {IMPLIED_PARAM_NOTE}",
+                p.name, p.unclamped, p.dt_s
+            )?;
+        }
+        Ok(())
+    }
 }
 
 /// Why no at-rest figure was made.
@@ -323,49 +446,81 @@ pub enum AtRestError {
 }
 
 /// The pipeline configuration for at-rest calibration: the embedded one of `autopilot` with the
-/// published covariance matching (see the module doc for `ml` at rest).
-pub fn at_rest_config(autopilot: crate::params::Autopilot) -> PipelineConfig {
+/// published covariance matching (see the module doc for `ml` at rest), every sample counted
+/// (on the ground, disarmed, at any tilt: a bench IMU may lie on its side).
+pub fn at_rest_config(autopilot: Autopilot) -> PipelineConfig {
     // Zero-velocity feedback is synthesised at the IMU's own time: it has no latency.
-    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm).with_latency(
-        crate::ingest::latency::LatencyOptions {
+    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
+        .with_latency(crate::ingest::latency::LatencyOptions {
             mode: crate::ingest::latency::LatencyMode::Fixed(0.0),
             ..Default::default()
-        },
-    )
+        })
+        .with_selection(crate::diagnostics::selection::SelectionConfig {
+            max_tilt_deg: 180.0,
+            in_air_only: false,
+            ..Default::default()
+        })
 }
 
 /// Feeds one segment to a zero-velocity pipeline and keeps its samples for the Allan deviation.
 pub struct AtRestCalibrator {
     segment: Segment,
     forced: bool,
+    config: PipelineConfig,
+    input: String,
     pipeline: Pipeline,
+    imu: ImuLock,
     samples: [Vec<f64>; 3],
     imu_samples: u64,
     first_imu_us: Option<u64>,
     last_imu_us: u64,
     next_feedback_us: Option<u64>,
+    loop_rate_hz: Option<f64>,
+    ekf2_predict_us: Option<u32>,
 }
 
 impl AtRestCalibrator {
-    /// A calibrator for `segment` with the pipeline configuration `config`.
+    /// A calibrator for `segment` with the pipeline configuration `config`; of several IMU
+    /// streams the best-ranked one is used (see [`AtRestCalibrator::with_imu_source`]).
     pub fn new(config: PipelineConfig, segment: Segment, forced: bool, input: impl Into<String>) -> Self {
+        let input = input.into();
         AtRestCalibrator {
             segment,
             forced,
-            pipeline: Pipeline::new(config, input),
+            pipeline: Pipeline::new(config.clone(), input.clone()),
+            config,
+            input,
+            imu: ImuLock::default(),
             samples: [Vec::new(), Vec::new(), Vec::new()],
             imu_samples: 0,
             first_imu_us: None,
             last_imu_us: 0,
             next_feedback_us: None,
+            loop_rate_hz: None,
+            ekf2_predict_us: None,
         }
     }
 
-    /// One event of the log, in file order; everything outside the segment, and all real
-    /// feedback, is ignored.
+    /// Uses only `source` (the one [`RestDetector::imu_source`] found the segment in).
+    pub fn with_imu_source(mut self, source: Option<ImuSource>) -> Self {
+        if let Some(s) = source {
+            self.imu = ImuLock::fixed(s);
+        }
+        self
+    }
+
+    /// One event of the log, in file order; everything outside the segment, other IMU streams
+    /// and all real feedback are ignored.
     pub fn push(&mut self, event: &Event) {
         match event {
             Event::Imu(s) if self.segment.contains(s.time_us) => {
+                match self.imu.admit(s.source) {
+                    Admit::Yes => {}
+                    Admit::No => return,
+                    // A better stream appeared (a live link's second IMU answering first):
+                    // start again on it.
+                    Admit::Switched => self.restart(),
+                }
                 let t = s.time_us;
                 let next = *self.next_feedback_us.get_or_insert(t);
                 self.pipeline.push_event(*event);
@@ -389,6 +544,35 @@ impl AtRestCalibrator {
         }
     }
 
+    /// A vehicle parameter: the loop rate (SCHED_LOOP_RATE) or prediction interval
+    /// (EKF2_PREDICT_US) that the implied EKF parameter is computed with.
+    pub fn push_param(&mut self, name: &str, value: f64) {
+        match name {
+            "SCHED_LOOP_RATE" if value.is_finite() && value > 0.0 => self.loop_rate_hz = Some(value),
+            "EKF2_PREDICT_US" if value.is_finite() && value >= 1.0 => self.ekf2_predict_us = Some(value as u32),
+            _ => {}
+        }
+    }
+
+    fn restart(&mut self) {
+        self.pipeline = Pipeline::new(self.config.clone(), self.input.clone());
+        self.samples = [Vec::new(), Vec::new(), Vec::new()];
+        self.imu_samples = 0;
+        self.first_imu_us = None;
+        self.next_feedback_us = None;
+    }
+
+    /// The estimate so far (S_v and its standard error per body axis), before [`Self::finish`].
+    pub fn estimate(&self) -> Option<[SvEstimate; 3]> {
+        self.pipeline.estimate()
+    }
+
+    /// IMU time calibrated so far (s).
+    pub fn duration_s(&self) -> f64 {
+        self.first_imu_us
+            .map_or(0.0, |f| self.last_imu_us.saturating_sub(f) as f64 * 1e-6)
+    }
+
     /// The figures, or why there are none.
     pub fn finish(mut self) -> Result<AtRest, AtRestError> {
         self.pipeline.finish();
@@ -396,7 +580,7 @@ impl AtRestCalibrator {
             .pipeline
             .estimate()
             .ok_or_else(|| AtRestError::NoEstimate("no zero-velocity interval reached the estimator".into()))?;
-        let span_s = (self.last_imu_us - self.first_imu_us.unwrap_or(self.last_imu_us)) as f64 * 1e-6;
+        let span_s = self.duration_s();
         let imu_rate_hz = if span_s > 0.0 {
             (self.imu_samples - 1) as f64 / span_s
         } else {
@@ -414,12 +598,28 @@ impl AtRestCalibrator {
             }
         });
         let allan_s_v = std::array::from_fn(|j| fits[j].1.map(|f| f.s_v_m2s3));
+        let autopilot = self.config.scenario().ekf.as_ref().map(|e| e.autopilot);
+        let implied_ekf_param = autopilot.and_then(|autopilot| {
+            let ekf = EkfConfig {
+                sched_loop_rate_hz: self.loop_rate_hz.filter(|_| autopilot == Autopilot::Ardupilot),
+                ekf2_predict_us: self.ekf2_predict_us.filter(|_| autopilot == Autopilot::Px4),
+                ..EkfConfig::defaults_for(autopilot)
+            };
+            ekf_param(&ekf, &s_v).ok()
+        });
+        let milli_g = matches!(
+            self.imu.source,
+            Some(ImuSource::RawImu | ImuSource::ScaledImu | ImuSource::ScaledImu2 | ImuSource::ScaledImu3)
+        ) && autopilot != Some(Autopilot::Px4);
+        let lsb_mps2 = crate::ingest::decode::MILLI_G_MPS2;
         Ok(AtRest {
             duration_s: span_s,
             segment: self.segment,
             forced: self.forced,
             imu_samples: self.imu_samples,
             imu_rate_hz,
+            imu_source: self.imu.source,
+            quantisation_s_v: (milli_g && imu_rate_hz > 0.0).then(|| lsb_mps2 * lsb_mps2 / (12.0 * imu_rate_hz)),
             s_v,
             s_v_std: est.map(|e| e.std_m2s3),
             vrw_mps_per_rth: s_v.map(allan::vrw_mps_per_rth),
@@ -427,6 +627,7 @@ impl AtRestCalibrator {
             allan_vrw: std::array::from_fn(|j| fits[j].1.map(|f| f.vrw_mps_per_rth)),
             allan_s_v,
             allan_to_estimate_ratio: std::array::from_fn(|j| allan_s_v[j].map(|a: f64| (a / s_v[j]).sqrt())),
+            implied_ekf_param,
             allan_fits: std::array::from_fn(|j| fits[j].1),
             allan_curves: fits.map(|(p, _)| p),
         })

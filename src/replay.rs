@@ -76,26 +76,23 @@ pub fn detect_autopilot<R: Read>(source: R) -> Result<Option<Autopilot>, std::io
     Ok(None)
 }
 
-/// Replays the tlog at `path`; `progress(bytes_read, total_bytes)` is called every few thousand
-/// records.
-pub fn replay_tlog(path: &Path, options: ReplayOptions, progress: &dyn Fn(u64, u64)) -> Result<Summary, ReplayError> {
-    let open = || {
-        File::open(path).map_err(|source| ReplayError::Open {
-            path: path.into(),
-            source,
-        })
-    };
-    let read_err = |source| ReplayError::Read {
-        path: path.into(),
-        source,
-    };
-    let mut extra_warning = None;
-    let config = match options.config {
-        Some(c) => c,
+/// The configuration a tlog is replayed with: the explicit one, or the embedded one of the
+/// autopilot its first HEARTBEAT names; the second value is the warning when it names none.
+pub fn tlog_config(path: &Path, options: &ReplayOptions) -> Result<(PipelineConfig, Option<String>), ReplayError> {
+    let mut warning = None;
+    let config = match &options.config {
+        Some(c) => c.clone(),
         None => {
-            let autopilot = detect_autopilot(BufReader::new(open()?)).map_err(read_err)?;
+            let file = File::open(path).map_err(|source| ReplayError::Open {
+                path: path.into(),
+                source,
+            })?;
+            let autopilot = detect_autopilot(BufReader::new(file)).map_err(|source| ReplayError::Read {
+                path: path.into(),
+                source,
+            })?;
             let ap = autopilot.unwrap_or_else(|| {
-                extra_warning = Some(
+                warning = Some(
                     "the log has no autopilot HEARTBEAT: read as ArduPilot telemetry; give --config for another \
                      autopilot"
                         .to_string(),
@@ -108,25 +105,61 @@ pub fn replay_tlog(path: &Path, options: ReplayOptions, progress: &dyn Fn(u64, u
         }
     }
     .with_selection(options.selection);
-    let file = open()?;
+    Ok((config, warning))
+}
+
+/// One pass over the tlog at `path`: every item (an intact record, or why bytes were skipped) to
+/// `on_item` in file order, which returns `false` to end the pass there; `progress(bytes_read,
+/// total_bytes)` every few thousand records and at the end.
+pub fn read_tlog(
+    path: &Path,
+    on_item: &mut dyn FnMut(&TlogItem) -> bool,
+    progress: &mut dyn FnMut(u64, u64),
+) -> Result<(), ReplayError> {
+    let file = File::open(path).map_err(|source| ReplayError::Open {
+        path: path.into(),
+        source,
+    })?;
     let total = file.metadata().map(|m| m.len()).unwrap_or(0);
     let mut reader = TlogReader::new(file);
-    let mut pipeline = Pipeline::new(config, path.display().to_string());
     let mut records = 0u64;
     while let Some(item) = reader.next() {
-        match item.map_err(read_err)? {
-            TlogItem::Record(r) => {
-                pipeline.push_message(r.unix_us, &r.header, &r.message);
-                records += 1;
-                if records.is_multiple_of(16_384) {
-                    progress(reader.bytes_read(), total);
-                }
+        let item = item.map_err(|source| ReplayError::Read {
+            path: path.into(),
+            source,
+        })?;
+        if !on_item(&item) {
+            break;
+        }
+        if matches!(item, TlogItem::Record(_)) {
+            records += 1;
+            if records.is_multiple_of(16_384) {
+                progress(reader.bytes_read(), total);
             }
-            TlogItem::Skipped(k) => pipeline.count_skipped(SkipReason::Corrupt(k), 1),
         }
     }
-    pipeline.finish();
     progress(total, total);
+    Ok(())
+}
+
+/// Replays the tlog at `path` in flight only (no at-rest calibration: that is
+/// [`crate::logs::replay::replay_file`], for every kind of log); `progress(bytes_read,
+/// total_bytes)` is called every few thousand records.
+pub fn replay_tlog(path: &Path, options: ReplayOptions, progress: &dyn Fn(u64, u64)) -> Result<Summary, ReplayError> {
+    let (config, extra_warning) = tlog_config(path, &options)?;
+    let mut pipeline = Pipeline::new(config, path.display().to_string());
+    read_tlog(
+        path,
+        &mut |item| {
+            match item {
+                TlogItem::Record(r) => pipeline.push_message(r.unix_us, &r.header, &r.message),
+                TlogItem::Skipped(k) => pipeline.count_skipped(SkipReason::Corrupt(*k), 1),
+            }
+            true
+        },
+        &mut |done, total| progress(done, total),
+    )?;
+    pipeline.finish();
     pipeline.check_usable().map_err(|source| ReplayError::Ingest {
         path: path.into(),
         source,

@@ -104,22 +104,7 @@ fn print_log_extras(s: &crate::logs::replay::FileSummary) {
         println!("time in air: {t:.0} s");
     }
     match (&s.at_rest, &s.at_rest_reason) {
-        (Some(a), _) => {
-            println!(
-                "at rest: {:.0} s ({} IMU samples at {:.0} Hz{})",
-                a.duration_s,
-                a.imu_samples,
-                a.imu_rate_hz,
-                if a.forced { ", forced" } else { "" }
-            );
-            for (j, axis) in ["x", "y", "z"].iter().enumerate() {
-                let allan = a.allan_vrw[j].map_or("-".into(), |v| format!("{v:.4}"));
-                println!(
-                    "  {axis}: S_v {:.3e} ± {:.1e} m²/s³, VRW {:.4} m/s/√h, {:.0} µg/√Hz; Allan VRW {allan} m/s/√h",
-                    a.s_v[j], a.s_v_std[j], a.vrw_mps_per_rth[j], a.density_ug_per_rthz[j]
-                );
-            }
-        }
+        (Some(a), _) => print!("{a}"),
         (None, Some(r)) => println!("at rest: none ({r})"),
         (None, None) => {}
     }

@@ -1,13 +1,12 @@
-//! `vrwcal replay`: S_v per body axis from a recorded telemetry log (.tlog), and the EKF
-//! parameter it implies. Parses and prints only: the path from messages to the summary is
-//! [`crate::replay`] and [`crate::ingest::pipeline`].
+//! `vrwcal replay`: S_v per body axis from recorded logs (.tlog, .bin, .ulg), the EKF parameter
+//! it implies and the at-rest figure. Parses and prints only: the path from a log to the summary
+//! is [`crate::logs::replay`].
 
 use std::path::PathBuf;
 
 use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::pipeline::PipelineConfig;
-use crate::replay::{ReplayOptions, replay_tlog};
 
 /// Arguments of `vrwcal replay`.
 #[derive(Debug, clap::Args)]
@@ -51,8 +50,8 @@ pub struct Args {
     /// Exclude data while the vehicle is tilted beyond this (deg): a crash.
     #[arg(long, value_name = "DEG", default_value_t = 60.0)]
     pub max_tilt_deg: f64,
-    /// Write figures into this folder (created if missing): `allan.png` for an onboard log with an
-    /// at-rest segment (or --at-rest); with several files `<file name>.allan.png` each.
+    /// Write figures into this folder (created if missing): `allan.png` for a log with an at-rest
+    /// segment (or --at-rest); with several files `<file name>.allan.png` each.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Use every sample, on the ground, disarmed and at any tilt too (a bench log); by default
@@ -87,45 +86,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .as_deref()
         .map(|p| PipelineConfig::from_file(p, method).map(|c| c.with_noise(noise).with_latency_mode(latency)))
         .transpose()?;
-    let single_tlog = args.files.len() == 1
-        && args.files[0].is_file()
-        && !args.at_rest
-        && args.out.is_none()
-        && crate::logs::detect_file(&args.files[0]).ok() == Some(crate::logs::LogKind::Tlog);
-    if !single_tlog {
-        let options = crate::logs::replay::FileOptions {
-            config,
-            method,
-            noise,
-            latency,
-            imu_instance: args.imu,
-            force_at_rest: args.at_rest,
-            selection,
-        };
-        return super::logs::run(&args.files, &options, args.json, args.csv, args.out.as_deref());
-    }
-    // Stage 2: the log.
-    let bar = super::progress_bar(0, "bytes");
-    let progress = |done: u64, total: u64| {
-        bar.set_length(total);
-        bar.set_position(done);
+    let options = crate::logs::replay::FileOptions {
+        config,
+        method,
+        noise,
+        latency,
+        imu_instance: args.imu,
+        force_at_rest: args.at_rest,
+        selection,
     };
-    let summary = replay_tlog(
-        &args.files[0],
-        ReplayOptions {
-            config,
-            method,
-            noise,
-            selection,
-            latency,
-        },
-        &progress,
-    )?;
-    bar.finish_and_clear();
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    } else {
-        print!("{summary}");
-    }
-    Ok(())
+    super::logs::run(&args.files, &options, args.json, args.csv, args.out.as_deref())
 }

@@ -6,6 +6,7 @@
 //! - [`quaternion`]: attitude quaternions to rotations, Euler angles, slerp (nalgebra).
 //! - [`strapdown`]: IMU samples and attitude integrated into the 3-axis model of one interval.
 //! - [`reason`]: typed reasons for skipped data and broken chains.
+//! - [`messages`]: a vehicle's MAVLink messages to events (the pipeline's front half), for at-rest calibration.
 //! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
 //! - [`latency`]: the feedback latency estimated from a likelihood profile over parallel chains.
@@ -15,6 +16,7 @@ pub mod decode;
 pub mod event;
 pub mod geodetic;
 pub mod latency;
+pub mod messages;
 pub mod pipeline;
 pub mod quaternion;
 pub mod reason;

@@ -1,9 +1,10 @@
 //! Replaying onboard logs (and fleets of logs) through the [`Pipeline`].
 //!
-//! One file: [`replay_file`] tells a .tlog, DataFlash .bin or ULog .ulg apart by content. An
-//! onboard log is read twice when it has an at-rest segment: the first pass feeds the in-flight
+//! One file: [`replay_file`] tells a .tlog, DataFlash .bin or ULog .ulg apart by content. Every
+//! kind is read twice when it has an at-rest segment: the first pass feeds the in-flight
 //! pipeline and finds the segments ([`RestDetector`]); the second feeds the longest segment to
-//! the zero-velocity calibration ([`AtRestCalibrator`]). Many files: [`replay_files`] runs one
+//! the zero-velocity calibration ([`AtRestCalibrator`]). A tlog's messages become events by
+//! [`MessageEvents`], an onboard log's records by its reader. Many files: [`replay_files`] runs one
 //! file per core; a file that fails is its own error, the others are unaffected.
 
 use std::collections::BTreeMap;
@@ -15,13 +16,18 @@ use crate::at_rest::{AtRest, AtRestCalibrator, RestCriteria, RestDetector, Segme
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::event::{Event, LandedState};
+use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::ingest::reason::SkipReason;
 use crate::logs::onboard_ekf::{OnboardEkfSummary, OnboardInnovations};
-use crate::logs::{BatchInstance, ImuInstance, LogError, LogItem, LogKind, LogOptions, detect_file, read_log};
+use crate::logs::{
+    BatchInstance, ImuInstance, LogError, LogItem, LogKind, LogOptions, LogStats, detect_file, read_log,
+};
 use crate::params::Autopilot;
 use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
-use crate::replay::{ReplayError, ReplayOptions, replay_tlog};
+use crate::replay::{ReplayError, ReplayOptions, read_tlog, tlog_config};
 use crate::report::Summary;
+use crate::tlog::{TlogItem, TlogRecord};
 
 /// How to replay a file.
 #[derive(Debug, Clone)]
@@ -210,63 +216,117 @@ impl AirTime {
     }
 }
 
+/// One record of a log as both passes see it.
+enum Record<'a> {
+    /// A tlog's MAVLink message (the in-flight pipeline takes it whole) and what the vehicle's
+    /// [`MessageEvents`] made of it.
+    Message(&'a TlogRecord, &'a MessageItem),
+    /// An onboard log's item, or a tlog's damaged frame.
+    Item(LogItem),
+}
+
+/// How a log is read, pass by pass.
+enum Reader<'a> {
+    /// A .tlog: its messages decoded by [`MessageEvents`] for the vehicle's `autopilot`.
+    Tlog { autopilot: Option<Autopilot> },
+    /// A DataFlash .bin or ULog .ulg, with its instance choice.
+    Onboard(&'a LogOptions),
+}
+
+impl Reader<'_> {
+    /// One pass over `path` up to the vehicle time `stop_after_us`: every record to `sink`,
+    /// `progress(bytes_done)`. An onboard log's statistics come back.
+    fn pass(
+        &self,
+        path: &Path,
+        stop_after_us: Option<u64>,
+        sink: &mut dyn FnMut(Record<'_>),
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<Option<LogStats>, FileError> {
+        match self {
+            Reader::Tlog { autopilot } => {
+                let mut events = MessageEvents::new(*autopilot);
+                // Streams interleave out of time order by a little: stop a second past the end.
+                let stop_us = stop_after_us.map(|s| s.saturating_add(1_000_000));
+                read_tlog(
+                    path,
+                    &mut |item| match item {
+                        TlogItem::Record(r) => {
+                            let decoded = events.push(r.unix_us, &r.header, &r.message);
+                            if let (Some(stop), MessageItem::Event(Event::Imu(i))) = (stop_us, &decoded)
+                                && i.time_us > stop
+                            {
+                                return false;
+                            }
+                            sink(Record::Message(r, &decoded));
+                            true
+                        }
+                        TlogItem::Skipped(k) => {
+                            sink(Record::Item(LogItem::Skipped(SkipReason::Corrupt(*k))));
+                            true
+                        }
+                    },
+                    &mut |done, _| progress(done),
+                )?;
+                Ok(None)
+            }
+            Reader::Onboard(options) => {
+                let options = LogOptions {
+                    stop_after_us,
+                    ..**options
+                };
+                let (_, stats) = read_log(path, &options, &mut |item| sink(Record::Item(item)), progress)?;
+                Ok(Some(stats))
+            }
+        }
+    }
+}
+
 /// Replays one file of any kind; `progress(bytes_done, bytes_total)` now and then.
+///
+/// Every kind goes the same way: the first pass feeds the in-flight pipeline (a tlog's
+/// messages whole, an onboard log's events) and watches the vehicle's events for at-rest
+/// segments ([`RestDetector`]); the second feeds the longest segment (or, with
+/// [`FileOptions::force_at_rest`], the whole recording) to the zero-velocity calibration
+/// ([`AtRestCalibrator`]).
 pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u64)) -> Result<FileSummary, FileError> {
     let kind = detect_file(path).map_err(LogError::from)?;
-    if kind == LogKind::Tlog {
-        let summary = replay_tlog(
+    let total = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let log_options = LogOptions {
+        imu_instance: options.imu_instance,
+        stop_after_us: None,
+    };
+    let mut warnings = Vec::new();
+    let (config, reader) = if kind == LogKind::Tlog {
+        let (config, warning) = tlog_config(
             path,
-            ReplayOptions {
+            &ReplayOptions {
                 config: options.config.clone(),
                 method: options.method,
                 noise: options.noise,
                 selection: options.selection,
                 latency: options.latency,
             },
-            progress,
         )?;
-        return Ok(FileSummary {
-            summary,
-            log_kind: kind,
-            vehicle: None,
-            imu_instances: Vec::new(),
-            imu_used: None,
-            time_in_air_s: None,
-            at_rest: None,
-            at_rest_reason: Some("at-rest calibration reads onboard logs (.bin, .ulg) only".into()),
-            onboard_ekf_innovations: None,
-            onboard_ekf_reason: Some("the onboard EKF's innovations are in onboard logs (.bin, .ulg) only".into()),
-            accel_batches: BTreeMap::new(),
-            gyro_batches: 0,
-        });
-    }
-    replay_onboard(path, kind, options, progress)
-}
-
-fn replay_onboard(
-    path: &Path,
-    kind: LogKind,
-    options: &FileOptions,
-    progress: &dyn Fn(u64, u64),
-) -> Result<FileSummary, FileError> {
-    let total = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let autopilot = if kind == LogKind::Ulog {
-        Autopilot::Px4
+        warnings.extend(warning);
+        let autopilot = config.scenario().ekf.as_ref().map(|e| e.autopilot);
+        (config, Reader::Tlog { autopilot })
     } else {
-        Autopilot::Ardupilot
-    };
-    let config = options
-        .config
-        .clone()
-        .unwrap_or_else(|| {
-            PipelineConfig::embedded(autopilot, options.method)
-                .with_noise(options.noise)
-                .with_latency_mode(options.latency)
-        })
-        .with_selection(options.selection);
-    let log_options = LogOptions {
-        imu_instance: options.imu_instance,
-        stop_after_us: None,
+        let autopilot = if kind == LogKind::Ulog {
+            Autopilot::Px4
+        } else {
+            Autopilot::Ardupilot
+        };
+        let config = options
+            .config
+            .clone()
+            .unwrap_or_else(|| {
+                PipelineConfig::embedded(autopilot, options.method)
+                    .with_noise(options.noise)
+                    .with_latency_mode(options.latency)
+            })
+            .with_selection(options.selection);
+        (config, Reader::Onboard(&log_options))
     };
     let passes = 2;
     // Pass 1: in flight, and where the vehicle was at rest.
@@ -274,29 +334,57 @@ fn replay_onboard(
     let mut detector = RestDetector::new(RestCriteria::default());
     let mut air = AirTime::default();
     let mut onboard = OnboardEkfSummary::default();
-    let (_, stats) = read_log(
+    let stats = reader.pass(
         path,
-        &log_options,
-        &mut |item| match item {
-            LogItem::Ekf(_) => onboard.push(&item),
-            // Counted in the log's stats; bursts with gaps are not a stream for the pipeline.
-            LogItem::BatchAccel(_) => {}
-            LogItem::Event(e) => {
-                onboard.push(&LogItem::Event(e));
+        None,
+        &mut |record| {
+            let event = match record {
+                Record::Message(r, decoded) => {
+                    pipeline.push_message(r.unix_us, &r.header, &r.message);
+                    match decoded {
+                        MessageItem::Event(e) => Some(*e),
+                        _ => None,
+                    }
+                }
+                Record::Item(item) => match item {
+                    LogItem::Ekf(_) => {
+                        onboard.push(&item);
+                        None
+                    }
+                    // Counted in the log's stats; bursts with gaps are not a stream for the pipeline.
+                    LogItem::BatchAccel(_) => None,
+                    LogItem::Event(e) => {
+                        onboard.push(&LogItem::Event(e));
+                        pipeline.push_event(e);
+                        Some(e)
+                    }
+                    LogItem::Param { name, value } => {
+                        onboard.push_param(&name, value);
+                        pipeline.push_param(&name, value);
+                        None
+                    }
+                    LogItem::Skipped(reason) => {
+                        pipeline.count_skipped(reason, 1);
+                        None
+                    }
+                },
+            };
+            if let Some(e) = event {
                 detector.push(&e);
                 air.push(&e);
-                pipeline.push_event(e);
             }
-            LogItem::Param { name, value } => {
-                onboard.push_param(&name, value);
-                pipeline.push_param(&name, value)
-            }
-            LogItem::Skipped(reason) => pipeline.count_skipped(reason, 1),
         },
         &mut |done| progress(done, total * passes),
     )?;
     pipeline.finish();
     let flight = pipeline.check_usable();
+    // The embedded configuration of the log's autopilot (a tlog's, once its HEARTBEAT was seen).
+    let autopilot = match &reader {
+        Reader::Tlog { autopilot } => autopilot.or(pipeline.autopilot()).unwrap_or(Autopilot::Ardupilot),
+        Reader::Onboard(_) if kind == LogKind::Ulog => Autopilot::Px4,
+        Reader::Onboard(_) => Autopilot::Ardupilot,
+    };
+    let imu_source = detector.imu_source();
     let span = detector.imu_span();
     let segment: Result<Segment, String> = if options.force_at_rest {
         span.ok_or_else(|| "no IMU data of the chosen instance".to_string())
@@ -320,18 +408,17 @@ fn replay_onboard(
                 seg,
                 options.force_at_rest,
                 path.display().to_string(),
-            );
-            let until_segment_end = LogOptions {
-                stop_after_us: Some(seg.end_us),
-                ..log_options
-            };
-            read_log(
+            )
+            .with_imu_source(imu_source);
+            reader.pass(
                 path,
-                &until_segment_end,
-                &mut |item| {
-                    if let LogItem::Event(e) = item {
-                        cal.push(&e);
-                    }
+                Some(seg.end_us),
+                &mut |record| match record {
+                    Record::Message(_, MessageItem::Event(e)) => cal.push(e),
+                    Record::Message(_, MessageItem::Param { name, value }) => cal.push_param(name, *value),
+                    Record::Item(LogItem::Event(e)) => cal.push(&e),
+                    Record::Item(LogItem::Param { name, value }) => cal.push_param(&name, value),
+                    _ => {}
                 },
                 &mut |done| progress(total + done, total * passes),
             )?;
@@ -341,7 +428,9 @@ fn replay_onboard(
     };
     progress(total * passes, total * passes);
     let mut summary = pipeline.summary();
-    summary.autopilot = Some(autopilot);
+    if matches!(reader, Reader::Onboard(_)) {
+        summary.autopilot = Some(autopilot);
+    }
     if let Err(e) = &flight {
         if let Err(r) = &at_rest {
             return Err(FileError::NoEstimate {
@@ -352,10 +441,12 @@ fn replay_onboard(
         }
         summary.warnings.push(format!("no in-flight estimate: {e}"));
     }
+    summary.warnings.extend(warnings);
+    let stats = stats.unwrap_or_default();
     if let Some(note) = &stats.end_note {
         summary.warnings.push(note.clone());
     }
-    if !stats.imu.contains_key(&options.imu_instance) && !stats.imu.is_empty() {
+    if kind != LogKind::Tlog && !stats.imu.contains_key(&options.imu_instance) && !stats.imu.is_empty() {
         summary.warnings.push(format!(
             "IMU instance {} is not in the log (instances: {:?}); use --imu",
             options.imu_instance,
@@ -366,9 +457,16 @@ fn replay_onboard(
         Ok(a) => (Some(a), None),
         Err(r) => (None, Some(r)),
     };
-    let (onboard_ekf_innovations, onboard_ekf_reason) = match onboard.finish() {
-        Ok(o) => (Some(o), None),
-        Err(r) => (None, Some(r)),
+    let (onboard_ekf_innovations, onboard_ekf_reason) = if kind == LogKind::Tlog {
+        (
+            None,
+            Some("the onboard EKF's innovations are in onboard logs (.bin, .ulg) only".to_string()),
+        )
+    } else {
+        match onboard.finish() {
+            Ok(o) => (Some(o), None),
+            Err(r) => (None, Some(r)),
+        }
     };
     Ok(FileSummary {
         summary,
