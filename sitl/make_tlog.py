@@ -20,7 +20,8 @@ Messages (boot time = the physics clock; record timestamps are unix_start + boot
     EK3_POSNE_M_NSE; PX4 EKF2_PREDICT_US, IMU_ACCEL_CUTOFF, EKF2_ACC_NOISE, EKF2_GPS_V_NOISE,
     EKF2_GPS_P_NOISE; PX4 integers bytewise as PX4 sends them)
 
-Armed: throughout, or with --ground-s G from 2 s before take-off to 2 s after landing.
+Armed: throughout, or with --ground-s G from 2 s before take-off to 2 s after landing; never with
+--stationary (a vehicle standing still on the bench, landed throughout).
 --corrupt-fraction damages that fraction of frames (half flip one byte, half lose a random
 tail); the truth JSON counts what was written intact. The physics options are listed under
 "physics" and "real-world effects" in --help; the truth JSON records every one of them.
@@ -67,8 +68,16 @@ def parse_args(argv):
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="a parameter value for the log's PARAM_VALUE (repeatable)")
     p.add_argument("--no-params", action="store_true", help="write no PARAM_VALUE messages")
+    p.add_argument("--stationary", action="store_true",
+                   help="a vehicle standing still on the bench: --manoeuvre static, level, constant "
+                        "heading, disarmed and landed (ON_GROUND) throughout; the truth JSON gives "
+                        "the S_v an at-rest calibration of the messages should find")
     physics.add_physics_args(p)
     a = p.parse_args(argv)
+    if a.stationary:
+        if a.ground_s > 0:
+            p.error("--stationary stands still throughout; it takes no --ground-s")
+        a.manoeuvre, a.heading_rate_dps, a.heading_amp_deg, a.tilt_deg = "static", 0.0, 0.0, 0.0
     if a.duration_s <= 0 or a.imu_rate_hz <= 0 or a.feedback_rate_hz <= 0 or a.attitude_rate_hz <= 0:
         p.error("durations and rates must be positive")
     if not 0.0 <= a.corrupt_fraction <= 1.0:
@@ -140,7 +149,10 @@ def main(argv=None):
     n_hb = int(math.floor(a.duration_s))
     t_hb = t0 + np.arange(n_hb, dtype=float)
     landed = veh.landed_state(t_hb)
-    if cfg.ground_s > 0:
+    if a.stationary:
+        landed[:] = physics.LANDED_ON_GROUND
+        armed_from, armed_to = math.inf, -math.inf  # never armed
+    elif cfg.ground_s > 0:
         armed_from, armed_to = t0 + cfg.ground_s - 2.0, t_end - cfg.ground_s + 2.0
     else:
         armed_from, armed_to = -math.inf, math.inf
@@ -244,6 +256,12 @@ def main(argv=None):
         "accel_quantum_mps2": None if px4 else quantum,
         # Rounding to 1 milli-g adds white noise of variance quantum^2/12 per sample.
         "accel_quantisation_psd_m2ps3": 0.0 if px4 else quantum * quantum / 12.0 / a.imu_rate_hz,
+        "stationary": a.stationary,
+        # What at-rest calibration of these messages should find per body axis: the sensor's S_v
+        # plus the rounding's white noise (unfiltered IMU only; with --imu-filter-hz the
+        # samples are band-limited and this sum does not apply).
+        "at_rest_s_v_m2ps3": None if not a.stationary or eff.imu_filter_hz is not None else
+        [s + (0.0 if px4 else quantum * quantum / 12.0 / a.imu_rate_hz) for s in a.s_v],
         "gravity_mps2": physics.GRAVITY_MSS,
         "imu_message": "HIGHRES_IMU" if px4 else "RAW_IMU",
         "imu_rate_hz": a.imu_rate_hz,

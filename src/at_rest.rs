@@ -26,7 +26,15 @@
 //! the likelihood explains the small position innovations by a smaller S_v. With σ 1e-7 m
 //! (now [`POSITION_HOLD_STD_M`]) `ml` gives 0.93-0.99× (mean 0.96, relative σ 2.2 % per axis)
 //! and `cm` 0.95-1.03× (mean 0.98, relative σ 3.5 %); a σ of 1e-4 m/s on the velocity rows
-//! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` is not explained yet.
+//! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` was, at least in part,
+//! the feedback times (those figures were measured with them on IMU samples, see below).
+//!
+//! **Feedback between samples (measured).** The strapdown holds each sample over a centred
+//! span, so a zero-velocity time on a sample splits that sample's noise between two intervals:
+//! each interval's Δv variance is (n − ½)/n of S_v·T for n samples per interval, and neighbours
+//! correlate. At 100 Hz (n = 10) `cm` came out 0.91-0.93× on a `make_tlog.py --stationary` tlog
+//! (−2.4 to −3.3 σ); with the feedback half way between two samples, 1.00-1.02×, and over six
+//! seeds the errors were −1.9 to +2.4 reported σ (relative σ 3.2 %, 296 s).
 
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
 use crate::estimators::SvEstimate;
@@ -69,7 +77,9 @@ pub struct RestCriteria {
     pub max_std_mps2: f64,
     /// Largest attitude change within a window (degrees).
     pub max_turn_deg: f64,
-    /// Largest feedback speed (m/s).
+    /// Largest RMS feedback speed over a window (m/s): a GPS at rest reports a noisy speed
+    /// (σ 0.05-0.1 m/s per axis), whose single samples can exceed this while their RMS stays
+    /// well below it.
     pub max_speed_mps: f64,
     /// Trimmed from each end of a segment (µs): take-off and landing transients.
     pub trim_us: u64,
@@ -170,7 +180,8 @@ pub struct RestDetector {
     max_turn_deg: f64,
     landed_known: bool,
     landed: bool,
-    speed_ok: bool,
+    speed_sum_sq: f64,
+    speed_n: u64,
     run_start: Option<u64>,
     last_window_end: u64,
     segments: Vec<Segment>,
@@ -193,7 +204,8 @@ impl RestDetector {
             max_turn_deg: 0.0,
             landed_known: false,
             landed: false,
-            speed_ok: true,
+            speed_sum_sq: 0.0,
+            speed_n: 0,
             run_start: None,
             last_window_end: 0,
             segments: Vec::new(),
@@ -247,8 +259,8 @@ impl RestDetector {
                 }
             }
             Event::Feedback(f) => {
-                let v: f64 = f.vel_ned_mps.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-                self.speed_ok &= v <= self.criteria.max_speed_mps;
+                self.speed_sum_sq += f.vel_ned_mps.iter().flatten().map(|v| v * v).sum::<f64>();
+                self.speed_n += 1;
             }
             Event::Flight(fl) => {
                 if let Some(l) = fl.landed {
@@ -274,7 +286,8 @@ impl RestDetector {
         self.sum_sq = [0.0; 3];
         self.turn_start = None;
         self.max_turn_deg = 0.0;
-        self.speed_ok = true;
+        self.speed_sum_sq = 0.0;
+        self.speed_n = 0;
     }
 
     fn window_is_steady(&mut self) -> bool {
@@ -298,7 +311,9 @@ impl RestDetector {
         };
         self.prev_mean = Some((mean, sem));
         let landed_ok = !self.landed_known || self.landed;
-        gravity_ok && still && quiet && landed_ok && self.speed_ok && self.max_turn_deg <= self.criteria.max_turn_deg
+        let speed_ok =
+            self.speed_n == 0 || (self.speed_sum_sq / self.speed_n as f64).sqrt() <= self.criteria.max_speed_mps;
+        gravity_ok && still && quiet && landed_ok && speed_ok && self.max_turn_deg <= self.criteria.max_turn_deg
     }
 
     fn close_run(&mut self) {
@@ -522,7 +537,24 @@ impl AtRestCalibrator {
                     Admit::Switched => self.restart(),
                 }
                 let t = s.time_us;
-                let next = *self.next_feedback_us.get_or_insert(t);
+                // The first feedback goes between the first two samples.
+                let mut next = *self.next_feedback_us.get_or_insert(t + 1);
+                if let Some(prev) = self.first_imu_us.map(|_| self.last_imu_us)
+                    && next <= t
+                {
+                    // Half way between two samples, where one sample's span ends and the next
+                    // one's begins (the strapdown holds each sample over a centred span): a
+                    // feedback time on a sample would split that sample's noise between two
+                    // intervals, which shrinks each interval's Δv variance to (n − ½)/n of
+                    // S_v·T and correlates neighbours (measured: 7 % low at 10 samples per
+                    // interval).
+                    self.pipeline
+                        .push_event(Event::Feedback(zero_velocity(prev + (t - prev) / 2)));
+                    while next <= t {
+                        next += ZERO_VELOCITY_PERIOD_US;
+                    }
+                    self.next_feedback_us = Some(next);
+                }
                 self.pipeline.push_event(*event);
                 if self.samples[0].len() < MAX_ALLAN_SAMPLES {
                     for (j, f) in s.specific_force_body_mps2.iter().enumerate() {
@@ -532,12 +564,6 @@ impl AtRestCalibrator {
                 self.imu_samples += 1;
                 self.first_imu_us.get_or_insert(t);
                 self.last_imu_us = t;
-                let mut fb = next;
-                while fb <= t {
-                    self.pipeline.push_event(Event::Feedback(zero_velocity(fb)));
-                    fb += ZERO_VELOCITY_PERIOD_US;
-                }
-                self.next_feedback_us = Some(fb);
             }
             Event::Attitude(a) if self.segment.contains(a.time_us) => self.pipeline.push_event(*event),
             _ => {}

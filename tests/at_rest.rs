@@ -1,0 +1,170 @@
+//! At-rest calibration of telemetry logs: `vrwcal replay` of a .tlog from the independent
+//! Python vehicle `sitl/make_tlog.py --stationary` (pymavlink + numpy), standing still on the
+//! bench with known accelerometer noise.
+//!
+//! The truth an at-rest calibration of RAW_IMU should find per axis is the sensor's S_v plus the
+//! white noise of the 1 mg rounding, LSB²/(12·rate) (the generator's `at_rest_s_v_m2ps3`). Checks
+//! (the issue's): the estimate within 3 of its own reported σ of the truth, relative σ ≤ 5 %, and
+//! the Allan VRW within 10 % of the truth's. 300 s at 100 Hz give 2 960 zero-velocity intervals,
+//! a relative σ near √(2/2960)·1.2 ≈ 3.2 %; the Allan variance at τ = 1 s alone has a relative
+//! σ of √(2/edf) ≈ 7 % (edf ≈ 1.5·N/m = 440), and the fitted line over τ = 0.01-30 s is far
+//! tighter (measured over six seeds: within 1.6 %).
+
+mod common;
+use common::require_python;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde_json::Value;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Writes a tlog with `args` into `dir`; returns its path and truth JSON.
+fn make_tlog(dir: &Path, name: &str, args: &[&str]) -> (PathBuf, Value) {
+    require_python();
+    let tlog = dir.join(format!("{name}.tlog"));
+    let truth = dir.join(format!("{name}.json"));
+    let out = Command::new("python3")
+        .arg(root().join("sitl/make_tlog.py"))
+        .arg("--out")
+        .arg(&tlog)
+        .arg("--truth-out")
+        .arg(&truth)
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "make_tlog.py failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let truth = serde_json::from_str(&std::fs::read_to_string(truth).unwrap()).unwrap();
+    (tlog, truth)
+}
+
+/// `vrwcal replay FILE --json ARGS`: the parsed summary (the run must succeed).
+fn replay(file: &Path, args: &[&std::ffi::OsStr]) -> Value {
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(file)
+        .arg("--json")
+        .args(args)
+        .output()
+        .expect("vrwcal runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// The at-rest figure of `s` against the per-axis truth, with the tolerances.
+fn assert_at_rest_recovers(s: &Value, truth: &[f64]) {
+    let r = &s["at_rest"];
+    assert!(r.is_object(), "no at-rest figure: {}", s["at_rest_reason"]);
+    for (j, t) in truth.iter().enumerate() {
+        let (est, std) = (r["s_v"][j].as_f64().unwrap(), r["s_v_std"][j].as_f64().unwrap());
+        assert!(
+            (est - t).abs() < 3.0 * std,
+            "axis {j}: {est:.4e} ± {std:.2e} vs truth {t:.4e} ({:.1} σ)",
+            (est - t) / std
+        );
+        assert!(std / est <= 0.05, "axis {j}: relative σ {:.3}", std / est);
+        let allan_vrw = r["allan_vrw"][j].as_f64().expect("an Allan white-noise line");
+        let truth_vrw = 60.0 * t.sqrt();
+        assert!(
+            (allan_vrw / truth_vrw - 1.0).abs() < 0.10,
+            "axis {j}: Allan VRW {allan_vrw:.4} vs truth {truth_vrw:.4} m/s/√h"
+        );
+    }
+}
+
+fn truth_of(truth: &Value) -> Vec<f64> {
+    truth["at_rest_s_v_m2ps3"]
+        .as_array()
+        .expect("a stationary truth")
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
+}
+
+#[test]
+fn a_standing_tlog_gives_the_at_rest_s_v_and_allan_figure_of_its_truth() {
+    let dir = tempfile::tempdir().unwrap();
+    // 250-350 µg/√Hz parts; at 100 Hz their per-sample σ is 1.7-2.5 mg, several 1 mg steps.
+    let (tlog, truth) = make_tlog(
+        dir.path(),
+        "bench",
+        &[
+            "--stationary",
+            "--duration-s",
+            "300",
+            "--imu-rate-hz",
+            "100",
+            "--s-v",
+            "3e-6",
+            "4e-6",
+            "6e-6",
+            "--seed",
+            "3",
+        ],
+    );
+    let figures = dir.path().join("figures");
+    let s = replay(&tlog, &["--out".as_ref(), figures.as_os_str()]);
+    assert_eq!(s["log_kind"], "tlog");
+    assert_at_rest_recovers(&s, &truth_of(&truth));
+    let r = &s["at_rest"];
+    assert_eq!(r["forced"], false);
+    assert_eq!(r["imu_source"], "RAW_IMU");
+    // Found by the detector: the whole 300 s less the 2 s trims at each end, within a window.
+    let dur = r["duration_s"].as_f64().unwrap();
+    assert!((294.0..=297.0).contains(&dur), "at-rest duration {dur}");
+    // The rounding term the summary states is the generator's.
+    let q = r["quantisation_s_v"].as_f64().unwrap();
+    let want = truth["accel_quantisation_psd_m2ps3"].as_f64().unwrap();
+    assert!((q / want - 1.0).abs() < 1e-3, "{q} vs {want}");
+    // The EKF parameter it implies is information, √(S_v,max / 12.5 ms), never a recommendation.
+    let p = &r["implied_ekf_param"];
+    assert_eq!(p["name"], "EK3_ACC_P_NSE");
+    let s_max = (0..3).map(|j| r["s_v"][j].as_f64().unwrap()).fold(0.0, f64::max);
+    assert!((p["unclamped"].as_f64().unwrap() - (s_max / 0.0125).sqrt()).abs() < 1e-9);
+    assert!(s["recommendation"].is_null());
+    // allan.png: one 1000 × 400 panel per body axis (the IHDR chunk's size).
+    let png = std::fs::read(figures.join("allan.png")).expect("allan.png is written");
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let size = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
+    assert_eq!((size(16), size(20)), (1000, 3 * 400));
+
+    // --at-rest takes the whole recording, untrimmed.
+    let forced = replay(&tlog, &["--at-rest".as_ref()]);
+    assert_at_rest_recovers(&forced, &truth_of(&truth));
+    assert_eq!(forced["at_rest"]["forced"], true);
+    let dur = forced["at_rest"]["duration_s"].as_f64().unwrap();
+    assert!((dur - 300.0).abs() < 0.05, "forced duration {dur}");
+
+    // The table says the same, with the at-rest lines of onboard logs.
+    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(&tlog)
+        .output()
+        .expect("vrwcal runs");
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{table}");
+    assert!(table.contains("at rest: 29"), "{table}");
+    assert!(table.contains("from RAW_IMU"), "{table}");
+    assert!(table.contains("information only"), "{table}");
+}
+
+#[test]
+fn a_flying_tlog_has_no_at_rest_figure_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let (tlog, _) = make_tlog(dir.path(), "flight", &["--duration-s", "120", "--seed", "4"]);
+    let s = replay(&tlog, &[]);
+    assert!(s["at_rest"].is_null());
+    assert!(
+        s["at_rest_reason"].as_str().unwrap().contains("no at-rest segment"),
+        "{}",
+        s["at_rest_reason"]
+    );
+    // The in-flight estimate is unaffected by the at-rest pass.
+    assert!(s["s_v"]["x"].as_f64().is_some(), "{s}");
+}
