@@ -39,8 +39,11 @@
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
 use crate::estimators::SvEstimate;
 use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSource, LandedState, Position};
+use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::params::{Autopilot, EkfConfig, EkfParam, ekf_param};
+use crate::plot::PlotError;
+use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
 
 /// Zero-velocity feedback period (µs): 10 Hz.
 pub const ZERO_VELOCITY_PERIOD_US: u64 = 100_000;
@@ -400,6 +403,46 @@ pub struct AtRest {
     pub allan_fits: [Option<WhiteNoiseFit>; 3],
 }
 
+impl AtRest {
+    /// The data of `allan.png`: the Allan curves per body axis with their fitted white-noise
+    /// lines, the at-rest S_v and, when given, the in-flight S_v per axis; `None` when there
+    /// were too few samples for any curve.
+    pub fn allan_figure(&self, in_flight_s_v: [Option<f64>; 3]) -> Option<(Vec<AllanAxis>, String)> {
+        if self.allan_curves.iter().all(Vec::is_empty) {
+            return None;
+        }
+        let axes = ["x", "y", "z"]
+            .iter()
+            .enumerate()
+            .map(|(j, name)| AllanAxis {
+                name: (*name).into(),
+                points: self.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
+                fit: self.allan_fits[j].map(|f| AllanLine {
+                    n_mps_per_rts: f.n_mps_per_rts,
+                    tau_range_s: f.tau_range_s,
+                }),
+                at_rest_s_v_m2s3: Some(self.s_v[j]),
+                in_flight_s_v_m2s3: in_flight_s_v[j],
+            })
+            .collect();
+        let note = format!(
+            " ({:.0} s at rest{}, {:.0} Hz)",
+            self.duration_s,
+            if self.forced { ", forced" } else { "" },
+            self.imu_rate_hz
+        );
+        Some((axes, note))
+    }
+
+    /// Draws `allan.png` at `path`; `Ok(false)`, nothing drawn, when there is no curve.
+    pub fn draw_allan(&self, path: &std::path::Path, in_flight_s_v: [Option<f64>; 3]) -> Result<bool, PlotError> {
+        match self.allan_figure(in_flight_s_v) {
+            Some((axes, note)) => draw_allan_png(path, &axes, &note).map(|()| true),
+            None => Ok(false),
+        }
+    }
+}
+
 /// What the at-rest EKF parameter means, said wherever it is printed.
 pub const IMPLIED_PARAM_NOTE: &str = "information only: the sensor's own noise at rest, not the in-flight value \
      (vibration makes that 10-100x larger); at-rest calibration never writes it";
@@ -640,7 +683,15 @@ impl AtRestCalibrator {
         let lsb_mps2 = crate::ingest::decode::MILLI_G_MPS2;
         Ok(AtRest {
             duration_s: span_s,
-            segment: self.segment,
+            // A forced segment (a live run's is unbounded) is the data's own span.
+            segment: if self.forced {
+                Segment {
+                    start_us: self.first_imu_us.unwrap_or(0),
+                    end_us: self.last_imu_us + 1,
+                }
+            } else {
+                self.segment
+            },
             forced: self.forced,
             imu_samples: self.imu_samples,
             imu_rate_hz,
@@ -657,6 +708,135 @@ impl AtRestCalibrator {
             allan_fits: std::array::from_fn(|j| fits[j].1),
             allan_curves: fits.map(|(p, _)| p),
         })
+    }
+}
+
+/// Shortest live at-rest run that stops by itself (s of IMU data): the Allan white-noise line
+/// is read at τ = 1 s and fitted up to an eighth of the record, so 120 s give it τ up to ~15 s
+/// and about 180 degrees of freedom at τ = 1 s.
+pub const MIN_LIVE_DURATION_S: f64 = 120.0;
+/// Default relative σ of S_v (every axis) at which a live at-rest run stops by itself: at
+/// 10 Hz zero-velocity feedback about 5 minutes of data.
+pub const DEFAULT_LIVE_REL_STD: f64 = 0.03;
+
+/// When a live at-rest run may stop by itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopRule {
+    /// Stop once every axis has a relative σ of S_v at most this; `None`: run until told to stop.
+    pub max_rel_std: Option<f64>,
+    /// ... and at least this much IMU data (s).
+    pub min_duration_s: f64,
+}
+
+impl Default for StopRule {
+    fn default() -> Self {
+        StopRule {
+            max_rel_std: Some(DEFAULT_LIVE_REL_STD),
+            min_duration_s: MIN_LIVE_DURATION_S,
+        }
+    }
+}
+
+/// Where a live at-rest run stands.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct AtRestProgress {
+    /// IMU data calibrated so far (s).
+    pub duration_s: f64,
+    /// S_v per body axis so far (m²/s³).
+    pub s_v: Option<[f64; 3]>,
+    /// Its standard error (m²/s³).
+    pub s_v_std: Option<[f64; 3]>,
+    /// The largest relative σ over the axes.
+    pub rel_std_max: Option<f64>,
+    /// The stop rule is met.
+    pub done: bool,
+}
+
+/// At-rest calibration of a live link: the vehicle's messages, decoded by [`MessageEvents`],
+/// all taken as at rest (the user says the vehicle stands on the bench), fed to an
+/// [`AtRestCalibrator`]; a [`RestDetector`] beside it only checks that claim. It never decides
+/// a parameter write: the intrinsic noise is not what the EKF should be given in flight.
+pub struct LiveAtRest {
+    events: MessageEvents,
+    calibrator: AtRestCalibrator,
+    detector: RestDetector,
+    stop: StopRule,
+}
+
+impl LiveAtRest {
+    /// A calibration of the vehicle of `autopilot` on the link named `input`.
+    pub fn new(autopilot: Autopilot, input: impl Into<String>, stop: StopRule) -> Self {
+        let whole = Segment {
+            start_us: 0,
+            end_us: u64::MAX,
+        };
+        LiveAtRest {
+            events: MessageEvents::new(Some(autopilot)),
+            calibrator: AtRestCalibrator::new(at_rest_config(autopilot), whole, true, input),
+            detector: RestDetector::new(RestCriteria::default()),
+            stop,
+        }
+    }
+
+    /// One message as received at `rx_unix_us` (wall clock).
+    pub fn push_message(
+        &mut self,
+        rx_unix_us: u64,
+        header: &mavlink::MavHeader,
+        msg: &mavlink::dialects::ardupilotmega::MavMessage,
+    ) {
+        match self.events.push(rx_unix_us, header, msg) {
+            MessageItem::Event(e) => {
+                self.detector.push(&e);
+                self.calibrator.push(&e);
+            }
+            MessageItem::Param { name, value } => self.calibrator.push_param(&name, value),
+            _ => {}
+        }
+    }
+
+    /// The estimate so far (S_v and its standard error per body axis).
+    pub fn estimate(&self) -> Option<[SvEstimate; 3]> {
+        self.calibrator.estimate()
+    }
+
+    /// The estimate so far and whether the stop rule is met.
+    pub fn progress(&self) -> AtRestProgress {
+        let est = self.calibrator.estimate();
+        let duration_s = self.calibrator.duration_s();
+        let rel_std_max = est.map(|e| {
+            e.iter()
+                .map(|a| a.std_m2s3 / a.s_v_m2s3)
+                .fold(0.0, |m, r| if r.is_nan() { f64::INFINITY } else { m.max(r) })
+        });
+        let done = match (self.stop.max_rel_std, rel_std_max) {
+            (Some(target), Some(rel)) => rel <= target && duration_s >= self.stop.min_duration_s,
+            _ => false,
+        };
+        AtRestProgress {
+            duration_s,
+            s_v: est.map(|e| e.map(|a| a.s_v_m2s3)),
+            s_v_std: est.map(|e| e.map(|a| a.std_m2s3)),
+            rel_std_max,
+            done,
+        }
+    }
+
+    /// The figures (or why there are none) and warnings: where the vehicle did not look still.
+    pub fn finish(self) -> (Result<AtRest, AtRestError>, Vec<String>) {
+        let duration_s = self.calibrator.duration_s();
+        let min_s = self.detector.criteria.min_duration_us as f64 * 1e-6;
+        let trims_s = 2.0 * self.detector.criteria.trim_us as f64 * 1e-6;
+        let still_s: f64 = self.detector.finish().iter().map(Segment::duration_s).sum();
+        let mut warnings = Vec::new();
+        // A run shorter than a segment plus its trims cannot be checked.
+        if duration_s >= min_s + trims_s + 10.0 && still_s + trims_s < 0.8 * duration_s {
+            warnings.push(format!(
+                "the vehicle looked still for only {still_s:.0} s of {duration_s:.0} s (moved, motors running, \
+                 vibration, or not reported on the ground): the at-rest figure includes that time"
+            ));
+        }
+        (self.calibrator.finish(), warnings)
     }
 }
 

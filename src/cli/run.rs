@@ -220,7 +220,8 @@ pub struct Args {
     /// Event log: one JSON line per estimate update and per event.
     #[arg(long, value_name = "FILE.jsonl")]
     pub log: Option<PathBuf>,
-    /// Directory for the figure of Ŝ_v ± σ against time with the writes marked (run.png).
+    /// Directory for the figure of Ŝ_v ± σ against time with the writes marked (run.png); with
+    /// --at-rest also the Allan deviation (allan.png).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Print the final summary as one JSON object on stdout instead of a table.
@@ -229,6 +230,17 @@ pub struct Args {
     /// Noise and latency (as `replay`).
     #[command(flatten)]
     pub ingest: super::ingest_args::IngestArgs,
+    /// Bench calibration of a vehicle standing still: the whole run is taken as at rest and
+    /// calibrated with zero-velocity feedback (S_v, VRW, µg/√Hz and the Allan deviation, as
+    /// `replay` gives for an at-rest segment). Never writes the EKF parameter (the sensor's own
+    /// noise is not what the EKF needs in flight); runs until --duration, Ctrl-C, or
+    /// --at-rest-rel-std is met.
+    #[arg(long, conflicts_with = "config")]
+    pub at_rest: bool,
+    /// With --at-rest: stop by itself once every axis has a relative σ of S_v at most this and
+    /// at least 120 s of IMU data are in (0: only --duration or Ctrl-C stop it).
+    #[arg(long, value_name = "FRACTION", default_value_t = crate::at_rest::DEFAULT_LIVE_REL_STD, requires = "at_rest")]
+    pub at_rest_rel_std: f64,
 }
 
 /// Everything `run` needs, validated.
@@ -286,6 +298,26 @@ impl Args {
                 PipelineChoice::Given(Box::new(config))
             }
             None => PipelineChoice::Embedded { method, noise, latency },
+        };
+        let pipeline = if self.at_rest {
+            if self.write != WriteArg::Off {
+                return Err(bad_args(anyhow::anyhow!(
+                    "--at-rest never writes the EKF parameter (the sensor's own noise at rest is not what the EKF \
+                     needs in flight); drop --write"
+                )));
+            }
+            if !(self.at_rest_rel_std.is_finite() && (0.0..1.0).contains(&self.at_rest_rel_std)) {
+                return Err(bad_args(anyhow::anyhow!(
+                    "--at-rest-rel-std is {}; give a fraction from 0 (never stop by itself) to below 1",
+                    self.at_rest_rel_std
+                )));
+            }
+            PipelineChoice::AtRest(crate::at_rest::StopRule {
+                max_rel_std: (self.at_rest_rel_std > 0.0).then_some(self.at_rest_rel_std),
+                min_duration_s: crate::at_rest::MIN_LIVE_DURATION_S,
+            })
+        } else {
+            pipeline
         };
         let write_mode = WriteMode::from(self.write);
         let stdin_terminal = std::io::IsTerminal::is_terminal(&std::io::stdin());
@@ -448,6 +480,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(dir) = &checked.out {
         let path = dir.join("run.png");
         draw_run_figure(&path, &report, None)?;
+        if let Some(a) = &report.at_rest {
+            let png = dir.join("allan.png");
+            if a.draw_allan(&png, [None; 3])
+                .with_context(|| format!("cannot draw {}", png.display()))?
+            {
+                eprintln!("wrote {}", png.display());
+            }
+        }
     }
     print_summary(&report, checked.json)
 }
@@ -492,6 +532,12 @@ pub struct RunSummary<'a> {
     pub link: crate::link::connection::LinkCounts,
     /// The pipeline's own summary.
     pub estimate: &'a Option<serde_json::Value>,
+    /// `--at-rest`: the at-rest figures (as `replay`'s `at_rest`), or `null` with the reason.
+    pub at_rest: &'a Option<crate::at_rest::AtRest>,
+    /// `--at-rest`: why there is no `at_rest`.
+    pub at_rest_reason: &'a Option<String>,
+    /// `--at-rest`: doubts about the run (the vehicle did not look still).
+    pub at_rest_warnings: &'a [String],
 }
 
 /// Builds the JSON summary of a report.
@@ -516,6 +562,9 @@ pub fn summary_of(report: &RunReport) -> RunSummary<'_> {
         reboots: report.session.reboots,
         link: report.link,
         estimate: if last.is_some() { &report.estimate } else { &None },
+        at_rest: &report.at_rest,
+        at_rest_reason: &report.at_rest_reason,
+        at_rest_warnings: &report.at_rest_warnings,
     }
 }
 
@@ -549,7 +598,18 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
         }
         _ => println!("s_v          no estimate (no usable IMU + feedback interval yet)"),
     }
+    if let Some(a) = s.at_rest {
+        print!("{a}");
+    } else if let Some(why) = s.at_rest_reason {
+        println!("at rest: none ({why})");
+    }
+    for w in s.at_rest_warnings {
+        println!("warning: {w}");
+    }
     match s.recommendation {
+        None if s.at_rest.is_some() || s.at_rest_reason.is_some() => {
+            println!("recommend    nothing: at-rest calibration never writes the EKF parameter")
+        }
         Some(r) => println!("recommend    {} = {:.4} (dt {:.4} s)", r.name, r.value, r.dt_s),
         None => println!("recommend    nothing yet (estimate not converged, or the value would need clamping)"),
     }

@@ -34,6 +34,7 @@ use serde::Serialize;
 use tokio::sync::mpsc;
 use tracing::{debug, info, warn};
 
+use crate::at_rest::{AtRest, LiveAtRest, StopRule};
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
@@ -69,6 +70,10 @@ pub enum PipelineChoice {
     },
     /// A configuration given by the user (`--config`), used from the first message.
     Given(Box<PipelineConfig>),
+    /// At-rest calibration of a vehicle on the bench (`--at-rest`): no in-flight pipeline, no
+    /// recommendation and so no write; the whole run goes to a [`LiveAtRest`], which may end it
+    /// by its [`StopRule`].
+    AtRest(StopRule),
 }
 
 /// Answers "write `name` = `new` (now `old`)?"; runs on a blocking thread.
@@ -185,6 +190,8 @@ pub enum RunEnd {
     Shutdown,
     /// The stream transport closed (TCP peer gone, serial device removed).
     LinkClosed,
+    /// `--at-rest`: the estimate reached its stop rule (relative σ and duration).
+    AtRestDone,
 }
 
 /// One point of the estimate history (for the figure).
@@ -286,6 +293,12 @@ pub struct RunReport {
     pub history: Vec<EstimatePoint>,
     /// Writes over time.
     pub write_marks: Vec<WriteMark>,
+    /// `--at-rest`: the at-rest figures (the same as `replay`'s).
+    pub at_rest: Option<AtRest>,
+    /// `--at-rest`: why there are none.
+    pub at_rest_reason: Option<String>,
+    /// `--at-rest`: doubts about the run (the vehicle did not look still).
+    pub at_rest_warnings: Vec<String>,
 }
 
 /// JSONL event log: one object per line, `t_s` (since start) and `unix_us` on each.
@@ -348,6 +361,10 @@ struct Driver {
     recommendation_history: RecommendationHistory,
     /// The IMU stream's request has been answered: IMU samples go to the pipeline.
     imu_in_force: bool,
+    /// `--at-rest`: the calibration, once the autopilot is known.
+    at_rest: Option<LiveAtRest>,
+    /// When the at-rest progress was last logged.
+    at_rest_logged: Option<Instant>,
 }
 
 impl Driver {
@@ -372,6 +389,9 @@ impl Driver {
         if let Some(p) = self.pipeline.as_mut().filter(|_| !held_back) {
             p.push_message(unix_now_us(), header, msg);
         }
+        if let Some(a) = self.at_rest.as_mut().filter(|_| !held_back) {
+            a.push_message(unix_now_us(), header, msg);
+        }
         let mut actions = Vec::new();
         self.session.on_message(self.now_us(), header, msg, &mut actions);
         self.act(actions)
@@ -392,7 +412,12 @@ impl Driver {
         self.drain_notes()?;
         self.record_estimate()?;
         self.watch_signing(link)?;
-        if self.options.status_line {
+        self.at_rest_progress()?;
+        if self.options.status_line
+            && let Some(a) = &self.at_rest
+        {
+            self.status.draw_at_rest(&a.progress());
+        } else if self.options.status_line {
             self.status.draw(
                 &self.session,
                 self.pipeline.as_ref(),
@@ -431,6 +456,12 @@ impl Driver {
                     }
                 }
                 SessionAction::Autopilot(autopilot) => {
+                    if let PipelineChoice::AtRest(stop) = &self.options.pipeline
+                        && self.at_rest.is_none()
+                    {
+                        info!(autopilot = ?autopilot, "at-rest calibration starts");
+                        self.at_rest = Some(LiveAtRest::new(autopilot, self.options.input.clone(), *stop));
+                    }
                     if self.pipeline.is_none()
                         && let PipelineChoice::Embedded { method, noise, latency } = &self.options.pipeline
                     {
@@ -553,8 +584,41 @@ impl Driver {
         Ok(())
     }
 
+    /// `--at-rest`: the progress (duration, S_v ± σ) on the debug log every 10 s.
+    fn at_rest_progress(&mut self) -> Result<(), RunError> {
+        let Some(a) = &self.at_rest else { return Ok(()) };
+        if self
+            .at_rest_logged
+            .is_some_and(|t| t.elapsed() < Duration::from_secs(10))
+        {
+            return Ok(());
+        }
+        self.at_rest_logged = Some(Instant::now());
+        let p = a.progress();
+        info!(
+            duration_s = p.duration_s,
+            s_v = ?p.s_v,
+            s_v_std = ?p.s_v_std,
+            rel_std_max = ?p.rel_std_max,
+            "at rest"
+        );
+        if let Some(log) = &mut self.log {
+            log.line(
+                self.started.elapsed().as_secs_f64(),
+                "at_rest",
+                serde_json::to_value(p).unwrap_or_default(),
+            )?;
+        }
+        Ok(())
+    }
+
     fn record_estimate(&mut self) -> Result<(), RunError> {
-        let Some(estimate) = self.pipeline.as_ref().and_then(Pipeline::estimate) else {
+        let Some(estimate) = self
+            .pipeline
+            .as_ref()
+            .and_then(Pipeline::estimate)
+            .or_else(|| self.at_rest.as_ref().and_then(|a| a.estimate()))
+        else {
             return Ok(());
         };
         let values = estimate.map(|e| (e.s_v_m2s3, e.std_m2s3));
@@ -702,7 +766,7 @@ pub async fn run(
     let log = options.log.clone().map(EventLog::create).transpose()?;
     let pipeline = match &options.pipeline {
         PipelineChoice::Given(config) => Some(Pipeline::new((**config).clone(), options.input.clone())),
-        PipelineChoice::Embedded { .. } => None,
+        PipelineChoice::Embedded { .. } | PipelineChoice::AtRest(_) => None,
     };
     let (tx, mut rx) = mpsc::unbounded_channel::<MavMessage>();
     let writer_link = link.clone();
@@ -731,6 +795,8 @@ pub async fn run(
         status: StatusLine::default(),
         recommendation_history: RecommendationHistory::default(),
         imu_in_force: false,
+        at_rest: None,
+        at_rest_logged: None,
         options,
     };
     let mut ticker = tokio::time::interval(TICK);
@@ -793,7 +859,15 @@ pub async fn run(
                 if r.is_ok() && ended.is_none() && d.session.vehicle().is_none() && d.started.elapsed() >= d.options.connect_timeout {
                     break Err(d.connect_failure(&link));
                 }
-                r
+                if r.is_ok() && ended.is_none() && d.at_rest.as_ref().is_some_and(|a| a.progress().done) {
+                    info!("at-rest estimate reached its stop rule");
+                    ended = Some((RunEnd::AtRestDone, Instant::now()));
+                    let mut actions = Vec::new();
+                    d.session.on_shutdown(d.now_us(), &mut actions);
+                    d.act(actions)
+                } else {
+                    r
+                }
             }
             Some(approved) = answers_rx.recv() => d.on_answer(approved),
             () = &mut shutdown, if ended.is_none() => {
@@ -825,11 +899,27 @@ pub async fn run(
             .as_ref()
             .map(|p| serde_json::to_value(p.summary()).unwrap_or_default());
         let recommendation = d.recommendation();
+        let (at_rest, at_rest_warnings) = match d.at_rest.take() {
+            Some(a) => {
+                let (r, w) = a.finish();
+                (Some(r.map_err(|e| e.to_string())), w)
+            }
+            None => (None, Vec::new()),
+        };
         let final_s_v = d
             .pipeline
             .as_ref()
             .and_then(Pipeline::estimate)
-            .map(|e| e.map(|a| (a.s_v_m2s3, a.std_m2s3)));
+            .map(|e| e.map(|a| (a.s_v_m2s3, a.std_m2s3)))
+            .or_else(|| {
+                let a = at_rest.as_ref()?.as_ref().ok()?;
+                Some(std::array::from_fn(|j| (a.s_v[j], a.s_v_std[j])))
+            });
+        let at_rest_reason = match (&d.options.pipeline, &at_rest) {
+            (_, Some(Err(e))) => Some(e.clone()),
+            (PipelineChoice::AtRest(_), None) => Some("no autopilot HEARTBEAT named the vehicle's autopilot".into()),
+            _ => None,
+        };
         RunReport {
             ended: ended.map_or(RunEnd::LinkClosed, |(e, _)| e),
             elapsed_s: d.t_s(),
@@ -841,6 +931,9 @@ pub async fn run(
             link: link.counts(),
             history: std::mem::take(&mut d.history),
             write_marks: std::mem::take(&mut d.write_marks),
+            at_rest: at_rest.and_then(Result::ok),
+            at_rest_reason,
+            at_rest_warnings,
         }
     });
     // Dropping the driver drops the writer's sender: the writer sends what is queued (the last
@@ -865,6 +958,25 @@ impl StatusLine {
             eprint!("\r\x1b[2K");
             self.drawn = false;
         }
+    }
+
+    /// `--at-rest`: duration and S_v ± σ so far.
+    fn draw_at_rest(&mut self, p: &crate::at_rest::AtRestProgress) {
+        if self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
+            return;
+        }
+        self.last = Some(Instant::now());
+        let estimate = match (p.s_v, p.s_v_std) {
+            (Some(v), Some(sd)) => ["x", "y", "z"]
+                .iter()
+                .enumerate()
+                .map(|(j, a)| format!("{a} {:.2e}±{:.0}%", v[j], 100.0 * sd[j] / v[j]))
+                .collect::<Vec<_>>()
+                .join(" "),
+            _ => "-".into(),
+        };
+        eprint!("\r\x1b[2Kat rest {:.0} s | S_v {estimate}", p.duration_s);
+        self.drawn = true;
     }
 
     fn draw(

@@ -14,7 +14,8 @@
 //! answered with the real index, an unknown name not answered; PARAM_SET echoed with param_index
 //! 65535; SET_MESSAGE_INTERVAL answered with COMMAND_ACK and the interval in force (capped at the
 //! loop rate); EXTENDED_SYS_STATE on request; REQUEST_DATA_STREAM sets whole groups. Options: armed, ignore PARAM_SET, reject one
-//! parameter (echo of the old value plus a STATUSTEXT), a link cut (both directions).
+//! parameter (echo of the old value plus a STATUSTEXT), a link cut (both directions), standing
+//! still (`stationary`: p = 0, level, yaw 20°, on the ground; f_b = −R_nbᵀ g).
 //!
 //! Time: simulated time runs `speed` times the wall clock; message timestamps are simulated boot
 //! time.
@@ -92,6 +93,9 @@ pub struct FakeVehicleConfig {
     pub boot_offset_s: f64,
     /// WGS-84 origin of the tangent plane: latitude °, longitude °, ellipsoidal height m.
     pub origin: [f64; 3],
+    /// Standing still on the bench instead of flying: at the origin, level at the trajectory's
+    /// initial heading (20°), EXTENDED_SYS_STATE on the ground (for `vrwcal run --at-rest`).
+    pub stationary: bool,
 }
 
 impl Default for FakeVehicleConfig {
@@ -115,6 +119,7 @@ impl Default for FakeVehicleConfig {
             params: ardupilot_default_params(),
             boot_offset_s: 10.0,
             origin: [30.2672, -97.7431, 150.0],
+            stationary: false,
         }
     }
 }
@@ -334,6 +339,26 @@ struct Sim {
 }
 
 impl Sim {
+    /// The trajectory at t, or at rest.
+    fn kinematics(&self, t_s: f64) -> [Vector3<f64>; 3] {
+        if self.config.stationary {
+            [Vector3::zeros(); 3]
+        } else {
+            trajectory(t_s)
+        }
+    }
+
+    /// The attitude at t, or the level one at the initial heading.
+    fn orientation(&self, t_s: f64) -> (Matrix3<f64>, [f64; 4]) {
+        if self.config.stationary {
+            let r = nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 20.0f64.to_radians());
+            let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+            (*r.matrix(), [q.w, q.i, q.j, q.k])
+        } else {
+            attitude(t_s)
+        }
+    }
+
     fn noise(&mut self) -> f64 {
         StandardNormal.sample(&mut self.rng)
     }
@@ -365,14 +390,18 @@ impl Sim {
     fn extended_sys_state(&self) -> MavMessage {
         MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
             vtol_state: MavVtolState::MAV_VTOL_STATE_UNDEFINED,
-            landed_state: MavLandedState::MAV_LANDED_STATE_IN_AIR,
+            landed_state: if self.config.stationary {
+                MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            } else {
+                MavLandedState::MAV_LANDED_STATE_IN_AIR
+            },
         })
     }
 
     fn raw_imu(&mut self, boot_us: u64) -> MavMessage {
         let t = boot_us as f64 * 1e-6;
-        let [_, _, acc_n] = trajectory(t);
-        let (r_nb, _) = attitude(t);
+        let [_, _, acc_n] = self.kinematics(t);
+        let (r_nb, _) = self.orientation(t);
         let f_b = r_nb.transpose() * (acc_n - Vector3::new(0.0, 0.0, GRAVITY_MSS));
         let rate_hz = 1e6 / self.imu.interval_us as f64;
         let mut mg = [0i16; 3];
@@ -391,7 +420,7 @@ impl Sim {
     }
 
     fn attitude_quaternion(&self, boot_us: u64) -> MavMessage {
-        let (_, q) = attitude(boot_us as f64 * 1e-6);
+        let (_, q) = self.orientation(boot_us as f64 * 1e-6);
         MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
             time_boot_ms: (boot_us / 1000) as u32,
             q1: q[0] as f32,
@@ -403,7 +432,7 @@ impl Sim {
     }
 
     fn gps_raw_int(&mut self, boot_us: u64) -> MavMessage {
-        let [pos, vel, _] = trajectory(boot_us as f64 * 1e-6);
+        let [pos, vel, _] = self.kinematics(boot_us as f64 * 1e-6);
         let (ps, vs) = (self.config.pos_std_m, self.config.vel_std_mps);
         let pos = pos + Vector3::new(self.noise(), self.noise(), self.noise()) * ps;
         let vel = vel + Vector3::new(self.noise(), self.noise(), self.noise()) * vs;

@@ -24,7 +24,7 @@ use crate::logs::{
     BatchInstance, ImuInstance, LogError, LogItem, LogKind, LogOptions, LogStats, detect_file, read_log,
 };
 use crate::params::Autopilot;
-use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
+use crate::plot::allan::AllanAxis;
 use crate::replay::{ReplayError, ReplayOptions, read_tlog, tlog_config};
 use crate::report::Summary;
 use crate::tlog::{TlogItem, TlogRecord};
@@ -100,45 +100,28 @@ pub struct FileSummary {
 }
 
 impl FileSummary {
-    /// The data of `allan.png`: the at-rest Allan curves per body axis with their fitted
-    /// white-noise lines and the at-rest and in-flight S_v; `None` without an at-rest figure.
+    /// The data of `allan.png` ([`AtRest::allan_figure`] with the in-flight S_v); `None`
+    /// without an at-rest figure.
     pub fn allan_figure(&self) -> Option<(Vec<AllanAxis>, String)> {
-        let a = self.at_rest.as_ref()?;
-        if a.allan_curves.iter().all(Vec::is_empty) {
-            return None;
-        }
-        let axes = ["x", "y", "z"]
-            .iter()
-            .enumerate()
-            .map(|(j, name)| AllanAxis {
-                name: (*name).into(),
-                points: a.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
-                fit: a.allan_fits[j].map(|f| AllanLine {
-                    n_mps_per_rts: f.n_mps_per_rts,
-                    tau_range_s: f.tau_range_s,
-                }),
-                at_rest_s_v_m2s3: Some(a.s_v[j]),
-                in_flight_s_v_m2s3: self.summary.s_v.get(*name).copied(),
-            })
-            .collect();
-        let note = format!(
-            " ({:.0} s at rest{}, {:.0} Hz)",
-            a.duration_s,
-            if a.forced { ", forced" } else { "" },
-            a.imu_rate_hz
-        );
-        Some((axes, note))
+        self.at_rest.as_ref()?.allan_figure(self.in_flight_s_v())
+    }
+
+    fn in_flight_s_v(&self) -> [Option<f64>; 3] {
+        ["x", "y", "z"].map(|a| self.summary.s_v.get(a).copied())
     }
 
     /// Draws the Allan figure at `path`; `Ok(Some(reason))`, nothing drawn, without an at-rest
     /// figure.
     pub fn draw_allan(&self, path: &Path) -> Result<Option<String>, crate::plot::PlotError> {
-        match self.allan_figure() {
-            Some((axes, note)) => draw_allan_png(path, &axes, &note).map(|()| None),
-            None => Ok(Some(self.at_rest_reason.clone().unwrap_or_else(|| {
-                "the at-rest segment had too few samples for an Allan deviation".into()
-            }))),
-        }
+        let drawn = match &self.at_rest {
+            Some(a) => a.draw_allan(path, self.in_flight_s_v())?,
+            None => false,
+        };
+        Ok((!drawn).then(|| {
+            self.at_rest_reason
+                .clone()
+                .unwrap_or_else(|| "the at-rest segment had too few samples for an Allan deviation".into())
+        }))
     }
 }
 
