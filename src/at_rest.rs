@@ -827,7 +827,12 @@ impl LiveAtRest {
         let duration_s = self.calibrator.duration_s();
         let min_s = self.detector.criteria.min_duration_us as f64 * 1e-6;
         let trims_s = 2.0 * self.detector.criteria.trim_us as f64 * 1e-6;
-        let still_s: f64 = self.detector.finish().iter().map(Segment::duration_s).sum();
+        let still_s = self
+            .detector
+            .finish()
+            .iter()
+            .map(Segment::duration_s)
+            .fold(0.0, |a, d| a + d);
         let mut warnings = Vec::new();
         // A run shorter than a segment plus its trims cannot be checked.
         if duration_s >= min_s + trims_s + 10.0 && still_s + trims_s < 0.8 * duration_s {
