@@ -17,6 +17,14 @@
 //! 2. [`AtRestCalibrator`] feeds the longest segment's IMU and attitude to a fresh
 //!    [`Pipeline`] with zero-velocity feedback and keeps the samples for the Allan deviation.
 //!
+//! Both take the events of any input: an onboard log's reader, or a tlog's or a live link's
+//! MAVLink messages through [`MessageEvents`] ([`crate::logs::replay`] runs the two passes for
+//! every kind of log). Of several IMU streams (RAW_IMU and SCALED_IMU2), the best-ranked one is
+//! used alone. A live bench run ([`LiveAtRest`], `vrwcal run --at-rest`) has one pass: the
+//! whole run is the segment, a detector beside it only checks that the vehicle stood still, and
+//! a [`StopRule`] may end it. Nothing here decides a parameter write: the EKF parameter the
+//! intrinsic noise implies is reported as information ([`IMPLIED_PARAM_NOTE`]).
+//!
 //! **Why `ml` was 18 % low at rest (measured).** On the simulated standing vehicle of the tests
 //! below (240 s at 400 Hz, S_v 1-2.5e-6 m²/s³, 10 Hz zero-velocity feedback, seeds 42/7/3), `ml`
 //! gave 0.81-0.84 × the truth with a position hold of σ 1e-5 m, while covariance matching gave
@@ -955,6 +963,55 @@ mod tests {
                 s_v[j]
             );
             assert!((r.density_ug_per_rthz[j] - allan::density_ug_per_rthz(r.s_v[j])).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn of_two_imu_streams_the_better_ranked_one_is_calibrated_alone() {
+        // A second sensor (DATAFLASH_IMU1, ranked after IMU0) with 4× the noise and another
+        // bias, each of its samples arriving just before IMU0's: mixing them would add the
+        // bias difference to the noise.
+        let s_v = [1e-6, 1.5e-6, 2.5e-6];
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let extra = Normal::new(0.0, (3.0 * 2.5e-6 * 400.0f64).sqrt()).unwrap();
+        let mut events = Vec::new();
+        for e in standing_vehicle(150.0, 0.0, s_v, 9) {
+            if let Event::Imu(s) = e {
+                let mut other = s;
+                other.source = ImuSource::DataflashImu1;
+                other.time_us = s.time_us - 1;
+                for f in &mut other.specific_force_body_mps2 {
+                    *f += 0.2 + extra.sample(&mut rng);
+                }
+                events.push(Event::Imu(other));
+            }
+            events.push(e);
+        }
+        let mut det = RestDetector::new(RestCriteria::default());
+        for e in &events {
+            det.push(e);
+        }
+        assert_eq!(det.imu_source(), Some(ImuSource::DataflashImu0));
+        let source = det.imu_source();
+        let segments = det.finish();
+        assert_eq!(segments.len(), 1, "{segments:?}");
+        // Locked by the detector, and on its own (the first sample seen is IMU1's).
+        for cal in [
+            AtRestCalibrator::new(at_rest_config(Autopilot::Ardupilot), segments[0], false, "two")
+                .with_imu_source(source),
+            AtRestCalibrator::new(at_rest_config(Autopilot::Ardupilot), segments[0], false, "two"),
+        ] {
+            let mut cal = cal;
+            for e in &events {
+                cal.push(e);
+            }
+            let r = cal.finish().unwrap();
+            assert_eq!(r.imu_source, Some(ImuSource::DataflashImu0));
+            assert!((r.imu_rate_hz - 400.0).abs() < 0.1, "{}", r.imu_rate_hz);
+            for j in 0..3 {
+                let z = (r.s_v[j] - s_v[j]) / r.s_v_std[j];
+                assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {}", r.s_v[j], r.s_v_std[j], s_v[j]);
+            }
         }
     }
 

@@ -12,7 +12,8 @@
 //! - [`config`]: TOML scenario files, unknown keys refused.
 //! - [`sim`]: Monte Carlo simulation of the published scenario.
 //! - [`csvio`]: the raw-data CSV format that `simulate --export-csv` writes and `estimate` reads.
-//! - [`at_rest`]: at-rest segments and the zero-velocity calibration of the accelerometer's own noise.
+//! - [`at_rest`]: at-rest segments and the zero-velocity calibration of the accelerometer's own noise
+//!   (logs of every kind, and a live bench run).
 //! - [`allan`]: overlapping Allan deviation and the velocity random walk read at τ = 1 s.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.

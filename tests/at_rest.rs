@@ -168,3 +168,61 @@ fn a_flying_tlog_has_no_at_rest_figure_and_says_why() {
     // The in-flight estimate is unaffected by the at-rest pass.
     assert!(s["s_v"]["x"].as_f64().is_some(), "{s}");
 }
+
+/// `MessageEvents` is the pipeline's front half: a flight's messages decoded by it and pushed as
+/// events give the pipeline exactly the estimate `push_message` gives (the at-rest pass of a
+/// tlog and a live link see the events the in-flight pipeline sees).
+#[test]
+fn message_events_are_the_events_the_pipeline_makes_of_the_same_messages() {
+    use vrwcal::estimators::Method;
+    use vrwcal::ingest::messages::{MessageEvents, MessageItem};
+    use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
+    use vrwcal::params::Autopilot;
+    use vrwcal::tlog::{TlogItem, TlogReader};
+
+    let dir = tempfile::tempdir().unwrap();
+    // Take-off and landing (landed state, armed flag), GPS in Unix time (put on boot time).
+    let (tlog, _) = make_tlog(
+        dir.path(),
+        "flight",
+        &[
+            "--duration-s",
+            "150",
+            "--ground-s",
+            "20",
+            "--gps-unix-time",
+            "--seed",
+            "9",
+        ],
+    );
+    let config = PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml)
+        .with_latency_mode(Some(vrwcal::ingest::latency::LatencyMode::Fixed(0.0)));
+    let mut whole = Pipeline::new(config.clone(), "messages");
+    let mut by_events = Pipeline::new(config, "events");
+    let mut events = MessageEvents::new(Some(Autopilot::Ardupilot));
+    let mut n_events = 0u64;
+    for item in TlogReader::new(std::fs::File::open(&tlog).unwrap()) {
+        let TlogItem::Record(r) = item.unwrap() else {
+            continue;
+        };
+        whole.push_message(r.unix_us, &r.header, &r.message);
+        match events.push(r.unix_us, &r.header, &r.message) {
+            MessageItem::Event(e) => {
+                n_events += 1;
+                by_events.push_event(e);
+            }
+            MessageItem::Param { name, value } => by_events.push_param(&name, value),
+            _ => {}
+        }
+    }
+    whole.finish();
+    by_events.finish();
+    assert!(n_events > 10_000, "{n_events}");
+    let (a, b) = (whole.summary(), by_events.summary());
+    assert_eq!(a.imu_samples, b.imu_samples);
+    assert_eq!(a.epochs, b.epochs);
+    assert!(!a.s_v.is_empty());
+    assert_eq!(a.s_v, b.s_v);
+    assert_eq!(a.s_v_std, b.s_v_std);
+    assert_eq!(whole.vehicle_params(), by_events.vehicle_params());
+}
