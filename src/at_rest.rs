@@ -1008,9 +1008,9 @@ mod tests {
             let r = cal.finish().unwrap();
             assert_eq!(r.imu_source, Some(ImuSource::DataflashImu0));
             assert!((r.imu_rate_hz - 400.0).abs() < 0.1, "{}", r.imu_rate_hz);
-            for j in 0..3 {
-                let z = (r.s_v[j] - s_v[j]) / r.s_v_std[j];
-                assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {}", r.s_v[j], r.s_v_std[j], s_v[j]);
+            for (j, truth) in s_v.iter().enumerate() {
+                let z = (r.s_v[j] - truth) / r.s_v_std[j];
+                assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {truth}", r.s_v[j], r.s_v_std[j]);
             }
         }
     }
