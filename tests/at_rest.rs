@@ -226,3 +226,78 @@ fn message_events_are_the_events_the_pipeline_makes_of_the_same_messages() {
     assert_eq!(a.s_v_std, b.s_v_std);
     assert_eq!(whole.vehicle_params(), by_events.vehicle_params());
 }
+
+/// One at-rest path for every format: the ground segment of a simulated DataFlash log
+/// (`sitl/parity/make_bin.py`, 90 s on the ground) and of the tlog a ground station would have
+/// recorded of it (`sitl/bin_to_tlog.py`, pymavlink's DFReader and encoder) give the same
+/// at-rest S_v. They are the same samples but for a window at the segment's ends and the tlog's
+/// 1 mg rounding (4e-8 m²/s³ at 200 Hz, 0.004 % here), so they agree far inside one σ
+/// (measured: 0.1-0.2 σ); the truth is 1e-3 / 1e-3 / 2e-3 m²/s³, within 3 σ of both.
+#[test]
+fn the_ground_segment_of_a_bin_and_of_its_tlog_give_the_same_at_rest_s_v() {
+    require_python();
+    let dir = tempfile::tempdir().unwrap();
+    let (bin, tlog) = (dir.path().join("g.bin"), dir.path().join("g.tlog"));
+    let truth = [1e-3, 1e-3, 2e-3];
+    for (script, args) in [
+        (
+            "sitl/parity/make_bin.py",
+            vec![
+                "--out".into(),
+                bin.clone().into_os_string(),
+                "--truth-out".into(),
+                dir.path().join("g.json").into_os_string(),
+            ]
+            .into_iter()
+            .chain(
+                [
+                    "--duration-s",
+                    "240",
+                    "--still-s",
+                    "90",
+                    "--imu-rate-hz",
+                    "200",
+                    "--seed",
+                    "5",
+                ]
+                .map(Into::into),
+            )
+            .chain(["--s-v", "1e-3", "1e-3", "2e-3"].map(Into::into))
+            .collect::<Vec<std::ffi::OsString>>(),
+        ),
+        (
+            "sitl/bin_to_tlog.py",
+            vec![bin.clone().into_os_string(), tlog.clone().into_os_string()],
+        ),
+    ] {
+        let out = Command::new("python3")
+            .arg(root().join(script))
+            .args(&args)
+            .output()
+            .expect("python3 runs");
+        assert!(
+            out.status.success(),
+            "{script}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let (b, t) = (replay(&bin, &[]), replay(&tlog, &[]));
+    let (rb, rt) = (&b["at_rest"], &t["at_rest"]);
+    assert!(rb.is_object(), "{}", b["at_rest_reason"]);
+    assert!(rt.is_object(), "{}", t["at_rest_reason"]);
+    assert_eq!(rt["imu_source"], "RAW_IMU");
+    let dur = |r: &Value| r["duration_s"].as_f64().unwrap();
+    assert!((dur(rb) - dur(rt)).abs() <= 2.0, "{} vs {}", dur(rb), dur(rt));
+    for (j, truth) in truth.iter().enumerate() {
+        let (sb, eb) = (rb["s_v"][j].as_f64().unwrap(), rb["s_v_std"][j].as_f64().unwrap());
+        let (st, et) = (rt["s_v"][j].as_f64().unwrap(), rt["s_v_std"][j].as_f64().unwrap());
+        assert!(
+            (sb - st).abs() < eb.min(et),
+            "axis {j}: .bin {sb:.4e} ± {eb:.1e}, .tlog {st:.4e} ± {et:.1e}"
+        );
+        assert!(
+            (st - truth).abs() < 3.0 * et,
+            "axis {j}: .tlog {st:.4e} ± {et:.1e} vs {truth}"
+        );
+    }
+}
