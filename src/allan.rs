@@ -143,9 +143,29 @@ pub struct WhiteNoiseFit {
 /// low-pass bends the curve below ~0.05 s and bias instability flattens it at long τ.
 const SLOPE_TOLERANCE: f64 = 0.15;
 
-/// Fits the slope −1/2 line on the longest run of consecutive τ whose local slopes stay within
-/// ±0.15 of −1/2 (preferring the run nearest τ = 1 s), weighting each point by its degrees of
-/// freedom, and reads it at τ = 1 s (IEEE Std 952-1997, annex C: the VRW coefficient).
+/// τ from which the white-noise line is always fitted (s); shorter τ join only while they agree
+/// with it. An autopilot's accelerometer low-pass (ArduPilot's INS_ACCEL_FILTER, 20 Hz on
+/// copters) pulls the Allan variance below S_v/τ at short τ, and the local slope there passes
+/// for −1/2 within ±0.15: measured on 20 Hz-filtered white noise sampled at
+/// 100 Hz, σ²(τ)·τ/S_v is 0.82 at 0.04 s, 0.91 at 0.08 s, 0.96 at 0.16 s, 0.97 at 0.32 s and 1.00
+/// from 0.64 s. Fitted on every τ of the run from 0.01 s, the weight of the short τ (edf ∝ 1/τ)
+/// put the line 11-14 % low in S_v on `make_tlog.py --stationary --imu-filter-hz 20`; on
+/// τ ≥ 0.5 s alone it is unbiased but loses the short τ's precision (0.89-1.06 over nine axes
+/// of 300 s, against 0.987-1.016 from 0.01 s on unfiltered data).
+pub const MIN_FIT_TAU_S: f64 = 0.5;
+/// Fewest points at τ ≥ [`MIN_FIT_TAU_S`] for that rule (a short record is fitted on its whole
+/// run of −1/2 slopes).
+pub const MIN_FIT_POINTS: usize = 3;
+/// A shorter τ joins the line when its ln σ(τ)·√τ is within this many standard errors of the
+/// line through the τ ≥ [`MIN_FIT_TAU_S`] (variance of ln σ: 1/(2·edf)).
+const AGREEMENT_SIGMAS: f64 = 2.0;
+
+/// Fits the slope −1/2 line and reads it at τ = 1 s (IEEE Std 952-1997, annex C: the VRW
+/// coefficient). The line lies on the longest run of consecutive τ whose local slopes stay within
+/// ±0.15 of −1/2 (preferring the run nearest τ = 1 s); of that run, the points at
+/// τ ≥ [`MIN_FIT_TAU_S`] are used, and the shorter ones from the longest down while each agrees
+/// with the line so far (a low-pass filter's bend stops them); each point is weighted by its
+/// degrees of freedom.
 pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanError> {
     let slopes: Vec<f64> = points
         .windows(2)
@@ -184,12 +204,39 @@ pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanErro
     let Some((a, b)) = best else {
         return Err(AllanError::NoWhiteNoiseRegion { slopes });
     };
-    let used = &points[a..=b];
-    // ln N = ln σ(τ) + ½ ln τ on the line; weighted mean with weights edf.
+    let run = &points[a..=b];
+    // ln N = ln σ(τ) + ½ ln τ on the line; weighted mean with weights edf (1/variance of ln σ,
+    // up to the factor 2).
+    let ln_n = |p: &AllanPoint| p.adev.ln() + 0.5 * p.tau_s.ln();
+    let long_from = run.iter().position(|p| p.tau_s >= MIN_FIT_TAU_S * (1.0 - 1e-9));
+    let first = match long_from {
+        Some(i) if run.len() - i >= MIN_FIT_POINTS => {
+            let (mut wsum, mut lsum) = (0.0, 0.0);
+            for p in &run[i..] {
+                wsum += p.edf;
+                lsum += p.edf * ln_n(p);
+            }
+            // Against the line of the long τ alone, so that accepted points cannot drag it
+            // down step by step along a filter's bend.
+            let (reference, reference_var) = (lsum / wsum, 1.0 / (2.0 * wsum));
+            let mut first = i;
+            while first > 0 {
+                let p = &run[first - 1];
+                let var = 1.0 / (2.0 * p.edf) + reference_var;
+                if (ln_n(p) - reference).abs() > AGREEMENT_SIGMAS * var.sqrt() {
+                    break;
+                }
+                first -= 1;
+            }
+            first
+        }
+        _ => 0,
+    };
+    let used = &run[first..];
     let (mut wsum, mut lsum) = (0.0, 0.0);
     for p in used {
         wsum += p.edf;
-        lsum += p.edf * (p.adev.ln() + 0.5 * p.tau_s.ln());
+        lsum += p.edf * ln_n(p);
     }
     let n = (lsum / wsum).exp();
     let best_edf = used.iter().map(|p| p.edf).fold(0.0, f64::max);
@@ -248,6 +295,7 @@ mod tests {
         }
         let fit = fit_white_noise(&pts).unwrap();
         assert!((fit.s_v_m2s3 / s_v - 1.0).abs() < 6.0 * fit.n_rel_std, "{fit:?}");
+        // White noise agrees with its line at every τ: the fit reaches down to the first.
         assert!(fit.tau_range_s.0 <= 0.01 && fit.tau_range_s.1 >= 10.0, "{fit:?}");
     }
 
@@ -267,6 +315,37 @@ mod tests {
         let fit = fit_white_noise(&pts).unwrap();
         assert!(fit.tau_range_s.1 < 100.0, "{fit:?}");
         assert!((fit.s_v_m2s3 / s_v - 1.0).abs() < 0.1, "{fit:?}");
+    }
+
+    #[test]
+    fn a_low_pass_bend_at_short_tau_is_left_out_of_the_white_noise_line() {
+        // White noise of PSD S_v at 2 kHz through a 2nd-order Butterworth low-pass at 20 Hz
+        // (bilinear, pre-warped: ArduPilot's INS_ACCEL_FILTER), sampled at 100 Hz for 300 s.
+        // Below ~0.3 s the curve lies under √(S_v/τ) (0.82× in variance at 0.04 s) with local
+        // slopes that pass for −1/2; fitted from 0.01 s the line came out 11-14 % low.
+        let (s_v, fs, fc, rate) = (4e-6, 2000.0f64, 20.0f64, 100.0);
+        let k = (std::f64::consts::PI * fc / fs).tan();
+        let norm = 1.0 + std::f64::consts::SQRT_2 * k + k * k;
+        let b = [k * k / norm, 2.0 * k * k / norm, k * k / norm];
+        let a = [
+            2.0 * (k * k - 1.0) / norm,
+            (1.0 - std::f64::consts::SQRT_2 * k + k * k) / norm,
+        ];
+        let x = white(2000 * 300, s_v, fs, 21);
+        let (mut x1, mut x2, mut y1, mut y2) = (x[0], x[0], x[0], x[0]);
+        let mut y = Vec::new();
+        for (i, &x0) in x.iter().enumerate() {
+            let y0 = b[0] * x0 + b[1] * x1 + b[2] * x2 - a[0] * y1 - a[1] * y2;
+            (x2, x1, y2, y1) = (x1, x0, y1, y0);
+            if i % 20 == 19 {
+                y.push(y0);
+            }
+        }
+        let pts = overlapping_adev(&y, rate, &octave_factors(y.len())).unwrap();
+        let fit = fit_white_noise(&pts).unwrap();
+        assert!(fit.tau_range_s.0 >= 0.08, "the bend was fitted: {fit:?}");
+        // Nine axes measured so: 0.88-0.98 (the τ ≥ 0.5 s line's own spread is ±5 %).
+        assert!((fit.s_v_m2s3 / s_v - 1.0).abs() < 0.10, "{} vs {s_v}", fit.s_v_m2s3);
     }
 
     #[test]

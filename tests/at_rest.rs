@@ -8,7 +8,7 @@
 //! the Allan VRW within 10 % of the truth's. 300 s at 100 Hz give 2 960 zero-velocity intervals,
 //! a relative σ near √(2/2960)·1.2 ≈ 3.2 %; the Allan variance at τ = 1 s alone has a relative
 //! σ of √(2/edf) ≈ 7 % (edf ≈ 1.5·N/m = 440), and the fitted line over τ = 0.01-30 s is far
-//! tighter (measured over six seeds: within 1.6 %).
+//! tighter (measured over six seeds: within 3.3 %).
 
 mod common;
 use common::require_python;
