@@ -17,6 +17,14 @@
 //! 2. [`AtRestCalibrator`] feeds the longest segment's IMU and attitude to a fresh
 //!    [`Pipeline`] with zero-velocity feedback and keeps the samples for the Allan deviation.
 //!
+//! Both take the events of any input: an onboard log's reader, or a tlog's or a live link's
+//! MAVLink messages through [`MessageEvents`] ([`crate::logs::replay`] runs the two passes for
+//! every kind of log). Of several IMU streams (RAW_IMU and SCALED_IMU2), the best-ranked one is
+//! used alone. A live bench run ([`LiveAtRest`], `vrwcal run --at-rest`) has one pass: the
+//! whole run is the segment, a detector beside it only checks that the vehicle stood still, and
+//! a [`StopRule`] may end it. Nothing here decides a parameter write: the EKF parameter the
+//! intrinsic noise implies is reported as information ([`IMPLIED_PARAM_NOTE`]).
+//!
 //! **Why `ml` was 18 % low at rest (measured).** On the simulated standing vehicle of the tests
 //! below (240 s at 400 Hz, S_v 1-2.5e-6 m²/s³, 10 Hz zero-velocity feedback, seeds 42/7/3), `ml`
 //! gave 0.81-0.84 × the truth with a position hold of σ 1e-5 m, while covariance matching gave
@@ -26,11 +34,24 @@
 //! the likelihood explains the small position innovations by a smaller S_v. With σ 1e-7 m
 //! (now [`POSITION_HOLD_STD_M`]) `ml` gives 0.93-0.99× (mean 0.96, relative σ 2.2 % per axis)
 //! and `cm` 0.95-1.03× (mean 0.98, relative σ 3.5 %); a σ of 1e-4 m/s on the velocity rows
-//! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` is not explained yet.
+//! lowers both the same way (0.64-0.86×). The remaining ≈ 4 % of `ml` was, at least in part,
+//! the feedback times (those figures were measured with them on IMU samples, see below).
+//!
+//! **Feedback between samples (measured).** The strapdown holds each sample over a centred
+//! span, so a zero-velocity time on a sample splits that sample's noise between two intervals:
+//! each interval's Δv variance is (n − ½)/n of S_v·T for n samples per interval, and neighbours
+//! correlate. At 100 Hz (n = 10) `cm` came out 0.91-0.93× on a `make_tlog.py --stationary` tlog
+//! (−2.4 to −3.3 σ); with the feedback half way between two samples, 1.00-1.02×, and over six
+//! seeds the errors were −1.9 to +2.4 reported σ (relative σ 3.2 %, 296 s).
 
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
-use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, LandedState, Position};
+use crate::estimators::SvEstimate;
+use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSource, LandedState, Position};
+use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
+use crate::params::{Autopilot, EkfConfig, EkfParam, ekf_param};
+use crate::plot::PlotError;
+use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
 
 /// Zero-velocity feedback period (µs): 10 Hz.
 pub const ZERO_VELOCITY_PERIOD_US: u64 = 100_000;
@@ -67,7 +88,9 @@ pub struct RestCriteria {
     pub max_std_mps2: f64,
     /// Largest attitude change within a window (degrees).
     pub max_turn_deg: f64,
-    /// Largest feedback speed (m/s).
+    /// Largest RMS feedback speed over a window (m/s): a GPS at rest reports a noisy speed
+    /// (σ 0.05-0.1 m/s per axis), whose single samples can exceed this while their RMS stays
+    /// well below it.
     pub max_speed_mps: f64,
     /// Trimmed from each end of a segment (µs): take-off and landing transients.
     pub trim_us: u64,
@@ -109,6 +132,52 @@ impl Segment {
     }
 }
 
+/// Which IMU stream the at-rest figures come from: a tlog or a link can carry several (RAW_IMU
+/// and SCALED_IMU2, say), and mixing two sensors' samples in one series would add their bias
+/// difference to the noise. The best-ranked source seen ([`ImuSource::rank`], as the
+/// assembler chooses) is kept; a better one appearing later replaces it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct ImuLock {
+    source: Option<ImuSource>,
+    /// Given by the caller: never replaced.
+    fixed: bool,
+}
+
+/// What [`ImuLock::admit`] says about a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Admit {
+    /// The locked source.
+    Yes,
+    /// A better source: the lock moved to it, what was gathered from the old one must go.
+    Switched,
+    /// Another source.
+    No,
+}
+
+impl ImuLock {
+    fn fixed(source: ImuSource) -> Self {
+        ImuLock {
+            source: Some(source),
+            fixed: true,
+        }
+    }
+
+    fn admit(&mut self, source: ImuSource) -> Admit {
+        match self.source {
+            Some(s) if s == source => Admit::Yes,
+            None => {
+                self.source = Some(source);
+                Admit::Yes
+            }
+            Some(s) if !self.fixed && source.rank() < s.rank() => {
+                self.source = Some(source);
+                Admit::Switched
+            }
+            Some(_) => Admit::No,
+        }
+    }
+}
+
 /// Finds at-rest segments in a time-ordered event stream (bounded memory: one window).
 #[derive(Debug, Clone)]
 pub struct RestDetector {
@@ -122,12 +191,14 @@ pub struct RestDetector {
     max_turn_deg: f64,
     landed_known: bool,
     landed: bool,
-    speed_ok: bool,
+    speed_sum_sq: f64,
+    speed_n: u64,
     run_start: Option<u64>,
     last_window_end: u64,
     segments: Vec<Segment>,
     first_imu_us: Option<u64>,
     last_imu_us: u64,
+    imu: ImuLock,
 }
 
 impl RestDetector {
@@ -144,19 +215,34 @@ impl RestDetector {
             max_turn_deg: 0.0,
             landed_known: false,
             landed: false,
-            speed_ok: true,
+            speed_sum_sq: 0.0,
+            speed_n: 0,
             run_start: None,
             last_window_end: 0,
             segments: Vec::new(),
             first_imu_us: None,
             last_imu_us: 0,
+            imu: ImuLock::default(),
         }
     }
 
-    /// One event (IMU samples of one instance, attitude, feedback, flight state).
+    /// One event (IMU samples, attitude, feedback, flight state). Of several IMU streams, the
+    /// best-ranked one is used; one appearing later starts the search afresh.
     pub fn push(&mut self, event: &Event) {
         match event {
             Event::Imu(s) => {
+                match self.imu.admit(s.source) {
+                    Admit::Yes => {}
+                    Admit::No => return,
+                    Admit::Switched => {
+                        *self = RestDetector {
+                            imu: self.imu,
+                            landed_known: self.landed_known,
+                            landed: self.landed,
+                            ..RestDetector::new(self.criteria)
+                        };
+                    }
+                }
                 let t = s.time_us;
                 self.first_imu_us.get_or_insert(t);
                 self.last_imu_us = self.last_imu_us.max(t);
@@ -184,8 +270,8 @@ impl RestDetector {
                 }
             }
             Event::Feedback(f) => {
-                let v: f64 = f.vel_ned_mps.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
-                self.speed_ok &= v <= self.criteria.max_speed_mps;
+                self.speed_sum_sq += f.vel_ned_mps.iter().flatten().map(|v| v * v).sum::<f64>();
+                self.speed_n += 1;
             }
             Event::Flight(fl) => {
                 if let Some(l) = fl.landed {
@@ -211,7 +297,8 @@ impl RestDetector {
         self.sum_sq = [0.0; 3];
         self.turn_start = None;
         self.max_turn_deg = 0.0;
-        self.speed_ok = true;
+        self.speed_sum_sq = 0.0;
+        self.speed_n = 0;
     }
 
     fn window_is_steady(&mut self) -> bool {
@@ -235,7 +322,9 @@ impl RestDetector {
         };
         self.prev_mean = Some((mean, sem));
         let landed_ok = !self.landed_known || self.landed;
-        gravity_ok && still && quiet && landed_ok && self.speed_ok && self.max_turn_deg <= self.criteria.max_turn_deg
+        let speed_ok =
+            self.speed_n == 0 || (self.speed_sum_sq / self.speed_n as f64).sqrt() <= self.criteria.max_speed_mps;
+        gravity_ok && still && quiet && landed_ok && speed_ok && self.max_turn_deg <= self.criteria.max_turn_deg
     }
 
     fn close_run(&mut self) {
@@ -260,6 +349,11 @@ impl RestDetector {
         self.segments
     }
 
+    /// The IMU stream the segments were found in, once one was seen.
+    pub fn imu_source(&self) -> Option<ImuSource> {
+        self.imu.source
+    }
+
     /// The whole span of IMU data seen (for a forced at-rest recording).
     pub fn imu_span(&self) -> Option<Segment> {
         self.first_imu_us.map(|s| Segment {
@@ -282,6 +376,13 @@ pub struct AtRest {
     pub imu_samples: u64,
     /// Their mean rate (Hz).
     pub imu_rate_hz: f64,
+    /// The IMU stream they came from.
+    pub imu_source: Option<ImuSource>,
+    /// For IMU messages in whole milli-g (RAW_IMU, SCALED_IMU*): the white noise the rounding
+    /// adds, LSB²/(12·rate) (m²/s³; Widrow's model, valid while the noise spans several LSB).
+    /// It is in `s_v` and the Allan figure alike: a good accelerometer read over MAVLink at
+    /// 100 Hz can be half quantisation.
+    pub quantisation_s_v: Option<f64>,
     /// S_v from the zero-velocity estimator (m²/s³).
     pub s_v: [f64; 3],
     /// Its standard error (m²/s³).
@@ -297,12 +398,100 @@ pub struct AtRest {
     pub allan_s_v: [Option<f64>; 3],
     /// Allan deviation / estimator S_v ratio, per axis, as √(S_v,Allan / S_v).
     pub allan_to_estimate_ratio: [Option<f64>; 3],
+    /// For information only: the EKF parameter √(S_v/dt) this intrinsic noise would give
+    /// (with the vehicle's loop rate / prediction interval when it was seen). It is **not** the
+    /// value to give the EKF: in flight, vibration makes the effective S_v 10-100× larger;
+    /// at-rest calibration never writes it.
+    pub implied_ekf_param: Option<EkfParam>,
     /// The Allan curves (for `allan.png`).
     #[serde(skip)]
     pub allan_curves: [Vec<AllanPoint>; 3],
     /// The white-noise lines fitted to them (for `allan.png`).
     #[serde(skip)]
     pub allan_fits: [Option<WhiteNoiseFit>; 3],
+}
+
+impl AtRest {
+    /// The data of `allan.png`: the Allan curves per body axis with their fitted white-noise
+    /// lines, the at-rest S_v and, when given, the in-flight S_v per axis; `None` when there
+    /// were too few samples for any curve.
+    pub fn allan_figure(&self, in_flight_s_v: [Option<f64>; 3]) -> Option<(Vec<AllanAxis>, String)> {
+        if self.allan_curves.iter().all(Vec::is_empty) {
+            return None;
+        }
+        let axes = ["x", "y", "z"]
+            .iter()
+            .enumerate()
+            .map(|(j, name)| AllanAxis {
+                name: (*name).into(),
+                points: self.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
+                fit: self.allan_fits[j].map(|f| AllanLine {
+                    n_mps_per_rts: f.n_mps_per_rts,
+                    tau_range_s: f.tau_range_s,
+                }),
+                at_rest_s_v_m2s3: Some(self.s_v[j]),
+                in_flight_s_v_m2s3: in_flight_s_v[j],
+            })
+            .collect();
+        let note = format!(
+            " ({:.0} s at rest{}, {:.0} Hz)",
+            self.duration_s,
+            if self.forced { ", forced" } else { "" },
+            self.imu_rate_hz
+        );
+        Some((axes, note))
+    }
+
+    /// Draws `allan.png` at `path`; `Ok(false)`, nothing drawn, when there is no curve.
+    pub fn draw_allan(&self, path: &std::path::Path, in_flight_s_v: [Option<f64>; 3]) -> Result<bool, PlotError> {
+        match self.allan_figure(in_flight_s_v) {
+            Some((axes, note)) => draw_allan_png(path, &axes, &note).map(|()| true),
+            None => Ok(false),
+        }
+    }
+}
+
+/// What the at-rest EKF parameter means, said wherever it is printed.
+pub const IMPLIED_PARAM_NOTE: &str = "information only: the sensor's own noise at rest, not the in-flight value \
+     (vibration makes that 10-100x larger); at-rest calibration never writes it";
+
+impl std::fmt::Display for AtRest {
+    /// The summary table's at-rest lines (`replay` and `run --at-rest` print the same).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "at rest: {:.0} s ({} IMU samples at {:.0} Hz{}{})",
+            self.duration_s,
+            self.imu_samples,
+            self.imu_rate_hz,
+            self.imu_source.map_or(String::new(), |s| format!(" from {}", s.name())),
+            if self.forced { ", forced" } else { "" }
+        )?;
+        for (j, axis) in ["x", "y", "z"].iter().enumerate() {
+            let allan = self.allan_vrw[j].map_or("-".into(), |v| format!("{v:.4}"));
+            let ratio = self.allan_to_estimate_ratio[j].map_or(String::new(), |r| format!(" (Allan/estimate {r:.2})"));
+            writeln!(
+                f,
+                "  {axis}: S_v {:.3e} ± {:.1e} m²/s³, VRW {:.4} m/s/√h, {:.0} µg/√Hz; Allan VRW {allan} m/s/√h{ratio}",
+                self.s_v[j], self.s_v_std[j], self.vrw_mps_per_rth[j], self.density_ug_per_rthz[j]
+            )?;
+        }
+        if let Some(q) = self.quantisation_s_v {
+            let share = 100.0 * q / self.s_v.iter().copied().fold(f64::INFINITY, f64::min);
+            writeln!(
+                f,
+                "  the IMU messages' 1 mg steps add {q:.1e} m²/s³ per axis (up to {share:.0} % of the figures above, included in them)"
+            )?;
+        }
+        if let Some(p) = &self.implied_ekf_param {
+            writeln!(
+                f,
+                "  implies {} = {:.4} (dt {:.4} s): {IMPLIED_PARAM_NOTE}",
+                p.name, p.unclamped, p.dt_s
+            )?;
+        }
+        Ok(())
+    }
 }
 
 /// Why no at-rest figure was made.
@@ -323,51 +512,100 @@ pub enum AtRestError {
 }
 
 /// The pipeline configuration for at-rest calibration: the embedded one of `autopilot` with the
-/// published covariance matching (see the module doc for `ml` at rest).
-pub fn at_rest_config(autopilot: crate::params::Autopilot) -> PipelineConfig {
+/// published covariance matching (see the module doc for `ml` at rest), every sample counted
+/// (on the ground, disarmed, at any tilt: a bench IMU may lie on its side).
+pub fn at_rest_config(autopilot: Autopilot) -> PipelineConfig {
     // Zero-velocity feedback is synthesised at the IMU's own time: it has no latency.
-    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm).with_latency(
-        crate::ingest::latency::LatencyOptions {
+    PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
+        .with_latency(crate::ingest::latency::LatencyOptions {
             mode: crate::ingest::latency::LatencyMode::Fixed(0.0),
             ..Default::default()
-        },
-    )
+        })
+        .with_selection(crate::diagnostics::selection::SelectionConfig {
+            max_tilt_deg: 180.0,
+            in_air_only: false,
+            ..Default::default()
+        })
 }
 
 /// Feeds one segment to a zero-velocity pipeline and keeps its samples for the Allan deviation.
 pub struct AtRestCalibrator {
     segment: Segment,
     forced: bool,
+    config: PipelineConfig,
+    input: String,
     pipeline: Pipeline,
+    imu: ImuLock,
     samples: [Vec<f64>; 3],
     imu_samples: u64,
     first_imu_us: Option<u64>,
     last_imu_us: u64,
     next_feedback_us: Option<u64>,
+    loop_rate_hz: Option<f64>,
+    ekf2_predict_us: Option<u32>,
 }
 
 impl AtRestCalibrator {
-    /// A calibrator for `segment` with the pipeline configuration `config`.
+    /// A calibrator for `segment` with the pipeline configuration `config`; of several IMU
+    /// streams the best-ranked one is used (see [`AtRestCalibrator::with_imu_source`]).
     pub fn new(config: PipelineConfig, segment: Segment, forced: bool, input: impl Into<String>) -> Self {
+        let input = input.into();
         AtRestCalibrator {
             segment,
             forced,
-            pipeline: Pipeline::new(config, input),
+            pipeline: Pipeline::new(config.clone(), input.clone()),
+            config,
+            input,
+            imu: ImuLock::default(),
             samples: [Vec::new(), Vec::new(), Vec::new()],
             imu_samples: 0,
             first_imu_us: None,
             last_imu_us: 0,
             next_feedback_us: None,
+            loop_rate_hz: None,
+            ekf2_predict_us: None,
         }
     }
 
-    /// One event of the log, in file order; everything outside the segment, and all real
-    /// feedback, is ignored.
+    /// Uses only `source` (the one [`RestDetector::imu_source`] found the segment in).
+    pub fn with_imu_source(mut self, source: Option<ImuSource>) -> Self {
+        if let Some(s) = source {
+            self.imu = ImuLock::fixed(s);
+        }
+        self
+    }
+
+    /// One event of the log, in file order; everything outside the segment, other IMU streams
+    /// and all real feedback are ignored.
     pub fn push(&mut self, event: &Event) {
         match event {
             Event::Imu(s) if self.segment.contains(s.time_us) => {
+                match self.imu.admit(s.source) {
+                    Admit::Yes => {}
+                    Admit::No => return,
+                    // A better stream appeared (a live link's second IMU answering first):
+                    // start again on it.
+                    Admit::Switched => self.restart(),
+                }
                 let t = s.time_us;
-                let next = *self.next_feedback_us.get_or_insert(t);
+                // The first feedback goes between the first two samples.
+                let mut next = *self.next_feedback_us.get_or_insert(t + 1);
+                if let Some(prev) = self.first_imu_us.map(|_| self.last_imu_us)
+                    && next <= t
+                {
+                    // Half way between two samples, where one sample's span ends and the next
+                    // one's begins (the strapdown holds each sample over a centred span): a
+                    // feedback time on a sample would split that sample's noise between two
+                    // intervals, which shrinks each interval's Δv variance to (n − ½)/n of
+                    // S_v·T and correlates neighbours (measured: 7 % low at 10 samples per
+                    // interval).
+                    self.pipeline
+                        .push_event(Event::Feedback(zero_velocity(prev + (t - prev) / 2)));
+                    while next <= t {
+                        next += ZERO_VELOCITY_PERIOD_US;
+                    }
+                    self.next_feedback_us = Some(next);
+                }
                 self.pipeline.push_event(*event);
                 if self.samples[0].len() < MAX_ALLAN_SAMPLES {
                     for (j, f) in s.specific_force_body_mps2.iter().enumerate() {
@@ -377,16 +615,39 @@ impl AtRestCalibrator {
                 self.imu_samples += 1;
                 self.first_imu_us.get_or_insert(t);
                 self.last_imu_us = t;
-                let mut fb = next;
-                while fb <= t {
-                    self.pipeline.push_event(Event::Feedback(zero_velocity(fb)));
-                    fb += ZERO_VELOCITY_PERIOD_US;
-                }
-                self.next_feedback_us = Some(fb);
             }
             Event::Attitude(a) if self.segment.contains(a.time_us) => self.pipeline.push_event(*event),
             _ => {}
         }
+    }
+
+    /// A vehicle parameter: the loop rate (SCHED_LOOP_RATE) or prediction interval
+    /// (EKF2_PREDICT_US) that the implied EKF parameter is computed with.
+    pub fn push_param(&mut self, name: &str, value: f64) {
+        match name {
+            "SCHED_LOOP_RATE" if value.is_finite() && value > 0.0 => self.loop_rate_hz = Some(value),
+            "EKF2_PREDICT_US" if value.is_finite() && value >= 1.0 => self.ekf2_predict_us = Some(value as u32),
+            _ => {}
+        }
+    }
+
+    fn restart(&mut self) {
+        self.pipeline = Pipeline::new(self.config.clone(), self.input.clone());
+        self.samples = [Vec::new(), Vec::new(), Vec::new()];
+        self.imu_samples = 0;
+        self.first_imu_us = None;
+        self.next_feedback_us = None;
+    }
+
+    /// The estimate so far (S_v and its standard error per body axis), before [`Self::finish`].
+    pub fn estimate(&self) -> Option<[SvEstimate; 3]> {
+        self.pipeline.estimate()
+    }
+
+    /// IMU time calibrated so far (s).
+    pub fn duration_s(&self) -> f64 {
+        self.first_imu_us
+            .map_or(0.0, |f| self.last_imu_us.saturating_sub(f) as f64 * 1e-6)
     }
 
     /// The figures, or why there are none.
@@ -396,7 +657,7 @@ impl AtRestCalibrator {
             .pipeline
             .estimate()
             .ok_or_else(|| AtRestError::NoEstimate("no zero-velocity interval reached the estimator".into()))?;
-        let span_s = (self.last_imu_us - self.first_imu_us.unwrap_or(self.last_imu_us)) as f64 * 1e-6;
+        let span_s = self.duration_s();
         let imu_rate_hz = if span_s > 0.0 {
             (self.imu_samples - 1) as f64 / span_s
         } else {
@@ -414,12 +675,36 @@ impl AtRestCalibrator {
             }
         });
         let allan_s_v = std::array::from_fn(|j| fits[j].1.map(|f| f.s_v_m2s3));
+        let autopilot = self.config.scenario().ekf.as_ref().map(|e| e.autopilot);
+        let implied_ekf_param = autopilot.and_then(|autopilot| {
+            let ekf = EkfConfig {
+                sched_loop_rate_hz: self.loop_rate_hz.filter(|_| autopilot == Autopilot::Ardupilot),
+                ekf2_predict_us: self.ekf2_predict_us.filter(|_| autopilot == Autopilot::Px4),
+                ..EkfConfig::defaults_for(autopilot)
+            };
+            ekf_param(&ekf, &s_v).ok()
+        });
+        let milli_g = matches!(
+            self.imu.source,
+            Some(ImuSource::RawImu | ImuSource::ScaledImu | ImuSource::ScaledImu2 | ImuSource::ScaledImu3)
+        ) && autopilot != Some(Autopilot::Px4);
+        let lsb_mps2 = crate::ingest::decode::MILLI_G_MPS2;
         Ok(AtRest {
             duration_s: span_s,
-            segment: self.segment,
+            // A forced segment (a live run's is unbounded) is the data's own span.
+            segment: if self.forced {
+                Segment {
+                    start_us: self.first_imu_us.unwrap_or(0),
+                    end_us: self.last_imu_us + 1,
+                }
+            } else {
+                self.segment
+            },
             forced: self.forced,
             imu_samples: self.imu_samples,
             imu_rate_hz,
+            imu_source: self.imu.source,
+            quantisation_s_v: (milli_g && imu_rate_hz > 0.0).then(|| lsb_mps2 * lsb_mps2 / (12.0 * imu_rate_hz)),
             s_v,
             s_v_std: est.map(|e| e.std_m2s3),
             vrw_mps_per_rth: s_v.map(allan::vrw_mps_per_rth),
@@ -427,9 +712,144 @@ impl AtRestCalibrator {
             allan_vrw: std::array::from_fn(|j| fits[j].1.map(|f| f.vrw_mps_per_rth)),
             allan_s_v,
             allan_to_estimate_ratio: std::array::from_fn(|j| allan_s_v[j].map(|a: f64| (a / s_v[j]).sqrt())),
+            implied_ekf_param,
             allan_fits: std::array::from_fn(|j| fits[j].1),
             allan_curves: fits.map(|(p, _)| p),
         })
+    }
+}
+
+/// Shortest live at-rest run that stops by itself (s of IMU data): the Allan white-noise line
+/// is read at τ = 1 s and fitted up to an eighth of the record, so 120 s give it τ up to ~15 s
+/// and about 180 degrees of freedom at τ = 1 s.
+pub const MIN_LIVE_DURATION_S: f64 = 120.0;
+/// Default relative σ of S_v (every axis) at which a live at-rest run stops by itself: at
+/// 10 Hz zero-velocity feedback about 5 minutes of data.
+pub const DEFAULT_LIVE_REL_STD: f64 = 0.03;
+
+/// When a live at-rest run may stop by itself.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopRule {
+    /// Stop once every axis has a relative σ of S_v at most this; `None`: run until told to stop.
+    pub max_rel_std: Option<f64>,
+    /// ... and at least this much IMU data (s).
+    pub min_duration_s: f64,
+}
+
+impl Default for StopRule {
+    fn default() -> Self {
+        StopRule {
+            max_rel_std: Some(DEFAULT_LIVE_REL_STD),
+            min_duration_s: MIN_LIVE_DURATION_S,
+        }
+    }
+}
+
+/// Where a live at-rest run stands.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct AtRestProgress {
+    /// IMU data calibrated so far (s).
+    pub duration_s: f64,
+    /// S_v per body axis so far (m²/s³).
+    pub s_v: Option<[f64; 3]>,
+    /// Its standard error (m²/s³).
+    pub s_v_std: Option<[f64; 3]>,
+    /// The largest relative σ over the axes.
+    pub rel_std_max: Option<f64>,
+    /// The stop rule is met.
+    pub done: bool,
+}
+
+/// At-rest calibration of a live link: the vehicle's messages, decoded by [`MessageEvents`],
+/// all taken as at rest (the user says the vehicle stands on the bench), fed to an
+/// [`AtRestCalibrator`]; a [`RestDetector`] beside it only checks that claim. It never decides
+/// a parameter write: the intrinsic noise is not what the EKF should be given in flight.
+pub struct LiveAtRest {
+    events: MessageEvents,
+    calibrator: AtRestCalibrator,
+    detector: RestDetector,
+    stop: StopRule,
+}
+
+impl LiveAtRest {
+    /// A calibration of the vehicle of `autopilot` on the link named `input`.
+    pub fn new(autopilot: Autopilot, input: impl Into<String>, stop: StopRule) -> Self {
+        let whole = Segment {
+            start_us: 0,
+            end_us: u64::MAX,
+        };
+        LiveAtRest {
+            events: MessageEvents::new(Some(autopilot)),
+            calibrator: AtRestCalibrator::new(at_rest_config(autopilot), whole, true, input),
+            detector: RestDetector::new(RestCriteria::default()),
+            stop,
+        }
+    }
+
+    /// One message as received at `rx_unix_us` (wall clock).
+    pub fn push_message(
+        &mut self,
+        rx_unix_us: u64,
+        header: &mavlink::MavHeader,
+        msg: &mavlink::dialects::ardupilotmega::MavMessage,
+    ) {
+        match self.events.push(rx_unix_us, header, msg) {
+            MessageItem::Event(e) => {
+                self.detector.push(&e);
+                self.calibrator.push(&e);
+            }
+            MessageItem::Param { name, value } => self.calibrator.push_param(&name, value),
+            _ => {}
+        }
+    }
+
+    /// The estimate so far (S_v and its standard error per body axis).
+    pub fn estimate(&self) -> Option<[SvEstimate; 3]> {
+        self.calibrator.estimate()
+    }
+
+    /// The estimate so far and whether the stop rule is met.
+    pub fn progress(&self) -> AtRestProgress {
+        let est = self.calibrator.estimate();
+        let duration_s = self.calibrator.duration_s();
+        let rel_std_max = est.map(|e| {
+            e.iter()
+                .map(|a| a.std_m2s3 / a.s_v_m2s3)
+                .fold(0.0, |m, r| if r.is_nan() { f64::INFINITY } else { m.max(r) })
+        });
+        let done = match (self.stop.max_rel_std, rel_std_max) {
+            (Some(target), Some(rel)) => rel <= target && duration_s >= self.stop.min_duration_s,
+            _ => false,
+        };
+        AtRestProgress {
+            duration_s,
+            s_v: est.map(|e| e.map(|a| a.s_v_m2s3)),
+            s_v_std: est.map(|e| e.map(|a| a.std_m2s3)),
+            rel_std_max,
+            done,
+        }
+    }
+
+    /// The figures (or why there are none) and warnings: where the vehicle did not look still.
+    pub fn finish(self) -> (Result<AtRest, AtRestError>, Vec<String>) {
+        let duration_s = self.calibrator.duration_s();
+        let min_s = self.detector.criteria.min_duration_us as f64 * 1e-6;
+        let trims_s = 2.0 * self.detector.criteria.trim_us as f64 * 1e-6;
+        let still_s = self
+            .detector
+            .finish()
+            .iter()
+            .map(Segment::duration_s)
+            .fold(0.0, |a, d| a + d);
+        let mut warnings = Vec::new();
+        // A run shorter than a segment plus its trims cannot be checked.
+        if duration_s >= min_s + trims_s + 10.0 && still_s + trims_s < 0.8 * duration_s {
+            warnings.push(format!(
+                "the vehicle looked still for only {still_s:.0} s of {duration_s:.0} s (moved, motors running, \
+                 vibration, or not reported on the ground): the at-rest figure includes that time"
+            ));
+        }
+        (self.calibrator.finish(), warnings)
     }
 }
 
@@ -543,6 +963,55 @@ mod tests {
                 s_v[j]
             );
             assert!((r.density_ug_per_rthz[j] - allan::density_ug_per_rthz(r.s_v[j])).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn of_two_imu_streams_the_better_ranked_one_is_calibrated_alone() {
+        // A second sensor (DATAFLASH_IMU1, ranked after IMU0) with 4× the noise and another
+        // bias, each of its samples arriving just before IMU0's: mixing them would add the
+        // bias difference to the noise.
+        let s_v = [1e-6, 1.5e-6, 2.5e-6];
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let extra = Normal::new(0.0, (3.0 * 2.5e-6 * 400.0f64).sqrt()).unwrap();
+        let mut events = Vec::new();
+        for e in standing_vehicle(150.0, 0.0, s_v, 9) {
+            if let Event::Imu(s) = e {
+                let mut other = s;
+                other.source = ImuSource::DataflashImu1;
+                other.time_us = s.time_us - 1;
+                for f in &mut other.specific_force_body_mps2 {
+                    *f += 0.2 + extra.sample(&mut rng);
+                }
+                events.push(Event::Imu(other));
+            }
+            events.push(e);
+        }
+        let mut det = RestDetector::new(RestCriteria::default());
+        for e in &events {
+            det.push(e);
+        }
+        assert_eq!(det.imu_source(), Some(ImuSource::DataflashImu0));
+        let source = det.imu_source();
+        let segments = det.finish();
+        assert_eq!(segments.len(), 1, "{segments:?}");
+        // Locked by the detector, and on its own (the first sample seen is IMU1's).
+        for cal in [
+            AtRestCalibrator::new(at_rest_config(Autopilot::Ardupilot), segments[0], false, "two")
+                .with_imu_source(source),
+            AtRestCalibrator::new(at_rest_config(Autopilot::Ardupilot), segments[0], false, "two"),
+        ] {
+            let mut cal = cal;
+            for e in &events {
+                cal.push(e);
+            }
+            let r = cal.finish().unwrap();
+            assert_eq!(r.imu_source, Some(ImuSource::DataflashImu0));
+            assert!((r.imu_rate_hz - 400.0).abs() < 0.1, "{}", r.imu_rate_hz);
+            for (j, truth) in s_v.iter().enumerate() {
+                let z = (r.s_v[j] - truth) / r.s_v_std[j];
+                assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {truth}", r.s_v[j], r.s_v_std[j]);
+            }
         }
     }
 
