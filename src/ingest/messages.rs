@@ -1,11 +1,11 @@
 //! MAVLink messages of one vehicle → ingestion events, with the state that needs (which system
 //! is the vehicle, its autopilot, its armed and landed state, the Unix time of its boot).
 //!
-//! This is the front half of [`crate::ingest::pipeline::Pipeline::push_message`], for consumers
-//! that need the events themselves rather than an estimate: the at-rest calibration of a tlog or
-//! of a live link ([`crate::at_rest`]) finds still segments in them and feeds its own
-//! zero-velocity pipeline. Every message is turned into an event by the one pure
-//! [`decode`] function; the rules around it are the pipeline's (see its module doc, "Which
+//! This is the front half of [`crate::ingest::pipeline::Pipeline::push_message`] (the pipeline
+//! holds one), and it serves consumers that need the events themselves rather than an estimate:
+//! the at-rest calibration of a tlog or of a live link ([`crate::at_rest`]) finds still segments
+//! in them and feeds its own zero-velocity pipeline. Every message is turned into an event by the
+//! one pure [`decode`] function; the rules around it (see the pipeline's module doc, "Which
 //! vehicle"):
 //! - the vehicle is the system id of the first autopilot HEARTBEAT, or else of the first IMU or
 //!   attitude message; IMU, attitude and the autopilot's own position from other systems are
@@ -15,9 +15,6 @@
 //! - PARAM_VALUE gives the vehicle's parameters (PX4 integers decoded bytewise);
 //! - a `time_usec` in Unix time is put on boot time with the Unix time at boot estimated from
 //!   the receive times of boot-stamped IMU and attitude messages.
-//!
-//! The pipeline still has its own copy of these rules (its file belongs to another change);
-//! moving it onto this type makes the path exist once.
 
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{MavLandedState, MavMessage, MavModeFlag};
@@ -51,8 +48,10 @@ pub enum MessageItem {
 #[derive(Debug, Clone)]
 pub struct MessageEvents {
     decode: DecodeOptions,
-    /// The autopilot given (a configuration) or learned from the HEARTBEAT.
-    autopilot: Option<Autopilot>,
+    /// The autopilot given (a configuration).
+    given: Option<Autopilot>,
+    /// The autopilot the vehicle's HEARTBEAT names.
+    seen: Option<Autopilot>,
     vehicle_system_id: Option<u32>,
     flight: FlightState,
 }
@@ -67,7 +66,8 @@ impl MessageEvents {
                 raw_imu_is_milli_g: autopilot != Some(Autopilot::Px4),
                 ..DecodeOptions::default()
             },
-            autopilot,
+            given: autopilot,
+            seen: None,
             vehicle_system_id: None,
             flight: FlightState {
                 time_us: 0,
@@ -77,9 +77,14 @@ impl MessageEvents {
         }
     }
 
-    /// The vehicle's autopilot, once given or seen.
+    /// The vehicle's autopilot: the one its HEARTBEAT names, else the one given.
     pub fn autopilot(&self) -> Option<Autopilot> {
-        self.autopilot
+        self.seen.or(self.given)
+    }
+
+    /// The autopilot the vehicle's HEARTBEAT named, once seen.
+    pub fn seen_autopilot(&self) -> Option<Autopilot> {
+        self.seen
     }
 
     /// One message as received at `rx_unix_us` (the tlog's stamp, or the wall clock live).
@@ -91,7 +96,7 @@ impl MessageEvents {
                     return MessageItem::Ignored;
                 };
                 // PX4 sends integer parameters as the bytes of the integer in the float field.
-                let value = crate::ingest::decode::param_value(self.autopilot.unwrap_or(Autopilot::Ardupilot), p);
+                let value = crate::ingest::decode::param_value(self.autopilot().unwrap_or(Autopilot::Ardupilot), p);
                 return MessageItem::Param {
                     name: name.trim_end_matches('\0').to_string(),
                     value,
@@ -101,7 +106,7 @@ impl MessageEvents {
                 let Some(ap) = autopilot_of(msg) else {
                     return MessageItem::Ignored; // a ground station, a gimbal, a companion computer
                 };
-                self.autopilot.get_or_insert(ap);
+                self.seen.get_or_insert(ap);
                 self.vehicle_system_id.get_or_insert(header.system_id);
                 let armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
                 if self.flight.armed == Some(armed) {
@@ -150,8 +155,8 @@ impl MessageEvents {
 
 /// Updates the estimate of the Unix time (µs) at which the vehicle's boot clock read zero from a
 /// boot-stamped message received at `rx_unix_us`: the smallest difference is the least delayed
-/// one, and one more than 5 s above the estimate means the vehicle rebooted (the pipeline's
-/// rule).
+/// one, and one more than 5 s above the estimate means the vehicle rebooted. Messages whose
+/// `time_usec` is Unix time (MAVLink allows it, e.g. GPS_RAW_INT) are put on boot time with it.
 fn unix_time_at_boot(estimate: Option<u64>, rx_unix_us: u64, boot_us: u64) -> Option<u64> {
     const REBOOT_JUMP_US: u64 = 5_000_000;
     let Some(candidate) = rx_unix_us.checked_sub(boot_us) else {
@@ -233,6 +238,20 @@ mod tests {
                 landed: Some(LandedState::OnGround),
             }))
         );
+    }
+
+    #[test]
+    fn unix_time_at_boot_keeps_the_least_delayed_and_follows_a_reboot() {
+        let boot0 = 1_700_000_000_000_000;
+        let e = unix_time_at_boot(None, boot0 + 5_000, 1_000).unwrap();
+        assert_eq!(e, boot0 + 4_000);
+        // A message that waited longer in the link does not move the estimate.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 12_000, 2_000), Some(e));
+        // A less delayed one does.
+        assert_eq!(unix_time_at_boot(Some(e), boot0 + 3_500, 1_000), Some(boot0 + 2_500));
+        // After a reboot the boot clock starts again from zero: the Unix time at boot jumps.
+        let later = boot0 + 600_000_000;
+        assert_eq!(unix_time_at_boot(Some(e), later + 100, 100), Some(later));
     }
 
     #[test]

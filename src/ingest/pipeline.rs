@@ -23,7 +23,9 @@
 //!
 //! # Which vehicle
 //!
-//! Messages are taken from one vehicle: the system id of the first IMU or attitude message.
+//! Messages become events in [`MessageEvents`] (the one place; the at-rest calibration uses it
+//! too). They are taken from one vehicle: the system id of the first autopilot HEARTBEAT, or else
+//! of the first IMU or attitude message.
 //! IMU, attitude and the autopilot's own position messages from other system ids are skipped
 //! (`other_system`); external-pose feedback (ATT_POS_MOCAP, VISION_POSITION_ESTIMATE, ODOMETRY)
 //! is accepted from any system id, since a ground station or companion computer sends it.
@@ -42,7 +44,7 @@ use std::path::{Path, PathBuf};
 
 use mavlink::MavHeader;
 use mavlink::Message;
-use mavlink::dialects::ardupilotmega::{MavAutopilot, MavLandedState, MavMessage, MavModeFlag};
+use mavlink::dialects::ardupilotmega::{MavAutopilot, MavMessage};
 
 use crate::config::{Checked, ConfigError, Scenario};
 use crate::diagnostics::selection::{DataSelector, SelectionConfig};
@@ -50,10 +52,10 @@ use crate::diagnostics::verdict::judge;
 use crate::diagnostics::{DiagnosticsConfig, FitMonitor, StreamMonitor, diagnostics};
 use crate::estimators::{Method, SvEstimate};
 use crate::ingest::assemble::{IngestStats, NoiseOverride};
-use crate::ingest::decode::{DecodeOptions, Decoded, decode};
-use crate::ingest::event::{Event, FlightState, LandedState};
+use crate::ingest::event::{Event, FlightState};
 pub use crate::ingest::latency::EpochObserver;
 use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
+use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, EkfConfig, ekf_param};
@@ -288,10 +290,10 @@ pub enum IngestError {
 pub struct Pipeline {
     config: PipelineConfig,
     input: String,
-    decode: DecodeOptions,
+    /// Messages → events: which system is the vehicle, its flight state, Unix time at boot.
+    decoder: MessageEvents,
     /// The assemblers and estimators, one per latency tried (one for a fixed latency).
     tracker: LatencyTracker,
-    vehicle_system_id: Option<u32>,
     autopilot: Option<Autopilot>,
     messages: u64,
     message_counts: BTreeMap<&'static str, u64>,
@@ -316,11 +318,6 @@ impl std::fmt::Debug for Pipeline {
 impl Pipeline {
     /// A pipeline for `config`; `input` names the stream in the summary (a file, a link address).
     pub fn new(config: PipelineConfig, input: impl Into<String>) -> Self {
-        let raw_imu_is_milli_g = config
-            .scenario
-            .ekf
-            .as_ref()
-            .is_none_or(|e| e.autopilot == Autopilot::Ardupilot);
         let setup = config.checked.setup();
         let tracker = LatencyTracker::new(
             &config.scenario.ingest,
@@ -333,15 +330,12 @@ impl Pipeline {
         .expect("PipelineConfig checks the latency search against the method")
         .with_diagnostics(config.diagnostics, setup.prior_std);
         let selector = DataSelector::new(config.selection);
+        let decoder = MessageEvents::new(config.scenario.ekf.as_ref().map(|e| e.autopilot));
         Self {
             config,
             input: input.into(),
-            decode: DecodeOptions {
-                raw_imu_is_milli_g,
-                ..DecodeOptions::default()
-            },
+            decoder,
             tracker,
-            vehicle_system_id: None,
             autopilot: None,
             messages: 0,
             message_counts: BTreeMap::new(),
@@ -370,91 +364,19 @@ impl Pipeline {
     pub fn push_message(&mut self, rx_unix_us: u64, header: &MavHeader, msg: &MavMessage) {
         self.messages += 1;
         *self.message_counts.entry(msg.message_name()).or_default() += 1;
-        let from_vehicle = self.vehicle_system_id.is_none_or(|v| v == header.system_id);
-        match msg {
-            MavMessage::PARAM_VALUE(p) if from_vehicle => {
-                if let Ok(name) = p.param_id.to_str() {
-                    let autopilot = self
-                        .autopilot
-                        .or(self.config.scenario.ekf.as_ref().map(|e| e.autopilot));
-                    // PX4 sends integer parameters as the bytes of the integer in the float field.
-                    let value = crate::ingest::decode::param_value(autopilot.unwrap_or(Autopilot::Ardupilot), p);
-                    self.push_param(name.trim_end_matches('\0'), value);
-                }
-                return;
-            }
-            MavMessage::HEARTBEAT(h) if from_vehicle => {
-                self.on_heartbeat(header, h.autopilot, h.base_mode);
-                return;
-            }
-            MavMessage::EXTENDED_SYS_STATE(s) if from_vehicle => {
-                let landed = match s.landed_state {
-                    MavLandedState::MAV_LANDED_STATE_ON_GROUND => Some(LandedState::OnGround),
-                    MavLandedState::MAV_LANDED_STATE_TAKEOFF => Some(LandedState::Takeoff),
-                    MavLandedState::MAV_LANDED_STATE_IN_AIR => Some(LandedState::InAir),
-                    MavLandedState::MAV_LANDED_STATE_LANDING => Some(LandedState::Landing),
-                    _ => None,
-                };
-                self.push_event(Event::Flight(FlightState {
-                    time_us: self.flight.time_us,
-                    armed: self.flight.armed,
-                    landed,
-                }));
-                return;
-            }
-            _ => {}
-        }
-        let event = match decode(msg, &self.decode) {
-            Decoded::Event(e) => e,
-            Decoded::Ignored => return,
-            Decoded::Rejected(r) => {
-                self.count_skipped(SkipReason::Rejected(r), 1);
-                return;
-            }
-        };
-        if matches!(event, Event::Imu(_) | Event::Attitude(_)) {
-            self.decode.unix_time_at_boot_us =
-                unix_time_at_boot(self.decode.unix_time_at_boot_us, rx_unix_us, event.time_us());
-        }
-        let vehicle_only = match &event {
-            Event::Feedback(f) => !f.source.is_external_pose(),
-            _ => true,
-        };
-        if vehicle_only {
-            if matches!(event, Event::Imu(_) | Event::Attitude(_)) && self.vehicle_system_id.is_none() {
-                self.vehicle_system_id = Some(header.system_id);
-            }
-            if self.vehicle_system_id.is_some_and(|v| v != header.system_id) {
-                self.other_system += 1;
-                return;
-            }
-        }
-        self.push_event(event);
-    }
-
-    fn on_heartbeat(&mut self, header: &MavHeader, autopilot: MavAutopilot, base_mode: MavModeFlag) {
-        let ap = match autopilot {
-            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::Ardupilot),
-            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Autopilot::Px4),
-            _ => None,
-        };
-        let Some(ap) = ap else {
-            return; // a ground station, a gimbal, a companion computer
-        };
-        if self.autopilot.is_none() {
+        let item = self.decoder.push(rx_unix_us, header, msg);
+        if self.autopilot.is_none()
+            && let Some(ap) = self.decoder.seen_autopilot()
+        {
             self.autopilot = Some(ap);
             self.note(Note::Autopilot { autopilot: ap });
         }
-        if self.vehicle_system_id.is_none() {
-            self.vehicle_system_id = Some(header.system_id);
-        }
-        let armed = base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-        if self.flight.armed != Some(armed) {
-            self.push_event(Event::Flight(FlightState {
-                time_us: self.flight.time_us,
-                armed: Some(armed),
-                landed: self.flight.landed,
-            }));
+        match item {
+            MessageItem::Event(event) => self.push_event(event),
+            MessageItem::Param { name, value } => self.push_param(&name, value),
+            MessageItem::Rejected(r) => self.count_skipped(SkipReason::Rejected(r), 1),
+            MessageItem::OtherSystem => self.other_system += 1,
+            MessageItem::Ignored => {}
         }
     }
 
@@ -796,22 +718,6 @@ pub fn autopilot_of(msg: &MavMessage) -> Option<Autopilot> {
     }
 }
 
-/// Updates the estimate of the Unix time (µs) at which the vehicle's boot clock read zero, from a
-/// boot-stamped message logged at `logged_unix_us`: the smallest difference is the least delayed
-/// one, and a difference more than 5 s above the estimate means the vehicle rebooted. Messages
-/// whose `time_usec` is Unix time (MAVLink allows it, e.g. GPS_RAW_INT) are put on boot time
-/// with it.
-fn unix_time_at_boot(estimate: Option<u64>, logged_unix_us: u64, boot_us: u64) -> Option<u64> {
-    const REBOOT_JUMP_US: u64 = 5_000_000;
-    let Some(candidate) = logged_unix_us.checked_sub(boot_us) else {
-        return estimate;
-    };
-    match estimate {
-        Some(e) if candidate >= e && candidate - e < REBOOT_JUMP_US => Some(e),
-        _ => Some(candidate),
-    }
-}
-
 /// Reasons for `mlx` noise factors stuck at the end of their range: the feedback noise the
 /// data show is more than 100× from the reported (or configured) σ, beyond what the model
 /// scales, so the other parameters absorb the rest.
@@ -893,20 +799,6 @@ mod tests {
         // Λ = 2: a flat profile whose vertex wandered to the end.
         let flat = latency_at_end([-101.0, -100.6, -100.2, -100.0]);
         assert_eq!(latency_at_range_end(&flat, &options), None);
-    }
-
-    #[test]
-    fn unix_time_at_boot_keeps_the_least_delayed_and_follows_a_reboot() {
-        let boot0 = 1_700_000_000_000_000;
-        let e = unix_time_at_boot(None, boot0 + 5_000, 1_000).unwrap();
-        assert_eq!(e, boot0 + 4_000);
-        // A message that waited longer in the link does not move the estimate.
-        assert_eq!(unix_time_at_boot(Some(e), boot0 + 12_000, 2_000), Some(e));
-        // A less delayed one does.
-        assert_eq!(unix_time_at_boot(Some(e), boot0 + 3_500, 1_000), Some(boot0 + 2_500));
-        // After a reboot the boot clock starts again from zero: the Unix time at boot jumps.
-        let later = boot0 + 600_000_000;
-        assert_eq!(unix_time_at_boot(Some(e), later + 100, 100), Some(later));
     }
 
     #[test]
