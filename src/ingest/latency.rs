@@ -242,10 +242,16 @@ struct Chain {
     ll: f64,
     /// The diagnostics of this chain's fit, while it may be reported.
     fit: Option<FitMonitor<STATES, AXES>>,
+    /// Whether the chain's log-likelihood terms are keyed for a profile (not for the reporter).
+    profiled: bool,
     /// Sees every epoch before the estimator does (installed on one chain).
     observer: Option<EpochObserver>,
     /// Restarts (reason, stream time µs) since the last drain, kept by one chain.
     restarts: Option<VecDeque<(RestartReason, u64)>>,
+    /// Whether `restarts` records the stream's restarts (else only the refusals of `est`).
+    log_stream_restarts: bool,
+    /// Whether `restarts` records the refusals of `est`.
+    log_estimator_errors: bool,
 }
 
 impl Chain {
@@ -269,12 +275,23 @@ impl Chain {
             pending: VecDeque::new(),
             ll: 0.0,
             fit: None,
+            profiled: true,
             observer: None,
             restarts: None,
+            log_stream_restarts: true,
+            log_estimator_errors: true,
         }
     }
 
     fn note_restart(&mut self, reason: RestartReason, time_us: u64) {
+        let wanted = if reason == RestartReason::EstimatorError {
+            self.log_estimator_errors
+        } else {
+            self.log_stream_restarts
+        };
+        if !wanted {
+            return;
+        }
         if let Some(r) = self.restarts.as_mut() {
             if r.len() >= MAX_RESTARTS {
                 r.pop_front();
@@ -301,7 +318,8 @@ impl Chain {
                     let before = self.est.log_likelihood();
                     match self.est.step(ep.interval.as_ref(), &ep.obs) {
                         Ok(()) => {
-                            if let (Some(b), Some(a), true) = (before, self.est.log_likelihood(), ep.interval.is_some())
+                            if let (true, Some(b), Some(a), true) =
+                                (self.profiled, before, self.est.log_likelihood(), ep.interval.is_some())
                             {
                                 self.pending.push_back((ep.time_us + self.delay_us, a - b));
                                 if self.pending.len() > MAX_PENDING {
@@ -345,6 +363,9 @@ const MIN_SCORE_BATCHES: usize = 8;
 /// Chains whose likelihoods are compared on common epochs.
 struct Group {
     chains: Vec<Chain>,
+    /// First chain of the evenly spaced run the vertex is read from (1 once a thinned coarse
+    /// grid keeps its lower-end chain apart from the run).
+    run_from: usize,
     /// Common epochs summed into every chain's ℓ.
     epochs: usize,
     /// Every chain's ℓ over the batch being summed, and over every completed batch.
@@ -355,6 +376,7 @@ struct Group {
 impl Group {
     fn new(chains: Vec<Chain>) -> Self {
         Self {
+            run_from: 0,
             epochs: 0,
             batch_ll: vec![0.0; chains.len()],
             batches: Vec::new(),
@@ -446,23 +468,49 @@ impl Group {
     /// edge and the next two), clamped into `range`, with its σ: the larger of the curvature's
     /// and the batch-means one (`None` when the three points are not concave).
     fn vertex(&self, range: (f64, f64)) -> (f64, Option<f64>) {
-        let k = self.chains.len();
-        let ll: Vec<f64> = self.chains.iter().map(|c| c.ll).collect();
-        let best = (0..k).max_by(|a, b| ll[*a].total_cmp(&ll[*b])).expect("chains exist");
-        let d_best = self.chains[best].delay_s;
-        if k < 3 {
+        let (mid, d_best) = self.best_run_index();
+        let Some(mid) = mid else {
             return (d_best, None);
-        }
-        let mid = best.clamp(1, k - 2);
+        };
+        let ll = |i: usize| self.chains[i].ll;
         let h = self.chains[mid + 1].delay_s - self.chains[mid].delay_s;
-        let d2 = ll[mid + 1] - 2.0 * ll[mid] + ll[mid - 1];
+        let d2 = ll(mid + 1) - 2.0 * ll(mid) + ll(mid - 1);
         if d2 >= 0.0 || h <= 0.0 {
             return (d_best, None);
         }
-        let vertex = self.chains[mid].delay_s - h * (ll[mid + 1] - ll[mid - 1]) / (2.0 * d2);
+        let vertex = self.chains[mid].delay_s - h * (ll(mid + 1) - ll(mid - 1)) / (2.0 * d2);
         let curvature_std = h / (-d2).sqrt();
         let std = curvature_std.max(self.batch_std(mid, h, d2).unwrap_or(0.0));
         (vertex.clamp(range.0, range.1), Some(std))
+    }
+
+    /// The centre of the three chains of the evenly spaced run the vertex is read from (the best
+    /// one, or its neighbour at an edge; `None` for fewer than three), and the best chain's delay.
+    fn best_run_index(&self) -> (Option<usize>, f64) {
+        let run = self.run_from..self.chains.len();
+        let best = run
+            .clone()
+            .max_by(|a, b| self.chains[*a].ll.total_cmp(&self.chains[*b].ll))
+            .expect("chains exist");
+        let d_best = self.chains[best].delay_s;
+        if run.len() < 3 {
+            return (None, d_best);
+        }
+        (Some(best.clamp(run.start + 1, run.end - 2)), d_best)
+    }
+
+    /// Keeps only the chains `keep` (indices in order) with their ℓ and batches; the vertex is
+    /// read from the run that starts at `run_from` among those kept.
+    fn retain(&mut self, keep: &[usize], run_from: usize) {
+        let mut index = 0;
+        self.chains.retain(|_| {
+            index += 1;
+            keep.contains(&(index - 1))
+        });
+        let pick = |v: &Vec<f64>| keep.iter().map(|&i| v[i]).collect::<Vec<f64>>();
+        self.batch_ll = pick(&self.batch_ll);
+        self.batches = self.batches.iter().map(pick).collect();
+        self.run_from = run_from;
     }
 
     fn profile(&self) -> Vec<ProfilePoint> {
@@ -490,6 +538,16 @@ pub struct LatencyTracker {
     fine_centre_s: f64,
     /// Fine groups placed so far.
     placements: usize,
+    /// Whether the coarse grid has been thinned (once the fine profile settled).
+    thinned: bool,
+    /// The reported estimator's own chain when the profile runs a cheaper method (`mlx` over
+    /// `ml` profile chains), at the latency estimate.
+    reporter: Option<Chain>,
+    /// The reported method and its start, for the reporter.
+    method: Method,
+    setup: Setup<STATES, AXES>,
+    /// Common epochs of the profiles when the reporter's place was last checked.
+    checked_epochs: usize,
     /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
     /// filters).
     fit_template: Option<(DiagnosticsConfig, nalgebra::SVector<f64, STATES>)>,
@@ -514,7 +572,12 @@ impl LatencyTracker {
         setup: &Setup<STATES, AXES>,
         options: LatencyOptions,
     ) -> Result<Self, LatencyError> {
-        let est = build_chain_estimator(method, setup);
+        // The profile runs `ml` for `mlx` (see the module documentation): one `mlx` reporter.
+        let profile_method = match (method, options.mode) {
+            (Method::Mlx, LatencyMode::Estimate) => Method::Ml,
+            _ => method,
+        };
+        let est = build_chain_estimator(profile_method, setup);
         let delays = match options.mode {
             LatencyMode::Fixed(d) => {
                 if !(d.is_finite() && (0.0..=5.0).contains(&d)) {
@@ -554,6 +617,13 @@ impl LatencyTracker {
         // The first chain sees every event from the start and never retires: it reports the
         // restarts (they come from the stream, the same in every chain).
         chains[0].restarts = Some(VecDeque::new());
+        let reporter = (profile_method != method).then(|| {
+            // Until the latency is first located the reporter runs in the middle of the range
+            // (the least wrong a priori); a fresh one starts at the first placement.
+            chains[0].log_estimator_errors = false;
+            let mid = (options.range_s.0 + options.range_s.1) / 2.0;
+            Self::reporter_chain(ingest, mid, bias, noise, build_chain_estimator(method, setup))
+        });
         Ok(Self {
             ingest: ingest.clone(),
             bias,
@@ -563,6 +633,11 @@ impl LatencyTracker {
             fine: None,
             fine_centre_s: delays[0],
             placements: 0,
+            thinned: false,
+            reporter,
+            method,
+            setup: setup.clone(),
+            checked_epochs: 0,
             fit_template: None,
         })
     }
@@ -571,11 +646,15 @@ impl LatencyTracker {
     /// held-out filters started from `prior_std`): the coarse chains until the fine ones are
     /// placed, then the fine centre chain from its placement on.
     pub fn with_diagnostics(mut self, config: DiagnosticsConfig, prior_std: nalgebra::SVector<f64, STATES>) -> Self {
-        match self.fine.as_mut() {
-            Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
-            None => {
-                for c in &mut self.coarse.chains {
-                    c.fit = Some(FitMonitor::new(config, prior_std));
+        if let Some(rep) = self.reporter.as_mut() {
+            rep.fit = Some(FitMonitor::new(config, prior_std));
+        } else {
+            match self.fine.as_mut() {
+                Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
+                None => {
+                    for c in &mut self.coarse.chains {
+                        c.fit = Some(FitMonitor::new(config, prior_std));
+                    }
                 }
             }
         }
@@ -591,7 +670,16 @@ impl LatencyTracker {
 
     /// The restarts (reason, stream time µs) since the last call, oldest first.
     pub fn drain_restarts(&mut self) -> impl Iterator<Item = (RestartReason, u64)> + '_ {
-        self.coarse.chains[0].restarts.iter_mut().flat_map(|r| r.drain(..))
+        let mut all: Vec<(RestartReason, u64)> = self.coarse.chains[0]
+            .restarts
+            .iter_mut()
+            .flat_map(|r| r.drain(..))
+            .collect();
+        if let Some(r) = self.reporter.as_mut().and_then(|c| c.restarts.as_mut()) {
+            all.extend(r.drain(..));
+            all.sort_by_key(|r| r.1);
+        }
+        all.into_iter()
     }
 
     /// The diagnostics of the reported chain's fit, when diagnosed.
@@ -612,13 +700,18 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.push(event);
         }
+        if let Some(r) = self.reporter.as_mut() {
+            r.push(event);
+        }
         self.place_fine();
+        self.thin_coarse();
+        self.place_reporter();
     }
 
     /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
         let fine = self.fine.iter_mut().flat_map(|g| g.chains.iter_mut());
-        for c in self.coarse.chains.iter_mut().chain(fine) {
+        for c in self.coarse.chains.iter_mut().chain(fine).chain(self.reporter.as_mut()) {
             c.asm.count_skipped(reason, n);
         }
     }
@@ -629,6 +722,10 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.finish();
         }
+        if let Some(c) = self.reporter.as_mut() {
+            c.asm.finish(&mut c.actions);
+            c.apply();
+        }
     }
 
     /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
@@ -638,12 +735,16 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.flush();
         }
+        if let Some(c) = self.reporter.as_mut() {
+            c.asm.flush(&mut c.actions);
+            c.apply();
+        }
     }
 
     /// The estimate of the chain at the compensated latency; `None` before its first epoch.
     pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
         let c = self.reported();
-        (c.asm.stats().epochs > 0).then(|| c.est.s_v())
+        (c.asm.stats().epochs > 0).then(|| self.estimator().s_v())
     }
 
     /// The estimator of the chain at the compensated latency.
@@ -652,9 +753,17 @@ impl LatencyTracker {
     }
 
     /// What ingestion saw, used, skipped and restarted, counted by the first coarse chain: it
-    /// sees the whole stream and never retires, and every chain gets the same events.
+    /// sees the whole stream and never retires, and every chain gets the same events. Refusals
+    /// are those of the reported estimator.
     pub fn stats(&self) -> IngestStats {
-        self.coarse.chains[0].asm.stats()
+        let mut stats = self.coarse.chains[0].asm.stats();
+        if let Some(rep) = &self.reporter {
+            stats.restarts.remove(&RestartReason::EstimatorError);
+            if let Some(n) = rep.asm.stats().restarts.get(&RestartReason::EstimatorError) {
+                stats.restarts.insert(RestartReason::EstimatorError, *n);
+            }
+        }
+        stats
     }
 
     /// The latency estimate and the profiles.
@@ -704,6 +813,9 @@ impl LatencyTracker {
     /// chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else the
     /// coarse chain nearest the latency estimate.
     fn reported(&self) -> &Chain {
+        if let Some(rep) = &self.reporter {
+            return rep;
+        }
         if let Some(f) = &self.fine {
             return &f.chains[1];
         }
@@ -783,7 +895,16 @@ impl LatencyTracker {
                 Chain::new(&ingest, *d, self.bias, self.noise, est)
             })
             .collect();
-        chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+        if self.reporter.is_none() {
+            chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+        } else if self.placements == 0 {
+            // The latency is located: the reporter starts afresh there (what it learned in the
+            // middle of the range was learned at the wrong latency).
+            let est = build_chain_estimator(self.method, &self.setup);
+            let mut rep = Self::reporter_chain(&ingest, centre, self.bias, self.noise, est);
+            rep.fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+            self.reporter = Some(rep);
+        }
         // Only fine chains are reported from now on.
         for c in &mut self.coarse.chains {
             c.fit = None;
@@ -792,6 +913,90 @@ impl LatencyTracker {
         self.fine = Some(Group::new(chains));
         self.fine_centre_s = centre;
         self.placements += 1;
+    }
+}
+
+impl LatencyTracker {
+    /// Once the fine profile has settled, keeps of the coarse grid only the three chains its
+    /// vertex is read from (so a coarse vertex leaving the fine chains still moves them) and the
+    /// chain at the lower end of the range (it counts the stream, and the zero-latency
+    /// likelihood ratio of [`crate::diagnostics::effects`] is read against it).
+    /// A chain for the reporter: not part of any profile; it logs its estimator's refusals.
+    fn reporter_chain(
+        ingest: &IngestConfig,
+        delay_s: f64,
+        bias: [BiasModel; 3],
+        noise: NoiseOverride,
+        est: Box<dyn ChainEstimator>,
+    ) -> Chain {
+        let mut c = Chain::new(ingest, delay_s, bias, noise, est);
+        c.profiled = false;
+        c.restarts = Some(VecDeque::new());
+        c.log_stream_restarts = false;
+        c
+    }
+
+    /// Moves the reporter to the latency estimate once it is more than max(spacing / 2, σ)
+    /// away (checked when a profile gained common epochs): a copy of itself, parameters and
+    /// information kept, state restarted, its diagnostics told of the break.
+    fn place_reporter(&mut self) {
+        let epochs = self.coarse.epochs + self.fine.as_ref().map_or(0, |f| f.epochs);
+        if self.placements == 0 || epochs == self.checked_epochs {
+            return;
+        }
+        self.checked_epochs = epochs;
+        let Some(rep) = self.reporter.as_ref() else {
+            return;
+        };
+        let (delay_s, std_s) = self.delay_estimate();
+        let h = self.options.fine_spacing_s;
+        if !std_s.is_finite() || (delay_s - rep.delay_s).abs() <= (0.5 * h).max(std_s) {
+            return;
+        }
+        let mut old = self.reporter.take().expect("checked");
+        old.asm.finish(&mut old.actions);
+        old.apply();
+        let st = self.coarse.chains[0].asm.stats();
+        let ingest = IngestConfig {
+            imu_source: st.imu_source.or(self.ingest.imu_source),
+            feedback_source: st.feedback_source.or(self.ingest.feedback_source),
+            ..self.ingest.clone()
+        };
+        let mut est = old.est;
+        est.restart();
+        let mut rep = Self::reporter_chain(&ingest, delay_s, self.bias, self.noise, est);
+        rep.fit = old.fit.map(|mut f| {
+            f.restart();
+            f
+        });
+        rep.restarts = old.restarts;
+        tracing::debug!(delay_s, std_s, "reported estimator moved to the latency estimate");
+        self.reporter = Some(rep);
+    }
+
+    fn thin_coarse(&mut self) {
+        let settled = self
+            .fine
+            .as_ref()
+            .is_some_and(|f| f.epochs >= self.options.settle_epochs);
+        if self.thinned || !settled {
+            return;
+        }
+        self.thinned = true;
+        let (Some(mid), _) = self.coarse.best_run_index() else {
+            return;
+        };
+        let run = [mid - 1, mid, mid + 1];
+        let (keep, run_from) = if run[0] == 0 {
+            (run.to_vec(), 0)
+        } else {
+            ([0, run[0], run[1], run[2]].to_vec(), 1)
+        };
+        tracing::debug!(
+            kept_s = ?keep.iter().map(|&i| self.coarse.chains[i].delay_s).collect::<Vec<_>>(),
+            "coarse latency grid thinned"
+        );
+        self.coarse.retain(&keep, run_from);
     }
 }
 
