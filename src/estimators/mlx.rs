@@ -276,22 +276,24 @@ struct SparseF {
 }
 
 impl SparseF {
-    /// F M Fᵀ for symmetric M: T = M Fᵀ and C = (F M) Fᵀ = Tᵀ Fᵀ, each by column axpys.
-    fn sandwich(&self, m: &Mat) -> Mat {
-        let t = self.times_transpose(m);
-        let c = self.times_transpose(&t.transpose());
-        (c + c.transpose()) * 0.5
+    /// `out` = F M Fᵀ for symmetric M, symmetrised against round-off, with `t` = M Fᵀ left
+    /// behind: T = M Fᵀ and C = (F M) Fᵀ = Tᵀ Fᵀ, each by column axpys (`nnz · M`
+    /// multiply-adds each), in the caller's buffers.
+    fn sandwich_into(&self, m: &Mat, t: &mut Mat, tt: &mut Mat, out: &mut Mat) {
+        self.times_transpose_into(m, t);
+        t.transpose_to(tt);
+        self.times_transpose_into(tt, out);
+        symmetrise(out);
     }
 
-    /// M Fᵀ: column k is Σ_j F[k, j] M[:, j].
-    fn times_transpose(&self, m: &Mat) -> Mat {
-        let mut t = Mat::zeros();
+    /// `t` = M Fᵀ: column k is Σ_j F[k, j] M[:, j].
+    fn times_transpose_into(&self, m: &Mat, t: &mut Mat) {
+        t.fill(0.0);
         for &(k, j, f) in &self.entries {
             let col = m.column(j);
             let mut out = t.column_mut(k);
             out.axpy(f, &col, 1.0);
         }
-        t
     }
 
     /// F v.
@@ -301,6 +303,29 @@ impl SparseF {
             out[i] += f * v[j];
         }
         out
+    }
+}
+
+/// M ← (M + Mᵀ)/2 in place.
+fn symmetrise(m: &mut Mat) {
+    for j in 0..STATES {
+        for i in 0..j {
+            let v = (m[(i, j)] + m[(j, i)]) * 0.5;
+            m[(i, j)] = v;
+            m[(j, i)] = v;
+        }
+    }
+}
+
+/// M ← M − K yᵀ − y Kᵀ in one pass over M, each entry rounded as the two rank-one updates
+/// (`ger`) in turn would leave it.
+fn rank_two_downdate(m: &mut Mat, k: &V, y: &V) {
+    for j in 0..STATES {
+        let (yj, kj) = (y[j], k[j]);
+        let mut col = m.column_mut(j);
+        for i in 0..STATES {
+            col[i] = (col[i] - k[i] * yj) - y[i] * kj;
+        }
     }
 }
 
@@ -423,13 +448,25 @@ struct Resolved {
     gm: [(f64, f64); 3],
 }
 
-/// The augmented filter with its sensitivities.
+/// The augmented filter with its sensitivities (≈ 32 kB: kept boxed and double-buffered, so
+/// an epoch neither copies nor allocates it).
 #[derive(Debug, Clone)]
 struct Filter {
     x: V,
     p: Mat,
     dx: [V; PARAMS],
     dp: [Mat; PARAMS],
+}
+
+impl Filter {
+    fn zeros() -> Box<Self> {
+        Box::new(Self {
+            x: V::zeros(),
+            p: Mat::zeros(),
+            dx: [V::zeros(); PARAMS],
+            dp: [Mat::zeros(); PARAMS],
+        })
+    }
 }
 
 /// Likelihood terms of one epoch.
@@ -455,9 +492,12 @@ impl Terms {
 pub struct ExtendedMl<const N: usize, const A: usize> {
     options: MlxOptions,
     prior_std: SVector<f64, N>,
-    filter: Option<Filter>,
+    filter: Option<Box<Filter>>,
+    /// The buffer the next epoch is computed in (swapped with `filter` when it is accepted, so
+    /// a refused epoch leaves the estimator as it was).
+    spare: Option<Box<Filter>>,
     /// The filter before the last restart, whose slow error states the next stack keeps.
-    carried: Option<Filter>,
+    carried: Option<Box<Filter>>,
     /// The base part of the filter, for [`VrwEstimator::state`].
     base: KalmanState<N>,
     theta: PVec,
@@ -472,6 +512,8 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     /// The last epoch's innovations (full model: R scaled, error states included), for the
     /// diagnostics.
     innovations: Vec<RowInnovation>,
+    /// The buffer the next epoch's innovations are collected in.
+    innovations_spare: Vec<RowInnovation>,
     total_log_likelihood: f64,
     sparse: SparseF,
 }
@@ -547,6 +589,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             options,
             prior_std: setup.prior_std,
             filter: None,
+            spare: None,
             carried: None,
             base: KalmanState {
                 x: SVector::zeros(),
@@ -562,6 +605,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             rows_used: 0,
             last_log_likelihood: None,
             innovations: Vec::new(),
+            innovations_spare: Vec::new(),
             total_log_likelihood: 0.0,
             sparse,
         }
@@ -669,19 +713,14 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         ]
     }
 
-    fn rows(&self, obs: &Observation<N>) -> Vec<Row> {
-        obs.rows.iter().map(|o| Row::new(&o.h, o.z, o.r, A)).collect()
+    fn rows(obs: &Observation<N>) -> impl Iterator<Item = Row> + '_ {
+        obs.rows.iter().map(|o| Row::new(&o.h, o.z, o.r, A))
     }
 
     /// A filter at the start of a stack: the prior, then the first epoch's rows without likelihood.
-    fn first(&self, obs: &Observation<N>) -> Result<Filter, FilterError> {
+    fn first(&self, obs: &Observation<N>) -> Result<Box<Filter>, FilterError> {
         let res = self.resolved();
-        let mut f = Filter {
-            x: V::zeros(),
-            p: Mat::zeros(),
-            dx: [V::zeros(); PARAMS],
-            dp: [Mat::zeros(); PARAMS],
-        };
+        let mut f = Filter::zeros();
         for i in 0..N {
             f.p[(i, i)] = self.prior_std[i] * self.prior_std[i];
         }
@@ -715,14 +754,15 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 }
             }
         }
-        for (i, row) in self.rows(obs).iter().enumerate() {
-            self.update_row(&mut f, row, i, &res)?;
+        for (i, row) in Self::rows(obs).enumerate() {
+            self.update_row(&mut f, &row, i, &res)?;
         }
         Ok(f)
     }
 
-    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q.
-    fn predict(&mut self, f: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
+    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q: `f`
+    /// predicted over `iv` into `next` (every active part of it overwritten).
+    fn predict(&mut self, f: &Filter, next: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
         let T = iv.dt_s;
         let classes = self.gm_classes();
         let entries = &mut self.sparse.entries;
@@ -772,17 +812,21 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         let x_prev = f.x;
         let mut u = V::zeros();
         u.fixed_rows_mut::<N>(0).copy_from(&iv.u);
-        f.x = sp.times(&f.x) + u;
-        // P F ᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
-        let pft = sp.times_transpose(&f.p);
-        let fpft = sp.times_transpose(&pft.transpose());
-        let p_new = (fpft + fpft.transpose()) * 0.5 + q;
+        next.x = sp.times(&f.x) + u;
+        // P Fᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
+        let mut pft = Mat::zeros();
+        let mut tt = Mat::zeros();
+        sp.sandwich_into(&f.p, &mut pft, &mut tt, &mut next.p);
+        next.p += q;
+        let mut scratch = Mat::zeros();
         for a in 0..PARAMS {
             if !self.active[a] {
                 continue;
             }
-            let mut dp = sp.sandwich(&f.dp[a]);
-            let mut dx = sp.times(&f.dx[a]);
+            let dp = &mut next.dp[a];
+            sp.sandwich_into(&f.dp[a], &mut scratch, &mut tt, dp);
+            let dx = &mut next.dx[a];
+            *dx = sp.times(&f.dx[a]);
             match a {
                 _ if a < A => {
                     let mut view = dp.fixed_view_mut::<N, N>(0, 0);
@@ -812,10 +856,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                     }
                 }
             }
-            f.dp[a] = dp;
-            f.dx[a] = dx;
         }
-        f.p = p_new;
     }
 
     /// One scalar row: its likelihood terms, then the filter and sensitivity updates.
@@ -859,8 +900,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             f.dx[a] += K * de[a] + dK * e;
             let y = w[a] - K * (0.5 * ds[a]);
             // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
-            f.dp[a].ger(-1.0, &K, &y, 1.0);
-            f.dp[a].ger(-1.0, &y, &K, 1.0);
+            rank_two_downdate(&mut f.dp[a], &K, &y);
         }
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())
@@ -916,21 +956,31 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
 
 impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
-        let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
+        let (Some(filter), Some(iv)) = (self.filter.take(), interval) else {
             self.filter = Some(self.first(obs)?);
             self.last_log_likelihood = None;
             self.innovations.clear();
             self.refresh_base();
             return Ok(());
         };
-        // Work on a copy so a refused epoch leaves the estimator as it was.
-        let mut next = filter.clone();
+        // The epoch is computed into the spare buffer, so a refused epoch leaves the estimator
+        // as it was.
+        let mut next = self.spare.take().unwrap_or_else(Filter::zeros);
         let res = self.resolved();
-        self.predict(&mut next, iv, &res);
+        self.predict(&filter, &mut next, iv, &res);
         let mut terms = Terms::zero();
-        let mut innovations = Vec::with_capacity(obs.rows.len());
-        for (i, row) in self.rows(obs).iter().enumerate() {
-            let (t, innovation, r) = self.update_row(&mut next, row, i, &res)?;
+        let mut innovations = std::mem::take(&mut self.innovations_spare);
+        innovations.clear();
+        for (i, row) in Self::rows(obs).enumerate() {
+            let (t, innovation, r) = match self.update_row(&mut next, &row, i, &res) {
+                Ok(v) => v,
+                Err(e) => {
+                    self.filter = Some(filter);
+                    self.spare = Some(next);
+                    self.innovations_spare = innovations;
+                    return Err(e.into());
+                }
+            };
             innovations.push(RowInnovation {
                 r,
                 ..RowInnovation::of(&obs.rows[i], innovation)
@@ -940,7 +990,8 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
             terms.information += t.information;
         }
         self.filter = Some(next);
-        self.innovations = innovations;
+        self.spare = Some(filter);
+        self.innovations_spare = std::mem::replace(&mut self.innovations, innovations);
         self.accumulate(&terms.information);
         self.rows_used += obs.rows.len() as u64;
         self.last_log_likelihood = Some(terms.log_likelihood);
