@@ -1,5 +1,6 @@
 //! Throughput of the whole replay path: .tlog bytes → `TlogReader` → `decode` → `Assembler` →
-//! estimator (3 body axes), in messages per second.
+//! estimator (3 body axes), in messages per second, with `replay`'s default configuration
+//! (`mlx`, the latency estimated); and the default pipeline's cost per feedback epoch.
 //!
 //! The input is an in-memory tlog written with `TlogWriter` at bench start: a simulated vehicle
 //! (the trajectory and attitude of `sitl/make_tlog.py`) with RAW_IMU and ATTITUDE_QUATERNION at
@@ -8,7 +9,16 @@
 //! - `VRWCAL_BENCH_TLOG=path`: use this file instead (e.g. one from `sitl/make_tlog.py`, to compare
 //!   with `sitl/bench_pymavlink.py` on identical bytes);
 //! - `VRWCAL_BENCH_DURATION_S` (default 3600) and `VRWCAL_BENCH_IMU_HZ` (default 200) size the
-//!   generated log.
+//!   generated log;
+//! - `VRWCAL_BENCH_METHOD` (`cm`, `ml`, `mlx`; default `mlx`) and `VRWCAL_BENCH_LATENCY_S` (a
+//!   fixed latency: one chain; default: estimated) pick the configuration.
+//!
+//! `pipeline/default_per_feedback_epoch` is issue 10's budget (≤ 50 µs per feedback epoch for 3
+//! axes): the default pipeline on a generated 100 Hz IMU / 10 Hz GPS flight, timed per feedback
+//! epoch (one GPS_RAW_INT) after two minutes of flight, when the latency profile has settled
+//! (its coarse grid thinned, the `mlx` reporter at the estimate, the held-out filters running).
+//! Everything a message goes through is in it: tlog framing, decoding, selection, the profile's
+//! assemblers and `ml` estimators, the `mlx` reporter and its diagnostics.
 //!
 //! Besides criterion's estimates, the bench prints the median of its own timed runs, the
 //! largest reorder-queue and attitude-track sizes seen (memory does not grow with log length) and
@@ -30,6 +40,7 @@ use rand_distr::{Distribution, StandardNormal};
 use vrwcal::estimators::Method;
 use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
+use vrwcal::ingest::latency::{LatencyMode, LatencyOptions};
 use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::ingest::quaternion::{quaternion_from_euler_zyx, rotation_from_quaternion};
 use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;
@@ -68,7 +79,7 @@ fn to_geodetic(origin: [f64; 3], ned: [f64; 3]) -> (f64, f64, f64) {
 
 /// A simulated ArduPilot-like tlog of `duration_s` at `imu_hz`; returns the bytes and the number
 /// of records.
-fn generate(duration_s: f64, imu_hz: f64) -> (Vec<u8>, u64) {
+fn generate(duration_s: f64, imu_hz: f64, feedback_hz: f64) -> (Vec<u8>, u64) {
     let g = STANDARD_GRAVITY_MPS2;
     let s_v = [1.5e-3, 1.5e-3, 3e-3];
     let (pos_std, vel_std) = (0.5, 0.1);
@@ -91,7 +102,7 @@ fn generate(duration_s: f64, imu_hz: f64) -> (Vec<u8>, u64) {
         records += 1;
     };
     let n_imu = (duration_s * imu_hz) as u64;
-    let fb_every = (imu_hz / 5.0).round().max(1.0) as u64;
+    let fb_every = (imu_hz / feedback_hz).round().max(1.0) as u64;
     let hb_every = imu_hz.round().max(1.0) as u64;
     let boot_s = 10.0;
     for i in 0..n_imu {
@@ -155,7 +166,8 @@ fn generate(duration_s: f64, imu_hz: f64) -> (Vec<u8>, u64) {
                 custom_mode: 0,
                 mavtype: MavType::MAV_TYPE_QUADROTOR,
                 autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                // Armed (and moving): the default selection counts the flight.
+                base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
                 system_status: MavState::MAV_STATE_ACTIVE,
                 mavlink_version: 3,
             });
@@ -224,8 +236,27 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn bench(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let cfg_path = root.join("config/ardupilot.toml");
-    let method = Method::Ml;
-    let config = single_chain(PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid"));
+    let method = match std::env::var("VRWCAL_BENCH_METHOD").as_deref() {
+        Ok("cm") => Method::Cm,
+        Ok("ml") => Method::Ml,
+        _ => Method::Mlx,
+    };
+    let config = PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid");
+    let config = match std::env::var("VRWCAL_BENCH_LATENCY_S").ok().and_then(|v| v.parse().ok()) {
+        Some(d) => {
+            let options = LatencyOptions {
+                mode: LatencyMode::Fixed(d),
+                ..*config.latency()
+            };
+            config.with_latency(options)
+        }
+        None => config,
+    };
+    let chains = if config.latency().mode == LatencyMode::Estimate {
+        "latency estimated"
+    } else {
+        "latency fixed"
+    };
 
     let (bytes, label) = match std::env::var("VRWCAL_BENCH_TLOG") {
         Ok(p) => (std::fs::read(&p).expect("VRWCAL_BENCH_TLOG readable"), p),
@@ -233,7 +264,7 @@ fn bench(c: &mut Criterion) {
             let duration = env_f64("VRWCAL_BENCH_DURATION_S", 3600.0);
             let imu_hz = env_f64("VRWCAL_BENCH_IMU_HZ", 200.0);
             let t = Instant::now();
-            let (b, n) = generate(duration, imu_hz);
+            let (b, n) = generate(duration, imu_hz, 5.0);
             eprintln!(
                 "generated {n} records ({} bytes) in {:.1} s",
                 b.len(),
@@ -258,7 +289,7 @@ fn bench(c: &mut Criterion) {
         full_rate.push(messages as f64 / t.elapsed().as_secs_f64());
     }
     eprintln!(
-        "replay bench on {label}: {messages} messages, {} epochs, method {method}\n  \
+        "replay bench on {label}: {messages} messages, {} epochs, method {method}, {chains}\n  \
          median of {runs}: read+decode {:.3e} msg/s, full path {:.3e} msg/s\n  \
          largest reorder queue {} events, attitude track {} samples; S_v = {:.3e} {:.3e} {:.3e} m²/s³",
         check.epochs,
@@ -281,15 +312,82 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
-criterion_main!(benches);
+/// Feedback epochs of flight before the timed part of `per_epoch` (two minutes at 10 Hz).
+const WARM_EPOCHS: u64 = 1200;
 
-/// The per-message path with one estimator chain (the latency fixed, as `--latency 0`): what the
-/// README's performance table measures. The default estimates the latency with 8 chains; its
-/// cost per feedback epoch is in the README's real-data section.
-fn single_chain(config: PipelineConfig) -> PipelineConfig {
-    config.with_latency(vrwcal::ingest::latency::LatencyOptions {
-        mode: vrwcal::ingest::latency::LatencyMode::Fixed(0.0),
-        ..Default::default()
-    })
+/// The default pipeline per feedback epoch, after [`WARM_EPOCHS`]: `iters` epochs are timed,
+/// over as many fresh pipelines as the generated flight needs.
+fn per_epoch(c: &mut Criterion) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let config =
+        PipelineConfig::from_file(&root.join("config/ardupilot.toml"), Method::Mlx).expect("config/ardupilot.toml is valid");
+    let (bytes, _) = generate(1200.0, 100.0, 10.0);
+    let records: Vec<_> = TlogReader::new(&bytes[..])
+        .filter_map(|item| match item {
+            Ok(TlogItem::Record(r)) => Some(r),
+            _ => None,
+        })
+        .collect();
+    let is_feedback = |m: &MavMessage| matches!(m, MavMessage::GPS_RAW_INT(_));
+    let available = records.iter().filter(|r| is_feedback(&r.message)).count() as u64 - WARM_EPOCHS;
+    {
+        // What the timed epochs run: the latency search after the warm-up.
+        let mut pipeline = Pipeline::new(config.clone(), "bench");
+        let mut epochs = 0u64;
+        for r in &records {
+            pipeline.push_message(r.unix_us, &r.header, &r.message);
+            epochs += u64::from(is_feedback(&r.message));
+            if epochs == WARM_EPOCHS {
+                break;
+            }
+        }
+        let latency = pipeline.summary().latency;
+        eprintln!(
+            "per-epoch bench: after {WARM_EPOCHS} feedback epochs: {latency}; {} coarse and {} fine chains, \
+             placed {} times",
+            latency.coarse.len(),
+            latency.fine.len(),
+            latency.placements
+        );
+    }
+    let mut group = c.benchmark_group("pipeline");
+    group.sample_size(10);
+    group.bench_function("default_per_feedback_epoch", |b| {
+        b.iter_custom(|iters| {
+            let mut elapsed = std::time::Duration::ZERO;
+            let mut left = iters;
+            while left > 0 {
+                let timed = left.min(available);
+                left -= timed;
+                let mut pipeline = Pipeline::new(config.clone(), "bench");
+                let mut epochs = 0u64;
+                let mut records = records.iter();
+                for r in records.by_ref() {
+                    pipeline.push_message(r.unix_us, &r.header, &r.message);
+                    epochs += u64::from(is_feedback(&r.message));
+                    if epochs == WARM_EPOCHS {
+                        break;
+                    }
+                }
+                let t = Instant::now();
+                let mut done = 0;
+                for r in records {
+                    pipeline.push_message(r.unix_us, &r.header, &r.message);
+                    if is_feedback(&r.message) {
+                        done += 1;
+                        if done == timed {
+                            break;
+                        }
+                    }
+                }
+                elapsed += t.elapsed();
+                black_box(pipeline.estimate());
+            }
+            elapsed
+        })
+    });
+    group.finish();
 }
+
+criterion_group!(benches, per_epoch, bench);
+criterion_main!(benches);
