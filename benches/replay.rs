@@ -242,7 +242,10 @@ fn bench(c: &mut Criterion) {
         _ => Method::Mlx,
     };
     let config = PipelineConfig::from_file(&cfg_path, method).expect("config/ardupilot.toml is valid");
-    let config = match std::env::var("VRWCAL_BENCH_LATENCY_S").ok().and_then(|v| v.parse().ok()) {
+    let config = match std::env::var("VRWCAL_BENCH_LATENCY_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
         Some(d) => {
             let options = LatencyOptions {
                 mode: LatencyMode::Fixed(d),
@@ -319,8 +322,8 @@ const WARM_EPOCHS: u64 = 1200;
 /// over as many fresh pipelines as the generated flight needs.
 fn per_epoch(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let config =
-        PipelineConfig::from_file(&root.join("config/ardupilot.toml"), Method::Mlx).expect("config/ardupilot.toml is valid");
+    let config = PipelineConfig::from_file(&root.join("config/ardupilot.toml"), Method::Mlx)
+        .expect("config/ardupilot.toml is valid");
     let (bytes, _) = generate(1200.0, 100.0, 10.0);
     let records: Vec<_> = TlogReader::new(&bytes[..])
         .filter_map(|item| match item {

@@ -67,9 +67,15 @@
 //! likelihood, so the correlated error is not mistaken for the state.
 //!
 //! **Cost.** F is sparse (≈ 30–60 of 289 entries): `F M Fᵀ` is computed as two sparse products
-//! (`2 · nnz · M` multiply-adds instead of `2 M³`), measurement rows touch one or two states,
-//! and P' takes its rank-one updates in place. `benches/ml.rs` measures the epoch
-//! (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`).
+//! (`2 · nnz · M` multiply-adds instead of `2 M³`) in buffers the estimator keeps, measurement
+//! rows touch one or two states, and each P' takes its symmetric rank-two update
+//! `P' − K yᵀ − y Kᵀ` on its upper triangle only (the lower one is copied once per epoch). The
+//! filter with its 13 sensitivities (≈ 32 kB) is double-buffered: an epoch is computed into the
+//! spare buffer, which becomes the filter when the epoch is accepted, so a refused epoch still
+//! leaves the estimator as it was without a copy per epoch. Parameters not estimated carry no
+//! sensitivity work (the frozen held-out copies run the 17-state filter alone). `benches/ml.rs`
+//! measures the epoch (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`; it was 44 µs before these
+//! changes, which left the results equal to ≈ 1e-14 relative).
 //!
 //! **Identifiability.** With ideal data every σ shrinks toward zero, where its information
 //! vanishes; the weak prior information R₀ keeps the Gauss–Newton system positive definite, so
@@ -288,11 +294,14 @@ impl SparseF {
 
     /// `t` = M Fᵀ: column k is Σ_j F[k, j] M[:, j].
     fn times_transpose_into(&self, m: &Mat, t: &mut Mat) {
-        t.fill(0.0);
+        t.as_mut_slice().fill(0.0);
+        let (src, dst) = (m.as_slice(), t.as_mut_slice());
         for &(k, j, f) in &self.entries {
-            let col = m.column(j);
-            let mut out = t.column_mut(k);
-            out.axpy(f, &col, 1.0);
+            let col = &src[j * STATES..(j + 1) * STATES];
+            let out = &mut dst[k * STATES..(k + 1) * STATES];
+            for (o, c) in out.iter_mut().zip(col) {
+                *o += f * c;
+            }
         }
     }
 
@@ -317,14 +326,24 @@ fn symmetrise(m: &mut Mat) {
     }
 }
 
-/// M ← M − K yᵀ − y Kᵀ in one pass over M, each entry rounded as the two rank-one updates
-/// (`ger`) in turn would leave it.
-fn rank_two_downdate(m: &mut Mat, k: &V, y: &V) {
+/// The upper triangle (i ≤ j) of M ← M − K yᵀ − y Kᵀ, in one pass, each entry rounded as the
+/// two rank-one updates (`ger`) in turn would leave it. The result is symmetric, so the lower
+/// triangle is left stale and copied once per epoch ([`mirror_upper`]).
+fn rank_two_downdate_upper(m: &mut Mat, k: &V, y: &V) {
+    let (ks, ys) = (k.as_slice(), y.as_slice());
+    for (j, col) in m.as_mut_slice().chunks_exact_mut(STATES).enumerate() {
+        let (yj, kj) = (ys[j], ks[j]);
+        for ((c, ki), yi) in col[..=j].iter_mut().zip(ks).zip(ys) {
+            *c = (*c - ki * yj) - yi * kj;
+        }
+    }
+}
+
+/// Copies the upper triangle of M onto the lower one.
+fn mirror_upper(m: &mut Mat) {
     for j in 0..STATES {
-        let (yj, kj) = (y[j], k[j]);
-        let mut col = m.column_mut(j);
-        for i in 0..STATES {
-            col[i] = (col[i] - k[i] * yj) - y[i] * kj;
+        for i in 0..j {
+            m[(j, i)] = m[(i, j)];
         }
     }
 }
@@ -414,6 +433,25 @@ impl Row {
         let mut out = V::zeros();
         for k in 0..self.len {
             out.axpy(self.val[k], &m.column(self.idx[k]), 1.0);
+        }
+        out
+    }
+
+    /// M h for a symmetric M of which only the upper triangle is current (a dense row needs M
+    /// whole: its caller mirrors it first).
+    fn apply_upper(&self, m: &Mat) -> V {
+        if let Some(d) = &self.dense {
+            return m * d;
+        }
+        let mut out = V::zeros();
+        for k in 0..self.len {
+            let (c, v) = (self.idx[k], self.val[k]);
+            for i in 0..=c {
+                out[i] += v * m[(i, c)];
+            }
+            for i in c + 1..STATES {
+                out[i] += v * m[(c, i)];
+            }
         }
         out
     }
@@ -755,8 +793,9 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             }
         }
         for (i, row) in Self::rows(obs).enumerate() {
-            self.update_row(&mut f, &row, i, &res)?;
+            self.update_row(&mut f, &row, i, &res, &mut Terms::zero())?;
         }
+        self.mirror_sensitivities(&mut f);
         Ok(f)
     }
 
@@ -859,14 +898,24 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         }
     }
 
-    /// One scalar row: its likelihood terms, then the filter and sensitivity updates.
+    /// Makes every active P' whole again after an epoch's rows updated their upper triangles.
+    fn mirror_sensitivities(&self, f: &mut Filter) {
+        for a in (0..PARAMS).filter(|a| self.active[*a]) {
+            mirror_upper(&mut f.dp[a]);
+        }
+    }
+
+    /// One scalar row: its likelihood terms (added to `sum`), then the filter and sensitivity
+    /// updates (of P' the upper triangle; [`Self::mirror_sensitivities`] completes them after
+    /// the epoch).
     fn update_row(
         &self,
         f: &mut Filter,
         row: &Row,
         index: usize,
         res: &Resolved,
-    ) -> Result<(Terms, Innovation, f64), FilterError> {
+        sum: &mut Terms,
+    ) -> Result<(Innovation, f64), FilterError> {
         let scale = row.scale_param(A.min(TILT_AXES));
         let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
         let r = row.r_reported * kappa;
@@ -886,7 +935,10 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         let mut de = PVec::zeros();
         let mut w = [V::zeros(); PARAMS];
         for a in (0..PARAMS).filter(|a| self.active[*a]) {
-            w[a] = row.apply(&f.dp[a]);
+            if row.dense.is_some() {
+                mirror_upper(&mut f.dp[a]);
+            }
+            w[a] = row.apply_upper(&f.dp[a]);
             ds[a] = row.dot(&w[a]) + if scale.is_some_and(|p| p.index() == a) { r } else { 0.0 };
             de[a] = -row.dot(&f.dx[a]);
         }
@@ -900,7 +952,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             f.dx[a] += K * de[a] + dK * e;
             let y = w[a] - K * (0.5 * ds[a]);
             // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
-            rank_two_downdate(&mut f.dp[a], &K, &y);
+            rank_two_downdate_upper(&mut f.dp[a], &K, &y);
         }
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())
@@ -910,7 +962,10 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 what: "likelihood sensitivity",
             });
         }
-        Ok((terms, Innovation { e, s }, r))
+        sum.log_likelihood += terms.log_likelihood;
+        sum.score += terms.score;
+        sum.information += terms.information;
+        Ok((Innovation { e, s }, r))
     }
 
     /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
@@ -972,7 +1027,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         let mut innovations = std::mem::take(&mut self.innovations_spare);
         innovations.clear();
         for (i, row) in Self::rows(obs).enumerate() {
-            let (t, innovation, r) = match self.update_row(&mut next, &row, i, &res) {
+            let (innovation, r) = match self.update_row(&mut next, &row, i, &res, &mut terms) {
                 Ok(v) => v,
                 Err(e) => {
                     self.filter = Some(filter);
@@ -985,10 +1040,8 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
                 r,
                 ..RowInnovation::of(&obs.rows[i], innovation)
             });
-            terms.log_likelihood += t.log_likelihood;
-            terms.score += t.score;
-            terms.information += t.information;
         }
+        self.mirror_sensitivities(&mut next);
         self.filter = Some(next);
         self.spare = Some(filter);
         self.innovations_spare = std::mem::replace(&mut self.innovations, innovations);

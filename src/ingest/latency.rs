@@ -37,23 +37,54 @@
 //! standard error of the score over 30 s batches: a slowly varying acceleration error ζ looks
 //! like a latency (a shift d of the trajectory is the input error −d·ȧ in velocity and
 //! position alike), so with the tilt-leak states in the model the curvature alone measured
-//! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine profile's vertex once it has settled (else the
-//! coarse one's); the S_v reported is
-//! that of the fine centre chain once placed (the latency is then compensated to within
-//! max(spacing, 3σ), where its effect on S_v is below a few per cent), before that of the
-//! coarse chain nearest it. That chain is the one diagnosed ([`crate::diagnostics`]): the
-//! coarse chains until the fine ones are placed, then the fine centre chain.
+//! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine
+//! profile's vertex once it has settled (else the coarse one's).
 //!
-//! **Cost.** K + 3 assemblers and estimators per event (8 by default). With a fixed latency
-//! ([`LatencyMode::Fixed`]) there is one chain and no overhead.
+//! # Which estimator the profile runs, and which one is reported
+//!
+//! The profile is only asked where the likelihood in d peaks, so its chains run `ml` whenever
+//! the method asked for is `mlx` (`ml` or `cm` chains stay as asked; `cm` has no likelihood and
+//! keeps its fixed latency). One `mlx` estimator, the **reporter**, runs on its own assembler at
+//! the latency estimate: its S_v is the one reported and it alone is diagnosed
+//! ([`crate::diagnostics`]: NIS, whiteness, held-out copies). Until the coarse profile first
+//! settles it runs in the middle of the range; at the first placement of the fine chains a fresh
+//! one starts at the coarse vertex (what was learned at a latency the profile then rules out is
+//! not kept); after that it follows the estimate, moving once it is more than
+//! max(spacing / 2, σ_d) away, as a copy of itself (parameters and information kept, state
+//! restarted, its diagnostics told of the break as of a feedback gap). With `ml` there is no
+//! reporter: the reported chain is the fine centre chain once placed, before that the coarse chain
+//! nearest the latency (each coarse chain is diagnosed until then).
+//!
+//! Why `ml` for the profile: an `mlx` chain cost ≈ 7× an `ml` chain, and eight `mlx` chains were
+//! ≈ 0.3 ms per feedback epoch. The white model's profile can be biased where the feedback does
+//! what it does not model; on the six 20-minute scenarios of the README it put the latency
+//! within 2σ of the truth in five, and at 15 ± 4 ms (truth 0) with accuracy fields claiming half
+//! the real error, where the reported x, y fell to 0.86 and 0.85 of the truth (σ 11 %, 10 %;
+//! 1.00 and 0.98 with the `mlx` profile). With every effect at once its σ is 12 ms (5 ms for the
+//! `mlx` profile), which the reporter's tolerance of max(spacing / 2, σ) follows.
+//!
+//! **Thinning.** Once the fine profile has settled the coarse grid keeps only the three chains
+//! its vertex is read from (so a coarse vertex that leaves the fine chains still moves them) and
+//! the chain at the lower end of the range (it counts the stream, and the zero-latency
+//! likelihood ratio of [`crate::diagnostics::effects`] is read against it). What is dropped: a
+//! latency more than one coarse spacing beyond that run is found only by the fine chains
+//! walking towards it (each move needs their profile concave and its vertex beyond
+//! max(spacing, 3σ)).
+//!
+//! **Cost.** Before the fine chains settle: K + 3 `ml` chains and the reporter; after: 3–4 coarse
+//! + 3 fine `ml` chains and the reporter (one `mlx`, its diagnostics and up to three frozen
+//! held-out copies). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain of the
+//! method asked for and no overhead. `benches/replay.rs` measures it
+//! (`pipeline/default_per_feedback_epoch`).
 //!
 //! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
 //! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
 //! and never retires. Fine chains are replaced when they move: the samples in flight in a
 //! retired chain's reorder queue (at most `reorder_window_s` + d of data) are finished there
-//! and not seen by the new chains. The fine chains have their sources fixed to those the coarse
-//! chain had chosen, so a later source upgrade is not followed by the estimate (the counts
-//! follow it).
+//! and not seen by the new chains. The fine chains and the reporter have their sources fixed to
+//! those the coarse chain had chosen, so a later source upgrade is not followed by the estimate
+//! (the counts follow it). Estimator refusals ([`RestartReason::EstimatorError`]) are those of
+//! the reported estimator (the reporter's since it last moved, when there is one).
 
 use std::collections::VecDeque;
 
@@ -643,8 +674,9 @@ impl LatencyTracker {
     }
 
     /// Diagnoses the fit of every chain that may be reported ([`FitMonitor`] with `config`,
-    /// held-out filters started from `prior_std`): the coarse chains until the fine ones are
-    /// placed, then the fine centre chain from its placement on.
+    /// held-out filters started from `prior_std`): the reporter when there is one, else the
+    /// coarse chains until the fine ones are placed, then the fine centre chain from its
+    /// placement on.
     pub fn with_diagnostics(mut self, config: DiagnosticsConfig, prior_std: nalgebra::SVector<f64, STATES>) -> Self {
         if let Some(rep) = self.reporter.as_mut() {
             rep.fit = Some(FitMonitor::new(config, prior_std));
@@ -1041,5 +1073,24 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.delays_s().len(), 5);
+        // The profile runs ml; the reported estimator is the one mlx, in the middle of the range
+        // until the latency is first located.
+        assert_eq!(t.estimator().method(), Method::Mlx);
+        assert!((t.latency().compensated_s - 0.15).abs() < 1e-12);
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Ml));
+        let t = LatencyTracker::new(
+            &cfg,
+            bias,
+            NoiseOverride::default(),
+            Method::Mlx,
+            &setup,
+            LatencyOptions {
+                mode: LatencyMode::Fixed(0.1),
+                ..LatencyOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(t.estimator().method(), Method::Mlx);
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
     }
 }
