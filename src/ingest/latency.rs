@@ -72,7 +72,7 @@
 //! max(spacing, 3σ)).
 //!
 //! **Cost.** Before the fine chains settle: K + 3 `ml` chains and the reporter; after: 3–4 coarse
-//! + 3 fine `ml` chains and the reporter (one `mlx`, its diagnostics and up to three frozen
+//! and 3 fine `ml` chains and the reporter (one `mlx`, its diagnostics and up to three frozen
 //! held-out copies). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain of the
 //! method asked for and no overhead. `benches/replay.rs` measures it
 //! (`pipeline/default_per_feedback_epoch`).
@@ -538,9 +538,11 @@ impl Group {
             index += 1;
             keep.contains(&(index - 1))
         });
-        let pick = |v: &Vec<f64>| keep.iter().map(|&i| v[i]).collect::<Vec<f64>>();
-        self.batch_ll = pick(&self.batch_ll);
-        self.batches = self.batches.iter().map(pick).collect();
+        fn pick(v: &[f64], keep: &[usize]) -> Vec<f64> {
+            keep.iter().map(|&i| v[i]).collect()
+        }
+        self.batch_ll = pick(&self.batch_ll, keep);
+        self.batches = self.batches.iter().map(|b| pick(b, keep)).collect();
         self.run_from = run_from;
     }
 
