@@ -84,7 +84,7 @@
 //! and not seen by the new chains. The fine chains and the reporter have their sources fixed to
 //! those the coarse chain had chosen, so a later source upgrade is not followed by the estimate
 //! (the counts follow it). Estimator refusals ([`RestartReason::EstimatorError`]) are those of
-//! the reported estimator (the reporter's since it last moved, when there is one).
+//! the reported estimator (the reporter's, when there is one).
 
 use std::collections::VecDeque;
 
@@ -581,6 +581,8 @@ pub struct LatencyTracker {
     setup: Setup<STATES, AXES>,
     /// Common epochs of the profiles when the reporter's place was last checked.
     checked_epochs: usize,
+    /// Refusals of the reporter at its earlier places.
+    reporter_errors_before: u64,
     /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
     /// filters).
     fit_template: Option<(DiagnosticsConfig, nalgebra::SVector<f64, STATES>)>,
@@ -671,6 +673,7 @@ impl LatencyTracker {
             method,
             setup: setup.clone(),
             checked_epochs: 0,
+            reporter_errors_before: 0,
             fit_template: None,
         })
     }
@@ -793,8 +796,10 @@ impl LatencyTracker {
         let mut stats = self.coarse.chains[0].asm.stats();
         if let Some(rep) = &self.reporter {
             stats.restarts.remove(&RestartReason::EstimatorError);
-            if let Some(n) = rep.asm.stats().restarts.get(&RestartReason::EstimatorError) {
-                stats.restarts.insert(RestartReason::EstimatorError, *n);
+            let now = rep.asm.stats().restarts.get(&RestartReason::EstimatorError).copied();
+            let n = self.reporter_errors_before + now.unwrap_or(0);
+            if n > 0 {
+                stats.restarts.insert(RestartReason::EstimatorError, n);
             }
         }
         stats
@@ -996,6 +1001,13 @@ impl LatencyTracker {
             feedback_source: st.feedback_source.or(self.ingest.feedback_source),
             ..self.ingest.clone()
         };
+        self.reporter_errors_before += old
+            .asm
+            .stats()
+            .restarts
+            .get(&RestartReason::EstimatorError)
+            .copied()
+            .unwrap_or(0);
         let mut est = old.est;
         est.restart();
         let mut rep = Self::reporter_chain(&ingest, delay_s, self.bias, self.noise, est);
