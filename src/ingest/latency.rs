@@ -42,40 +42,39 @@
 //!
 //! # Which estimator the profile runs, and which one is reported
 //!
-//! The profile is only asked where the likelihood in d peaks, so its chains run `ml` whenever
-//! the method asked for is `mlx` (`ml` or `cm` chains stay as asked; `cm` has no likelihood and
-//! keeps its fixed latency). One `mlx` estimator, the **reporter**, runs on its own assembler at
-//! the latency estimate: its S_v is the one reported and it alone is diagnosed
-//! ([`crate::diagnostics`]: NIS, whiteness, held-out copies). Until the coarse profile first
-//! settles it runs in the middle of the range; at the first placement of the fine chains a fresh
-//! one starts at the coarse vertex (what was learned at a latency the profile then rules out is
-//! not kept); after that it follows the estimate, moving once it is more than
+//! By default every chain runs the method asked for. The S_v reported is that of the fine centre
+//! chain once placed (the latency is then compensated to within max(spacing, 3σ), where its
+//! effect on S_v is below a few per cent), before that of the coarse chain nearest the latency
+//! estimate; that chain is the one diagnosed ([`crate::diagnostics`]): every coarse chain until
+//! the fine ones are placed, then the fine centre chain.
+//!
+//! **White profile** ([`LatencyOptions::white_profile`], off by default). With `mlx` the chains
+//! run `ml` instead, and one `mlx` estimator, the **reporter**, runs on its own assembler at the
+//! latency estimate: its S_v is the one reported and it alone is diagnosed. Until the coarse
+//! profile first settles it runs in the middle of the range; at the first placement of the fine
+//! chains a fresh one starts at the coarse vertex (what was learned at a latency the profile
+//! then rules out is not kept); after that it follows the estimate, moving once it is more than
 //! max(spacing / 2, σ_d) away, as a copy of itself (parameters and information kept, state
-//! restarted, its diagnostics told of the break as of a feedback gap). With `ml` there is no
-//! reporter: the reported chain is the fine centre chain once placed, before that the coarse chain
-//! nearest the latency (each coarse chain is diagnosed until then).
+//! restarted, its diagnostics told of the break as of a feedback gap). It costs one `mlx` and
+//! eight `ml` chains instead of eight `mlx` chains (an `ml` epoch is ≈ 1/5 of an `mlx` one).
+//! Why it is not the default: the white model's profile is biased where the feedback has errors
+//! it does not model. On the six 20-minute `make_tlog` scenarios of the README it put the
+//! latency within 2σ of the truth in five, and at 15 ± 4 ms (truth 0) with accuracy fields
+//! claiming half the real error (reported x, y then 0.86, 0.85 of the truth, σ 11 %, 10 %); with
+//! every effect at once its σ was 12 ms (5 ms for the `mlx` profile). On the exact generator of
+//! `tests/real_feedback.rs` it failed outright: with a Gauss–Markov GPS velocity error of
+//! 0.08 m/s it put the latency at 115 ± 74 ms (truth 0) and the reported S_v fell to 1/24 of the
+//! truth; with every effect at once it found 0 ± 4 ms (truth 120 ms).
 //!
-//! Why `ml` for the profile: an `mlx` chain cost ≈ 7× an `ml` chain, and eight `mlx` chains were
-//! ≈ 0.3 ms per feedback epoch. The white model's profile can be biased where the feedback does
-//! what it does not model; on the six 20-minute scenarios of the README it put the latency
-//! within 2σ of the truth in five, and at 15 ± 4 ms (truth 0) with accuracy fields claiming half
-//! the real error, where the reported x, y fell to 0.86 and 0.85 of the truth (σ 11 %, 10 %;
-//! 1.00 and 0.98 with the `mlx` profile). With every effect at once its σ is 12 ms (5 ms for the
-//! `mlx` profile), which the reporter's tolerance of max(spacing / 2, σ) follows.
+//! **Thinning the coarse grid** once the fine profile settled (keeping only the three chains its
+//! vertex is read from) was tried and dropped: the coarse parabola then flips between two
+//! neighbouring triples as the best chain changes, and with a 0.12 s latency the fine chains
+//! were moved 20 times instead of 5.
 //!
-//! **Thinning.** Once the fine profile has settled the coarse grid keeps only the three chains
-//! its vertex is read from (so a coarse vertex that leaves the fine chains still moves them) and
-//! the chain at the lower end of the range (it counts the stream, and the zero-latency
-//! likelihood ratio of [`crate::diagnostics::effects`] is read against it). What is dropped: a
-//! latency more than one coarse spacing beyond that run is found only by the fine chains
-//! walking towards it (each move needs their profile concave and its vertex beyond
-//! max(spacing, 3σ)).
-//!
-//! **Cost.** Before the fine chains settle: K + 3 `ml` chains and the reporter; after: 3–4 coarse
-//! and 3 fine `ml` chains and the reporter (one `mlx`, its diagnostics and up to three frozen
-//! held-out copies). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain of the
-//! method asked for and no overhead. `benches/replay.rs` measures it
-//! (`pipeline/default_per_feedback_epoch`).
+//! **Cost.** K + 3 chains of the method (8 by default) after the fine chains are placed, each an
+//! assembler and an estimator, plus the diagnostics of the reported one (and up to three frozen
+//! held-out copies of it). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain and
+//! no overhead. `benches/replay.rs` measures it (`pipeline/default_per_feedback_epoch`).
 //!
 //! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
 //! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
@@ -130,6 +129,10 @@ pub struct LatencyOptions {
     pub settle_epochs: usize,
     /// Spacing of the three fine chains (s).
     pub fine_spacing_s: f64,
+    /// Profile with `ml` chains when the method is `mlx`, with one `mlx` reporter at the
+    /// estimate (≈ 3× cheaper; biased where the feedback has errors the white model misses: see
+    /// the module documentation). Off by default.
+    pub white_profile: bool,
 }
 
 impl Default for LatencyOptions {
@@ -140,6 +143,7 @@ impl Default for LatencyOptions {
             chains: 5,
             settle_epochs: 300,
             fine_spacing_s: 0.01,
+            white_profile: false,
         }
     }
 }
@@ -394,9 +398,6 @@ const MIN_SCORE_BATCHES: usize = 8;
 /// Chains whose likelihoods are compared on common epochs.
 struct Group {
     chains: Vec<Chain>,
-    /// First chain of the evenly spaced run the vertex is read from (1 once a thinned coarse
-    /// grid keeps its lower-end chain apart from the run).
-    run_from: usize,
     /// Common epochs summed into every chain's ℓ.
     epochs: usize,
     /// Every chain's ℓ over the batch being summed, and over every completed batch.
@@ -407,7 +408,6 @@ struct Group {
 impl Group {
     fn new(chains: Vec<Chain>) -> Self {
         Self {
-            run_from: 0,
             epochs: 0,
             batch_ll: vec![0.0; chains.len()],
             batches: Vec::new(),
@@ -515,35 +515,18 @@ impl Group {
         (vertex.clamp(range.0, range.1), Some(std))
     }
 
-    /// The centre of the three chains of the evenly spaced run the vertex is read from (the best
-    /// one, or its neighbour at an edge; `None` for fewer than three), and the best chain's delay.
+    /// The centre of the three chains the vertex is read from (the best one, or its neighbour
+    /// at an edge; `None` for fewer than three), and the best chain's delay.
     fn best_run_index(&self) -> (Option<usize>, f64) {
-        let run = self.run_from..self.chains.len();
-        let best = run
-            .clone()
+        let k = self.chains.len();
+        let best = (0..k)
             .max_by(|a, b| self.chains[*a].ll.total_cmp(&self.chains[*b].ll))
             .expect("chains exist");
         let d_best = self.chains[best].delay_s;
-        if run.len() < 3 {
+        if k < 3 {
             return (None, d_best);
         }
-        (Some(best.clamp(run.start + 1, run.end - 2)), d_best)
-    }
-
-    /// Keeps only the chains `keep` (indices in order) with their ℓ and batches; the vertex is
-    /// read from the run that starts at `run_from` among those kept.
-    fn retain(&mut self, keep: &[usize], run_from: usize) {
-        let mut index = 0;
-        self.chains.retain(|_| {
-            index += 1;
-            keep.contains(&(index - 1))
-        });
-        fn pick(v: &[f64], keep: &[usize]) -> Vec<f64> {
-            keep.iter().map(|&i| v[i]).collect()
-        }
-        self.batch_ll = pick(&self.batch_ll, keep);
-        self.batches = self.batches.iter().map(|b| pick(b, keep)).collect();
-        self.run_from = run_from;
+        (Some(best.clamp(1, k - 2)), d_best)
     }
 
     fn profile(&self) -> Vec<ProfilePoint> {
@@ -571,8 +554,6 @@ pub struct LatencyTracker {
     fine_centre_s: f64,
     /// Fine groups placed so far.
     placements: usize,
-    /// Whether the coarse grid has been thinned (once the fine profile settled).
-    thinned: bool,
     /// The reported estimator's own chain when the profile runs a cheaper method (`mlx` over
     /// `ml` profile chains), at the latency estimate.
     reporter: Option<Chain>,
@@ -607,9 +588,10 @@ impl LatencyTracker {
         setup: &Setup<STATES, AXES>,
         options: LatencyOptions,
     ) -> Result<Self, LatencyError> {
-        // The profile runs `ml` for `mlx` (see the module documentation): one `mlx` reporter.
-        let profile_method = match (method, options.mode) {
-            (Method::Mlx, LatencyMode::Estimate) => Method::Ml,
+        // With `white_profile` the profile runs `ml` for `mlx` (see the module documentation):
+        // one `mlx` reporter.
+        let profile_method = match (method, options.mode, options.white_profile) {
+            (Method::Mlx, LatencyMode::Estimate, true) => Method::Ml,
             _ => method,
         };
         let est = build_chain_estimator(profile_method, setup);
@@ -668,7 +650,6 @@ impl LatencyTracker {
             fine: None,
             fine_centre_s: delays[0],
             placements: 0,
-            thinned: false,
             reporter,
             method,
             setup: setup.clone(),
@@ -741,7 +722,6 @@ impl LatencyTracker {
             r.push(event);
         }
         self.place_fine();
-        self.thin_coarse();
         self.place_reporter();
     }
 
@@ -956,10 +936,6 @@ impl LatencyTracker {
 }
 
 impl LatencyTracker {
-    /// Once the fine profile has settled, keeps of the coarse grid only the three chains its
-    /// vertex is read from (so a coarse vertex leaving the fine chains still moves them) and the
-    /// chain at the lower end of the range (it counts the stream, and the zero-latency
-    /// likelihood ratio of [`crate::diagnostics::effects`] is read against it).
     /// A chain for the reporter: not part of any profile; it logs its estimator's refusals.
     fn reporter_chain(
         ingest: &IngestConfig,
@@ -1019,31 +995,6 @@ impl LatencyTracker {
         tracing::debug!(delay_s, std_s, "reported estimator moved to the latency estimate");
         self.reporter = Some(rep);
     }
-
-    fn thin_coarse(&mut self) {
-        let settled = self
-            .fine
-            .as_ref()
-            .is_some_and(|f| f.epochs >= self.options.settle_epochs);
-        if self.thinned || !settled {
-            return;
-        }
-        self.thinned = true;
-        let (Some(mid), _) = self.coarse.best_run_index() else {
-            return;
-        };
-        let run = [mid - 1, mid, mid + 1];
-        let (keep, run_from) = if run[0] == 0 {
-            (run.to_vec(), 0)
-        } else {
-            ([0, run[0], run[1], run[2]].to_vec(), 1)
-        };
-        tracing::debug!(
-            kept_s = ?keep.iter().map(|&i| self.coarse.chains[i].delay_s).collect::<Vec<_>>(),
-            "coarse latency grid thinned"
-        );
-        self.coarse.retain(&keep, run_from);
-    }
 }
 
 #[cfg(test)]
@@ -1087,8 +1038,15 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.delays_s().len(), 5);
-        // The profile runs ml; the reported estimator is the one mlx, in the middle of the range
-        // until the latency is first located.
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
+        assert!(t.reporter.is_none());
+        // The white profile runs ml; the reported estimator is the one mlx, in the middle of the
+        // range until the latency is first located.
+        let white = LatencyOptions {
+            white_profile: true,
+            ..LatencyOptions::default()
+        };
+        let t = LatencyTracker::new(&cfg, bias, NoiseOverride::default(), Method::Mlx, &setup, white).unwrap();
         assert_eq!(t.estimator().method(), Method::Mlx);
         assert!((t.latency().compensated_s - 0.15).abs() < 1e-12);
         assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Ml));
