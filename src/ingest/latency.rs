@@ -59,9 +59,10 @@
 //! eight `ml` chains instead of eight `mlx` chains (an `ml` epoch is ≈ 1/5 of an `mlx` one).
 //! Why it is not the default: the white model's profile is biased where the feedback has errors
 //! it does not model. On the six 20-minute `make_tlog` scenarios of the README it put the
-//! latency within 2σ of the truth in five, and at 15 ± 4 ms (truth 0) with accuracy fields
-//! claiming half the real error (reported x, y then 0.86, 0.85 of the truth, σ 11 %, 10 %); with
-//! every effect at once its σ was 12 ms (5 ms for the `mlx` profile). On the exact generator of
+//! latency within 2σ of the truth in all six, but with accuracy fields claiming half the real
+//! error its σ was 46 ms and the fine chains moved 12 times (reported x, y 0.82, 0.84 of the
+//! truth, σ 11 %; 1.00, 0.98 with the `mlx` profile), and with every effect at once its σ was
+//! 12 ms (5 ms for the `mlx` profile). On the exact generator of
 //! `tests/real_feedback.rs` it failed outright: with a Gauss–Markov GPS velocity error of
 //! 0.08 m/s it put the latency at 115 ± 74 ms (truth 0) and the reported S_v fell to 1/24 of the
 //! truth; with every effect at once it found 0 ± 4 ms (truth 120 ms).
