@@ -15,10 +15,11 @@
 //!
 //! `pipeline/default_per_feedback_epoch` is issue 10's budget (≤ 50 µs per feedback epoch for 3
 //! axes): the default pipeline on a generated 100 Hz IMU / 10 Hz GPS flight, timed per feedback
-//! epoch (one GPS_RAW_INT) after two minutes of flight, when the latency profile has settled
-//! (its coarse grid thinned, the `mlx` reporter at the estimate, the held-out filters running).
-//! Everything a message goes through is in it: tlog framing, decoding, selection, the profile's
-//! assemblers and `ml` estimators, the `mlx` reporter and its diagnostics.
+//! epoch (one GPS_RAW_INT) after two minutes of flight, when the fine latency chains are placed
+//! (5 coarse + 3 fine `mlx` chains; this gentle trajectory leaves the profile flat, so the
+//! reported chain stays the fine centre) and the held-out filters run. Everything a message goes
+//! through is in it: tlog framing, decoding, selection, every chain's assembler and estimator,
+//! the diagnostics.
 //!
 //! Besides criterion's estimates, the bench prints the median of its own timed runs, the
 //! largest reorder-queue and attitude-track sizes seen (memory does not grow with log length) and
