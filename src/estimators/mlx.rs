@@ -67,9 +67,15 @@
 //! likelihood, so the correlated error is not mistaken for the state.
 //!
 //! **Cost.** F is sparse (≈ 30–60 of 289 entries): `F M Fᵀ` is computed as two sparse products
-//! (`2 · nnz · M` multiply-adds instead of `2 M³`), measurement rows touch one or two states,
-//! and P' takes its rank-one updates in place. `benches/ml.rs` measures the epoch
-//! (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`).
+//! (`2 · nnz · M` multiply-adds instead of `2 M³`) in buffers the estimator keeps, measurement
+//! rows touch one or two states, and each P' takes its symmetric rank-two update
+//! `P' − K yᵀ − y Kᵀ` on its upper triangle only (the lower one is copied once per epoch). The
+//! filter with its 13 sensitivities (≈ 32 kB) is double-buffered: an epoch is computed into the
+//! spare buffer, which becomes the filter when the epoch is accepted, so a refused epoch still
+//! leaves the estimator as it was without a copy per epoch. Parameters not estimated carry no
+//! sensitivity work (the frozen held-out copies run the 17-state filter alone). `benches/ml.rs`
+//! measures the epoch (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`; it was 44 µs before these
+//! changes, which left the results equal to ≈ 1e-14 relative).
 //!
 //! **Identifiability.** With ideal data every σ shrinks toward zero, where its information
 //! vanishes; the weak prior information R₀ keeps the Gauss–Newton system positive definite, so
@@ -276,22 +282,27 @@ struct SparseF {
 }
 
 impl SparseF {
-    /// F M Fᵀ for symmetric M: T = M Fᵀ and C = (F M) Fᵀ = Tᵀ Fᵀ, each by column axpys.
-    fn sandwich(&self, m: &Mat) -> Mat {
-        let t = self.times_transpose(m);
-        let c = self.times_transpose(&t.transpose());
-        (c + c.transpose()) * 0.5
+    /// `out` = F M Fᵀ for symmetric M, symmetrised against round-off, with `t` = M Fᵀ left
+    /// behind: T = M Fᵀ and C = (F M) Fᵀ = Tᵀ Fᵀ, each by column axpys (`nnz · M`
+    /// multiply-adds each), in the caller's buffers.
+    fn sandwich_into(&self, m: &Mat, t: &mut Mat, tt: &mut Mat, out: &mut Mat) {
+        self.times_transpose_into(m, t);
+        t.transpose_to(tt);
+        self.times_transpose_into(tt, out);
+        symmetrise(out);
     }
 
-    /// M Fᵀ: column k is Σ_j F[k, j] M[:, j].
-    fn times_transpose(&self, m: &Mat) -> Mat {
-        let mut t = Mat::zeros();
+    /// `t` = M Fᵀ: column k is Σ_j F[k, j] M[:, j].
+    fn times_transpose_into(&self, m: &Mat, t: &mut Mat) {
+        t.as_mut_slice().fill(0.0);
+        let (src, dst) = (m.as_slice(), t.as_mut_slice());
         for &(k, j, f) in &self.entries {
-            let col = m.column(j);
-            let mut out = t.column_mut(k);
-            out.axpy(f, &col, 1.0);
+            let col = &src[j * STATES..(j + 1) * STATES];
+            let out = &mut dst[k * STATES..(k + 1) * STATES];
+            for (o, c) in out.iter_mut().zip(col) {
+                *o += f * c;
+            }
         }
-        t
     }
 
     /// F v.
@@ -301,6 +312,39 @@ impl SparseF {
             out[i] += f * v[j];
         }
         out
+    }
+}
+
+/// M ← (M + Mᵀ)/2 in place.
+fn symmetrise(m: &mut Mat) {
+    for j in 0..STATES {
+        for i in 0..j {
+            let v = (m[(i, j)] + m[(j, i)]) * 0.5;
+            m[(i, j)] = v;
+            m[(j, i)] = v;
+        }
+    }
+}
+
+/// The upper triangle (i ≤ j) of M ← M − K yᵀ − y Kᵀ, in one pass, each entry rounded as the
+/// two rank-one updates (`ger`) in turn would leave it. The result is symmetric, so the lower
+/// triangle is left stale and copied once per epoch ([`mirror_upper`]).
+fn rank_two_downdate_upper(m: &mut Mat, k: &V, y: &V) {
+    let (ks, ys) = (k.as_slice(), y.as_slice());
+    for (j, col) in m.as_mut_slice().chunks_exact_mut(STATES).enumerate() {
+        let (yj, kj) = (ys[j], ks[j]);
+        for ((c, ki), yi) in col[..=j].iter_mut().zip(ks).zip(ys) {
+            *c = (*c - ki * yj) - yi * kj;
+        }
+    }
+}
+
+/// Copies the upper triangle of M onto the lower one.
+fn mirror_upper(m: &mut Mat) {
+    for j in 0..STATES {
+        for i in 0..j {
+            m[(j, i)] = m[(i, j)];
+        }
     }
 }
 
@@ -393,6 +437,25 @@ impl Row {
         out
     }
 
+    /// M h for a symmetric M of which only the upper triangle is current (a dense row needs M
+    /// whole: its caller mirrors it first).
+    fn apply_upper(&self, m: &Mat) -> V {
+        if let Some(d) = &self.dense {
+            return m * d;
+        }
+        let mut out = V::zeros();
+        for k in 0..self.len {
+            let (c, v) = (self.idx[k], self.val[k]);
+            for i in 0..=c {
+                out[i] += v * m[(i, c)];
+            }
+            for i in c + 1..STATES {
+                out[i] += v * m[(c, i)];
+            }
+        }
+        out
+    }
+
     /// hᵀ v.
     fn dot(&self, v: &V) -> f64 {
         if let Some(d) = &self.dense {
@@ -423,13 +486,25 @@ struct Resolved {
     gm: [(f64, f64); 3],
 }
 
-/// The augmented filter with its sensitivities.
+/// The augmented filter with its sensitivities (≈ 32 kB: kept boxed and double-buffered, so
+/// an epoch neither copies nor allocates it).
 #[derive(Debug, Clone)]
 struct Filter {
     x: V,
     p: Mat,
     dx: [V; PARAMS],
     dp: [Mat; PARAMS],
+}
+
+impl Filter {
+    fn zeros() -> Box<Self> {
+        Box::new(Self {
+            x: V::zeros(),
+            p: Mat::zeros(),
+            dx: [V::zeros(); PARAMS],
+            dp: [Mat::zeros(); PARAMS],
+        })
+    }
 }
 
 /// Likelihood terms of one epoch.
@@ -455,9 +530,12 @@ impl Terms {
 pub struct ExtendedMl<const N: usize, const A: usize> {
     options: MlxOptions,
     prior_std: SVector<f64, N>,
-    filter: Option<Filter>,
+    filter: Option<Box<Filter>>,
+    /// The buffer the next epoch is computed in (swapped with `filter` when it is accepted, so
+    /// a refused epoch leaves the estimator as it was).
+    spare: Option<Box<Filter>>,
     /// The filter before the last restart, whose slow error states the next stack keeps.
-    carried: Option<Filter>,
+    carried: Option<Box<Filter>>,
     /// The base part of the filter, for [`VrwEstimator::state`].
     base: KalmanState<N>,
     theta: PVec,
@@ -472,6 +550,8 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     /// The last epoch's innovations (full model: R scaled, error states included), for the
     /// diagnostics.
     innovations: Vec<RowInnovation>,
+    /// The buffer the next epoch's innovations are collected in.
+    innovations_spare: Vec<RowInnovation>,
     total_log_likelihood: f64,
     sparse: SparseF,
 }
@@ -547,6 +627,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             options,
             prior_std: setup.prior_std,
             filter: None,
+            spare: None,
             carried: None,
             base: KalmanState {
                 x: SVector::zeros(),
@@ -562,6 +643,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             rows_used: 0,
             last_log_likelihood: None,
             innovations: Vec::new(),
+            innovations_spare: Vec::new(),
             total_log_likelihood: 0.0,
             sparse,
         }
@@ -669,19 +751,14 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         ]
     }
 
-    fn rows(&self, obs: &Observation<N>) -> Vec<Row> {
-        obs.rows.iter().map(|o| Row::new(&o.h, o.z, o.r, A)).collect()
+    fn rows(obs: &Observation<N>) -> impl Iterator<Item = Row> + '_ {
+        obs.rows.iter().map(|o| Row::new(&o.h, o.z, o.r, A))
     }
 
     /// A filter at the start of a stack: the prior, then the first epoch's rows without likelihood.
-    fn first(&self, obs: &Observation<N>) -> Result<Filter, FilterError> {
+    fn first(&self, obs: &Observation<N>) -> Result<Box<Filter>, FilterError> {
         let res = self.resolved();
-        let mut f = Filter {
-            x: V::zeros(),
-            p: Mat::zeros(),
-            dx: [V::zeros(); PARAMS],
-            dp: [Mat::zeros(); PARAMS],
-        };
+        let mut f = Filter::zeros();
         for i in 0..N {
             f.p[(i, i)] = self.prior_std[i] * self.prior_std[i];
         }
@@ -715,14 +792,16 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 }
             }
         }
-        for (i, row) in self.rows(obs).iter().enumerate() {
-            self.update_row(&mut f, row, i, &res)?;
+        for (i, row) in Self::rows(obs).enumerate() {
+            self.update_row(&mut f, &row, i, &res, &mut Terms::zero())?;
         }
+        self.mirror_sensitivities(&mut f);
         Ok(f)
     }
 
-    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q.
-    fn predict(&mut self, f: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
+    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q: `f`
+    /// predicted over `iv` into `next` (every active part of it overwritten).
+    fn predict(&mut self, f: &Filter, next: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
         let T = iv.dt_s;
         let classes = self.gm_classes();
         let entries = &mut self.sparse.entries;
@@ -772,17 +851,21 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         let x_prev = f.x;
         let mut u = V::zeros();
         u.fixed_rows_mut::<N>(0).copy_from(&iv.u);
-        f.x = sp.times(&f.x) + u;
-        // P F ᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
-        let pft = sp.times_transpose(&f.p);
-        let fpft = sp.times_transpose(&pft.transpose());
-        let p_new = (fpft + fpft.transpose()) * 0.5 + q;
+        next.x = sp.times(&f.x) + u;
+        // P Fᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
+        let mut pft = Mat::zeros();
+        let mut tt = Mat::zeros();
+        sp.sandwich_into(&f.p, &mut pft, &mut tt, &mut next.p);
+        next.p += q;
+        let mut scratch = Mat::zeros();
         for a in 0..PARAMS {
             if !self.active[a] {
                 continue;
             }
-            let mut dp = sp.sandwich(&f.dp[a]);
-            let mut dx = sp.times(&f.dx[a]);
+            let dp = &mut next.dp[a];
+            sp.sandwich_into(&f.dp[a], &mut scratch, &mut tt, dp);
+            let dx = &mut next.dx[a];
+            *dx = sp.times(&f.dx[a]);
             match a {
                 _ if a < A => {
                     let mut view = dp.fixed_view_mut::<N, N>(0, 0);
@@ -812,20 +895,27 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                     }
                 }
             }
-            f.dp[a] = dp;
-            f.dx[a] = dx;
         }
-        f.p = p_new;
     }
 
-    /// One scalar row: its likelihood terms, then the filter and sensitivity updates.
+    /// Makes every active P' whole again after an epoch's rows updated their upper triangles.
+    fn mirror_sensitivities(&self, f: &mut Filter) {
+        for a in (0..PARAMS).filter(|a| self.active[*a]) {
+            mirror_upper(&mut f.dp[a]);
+        }
+    }
+
+    /// One scalar row: its likelihood terms (added to `sum`), then the filter and sensitivity
+    /// updates (of P' the upper triangle; [`Self::mirror_sensitivities`] completes them after
+    /// the epoch).
     fn update_row(
         &self,
         f: &mut Filter,
         row: &Row,
         index: usize,
         res: &Resolved,
-    ) -> Result<(Terms, Innovation, f64), FilterError> {
+        sum: &mut Terms,
+    ) -> Result<(Innovation, f64), FilterError> {
         let scale = row.scale_param(A.min(TILT_AXES));
         let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
         let r = row.r_reported * kappa;
@@ -845,7 +935,10 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         let mut de = PVec::zeros();
         let mut w = [V::zeros(); PARAMS];
         for a in (0..PARAMS).filter(|a| self.active[*a]) {
-            w[a] = row.apply(&f.dp[a]);
+            if row.dense.is_some() {
+                mirror_upper(&mut f.dp[a]);
+            }
+            w[a] = row.apply_upper(&f.dp[a]);
             ds[a] = row.dot(&w[a]) + if scale.is_some_and(|p| p.index() == a) { r } else { 0.0 };
             de[a] = -row.dot(&f.dx[a]);
         }
@@ -859,8 +952,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             f.dx[a] += K * de[a] + dK * e;
             let y = w[a] - K * (0.5 * ds[a]);
             // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
-            f.dp[a].ger(-1.0, &K, &y, 1.0);
-            f.dp[a].ger(-1.0, &y, &K, 1.0);
+            rank_two_downdate_upper(&mut f.dp[a], &K, &y);
         }
         if !(terms.log_likelihood.is_finite()
             && terms.score.iter().all(|v| v.is_finite())
@@ -870,7 +962,10 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 what: "likelihood sensitivity",
             });
         }
-        Ok((terms, Innovation { e, s }, r))
+        sum.log_likelihood += terms.log_likelihood;
+        sum.score += terms.score;
+        sum.information += terms.information;
+        Ok((Innovation { e, s }, r))
     }
 
     /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
@@ -916,31 +1011,40 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
 
 impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
-        let (Some(filter), Some(iv)) = (self.filter.as_ref(), interval) else {
+        let (Some(filter), Some(iv)) = (self.filter.take(), interval) else {
             self.filter = Some(self.first(obs)?);
             self.last_log_likelihood = None;
             self.innovations.clear();
             self.refresh_base();
             return Ok(());
         };
-        // Work on a copy so a refused epoch leaves the estimator as it was.
-        let mut next = filter.clone();
+        // The epoch is computed into the spare buffer, so a refused epoch leaves the estimator
+        // as it was.
+        let mut next = self.spare.take().unwrap_or_else(Filter::zeros);
         let res = self.resolved();
-        self.predict(&mut next, iv, &res);
+        self.predict(&filter, &mut next, iv, &res);
         let mut terms = Terms::zero();
-        let mut innovations = Vec::with_capacity(obs.rows.len());
-        for (i, row) in self.rows(obs).iter().enumerate() {
-            let (t, innovation, r) = self.update_row(&mut next, row, i, &res)?;
+        let mut innovations = std::mem::take(&mut self.innovations_spare);
+        innovations.clear();
+        for (i, row) in Self::rows(obs).enumerate() {
+            let (innovation, r) = match self.update_row(&mut next, &row, i, &res, &mut terms) {
+                Ok(v) => v,
+                Err(e) => {
+                    self.filter = Some(filter);
+                    self.spare = Some(next);
+                    self.innovations_spare = innovations;
+                    return Err(e.into());
+                }
+            };
             innovations.push(RowInnovation {
                 r,
                 ..RowInnovation::of(&obs.rows[i], innovation)
             });
-            terms.log_likelihood += t.log_likelihood;
-            terms.score += t.score;
-            terms.information += t.information;
         }
+        self.mirror_sensitivities(&mut next);
         self.filter = Some(next);
-        self.innovations = innovations;
+        self.spare = Some(filter);
+        self.innovations_spare = std::mem::replace(&mut self.innovations, innovations);
         self.accumulate(&terms.information);
         self.rows_used += obs.rows.len() as u64;
         self.last_log_likelihood = Some(terms.log_likelihood);

@@ -37,23 +37,54 @@
 //! standard error of the score over 30 s batches: a slowly varying acceleration error ζ looks
 //! like a latency (a shift d of the trajectory is the input error −d·ȧ in velocity and
 //! position alike), so with the tilt-leak states in the model the curvature alone measured
-//! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine profile's vertex once it has settled (else the
-//! coarse one's); the S_v reported is
-//! that of the fine centre chain once placed (the latency is then compensated to within
-//! max(spacing, 3σ), where its effect on S_v is below a few per cent), before that of the
-//! coarse chain nearest it. That chain is the one diagnosed ([`crate::diagnostics`]): the
-//! coarse chains until the fine ones are placed, then the fine centre chain.
+//! 3–4 ms where runs with different seeds scattered by 15 ms. The latency reported is the fine
+//! profile's vertex once it has settled (else the coarse one's).
 //!
-//! **Cost.** K + 3 assemblers and estimators per event (8 by default). With a fixed latency
-//! ([`LatencyMode::Fixed`]) there is one chain and no overhead.
+//! # Which estimator the profile runs, and which one is reported
+//!
+//! By default every chain runs the method asked for. The S_v reported is that of the fine centre
+//! chain once placed (the latency is then compensated to within max(spacing, 3σ), where its
+//! effect on S_v is below a few per cent), before that of the coarse chain nearest the latency
+//! estimate; that chain is the one diagnosed ([`crate::diagnostics`]): every coarse chain until
+//! the fine ones are placed, then the fine centre chain.
+//!
+//! **White profile** ([`LatencyOptions::white_profile`], off by default). With `mlx` the chains
+//! run `ml` instead, and one `mlx` estimator, the **reporter**, runs on its own assembler at the
+//! latency estimate: its S_v is the one reported and it alone is diagnosed. Until the coarse
+//! profile first settles it runs in the middle of the range; at the first placement of the fine
+//! chains a fresh one starts at the coarse vertex (what was learned at a latency the profile
+//! then rules out is not kept); after that it follows the estimate, moving once it is more than
+//! max(spacing / 2, σ_d) away, as a copy of itself (parameters and information kept, state
+//! restarted, its diagnostics told of the break as of a feedback gap). It costs one `mlx` and
+//! eight `ml` chains instead of eight `mlx` chains (an `ml` epoch is ≈ 1/5 of an `mlx` one).
+//! Why it is not the default: the white model's profile is biased where the feedback has errors
+//! it does not model. On the six 20-minute `make_tlog` scenarios of the README it put the
+//! latency within 2σ of the truth in all six, but with accuracy fields claiming half the real
+//! error its σ was 46 ms and the fine chains moved 12 times (reported x, y 0.82, 0.84 of the
+//! truth, σ 11 %; 1.00, 0.98 with the `mlx` profile), and with every effect at once its σ was
+//! 12 ms (5 ms for the `mlx` profile). On the exact generator of
+//! `tests/real_feedback.rs` it failed outright: with a Gauss–Markov GPS velocity error of
+//! 0.08 m/s it put the latency at 115 ± 74 ms (truth 0) and the reported S_v fell to 1/24 of the
+//! truth; with every effect at once it found 0 ± 4 ms (truth 120 ms).
+//!
+//! **Thinning the coarse grid** once the fine profile settled (keeping only the three chains its
+//! vertex is read from) was tried and dropped: the coarse parabola then flips between two
+//! neighbouring triples as the best chain changes, and with a 0.12 s latency the fine chains
+//! were moved 20 times instead of 5.
+//!
+//! **Cost.** K + 3 chains of the method (8 by default) after the fine chains are placed, each an
+//! assembler and an estimator, plus the diagnostics of the reported one (and up to three frozen
+//! held-out copies of it). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain and
+//! no overhead. `benches/replay.rs` measures it (`pipeline/default_per_feedback_epoch`).
 //!
 //! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
 //! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
 //! and never retires. Fine chains are replaced when they move: the samples in flight in a
 //! retired chain's reorder queue (at most `reorder_window_s` + d of data) are finished there
-//! and not seen by the new chains. The fine chains have their sources fixed to those the coarse
-//! chain had chosen, so a later source upgrade is not followed by the estimate (the counts
-//! follow it).
+//! and not seen by the new chains. The fine chains and the reporter have their sources fixed to
+//! those the coarse chain had chosen, so a later source upgrade is not followed by the estimate
+//! (the counts follow it). Estimator refusals ([`RestartReason::EstimatorError`]) are those of
+//! the reported estimator (the reporter's, when there is one).
 
 use std::collections::VecDeque;
 
@@ -99,6 +130,10 @@ pub struct LatencyOptions {
     pub settle_epochs: usize,
     /// Spacing of the three fine chains (s).
     pub fine_spacing_s: f64,
+    /// Profile with `ml` chains when the method is `mlx`, with one `mlx` reporter at the
+    /// estimate (≈ 3× cheaper; biased where the feedback has errors the white model misses: see
+    /// the module documentation). Off by default.
+    pub white_profile: bool,
 }
 
 impl Default for LatencyOptions {
@@ -109,6 +144,7 @@ impl Default for LatencyOptions {
             chains: 5,
             settle_epochs: 300,
             fine_spacing_s: 0.01,
+            white_profile: false,
         }
     }
 }
@@ -242,10 +278,16 @@ struct Chain {
     ll: f64,
     /// The diagnostics of this chain's fit, while it may be reported.
     fit: Option<FitMonitor<STATES, AXES>>,
+    /// Whether the chain's log-likelihood terms are keyed for a profile (not for the reporter).
+    profiled: bool,
     /// Sees every epoch before the estimator does (installed on one chain).
     observer: Option<EpochObserver>,
     /// Restarts (reason, stream time µs) since the last drain, kept by one chain.
     restarts: Option<VecDeque<(RestartReason, u64)>>,
+    /// Whether `restarts` records the stream's restarts (else only the refusals of `est`).
+    log_stream_restarts: bool,
+    /// Whether `restarts` records the refusals of `est`.
+    log_estimator_errors: bool,
 }
 
 impl Chain {
@@ -269,12 +311,23 @@ impl Chain {
             pending: VecDeque::new(),
             ll: 0.0,
             fit: None,
+            profiled: true,
             observer: None,
             restarts: None,
+            log_stream_restarts: true,
+            log_estimator_errors: true,
         }
     }
 
     fn note_restart(&mut self, reason: RestartReason, time_us: u64) {
+        let wanted = if reason == RestartReason::EstimatorError {
+            self.log_estimator_errors
+        } else {
+            self.log_stream_restarts
+        };
+        if !wanted {
+            return;
+        }
         if let Some(r) = self.restarts.as_mut() {
             if r.len() >= MAX_RESTARTS {
                 r.pop_front();
@@ -301,7 +354,8 @@ impl Chain {
                     let before = self.est.log_likelihood();
                     match self.est.step(ep.interval.as_ref(), &ep.obs) {
                         Ok(()) => {
-                            if let (Some(b), Some(a), true) = (before, self.est.log_likelihood(), ep.interval.is_some())
+                            if let (true, Some(b), Some(a), true) =
+                                (self.profiled, before, self.est.log_likelihood(), ep.interval.is_some())
                             {
                                 self.pending.push_back((ep.time_us + self.delay_us, a - b));
                                 if self.pending.len() > MAX_PENDING {
@@ -446,23 +500,34 @@ impl Group {
     /// edge and the next two), clamped into `range`, with its σ: the larger of the curvature's
     /// and the batch-means one (`None` when the three points are not concave).
     fn vertex(&self, range: (f64, f64)) -> (f64, Option<f64>) {
-        let k = self.chains.len();
-        let ll: Vec<f64> = self.chains.iter().map(|c| c.ll).collect();
-        let best = (0..k).max_by(|a, b| ll[*a].total_cmp(&ll[*b])).expect("chains exist");
-        let d_best = self.chains[best].delay_s;
-        if k < 3 {
+        let (mid, d_best) = self.best_run_index();
+        let Some(mid) = mid else {
             return (d_best, None);
-        }
-        let mid = best.clamp(1, k - 2);
+        };
+        let ll = |i: usize| self.chains[i].ll;
         let h = self.chains[mid + 1].delay_s - self.chains[mid].delay_s;
-        let d2 = ll[mid + 1] - 2.0 * ll[mid] + ll[mid - 1];
+        let d2 = ll(mid + 1) - 2.0 * ll(mid) + ll(mid - 1);
         if d2 >= 0.0 || h <= 0.0 {
             return (d_best, None);
         }
-        let vertex = self.chains[mid].delay_s - h * (ll[mid + 1] - ll[mid - 1]) / (2.0 * d2);
+        let vertex = self.chains[mid].delay_s - h * (ll(mid + 1) - ll(mid - 1)) / (2.0 * d2);
         let curvature_std = h / (-d2).sqrt();
         let std = curvature_std.max(self.batch_std(mid, h, d2).unwrap_or(0.0));
         (vertex.clamp(range.0, range.1), Some(std))
+    }
+
+    /// The centre of the three chains the vertex is read from (the best one, or its neighbour
+    /// at an edge; `None` for fewer than three), and the best chain's delay.
+    fn best_run_index(&self) -> (Option<usize>, f64) {
+        let k = self.chains.len();
+        let best = (0..k)
+            .max_by(|a, b| self.chains[*a].ll.total_cmp(&self.chains[*b].ll))
+            .expect("chains exist");
+        let d_best = self.chains[best].delay_s;
+        if k < 3 {
+            return (None, d_best);
+        }
+        (Some(best.clamp(1, k - 2)), d_best)
     }
 
     fn profile(&self) -> Vec<ProfilePoint> {
@@ -490,6 +555,16 @@ pub struct LatencyTracker {
     fine_centre_s: f64,
     /// Fine groups placed so far.
     placements: usize,
+    /// The reported estimator's own chain when the profile runs a cheaper method (`mlx` over
+    /// `ml` profile chains), at the latency estimate.
+    reporter: Option<Chain>,
+    /// The reported method and its start, for the reporter.
+    method: Method,
+    setup: Setup<STATES, AXES>,
+    /// Common epochs of the profiles when the reporter's place was last checked.
+    checked_epochs: usize,
+    /// Refusals of the reporter at its earlier places.
+    reporter_errors_before: u64,
     /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
     /// filters).
     fit_template: Option<(DiagnosticsConfig, nalgebra::SVector<f64, STATES>)>,
@@ -514,7 +589,13 @@ impl LatencyTracker {
         setup: &Setup<STATES, AXES>,
         options: LatencyOptions,
     ) -> Result<Self, LatencyError> {
-        let est = build_chain_estimator(method, setup);
+        // With `white_profile` the profile runs `ml` for `mlx` (see the module documentation):
+        // one `mlx` reporter.
+        let profile_method = match (method, options.mode, options.white_profile) {
+            (Method::Mlx, LatencyMode::Estimate, true) => Method::Ml,
+            _ => method,
+        };
+        let est = build_chain_estimator(profile_method, setup);
         let delays = match options.mode {
             LatencyMode::Fixed(d) => {
                 if !(d.is_finite() && (0.0..=5.0).contains(&d)) {
@@ -554,6 +635,13 @@ impl LatencyTracker {
         // The first chain sees every event from the start and never retires: it reports the
         // restarts (they come from the stream, the same in every chain).
         chains[0].restarts = Some(VecDeque::new());
+        let reporter = (profile_method != method).then(|| {
+            // Until the latency is first located the reporter runs in the middle of the range
+            // (the least wrong a priori); a fresh one starts at the first placement.
+            chains[0].log_estimator_errors = false;
+            let mid = (options.range_s.0 + options.range_s.1) / 2.0;
+            Self::reporter_chain(ingest, mid, bias, noise, build_chain_estimator(method, setup))
+        });
         Ok(Self {
             ingest: ingest.clone(),
             bias,
@@ -563,19 +651,29 @@ impl LatencyTracker {
             fine: None,
             fine_centre_s: delays[0],
             placements: 0,
+            reporter,
+            method,
+            setup: setup.clone(),
+            checked_epochs: 0,
+            reporter_errors_before: 0,
             fit_template: None,
         })
     }
 
     /// Diagnoses the fit of every chain that may be reported ([`FitMonitor`] with `config`,
-    /// held-out filters started from `prior_std`): the coarse chains until the fine ones are
-    /// placed, then the fine centre chain from its placement on.
+    /// held-out filters started from `prior_std`): the reporter when there is one, else the
+    /// coarse chains until the fine ones are placed, then the fine centre chain from its
+    /// placement on.
     pub fn with_diagnostics(mut self, config: DiagnosticsConfig, prior_std: nalgebra::SVector<f64, STATES>) -> Self {
-        match self.fine.as_mut() {
-            Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
-            None => {
-                for c in &mut self.coarse.chains {
-                    c.fit = Some(FitMonitor::new(config, prior_std));
+        if let Some(rep) = self.reporter.as_mut() {
+            rep.fit = Some(FitMonitor::new(config, prior_std));
+        } else {
+            match self.fine.as_mut() {
+                Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
+                None => {
+                    for c in &mut self.coarse.chains {
+                        c.fit = Some(FitMonitor::new(config, prior_std));
+                    }
                 }
             }
         }
@@ -591,7 +689,16 @@ impl LatencyTracker {
 
     /// The restarts (reason, stream time µs) since the last call, oldest first.
     pub fn drain_restarts(&mut self) -> impl Iterator<Item = (RestartReason, u64)> + '_ {
-        self.coarse.chains[0].restarts.iter_mut().flat_map(|r| r.drain(..))
+        let mut all: Vec<(RestartReason, u64)> = self.coarse.chains[0]
+            .restarts
+            .iter_mut()
+            .flat_map(|r| r.drain(..))
+            .collect();
+        if let Some(r) = self.reporter.as_mut().and_then(|c| c.restarts.as_mut()) {
+            all.extend(r.drain(..));
+            all.sort_by_key(|r| r.1);
+        }
+        all.into_iter()
     }
 
     /// The diagnostics of the reported chain's fit, when diagnosed.
@@ -612,13 +719,17 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.push(event);
         }
+        if let Some(r) = self.reporter.as_mut() {
+            r.push(event);
+        }
         self.place_fine();
+        self.place_reporter();
     }
 
     /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
         let fine = self.fine.iter_mut().flat_map(|g| g.chains.iter_mut());
-        for c in self.coarse.chains.iter_mut().chain(fine) {
+        for c in self.coarse.chains.iter_mut().chain(fine).chain(self.reporter.as_mut()) {
             c.asm.count_skipped(reason, n);
         }
     }
@@ -629,6 +740,10 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.finish();
         }
+        if let Some(c) = self.reporter.as_mut() {
+            c.asm.finish(&mut c.actions);
+            c.apply();
+        }
     }
 
     /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
@@ -638,12 +753,16 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_mut() {
             f.flush();
         }
+        if let Some(c) = self.reporter.as_mut() {
+            c.asm.flush(&mut c.actions);
+            c.apply();
+        }
     }
 
     /// The estimate of the chain at the compensated latency; `None` before its first epoch.
     pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
         let c = self.reported();
-        (c.asm.stats().epochs > 0).then(|| c.est.s_v())
+        (c.asm.stats().epochs > 0).then(|| self.estimator().s_v())
     }
 
     /// The estimator of the chain at the compensated latency.
@@ -652,9 +771,19 @@ impl LatencyTracker {
     }
 
     /// What ingestion saw, used, skipped and restarted, counted by the first coarse chain: it
-    /// sees the whole stream and never retires, and every chain gets the same events.
+    /// sees the whole stream and never retires, and every chain gets the same events. Refusals
+    /// are those of the reported estimator.
     pub fn stats(&self) -> IngestStats {
-        self.coarse.chains[0].asm.stats()
+        let mut stats = self.coarse.chains[0].asm.stats();
+        if let Some(rep) = &self.reporter {
+            stats.restarts.remove(&RestartReason::EstimatorError);
+            let now = rep.asm.stats().restarts.get(&RestartReason::EstimatorError).copied();
+            let n = self.reporter_errors_before + now.unwrap_or(0);
+            if n > 0 {
+                stats.restarts.insert(RestartReason::EstimatorError, n);
+            }
+        }
+        stats
     }
 
     /// The latency estimate and the profiles.
@@ -704,6 +833,9 @@ impl LatencyTracker {
     /// chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else the
     /// coarse chain nearest the latency estimate.
     fn reported(&self) -> &Chain {
+        if let Some(rep) = &self.reporter {
+            return rep;
+        }
         if let Some(f) = &self.fine {
             return &f.chains[1];
         }
@@ -783,7 +915,16 @@ impl LatencyTracker {
                 Chain::new(&ingest, *d, self.bias, self.noise, est)
             })
             .collect();
-        chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+        if self.reporter.is_none() {
+            chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+        } else if self.placements == 0 {
+            // The latency is located: the reporter starts afresh there (what it learned in the
+            // middle of the range was learned at the wrong latency).
+            let est = build_chain_estimator(self.method, &self.setup);
+            let mut rep = Self::reporter_chain(&ingest, centre, self.bias, self.noise, est);
+            rep.fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
+            self.reporter = Some(rep);
+        }
         // Only fine chains are reported from now on.
         for c in &mut self.coarse.chains {
             c.fit = None;
@@ -792,6 +933,68 @@ impl LatencyTracker {
         self.fine = Some(Group::new(chains));
         self.fine_centre_s = centre;
         self.placements += 1;
+    }
+}
+
+impl LatencyTracker {
+    /// A chain for the reporter: not part of any profile; it logs its estimator's refusals.
+    fn reporter_chain(
+        ingest: &IngestConfig,
+        delay_s: f64,
+        bias: [BiasModel; 3],
+        noise: NoiseOverride,
+        est: Box<dyn ChainEstimator>,
+    ) -> Chain {
+        let mut c = Chain::new(ingest, delay_s, bias, noise, est);
+        c.profiled = false;
+        c.restarts = Some(VecDeque::new());
+        c.log_stream_restarts = false;
+        c
+    }
+
+    /// Moves the reporter to the latency estimate once it is more than max(spacing / 2, σ)
+    /// away (checked when a profile gained common epochs): a copy of itself, parameters and
+    /// information kept, state restarted, its diagnostics told of the break.
+    fn place_reporter(&mut self) {
+        let epochs = self.coarse.epochs + self.fine.as_ref().map_or(0, |f| f.epochs);
+        if self.placements == 0 || epochs == self.checked_epochs {
+            return;
+        }
+        self.checked_epochs = epochs;
+        let Some(rep) = self.reporter.as_ref() else {
+            return;
+        };
+        let (delay_s, std_s) = self.delay_estimate();
+        let h = self.options.fine_spacing_s;
+        if !std_s.is_finite() || (delay_s - rep.delay_s).abs() <= (0.5 * h).max(std_s) {
+            return;
+        }
+        let mut old = self.reporter.take().expect("checked");
+        old.asm.finish(&mut old.actions);
+        old.apply();
+        let st = self.coarse.chains[0].asm.stats();
+        let ingest = IngestConfig {
+            imu_source: st.imu_source.or(self.ingest.imu_source),
+            feedback_source: st.feedback_source.or(self.ingest.feedback_source),
+            ..self.ingest.clone()
+        };
+        self.reporter_errors_before += old
+            .asm
+            .stats()
+            .restarts
+            .get(&RestartReason::EstimatorError)
+            .copied()
+            .unwrap_or(0);
+        let mut est = old.est;
+        est.restart();
+        let mut rep = Self::reporter_chain(&ingest, delay_s, self.bias, self.noise, est);
+        rep.fit = old.fit.map(|mut f| {
+            f.restart();
+            f
+        });
+        rep.restarts = old.restarts;
+        tracing::debug!(delay_s, std_s, "reported estimator moved to the latency estimate");
+        self.reporter = Some(rep);
     }
 }
 
@@ -836,5 +1039,31 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.delays_s().len(), 5);
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
+        assert!(t.reporter.is_none());
+        // The white profile runs ml; the reported estimator is the one mlx, in the middle of the
+        // range until the latency is first located.
+        let white = LatencyOptions {
+            white_profile: true,
+            ..LatencyOptions::default()
+        };
+        let t = LatencyTracker::new(&cfg, bias, NoiseOverride::default(), Method::Mlx, &setup, white).unwrap();
+        assert_eq!(t.estimator().method(), Method::Mlx);
+        assert!((t.latency().compensated_s - 0.15).abs() < 1e-12);
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Ml));
+        let t = LatencyTracker::new(
+            &cfg,
+            bias,
+            NoiseOverride::default(),
+            Method::Mlx,
+            &setup,
+            LatencyOptions {
+                mode: LatencyMode::Fixed(0.1),
+                ..LatencyOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(t.estimator().method(), Method::Mlx);
+        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
     }
 }
