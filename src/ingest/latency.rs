@@ -288,6 +288,8 @@ struct Chain {
     log_stream_restarts: bool,
     /// Whether `restarts` records the refusals of `est`.
     log_estimator_errors: bool,
+    /// Epochs `est` took since the chain was made.
+    epochs_taken: u64,
 }
 
 impl Chain {
@@ -316,6 +318,7 @@ impl Chain {
             restarts: None,
             log_stream_restarts: true,
             log_estimator_errors: true,
+            epochs_taken: 0,
         }
     }
 
@@ -354,6 +357,7 @@ impl Chain {
                     let before = self.est.log_likelihood();
                     match self.est.step(ep.interval.as_ref(), &ep.obs) {
                         Ok(()) => {
+                            self.epochs_taken += 1;
                             if let (true, Some(b), Some(a), true) =
                                 (self.profiled, before, self.est.log_likelihood(), ep.interval.is_some())
                             {
@@ -829,14 +833,16 @@ impl LatencyTracker {
         }
     }
 
-    /// The chain whose estimate is reported: the fine centre chain once placed (the fine
-    /// chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else the
-    /// coarse chain nearest the latency estimate.
+    /// The chain whose estimate is reported: the fine centre chain once placed and fed (the
+    /// fine chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else
+    /// the coarse chain nearest the latency estimate.
     fn reported(&self) -> &Chain {
         if let Some(rep) = &self.reporter {
             return rep;
         }
-        if let Some(f) = &self.fine {
+        // Fine chains placed at the very end of a record have no epoch yet: their estimate
+        // would be "none" (seen on a real 150 s log whose fine chains moved at its last epoch).
+        if let Some(f) = self.fine.as_ref().filter(|f| f.chains[1].epochs_taken > 0) {
             return &f.chains[1];
         }
         let v = self.delay_estimate().0;
