@@ -41,6 +41,11 @@ const GOOD_GPS: [&str; 4] = ["--pos-std", "0.1", "--vel-std", "0.03"];
 /// The write bound of the scenarios about something else than accuracy (arming, retries,
 /// faults, routing): the loosest allowed, reached in about 250 s simulated, so each stays short.
 const LOOSE_BOUND: [&str; 2] = ["--max-rel-std", "0.25"];
+/// One `ml` chain at latency 0 for the scenarios about the write protocol (arming, retries):
+/// the mock has no latency, and the default `mlx` with the latency estimated reached the loose
+/// bound only at about 730 s of an 800 s flight on the mock's default GPS (a whiteness
+/// withdrawal on the way), too close to the end for a loaded machine.
+const ONE_ML_CHAIN: [&str; 4] = ["--method", "ml", "--latency", "0"];
 /// Guard ticks (100 ms) a value must stand ready to be written in a run that must not write it.
 const MIN_READY_TICKS: f64 = 50.0;
 
@@ -306,7 +311,7 @@ fn an_armed_vehicle_is_never_written() {
                     "armed",
                     "mock_vehicle.py",
                     &["--speed", SPEED, "--duration", "600", "--seed", "21", "--armed"],
-                    &with(&["--write", "auto"], &LOOSE_BOUND),
+                    &with(&with(&["--write", "auto"], &LOOSE_BOUND), &ONE_ML_CHAIN),
                 );
                 // Regression: this asserted a recommendation at the last tick, which the verdict
                 // (re-judged at every tick) may withdraw right then. What proves something is a
@@ -344,7 +349,7 @@ fn an_armed_vehicle_is_never_written() {
                         "--arm-at",
                         "350",
                     ],
-                    &with(&["--write", "auto"], &LOOSE_BOUND),
+                    &with(&with(&["--write", "auto"], &LOOSE_BOUND), &ONE_ML_CHAIN),
                 );
                 assert_eq!(o.truth["armed"]["at_end"], true);
                 let stood = num(&o.summary["recommendation_history"]["ticks"], "ticks");
@@ -389,7 +394,7 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                         "31",
                         "--ignore-param-set",
                     ],
-                    &with(&["--write", "auto"], &LOOSE_BOUND),
+                    &with(&with(&["--write", "auto"], &LOOSE_BOUND), &ONE_ML_CHAIN),
                 );
                 let sets = param_sets(&o.truth);
                 assert!(
@@ -426,7 +431,7 @@ fn an_ignored_write_is_tried_three_times_and_a_rejected_one_once() {
                         "--reject-param",
                         "EK3_ACC_P_NSE",
                     ],
-                    &with(&["--write", "auto"], &LOOSE_BOUND),
+                    &with(&with(&["--write", "auto"], &LOOSE_BOUND), &ONE_ML_CHAIN),
                 );
                 let sets = param_sets(&o.truth);
                 assert_eq!(sets.len(), 1, "rejected once, not retried: {:#}", o.truth["param_sets"]);
