@@ -11,50 +11,20 @@
 //! tighter (measured over six seeds: within 3.3 %).
 
 mod common;
-use common::require_python;
+use common::{replay_json, require_python, run_python, simulate_log};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use serde_json::Value;
 
-fn root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-}
-
 /// Writes a tlog with `args` into `dir`; returns its path and truth JSON.
 fn make_tlog(dir: &Path, name: &str, args: &[&str]) -> (PathBuf, Value) {
-    require_python();
-    let tlog = dir.join(format!("{name}.tlog"));
-    let truth = dir.join(format!("{name}.json"));
-    let out = Command::new("python3")
-        .arg(root().join("sitl/make_tlog.py"))
-        .arg("--out")
-        .arg(&tlog)
-        .arg("--truth-out")
-        .arg(&truth)
-        .args(args)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "make_tlog.py failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let truth = serde_json::from_str(&std::fs::read_to_string(truth).unwrap()).unwrap();
-    (tlog, truth)
+    simulate_log("sitl/make_tlog.py", dir, name, "tlog", args)
 }
 
 /// `vrwcal replay FILE --json ARGS`: the parsed summary (the run must succeed).
 fn replay(file: &Path, args: &[&std::ffi::OsStr]) -> Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
-        .arg("replay")
-        .arg(file)
-        .arg("--json")
-        .args(args)
-        .output()
-        .expect("vrwcal runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    serde_json::from_slice(&out.stdout).unwrap()
+    replay_json(file, args)
 }
 
 /// The at-rest figure of `s` against the per-axis truth, with the tolerances.
@@ -270,16 +240,7 @@ fn the_ground_segment_of_a_bin_and_of_its_tlog_give_the_same_at_rest_s_v() {
             vec![bin.clone().into_os_string(), tlog.clone().into_os_string()],
         ),
     ] {
-        let out = Command::new("python3")
-            .arg(root().join(script))
-            .args(&args)
-            .output()
-            .expect("python3 runs");
-        assert!(
-            out.status.success(),
-            "{script}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        run_python(script, &args);
     }
     let (b, t) = (replay(&bin, &[]), replay(&tlog, &[]));
     let (rb, rt) = (&b["at_rest"], &t["at_rest"]);

@@ -11,56 +11,20 @@
 //! a factor of 10 or 100 in S_v, is far outside).
 
 mod common;
-
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use common::{replay_json, run_python};
 
 use serde_json::Value;
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn python(script: &str, args: &[&str]) {
-    let out = Command::new("python3")
-        .arg(repo().join(script))
-        .args(args)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "{script} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
-fn replay(path: &Path) -> Value {
-    let out = Command::new(env!("CARGO_BIN_EXE_vrwcal"))
-        .arg("replay")
-        .arg(path)
-        .arg("--json")
-        .output()
-        .expect("vrwcal runs");
-    assert!(
-        out.status.success(),
-        "replay {} failed: {}",
-        path.display(),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("replay prints JSON")
-}
 
 fn num(v: &Value, what: &str) -> f64 {
     v.as_f64().unwrap_or_else(|| panic!("{what} is not a number: {v}"))
 }
 
 fn bin_and_its_tlog_agree(style: &str, seed: &str) {
-    common::require_python();
     let dir = tempfile::tempdir().unwrap();
     let bin = dir.path().join(format!("{style}.bin"));
     let tlog = dir.path().join(format!("{style}.tlog"));
     let truth = dir.path().join(format!("{style}.json"));
-    python(
+    run_python(
         "sitl/parity/make_bin.py",
         &[
             "--out",
@@ -77,8 +41,9 @@ fn bin_and_its_tlog_agree(style: &str, seed: &str) {
             seed,
         ],
     );
-    python("sitl/bin_to_tlog.py", &[bin.to_str().unwrap(), tlog.to_str().unwrap()]);
-    let (b, t) = (replay(&bin), replay(&tlog));
+    run_python("sitl/bin_to_tlog.py", &[bin.to_str().unwrap(), tlog.to_str().unwrap()]);
+    let no_args: [&str; 0] = [];
+    let (b, t) = (replay_json(&bin, &no_args), replay_json(&tlog, &no_args));
     let (nb, nt) = (
         num(&b["imu_samples"], "imu_samples"),
         num(&t["imu_samples"], "imu_samples"),

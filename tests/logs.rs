@@ -50,20 +50,7 @@ fn python_json(script: &str, args: &[&Path]) -> Value {
 
 /// Writes a simulated .bin with sitl/parity/make_bin.py; returns it and its truth JSON.
 fn make_bin(dir: &Path, name: &str, args: &[&str]) -> (PathBuf, Value) {
-    let bin = dir.join(format!("{name}.bin"));
-    let truth = dir.join(format!("{name}.json"));
-    let status = Command::new("python3")
-        .arg(repo().join("sitl/parity/make_bin.py"))
-        .arg("--out")
-        .arg(&bin)
-        .arg("--truth-out")
-        .arg(&truth)
-        .args(args)
-        .status()
-        .expect("python3 runs");
-    assert!(status.success(), "make_bin.py failed");
-    let truth = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
-    (bin, truth)
+    common::simulate_log("sitl/parity/make_bin.py", dir, name, "bin", args)
 }
 
 /// Per-field running sum, first and last (numbers) or first string.

@@ -60,3 +60,67 @@ pub fn require_python() {
          (or `pip install -r sitl/requirements.txt`)"
     );
 }
+
+/// The repository root (where `sitl/` is).
+pub fn repo() -> &'static std::path::Path {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Runs `python3 SCRIPT ARGS` (`script` relative to the repository root) and fails with its
+/// stderr unless it succeeds; returns its stdout.
+pub fn run_python<S: AsRef<std::ffi::OsStr>>(script: &str, args: &[S]) -> Vec<u8> {
+    require_python();
+    let out = std::process::Command::new("python3")
+        .arg(repo().join(script))
+        .args(args)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "{script} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out.stdout
+}
+
+/// Runs a simulator (`sitl/make_tlog.py`, `sitl/parity/make_bin.py`) writing `dir/NAME.EXT` and its
+/// truth JSON `dir/NAME.json` with `args`; returns the log's path and the truth.
+pub fn simulate_log(
+    script: &str,
+    dir: &std::path::Path,
+    name: &str,
+    ext: &str,
+    args: &[&str],
+) -> (std::path::PathBuf, serde_json::Value) {
+    let log = dir.join(format!("{name}.{ext}"));
+    let truth = dir.join(format!("{name}.json"));
+    let mut all: Vec<std::ffi::OsString> = vec![
+        "--out".into(),
+        log.clone().into(),
+        "--truth-out".into(),
+        truth.clone().into(),
+    ];
+    all.extend(args.iter().map(Into::into));
+    run_python(script, &all);
+    let truth = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
+    (log, truth)
+}
+
+/// `vrwcal replay FILE --json ARGS` with the built binary: the parsed summary (the run must
+/// succeed).
+pub fn replay_json<S: AsRef<std::ffi::OsStr>>(file: &std::path::Path, args: &[S]) -> serde_json::Value {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_vrwcal"))
+        .arg("replay")
+        .arg(file)
+        .arg("--json")
+        .args(args)
+        .output()
+        .expect("vrwcal runs");
+    assert!(
+        out.status.success(),
+        "replay {} failed: {}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("replay prints JSON")
+}
