@@ -68,6 +68,12 @@ fn mlx_step(c: &mut Criterion) {
     bench_steps(c, "mlx_step_3_axes", &mut ExtendedMl::new(&setup()));
 }
 
+/// A frozen `mlx` (θ fixed, no sensitivities): the 17-state filter and its likelihood alone.
+fn mlx_frozen_step(c: &mut Criterion) {
+    let mut est = ExtendedMl::new(&setup()).frozen_copy().expect("mlx has a frozen copy");
+    bench_steps(c, "mlx_frozen_step_3_axes", est.as_mut());
+}
+
 fn ml_step(c: &mut Criterion) {
     let data = record(1024);
     let mut est = MaximumLikelihood::new(&setup());
@@ -99,6 +105,6 @@ fn crlb_long_record(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(20);
-    targets = ml_step, mlx_step, crlb_long_record
+    targets = ml_step, mlx_step, mlx_frozen_step, crlb_long_record
 }
 criterion_main!(benches);

@@ -91,6 +91,9 @@
 
 use nalgebra::{SMatrix, SVector};
 
+mod shadow;
+pub use shadow::{EpochGains, MlxShadow};
+
 use super::{EstimateError, Method, RowInnovation, Setup, SvEstimate, VrwEstimator};
 use crate::kalman::{FilterError, Innovation, KalmanState};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
@@ -279,6 +282,9 @@ pub struct FeedbackModelEstimate {
 #[derive(Debug, Clone, Default)]
 struct SparseF {
     entries: Vec<(usize, usize, f64)>,
+    /// How many of `entries` are those of the base N × N block (the rest are the augmented
+    /// states': Gauss–Markov φ and the tilt coupling).
+    base_entries: usize,
 }
 
 impl SparseF {
@@ -554,6 +560,10 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     innovations_spare: Vec<RowInnovation>,
     total_log_likelihood: f64,
     sparse: SparseF,
+    /// What shadows of this estimator need of its last epoch, when recorded
+    /// ([`Self::record_gains`]): `Some(None)` while recording, before an epoch or after a
+    /// refused one.
+    gains: Option<Option<EpochGains>>,
 }
 
 /// Smallest and largest S_v (m²/s³), as in `ml`.
@@ -646,6 +656,29 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             innovations_spare: Vec::new(),
             total_log_likelihood: 0.0,
             sparse,
+            gains: None,
+        }
+    }
+
+    /// Records, from the next epoch on, what [`MlxShadow`]s need of every epoch (its gains),
+    /// readable with [`Self::gains`].
+    pub fn record_gains(&mut self) {
+        if self.gains.is_none() {
+            self.gains = Some(None);
+        }
+    }
+
+    /// The gains of the last epoch, if recorded and the epoch was taken.
+    pub fn gains(&self) -> Option<&EpochGains> {
+        self.gains.as_ref().and_then(Option::as_ref)
+    }
+
+    /// A shadow that continues from this estimator's current state (unsynchronised before the
+    /// first epoch).
+    pub fn shadow(&self) -> MlxShadow<N, A> {
+        match &self.filter {
+            Some(f) => MlxShadow::at(f.x),
+            None => MlxShadow::new(),
         }
     }
 
@@ -756,7 +789,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
     }
 
     /// A filter at the start of a stack: the prior, then the first epoch's rows without likelihood.
-    fn first(&self, obs: &Observation<N>) -> Result<Box<Filter>, FilterError> {
+    fn first(&mut self, obs: &Observation<N>) -> Result<Box<Filter>, FilterError> {
         let res = self.resolved();
         let mut f = Filter::zeros();
         for i in 0..N {
@@ -792,10 +825,17 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 }
             }
         }
+        let mut gains = self.gains.as_ref().map(|_| EpochGains::start(f.x));
         for (i, row) in Self::rows(obs).enumerate() {
-            self.update_row(&mut f, &row, i, &res, &mut Terms::zero())?;
+            let (innovation, _, k) = self.update_row(&mut f, &row, i, &res, &mut Terms::zero())?;
+            if let Some(g) = gains.as_mut() {
+                g.push_row(&row, k, innovation.s);
+            }
         }
         self.mirror_sensitivities(&mut f);
+        if let (Some(slot), Some(g)) = (self.gains.as_mut(), gains) {
+            *slot = Some(g);
+        }
         Ok(f)
     }
 
@@ -814,6 +854,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 }
             }
         }
+        self.sparse.base_entries = entries.len();
         let mut q = Mat::zeros();
         q.fixed_view_mut::<N, N>(0, 0).copy_from(&iv.q_b);
         for a in 0..A {
@@ -915,7 +956,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         index: usize,
         res: &Resolved,
         sum: &mut Terms,
-    ) -> Result<(Innovation, f64), FilterError> {
+    ) -> Result<(Innovation, f64, V), FilterError> {
         let scale = row.scale_param(A.min(TILT_AXES));
         let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
         let r = row.r_reported * kappa;
@@ -929,8 +970,34 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             return Err(FilterError::NotPositiveDefinite { row: index, value: s });
         }
         let K = ph / s;
-        let mut terms = Terms::zero();
-        terms.log_likelihood = -0.5 * ((2.0 * std::f64::consts::PI * s).ln() + e * e / s);
+        let log_likelihood = -0.5 * ((2.0 * std::f64::consts::PI * s).ln() + e * e / s);
+        if !log_likelihood.is_finite() {
+            return Err(FilterError::NonFinite { what: "likelihood" });
+        }
+        f.x += K * e;
+        f.p.ger(-1.0 / s, &ph, &ph, 1.0);
+        sum.log_likelihood += log_likelihood;
+        if self.active.iter().any(|a| *a) {
+            self.update_row_sensitivities(f, row, scale.map(Param::index), r, (e, s), &K, sum)?;
+        }
+        Ok((Innovation { e, s }, r, K))
+    }
+
+    /// The sensitivity part of one row (after its filter update, which does not change what is
+    /// read here: x', P', the row and the prior K): the row's score and information terms, added
+    /// to `sum`, and the updates of x' and of the upper triangle of P'. `scale` is the index of
+    /// the parameter scaling this row's r.
+    #[allow(clippy::too_many_arguments)]
+    fn update_row_sensitivities(
+        &self,
+        f: &mut Filter,
+        row: &Row,
+        scale: Option<usize>,
+        r: f64,
+        (e, s): (f64, f64),
+        K: &V,
+        sum: &mut Terms,
+    ) -> Result<(), FilterError> {
         let mut ds = PVec::zeros();
         let mut de = PVec::zeros();
         let mut w = [V::zeros(); PARAMS];
@@ -939,33 +1006,29 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 mirror_upper(&mut f.dp[a]);
             }
             w[a] = row.apply_upper(&f.dp[a]);
-            ds[a] = row.dot(&w[a]) + if scale.is_some_and(|p| p.index() == a) { r } else { 0.0 };
+            ds[a] = row.dot(&w[a]) + if scale == Some(a) { r } else { 0.0 };
             de[a] = -row.dot(&f.dx[a]);
         }
-        terms.score = -0.5 * (ds / s + de * (2.0 * e / s) - ds * (e * e / (s * s)));
-        terms.information = ds * ds.transpose() * (0.5 / (s * s)) + de * de.transpose() / s;
-
-        f.x += K * e;
-        f.p.ger(-1.0 / s, &ph, &ph, 1.0);
+        let score = -0.5 * (ds / s + de * (2.0 * e / s) - ds * (e * e / (s * s)));
+        // ds dsᵀ / (2 s²) + de deᵀ / s, finite when its largest entries are.
+        let (ws, we) = (0.5 / (s * s), 1.0 / s);
+        let largest = ds.amax().powi(2) * ws + de.amax().powi(2) * we;
+        if !(largest.is_finite() && score.iter().all(|v| v.is_finite())) {
+            return Err(FilterError::NonFinite {
+                what: "likelihood sensitivity",
+            });
+        }
+        sum.score += score;
+        sum.information.ger(ws, &ds, &ds, 1.0);
+        sum.information.ger(we, &de, &de, 1.0);
         for a in (0..PARAMS).filter(|a| self.active[*a]) {
             let dK = (w[a] - K * ds[a]) / s;
             f.dx[a] += K * de[a] + dK * e;
             let y = w[a] - K * (0.5 * ds[a]);
             // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
-            rank_two_downdate_upper(&mut f.dp[a], &K, &y);
+            rank_two_downdate_upper(&mut f.dp[a], K, &y);
         }
-        if !(terms.log_likelihood.is_finite()
-            && terms.score.iter().all(|v| v.is_finite())
-            && terms.information.iter().all(|v| v.is_finite()))
-        {
-            return Err(FilterError::NonFinite {
-                what: "likelihood sensitivity",
-            });
-        }
-        sum.log_likelihood += terms.log_likelihood;
-        sum.score += terms.score;
-        sum.information += terms.information;
-        Ok((Innovation { e, s }, r))
+        Ok(())
     }
 
     /// Forgets the information accumulated so far (R_k ← R₀, forgetting profile from its start)
@@ -1011,6 +1074,9 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
 
 impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     fn step(&mut self, interval: Option<&Interval<N, A>>, obs: &Observation<N>) -> Result<(), EstimateError> {
+        if let Some(slot) = self.gains.as_mut() {
+            *slot = None;
+        }
         let (Some(filter), Some(iv)) = (self.filter.take(), interval) else {
             self.filter = Some(self.first(obs)?);
             self.last_log_likelihood = None;
@@ -1023,12 +1089,24 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         let mut next = self.spare.take().unwrap_or_else(Filter::zeros);
         let res = self.resolved();
         self.predict(&filter, &mut next, iv, &res);
+        let mut gains = self.gains.as_ref().map(|_| {
+            let mut g = EpochGains::start(next.x);
+            g.first = false;
+            g.extras
+                .extend_from_slice(&self.sparse.entries[self.sparse.base_entries..]);
+            g
+        });
         let mut terms = Terms::zero();
         let mut innovations = std::mem::take(&mut self.innovations_spare);
         innovations.clear();
         for (i, row) in Self::rows(obs).enumerate() {
             let (innovation, r) = match self.update_row(&mut next, &row, i, &res, &mut terms) {
-                Ok(v) => v,
+                Ok((innovation, r, k)) => {
+                    if let Some(g) = gains.as_mut() {
+                        g.push_row(&row, k, innovation.s);
+                    }
+                    (innovation, r)
+                }
                 Err(e) => {
                     self.filter = Some(filter);
                     self.spare = Some(next);
@@ -1044,6 +1122,9 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         self.mirror_sensitivities(&mut next);
         self.filter = Some(next);
         self.spare = Some(filter);
+        if let (Some(slot), Some(g)) = (self.gains.as_mut(), gains) {
+            *slot = Some(g);
+        }
         self.innovations_spare = std::mem::replace(&mut self.innovations, innovations);
         self.accumulate(&terms.information);
         self.rows_used += obs.rows.len() as u64;
@@ -1080,6 +1161,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         // No parameter moves, so no sensitivity is needed: the copy runs the 17-state filter
         // alone (its own σ are then not reported; the held-out check reads the live ones).
         copy.active = [false; PARAMS];
+        copy.gains = None;
         Some(Box::new(copy))
     }
 

@@ -7,13 +7,13 @@
 //!
 //! # Method
 //!
-//! [`LatencyTracker`] runs chains, each an [`Assembler`] at one delay with its own estimator;
-//! every event goes to every chain, and each estimator reports the log-likelihood its epochs add
-//! ([`VrwEstimator::log_likelihood`]). Chains are compared on the same feedback samples only:
-//! an epoch is keyed by its feedback sample's message time (effective time + d), and a key
-//! counts once every chain of the group has it (keys some chain lacks, at a restart for example,
-//! are dropped). Each chain adapts its own parameters, so a chain's sum ℓ(d) is the profile
-//! likelihood at d (prequential, as the recursion runs).
+//! [`LatencyTracker`] runs chains, each an [`Assembler`] at one delay with its own estimator (or,
+//! once the latency is located, a shadow of one: see below); every event goes to every chain,
+//! and each reports the log-likelihood its epochs add ([`VrwEstimator::log_likelihood`]).
+//! Chains are compared on the same feedback samples only: an epoch is keyed by its feedback
+//! sample's message time (effective time + d), and a key counts once every chain of the group
+//! has it (keys some chain lacks, at a restart for example, are dropped). A chain's sum ℓ(d) is
+//! the (prequential) likelihood at d.
 //!
 //! - **Coarse grid**: K chains (default 5) evenly over the configured range (default 0–0.3 s),
 //!   for the whole record.
@@ -42,49 +42,57 @@
 //!
 //! # Which estimator the profile runs, and which one is reported
 //!
-//! By default every chain runs the method asked for. The S_v reported is that of the fine centre
-//! chain once placed (the latency is then compensated to within max(spacing, 3σ), where its
-//! effect on S_v is below a few per cent), before that of the coarse chain nearest the latency
-//! estimate; that chain is the one diagnosed ([`crate::diagnostics`]): every coarse chain until
-//! the fine ones are placed, then the fine centre chain.
+//! **Until the latency is first located** every coarse chain runs the method asked for, and the
+//! S_v reported is that of the coarse chain nearest the latency estimate (every coarse chain is
+//! diagnosed, [`crate::diagnostics`]). At the first placement the fine centre chain starts as a
+//! copy of the nearest coarse chain's estimator (its learned parameters and information; its
+//! state restarts).
 //!
-//! **White profile** ([`LatencyOptions::white_profile`], off by default). With `mlx` the chains
-//! run `ml` instead, and one `mlx` estimator, the **reporter**, runs on its own assembler at the
-//! latency estimate: its S_v is the one reported and it alone is diagnosed. Until the coarse
-//! profile first settles it runs in the middle of the range; at the first placement of the fine
-//! chains a fresh one starts at the coarse vertex (what was learned at a latency the profile
-//! then rules out is not kept); after that it follows the estimate, moving once it is more than
-//! max(spacing / 2, σ_d) away, as a copy of itself (parameters and information kept, state
-//! restarted, its diagnostics told of the break as of a feedback gap). It costs one `mlx` and
-//! eight `ml` chains instead of eight `mlx` chains (an `ml` epoch is ≈ 1/5 of an `mlx` one).
-//! Why it is not the default: the white model's profile is biased where the feedback has errors
-//! it does not model. On the six 20-minute `make_tlog` scenarios of the README it put the
-//! latency within 2σ of the truth in all six, but with accuracy fields claiming half the real
-//! error its σ was 46 ms and the fine chains moved 12 times (reported x, y 0.82, 0.84 of the
-//! truth, σ 11 %; 1.00, 0.98 with the `mlx` profile), and with every effect at once its σ was
-//! 12 ms (5 ms for the `mlx` profile). On the exact generator of
-//! `tests/real_feedback.rs` it failed outright: with a Gauss–Markov GPS velocity error of
-//! 0.08 m/s it put the latency at 115 ± 74 ms (truth 0) and the reported S_v fell to 1/24 of the
-//! truth; with every effect at once it found 0 ± 4 ms (truth 120 ms).
+//! **From then on, with `mlx`, one estimator runs** — the fine centre chain's, the one reported
+//! and diagnosed — and every other chain of both profiles is a **shadow** of it
+//! ([`crate::estimators::mlx::MlxShadow`]): its own assembler at its own delay, and the mean of
+//! the filter alone, run with the full estimator's gains for the same feedback sample. For a
+//! given θ the filter's covariance does not depend on the measured values, so a shadow's ℓ(d) is
+//! the likelihood at d under the full estimator's θ (a conditional profile; latency is a
+//! parameter of the mean and θ one of the covariance, so their cross information vanishes at the
+//! optimum and the curvature in d is that of the joint likelihood). Following the latency
+//! estimate with the full estimator is then coordinate ascent. The gains are kept on a short
+//! tape keyed by feedback sample: chains at a longer delay reach a sample before the full chain
+//! does (they need less IMU data) and wait for it. When the fine chains move, the full estimator
+//! moves with them (parameters and information kept, state restarted, its diagnostics carried
+//! across the move as across a feedback gap: a move is within max(spacing, 3σ) of the
+//! latency). Why not one estimator from the start: what `mlx` learns at a latency far from the
+//! truth (an S_v and Gauss–Markov errors that absorb the misalignment) takes long to unlearn.
+//! Run from the middle of the range and moved at the first placement, it read 0.85 of the truth
+//! on the Gauss–Markov case of `tests/real_feedback.rs` (1.02 with the start above).
 //!
-//! **Thinning the coarse grid** once the fine profile settled (keeping only the three chains its
-//! vertex is read from) was tried and dropped: the coarse parabola then flips between two
+//! `ml` has no shadows (its filter is not laid out for them, and an epoch of it is a fifth of
+//! an `mlx` one): all its chains run the estimator, the fine centre chain is reported once
+//! placed and fed, and its diagnostics also carry across moves.
+//!
+//! **Tried and dropped.** *A white profile* (`ml` chains, with one `mlx` estimator at the
+//! estimate): the white model's profile is biased where the feedback has errors it does not
+//! model; on the exact generator of `tests/real_feedback.rs` it put the latency at 115 ± 74 ms
+//! for a true 0 with a Gauss–Markov GPS velocity error, and at 0 ± 4 ms for a true 120 ms with
+//! every effect at once. *Thinning the coarse grid* once the fine profile settled (keeping only
+//! the three chains its vertex is read from): the coarse parabola then flips between two
 //! neighbouring triples as the best chain changes, and with a 0.12 s latency the fine chains
 //! were moved 20 times instead of 5.
 //!
-//! **Cost.** K + 3 chains of the method (8 by default) after the fine chains are placed, each an
-//! assembler and an estimator, plus the diagnostics of the reported one (and up to three frozen
-//! held-out copies of it). With a fixed latency ([`LatencyMode::Fixed`]) there is one chain and
-//! no overhead. `benches/replay.rs` measures it (`pipeline/default_per_feedback_epoch`).
+//! **Cost.** After the first placement: one `mlx` estimator with its diagnostics (and up to
+//! three frozen held-out copies of it), plus K + 3 assemblers (8 by default) and K + 2 shadows
+//! (≈ 1/50 of an `mlx` epoch each); before it, K `mlx` chains. With a fixed latency
+//! ([`LatencyMode::Fixed`]) there is one chain and no overhead. `benches/replay.rs` measures it
+//! (`pipeline/default_per_feedback_epoch`).
 //!
 //! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
 //! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
 //! and never retires. Fine chains are replaced when they move: the samples in flight in a
 //! retired chain's reorder queue (at most `reorder_window_s` + d of data) are finished there
-//! and not seen by the new chains. The fine chains and the reporter have their sources fixed to
+//! and not seen by the new chains. The fine chains have their sources fixed to
 //! those the coarse chain had chosen, so a later source upgrade is not followed by the estimate
 //! (the counts follow it). Estimator refusals ([`RestartReason::EstimatorError`]) are those of
-//! the reported estimator (the reporter's, when there is one).
+//! the reported estimator.
 
 use std::collections::VecDeque;
 
@@ -92,7 +100,7 @@ use crate::config::IngestConfig;
 use crate::diagnostics::{DiagnosticsConfig, FitMonitor};
 use crate::estimators::cm::CovarianceMatching;
 use crate::estimators::ml::MaximumLikelihood;
-use crate::estimators::mlx::ExtendedMl;
+use crate::estimators::mlx::{EpochGains, ExtendedMl, MlxShadow};
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
 use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
 use crate::ingest::event::Event;
@@ -130,10 +138,6 @@ pub struct LatencyOptions {
     pub settle_epochs: usize,
     /// Spacing of the three fine chains (s).
     pub fine_spacing_s: f64,
-    /// Profile with `ml` chains when the method is `mlx`, with one `mlx` reporter at the
-    /// estimate (≈ 3× cheaper; biased where the feedback has errors the white model misses: see
-    /// the module documentation). Off by default.
-    pub white_profile: bool,
 }
 
 impl Default for LatencyOptions {
@@ -144,7 +148,6 @@ impl Default for LatencyOptions {
             chains: 5,
             settle_epochs: 300,
             fine_spacing_s: 0.01,
-            white_profile: false,
         }
     }
 }
@@ -228,7 +231,22 @@ impl std::fmt::Display for LatencyEstimate {
 trait ChainEstimator: VrwEstimator<STATES, AXES> + Send {
     fn clone_box(&self) -> Box<dyn ChainEstimator>;
     fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES>;
+    /// Records gains for shadows from now on; false when the method has no shadows.
+    fn record_gains(&mut self) -> bool {
+        false
+    }
+    /// The last epoch's gains, when recorded and taken.
+    fn gains(&self) -> Option<&EpochGains> {
+        None
+    }
+    /// A shadow at the estimator's current state.
+    fn shadow(&self) -> Option<Shadow> {
+        None
+    }
 }
+
+/// The shadow of the full chain's estimator at another latency.
+type Shadow = MlxShadow<STATES, AXES>;
 
 impl ChainEstimator for CovarianceMatching<STATES, AXES> {
     fn clone_box(&self) -> Box<dyn ChainEstimator> {
@@ -255,6 +273,16 @@ impl ChainEstimator for ExtendedMl<STATES, AXES> {
     fn as_estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
         self
     }
+    fn record_gains(&mut self) -> bool {
+        ExtendedMl::record_gains(self);
+        true
+    }
+    fn gains(&self) -> Option<&EpochGains> {
+        ExtendedMl::gains(self)
+    }
+    fn shadow(&self) -> Option<Shadow> {
+        Some(ExtendedMl::shadow(self))
+    }
 }
 
 fn build_chain_estimator(method: Method, setup: &Setup<STATES, AXES>) -> Box<dyn ChainEstimator> {
@@ -265,12 +293,112 @@ fn build_chain_estimator(method: Method, setup: &Setup<STATES, AXES>) -> Box<dyn
     }
 }
 
-/// One assembler + estimator at one delay.
+/// The full chain's gains of one epoch, keyed by its feedback sample.
+struct GainRecord {
+    /// The feedback sample's message time (µs): effective time + delay.
+    key_us: u64,
+    /// The full chain's delay (s).
+    delay_s: f64,
+    gains: EpochGains,
+}
+
+/// Where a shadow's epoch stands against the tape.
+enum Lookup<'a> {
+    Found(&'a GainRecord),
+    /// The full chain went past this sample without an epoch for it.
+    Passed,
+    /// The full chain has not reached this sample yet.
+    NotYet,
+}
+
+/// The gain records of the recent epochs of the full chain, in key order: shadows at a longer
+/// latency reach a sample before the full chain does (they need less IMU data), shadows at a
+/// shorter one after it.
+struct Tape {
+    records: VecDeque<GainRecord>,
+    /// How far behind the newest record the oldest is kept (µs).
+    span_us: u64,
+}
+
+/// Largest number of gain records kept.
+const MAX_GAIN_RECORDS: usize = 1024;
+/// Largest number of epochs a shadow holds waiting for the full chain.
+const MAX_QUEUED: usize = 256;
+
+impl Tape {
+    fn new(span_s: f64) -> Self {
+        Self {
+            records: VecDeque::new(),
+            span_us: (span_s * 1e6) as u64,
+        }
+    }
+
+    fn insert(&mut self, key_us: u64, delay_s: f64, gains: &EpochGains) {
+        let rec = GainRecord {
+            key_us,
+            delay_s,
+            gains: gains.clone(),
+        };
+        // One chain records in time order; after the full chain moves, the old chain's last
+        // epochs and the new one's first may interleave.
+        let i = self.records.partition_point(|r| r.key_us < key_us);
+        match self.records.get_mut(i) {
+            Some(r) if r.key_us == key_us => *r = rec,
+            _ => self.records.insert(i, rec),
+        }
+        let newest = self.records.back().map_or(0, |r| r.key_us);
+        while self
+            .records
+            .front()
+            .is_some_and(|r| r.key_us + self.span_us < newest || self.records.len() > MAX_GAIN_RECORDS)
+        {
+            self.records.pop_front();
+        }
+    }
+
+    fn find(&self, key_us: u64) -> Lookup<'_> {
+        let i = self.records.partition_point(|r| r.key_us < key_us);
+        match self.records.get(i) {
+            Some(r) if r.key_us == key_us => Lookup::Found(r),
+            _ if self.records.back().is_some_and(|r| r.key_us > key_us) => Lookup::Passed,
+            _ => Lookup::NotYet,
+        }
+    }
+}
+
+/// What a chain runs: the estimator itself, or a shadow of the full chain's.
+enum Engine {
+    Full(Box<dyn ChainEstimator>),
+    Shadow(Box<ShadowEngine>),
+}
+
+/// A shadow and the epochs it holds until the full chain's gains for them are recorded.
+struct ShadowEngine {
+    filter: Shadow,
+    queue: VecDeque<Queued>,
+}
+
+impl ShadowEngine {
+    fn new(filter: Shadow) -> Box<Self> {
+        Box::new(Self {
+            filter,
+            queue: VecDeque::new(),
+        })
+    }
+}
+
+enum Queued {
+    Epoch(Box<Epoch>),
+    /// The chain's own stream broke.
+    Break,
+}
+
+/// One assembler + estimator (or shadow) at one delay.
 struct Chain {
     delay_s: f64,
     delay_us: u64,
     asm: Assembler,
-    est: Box<dyn ChainEstimator>,
+    engine: Engine,
     actions: Vec<Action>,
     /// (feedback message time µs, log-likelihood of that epoch) not yet matched.
     pending: VecDeque<(u64, f64)>,
@@ -278,28 +406,22 @@ struct Chain {
     ll: f64,
     /// The diagnostics of this chain's fit, while it may be reported.
     fit: Option<FitMonitor<STATES, AXES>>,
-    /// Whether the chain's log-likelihood terms are keyed for a profile (not for the reporter).
-    profiled: bool,
     /// Sees every epoch before the estimator does (installed on one chain).
     observer: Option<EpochObserver>,
     /// Restarts (reason, stream time µs) since the last drain, kept by one chain.
     restarts: Option<VecDeque<(RestartReason, u64)>>,
-    /// Whether `restarts` records the stream's restarts (else only the refusals of `est`).
+    /// Whether `restarts` records the stream's restarts (else only the refusals of the
+    /// estimator).
     log_stream_restarts: bool,
-    /// Whether `restarts` records the refusals of `est`.
+    /// Whether `restarts` records the refusals of the estimator.
     log_estimator_errors: bool,
-    /// Epochs `est` took since the chain was made.
+    /// Epochs the estimator took (carried with it when it moves to another chain), or the
+    /// shadow took.
     epochs_taken: u64,
 }
 
 impl Chain {
-    fn new(
-        ingest: &IngestConfig,
-        delay_s: f64,
-        bias: [BiasModel; 3],
-        noise: NoiseOverride,
-        est: Box<dyn ChainEstimator>,
-    ) -> Self {
+    fn new(ingest: &IngestConfig, delay_s: f64, bias: [BiasModel; 3], noise: NoiseOverride, engine: Engine) -> Self {
         let config = IngestConfig {
             feedback_delay_s: delay_s,
             ..ingest.clone()
@@ -308,18 +430,43 @@ impl Chain {
             delay_s,
             delay_us: config.feedback_delay_us(),
             asm: Assembler::new(&config, bias, noise),
-            est,
+            engine,
             actions: Vec::new(),
             pending: VecDeque::new(),
             ll: 0.0,
             fit: None,
-            profiled: true,
             observer: None,
             restarts: None,
             log_stream_restarts: true,
             log_estimator_errors: true,
             epochs_taken: 0,
         }
+    }
+
+    fn full(
+        ingest: &IngestConfig,
+        delay_s: f64,
+        bias: [BiasModel; 3],
+        noise: NoiseOverride,
+        est: Box<dyn ChainEstimator>,
+    ) -> Self {
+        Self::new(ingest, delay_s, bias, noise, Engine::Full(est))
+    }
+
+    fn estimator(&self) -> Option<&dyn ChainEstimator> {
+        match &self.engine {
+            Engine::Full(est) => Some(est.as_ref()),
+            Engine::Shadow(_) => None,
+        }
+    }
+
+    fn estimator_errors(&self) -> u64 {
+        self.asm
+            .stats()
+            .restarts
+            .get(&RestartReason::EstimatorError)
+            .copied()
+            .unwrap_or(0)
     }
 
     fn note_restart(&mut self, reason: RestartReason, time_us: u64) {
@@ -339,14 +486,15 @@ impl Chain {
         }
     }
 
-    fn push(&mut self, event: Event) {
+    fn push(&mut self, event: Event, tape: &mut Tape) {
         self.asm.push(event, &mut self.actions);
-        self.apply();
+        self.apply(tape);
     }
 
     /// Feeds the actions to the estimator (an epoch it refuses restarts it), keys the
-    /// log-likelihood each epoch added, and shows each accepted epoch to the diagnostics.
-    fn apply(&mut self) {
+    /// log-likelihood each epoch added, records its gains on `tape` when it has shadows, and
+    /// shows each accepted epoch to the diagnostics; a shadow queues them for [`Self::drain`].
+    fn apply(&mut self, tape: &mut Tape) {
         let mut actions = std::mem::take(&mut self.actions);
         for action in actions.drain(..) {
             match action {
@@ -354,44 +502,94 @@ impl Chain {
                     if let Some(obs) = self.observer.as_mut() {
                         obs(&ep);
                     }
-                    let before = self.est.log_likelihood();
-                    match self.est.step(ep.interval.as_ref(), &ep.obs) {
-                        Ok(()) => {
-                            self.epochs_taken += 1;
-                            if let (true, Some(b), Some(a), true) =
-                                (self.profiled, before, self.est.log_likelihood(), ep.interval.is_some())
-                            {
-                                self.pending.push_back((ep.time_us + self.delay_us, a - b));
-                                if self.pending.len() > MAX_PENDING {
-                                    self.pending.pop_front();
+                    match &mut self.engine {
+                        Engine::Full(est) => {
+                            let before = est.log_likelihood();
+                            match est.step(ep.interval.as_ref(), &ep.obs) {
+                                Ok(()) => {
+                                    self.epochs_taken += 1;
+                                    let key_us = ep.time_us + self.delay_us;
+                                    if let (Some(b), Some(a), true) =
+                                        (before, est.log_likelihood(), ep.interval.is_some())
+                                    {
+                                        self.pending.push_back((key_us, a - b));
+                                        if self.pending.len() > MAX_PENDING {
+                                            self.pending.pop_front();
+                                        }
+                                    }
+                                    if let Some(g) = est.gains() {
+                                        tape.insert(key_us, self.delay_s, g);
+                                    }
+                                    if let Some(fit) = self.fit.as_mut() {
+                                        fit.epoch(ep.interval.as_ref(), &ep.obs, est.as_estimator());
+                                    }
+                                }
+                                Err(e) => {
+                                    tracing::debug!(error = %e, time_us = ep.time_us, delay_s = self.delay_s, "estimator refused an epoch; restarting it");
+                                    est.restart();
+                                    if let Some(fit) = self.fit.as_mut() {
+                                        fit.restart();
+                                    }
+                                    self.asm.estimator_failed();
+                                    self.note_restart(RestartReason::EstimatorError, ep.time_us);
                                 }
                             }
-                            if let Some(fit) = self.fit.as_mut() {
-                                let est = &self.est;
-                                fit.epoch(ep.interval.as_ref(), &ep.obs, est.as_estimator());
-                            }
                         }
-                        Err(e) => {
-                            tracing::debug!(error = %e, time_us = ep.time_us, delay_s = self.delay_s, "estimator refused an epoch; restarting it");
-                            self.est.restart();
-                            if let Some(fit) = self.fit.as_mut() {
-                                fit.restart();
+                        Engine::Shadow(sh) => {
+                            sh.queue.push_back(Queued::Epoch(Box::new(ep)));
+                            while sh.queue.len() > MAX_QUEUED {
+                                sh.queue.pop_front();
+                                sh.filter.desync();
                             }
-                            self.asm.estimator_failed();
-                            self.note_restart(RestartReason::EstimatorError, ep.time_us);
                         }
                     }
                 }
                 Action::Restart { reason, time_us } => {
-                    self.est.restart();
-                    if let Some(fit) = self.fit.as_mut() {
-                        fit.restart();
+                    match &mut self.engine {
+                        Engine::Full(est) => {
+                            est.restart();
+                            if let Some(fit) = self.fit.as_mut() {
+                                fit.restart();
+                            }
+                        }
+                        Engine::Shadow(sh) => sh.queue.push_back(Queued::Break),
                     }
                     self.note_restart(reason, time_us);
                 }
             }
         }
         self.actions = actions;
+    }
+
+    /// Runs a shadow's queued epochs whose gains are on `tape`, keying their log-likelihood;
+    /// epochs the full chain went past without gains break the shadow's chain.
+    fn drain(&mut self, tape: &Tape) {
+        let Engine::Shadow(sh) = &mut self.engine else {
+            return;
+        };
+        while let Some(front) = sh.queue.front() {
+            let Queued::Epoch(ep) = front else {
+                sh.filter.desync();
+                sh.queue.pop_front();
+                continue;
+            };
+            let key_us = ep.time_us + self.delay_us;
+            match tape.find(key_us) {
+                Lookup::NotYet => break,
+                Lookup::Passed => sh.filter.desync(),
+                Lookup::Found(rec) => {
+                    let lead_s = rec.delay_s - self.delay_s;
+                    if let Some(ll) = sh.filter.step(ep.interval.as_ref(), &ep.obs, &rec.gains, lead_s) {
+                        self.pending.push_back((key_us, ll));
+                        if self.pending.len() > MAX_PENDING {
+                            self.pending.pop_front();
+                        }
+                    }
+                    self.epochs_taken += 1;
+                }
+            }
+            sh.queue.pop_front();
+        }
     }
 }
 
@@ -440,25 +638,30 @@ impl Group {
         Some(var_sum.sqrt() / (-d2 / (h * h)))
     }
 
-    fn push(&mut self, event: Event) {
+    fn push(&mut self, event: Event, tape: &mut Tape) {
         for c in &mut self.chains {
-            c.push(event);
+            c.push(event, tape);
         }
-        self.match_epochs();
     }
 
-    fn finish(&mut self) {
+    fn finish(&mut self, tape: &mut Tape) {
         for c in &mut self.chains {
             c.asm.finish(&mut c.actions);
-            c.apply();
+            c.apply(tape);
         }
-        self.match_epochs();
     }
 
-    fn flush(&mut self) {
+    fn flush(&mut self, tape: &mut Tape) {
         for c in &mut self.chains {
             c.asm.flush(&mut c.actions);
-            c.apply();
+            c.apply(tape);
+        }
+    }
+
+    /// Runs the shadows on what the full chain recorded, then sums the common epochs.
+    fn drain(&mut self, tape: &Tape) {
+        for c in &mut self.chains {
+            c.drain(tape);
         }
         self.match_epochs();
     }
@@ -559,16 +762,15 @@ pub struct LatencyTracker {
     fine_centre_s: f64,
     /// Fine groups placed so far.
     placements: usize,
-    /// The reported estimator's own chain when the profile runs a cheaper method (`mlx` over
-    /// `ml` profile chains), at the latency estimate.
-    reporter: Option<Chain>,
-    /// The reported method and its start, for the reporter.
-    method: Method,
-    setup: Setup<STATES, AXES>,
-    /// Common epochs of the profiles when the reporter's place was last checked.
+    /// Whether the profile runs one full chain and shadows of it (`mlx`), else every chain
+    /// runs the method.
+    shadowed: bool,
+    /// The full chain's gains, for the shadows.
+    tape: Tape,
+    /// Refusals of the full estimator in chains it has left.
+    full_errors_before: u64,
+    /// Common epochs of the profiles when the fine chains' place was last checked.
     checked_epochs: usize,
-    /// Refusals of the reporter at its earlier places.
-    reporter_errors_before: u64,
     /// How the chain that may be reported is diagnosed (levels, and the prior of its held-out
     /// filters).
     fit_template: Option<(DiagnosticsConfig, nalgebra::SVector<f64, STATES>)>,
@@ -582,6 +784,9 @@ impl std::fmt::Debug for LatencyTracker {
     }
 }
 
+/// Extra span of the gain tape beyond the latency range (s): the reorder window and margin.
+const TAPE_MARGIN_S: f64 = 5.0;
+
 impl LatencyTracker {
     /// Chains for `options` behind assemblers configured by `ingest` (its `feedback_delay_s` is
     /// replaced by each chain's), estimators of `method` starting from `setup`.
@@ -593,13 +798,7 @@ impl LatencyTracker {
         setup: &Setup<STATES, AXES>,
         options: LatencyOptions,
     ) -> Result<Self, LatencyError> {
-        // With `white_profile` the profile runs `ml` for `mlx` (see the module documentation):
-        // one `mlx` reporter.
-        let profile_method = match (method, options.mode, options.white_profile) {
-            (Method::Mlx, LatencyMode::Estimate, true) => Method::Ml,
-            _ => method,
-        };
-        let est = build_chain_estimator(profile_method, setup);
+        let est = build_chain_estimator(method, setup);
         let delays = match options.mode {
             LatencyMode::Fixed(d) => {
                 if !(d.is_finite() && (0.0..=5.0).contains(&d)) {
@@ -632,20 +831,16 @@ impl LatencyTracker {
                 (0..options.chains).map(|i| lo + i as f64 * h).collect()
             }
         };
+        let shadowed = options.mode == LatencyMode::Estimate && est.clone_box().record_gains();
         let mut chains: Vec<Chain> = delays
             .iter()
-            .map(|d| Chain::new(ingest, *d, bias, noise, est.clone_box()))
+            .map(|d| Chain::full(ingest, *d, bias, noise, est.clone_box()))
             .collect();
         // The first chain sees every event from the start and never retires: it reports the
-        // restarts (they come from the stream, the same in every chain).
+        // restarts (they come from the stream, the same in every chain; once shadows run, the
+        // full chain reports its estimator's refusals).
         chains[0].restarts = Some(VecDeque::new());
-        let reporter = (profile_method != method).then(|| {
-            // Until the latency is first located the reporter runs in the middle of the range
-            // (the least wrong a priori); a fresh one starts at the first placement.
-            chains[0].log_estimator_errors = false;
-            let mid = (options.range_s.0 + options.range_s.1) / 2.0;
-            Self::reporter_chain(ingest, mid, bias, noise, build_chain_estimator(method, setup))
-        });
+        let (lo, hi) = options.range_s;
         Ok(Self {
             ingest: ingest.clone(),
             bias,
@@ -655,29 +850,24 @@ impl LatencyTracker {
             fine: None,
             fine_centre_s: delays[0],
             placements: 0,
-            reporter,
-            method,
-            setup: setup.clone(),
+            shadowed,
+            tape: Tape::new(hi - lo + TAPE_MARGIN_S),
+            full_errors_before: 0,
             checked_epochs: 0,
-            reporter_errors_before: 0,
             fit_template: None,
         })
     }
 
     /// Diagnoses the fit of every chain that may be reported ([`FitMonitor`] with `config`,
-    /// held-out filters started from `prior_std`): the reporter when there is one, else the
-    /// coarse chains until the fine ones are placed, then the fine centre chain from its
-    /// placement on.
+    /// held-out filters started from `prior_std`): the coarse chains until the fine ones are
+    /// placed, then the fine centre chain from its placement on.
     pub fn with_diagnostics(mut self, config: DiagnosticsConfig, prior_std: nalgebra::SVector<f64, STATES>) -> Self {
-        if let Some(rep) = self.reporter.as_mut() {
-            rep.fit = Some(FitMonitor::new(config, prior_std));
-        } else {
-            match self.fine.as_mut() {
-                Some(f) => f.chains[1].fit = Some(FitMonitor::new(config, prior_std)),
-                None => {
-                    for c in &mut self.coarse.chains {
-                        c.fit = Some(FitMonitor::new(config, prior_std));
-                    }
+        let monitor = || Some(FitMonitor::new(config, prior_std));
+        match self.fine.as_mut() {
+            Some(f) => f.chains[1].fit = monitor(),
+            None => {
+                for c in &mut self.coarse.chains {
+                    c.fit = monitor();
                 }
             }
         }
@@ -698,7 +888,7 @@ impl LatencyTracker {
             .iter_mut()
             .flat_map(|r| r.drain(..))
             .collect();
-        if let Some(r) = self.reporter.as_mut().and_then(|c| c.restarts.as_mut()) {
+        if let Some(r) = self.full_chain_mut().and_then(|c| c.restarts.as_mut()) {
             all.extend(r.drain(..));
             all.sort_by_key(|r| r.1);
         }
@@ -717,61 +907,62 @@ impl LatencyTracker {
     }
 
     /// Takes one event, in the order received (as [`Assembler::push`]), and runs every chain's
-    /// estimator on what it produced.
+    /// estimator (or shadow) on what it produced.
     pub fn push(&mut self, event: Event) {
-        self.coarse.push(event);
+        self.coarse.push(event, &mut self.tape);
         if let Some(f) = self.fine.as_mut() {
-            f.push(event);
+            f.push(event, &mut self.tape);
         }
-        if let Some(r) = self.reporter.as_mut() {
-            r.push(event);
-        }
+        self.drain();
         self.place_fine();
-        self.place_reporter();
+    }
+
+    /// The shadows catch up with the tape; the profiles sum their common epochs.
+    fn drain(&mut self) {
+        self.coarse.drain(&self.tape);
+        if let Some(f) = self.fine.as_mut() {
+            f.drain(&self.tape);
+        }
     }
 
     /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
         let fine = self.fine.iter_mut().flat_map(|g| g.chains.iter_mut());
-        for c in self.coarse.chains.iter_mut().chain(fine).chain(self.reporter.as_mut()) {
+        for c in self.coarse.chains.iter_mut().chain(fine) {
             c.asm.count_skipped(reason, n);
         }
     }
 
     /// Ends the stream (as [`Assembler::finish`]).
     pub fn finish(&mut self) {
-        self.coarse.finish();
+        self.coarse.finish(&mut self.tape);
         if let Some(f) = self.fine.as_mut() {
-            f.finish();
+            f.finish(&mut self.tape);
         }
-        if let Some(c) = self.reporter.as_mut() {
-            c.asm.finish(&mut c.actions);
-            c.apply();
-        }
+        self.drain();
     }
 
     /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
     /// its chain of epochs.
     pub fn flush(&mut self) {
-        self.coarse.flush();
+        self.coarse.flush(&mut self.tape);
         if let Some(f) = self.fine.as_mut() {
-            f.flush();
+            f.flush(&mut self.tape);
         }
-        if let Some(c) = self.reporter.as_mut() {
-            c.asm.flush(&mut c.actions);
-            c.apply();
-        }
+        self.drain();
     }
 
-    /// The estimate of the chain at the compensated latency; `None` before its first epoch.
+    /// The estimate of the reported estimator; `None` before its first epoch.
     pub fn estimate(&self) -> Option<[SvEstimate; AXES]> {
-        let c = self.reported();
-        (c.asm.stats().epochs > 0).then(|| self.estimator().s_v())
+        (self.reported().epochs_taken > 0).then(|| self.estimator().s_v())
     }
 
     /// The estimator of the chain at the compensated latency.
     pub fn estimator(&self) -> &dyn VrwEstimator<STATES, AXES> {
-        self.reported().est.as_estimator()
+        self.reported()
+            .estimator()
+            .expect("the reported chain runs the estimator")
+            .as_estimator()
     }
 
     /// What ingestion saw, used, skipped and restarted, counted by the first coarse chain: it
@@ -779,10 +970,9 @@ impl LatencyTracker {
     /// are those of the reported estimator.
     pub fn stats(&self) -> IngestStats {
         let mut stats = self.coarse.chains[0].asm.stats();
-        if let Some(rep) = &self.reporter {
+        if let Some(full) = self.full_chain() {
             stats.restarts.remove(&RestartReason::EstimatorError);
-            let now = rep.asm.stats().restarts.get(&RestartReason::EstimatorError).copied();
-            let n = self.reporter_errors_before + now.unwrap_or(0);
+            let n = self.full_errors_before + full.estimator_errors();
             if n > 0 {
                 stats.restarts.insert(RestartReason::EstimatorError, n);
             }
@@ -833,12 +1023,21 @@ impl LatencyTracker {
         }
     }
 
-    /// The chain whose estimate is reported: the fine centre chain once placed and fed (the
-    /// fine chains re-centre when the latency leaves it by more than max(spacing, 3σ)), else
-    /// the coarse chain nearest the latency estimate.
+    /// Once shadows run: the chain running the estimator they follow, the fine centre.
+    fn full_chain(&self) -> Option<&Chain> {
+        self.fine.as_ref().filter(|_| self.shadowed).map(|f| &f.chains[1])
+    }
+
+    fn full_chain_mut(&mut self) -> Option<&mut Chain> {
+        self.fine.as_mut().filter(|_| self.shadowed).map(|f| &mut f.chains[1])
+    }
+
+    /// The chain whose estimate is reported: once shadows run the full chain; else the fine
+    /// centre chain once placed and fed (the fine chains re-centre when the latency leaves it
+    /// by more than max(spacing, 3σ)), else the coarse chain nearest the latency estimate.
     fn reported(&self) -> &Chain {
-        if let Some(rep) = &self.reporter {
-            return rep;
+        if let Some(full) = self.full_chain() {
+            return full;
         }
         // Fine chains placed at the very end of a record have no epoch yet: their estimate
         // would be "none" (seen on a real 150 s log whose fine chains moved at its last epoch).
@@ -854,13 +1053,20 @@ impl LatencyTracker {
             .expect("chains exist")
     }
 
-    /// Places the fine chains at the coarse vertex once the coarse profile has settled, and
-    /// moves them when a profile puts the latency outside them by more than 3 of its σ (so
-    /// they do not wander on noise: a 30 s profile is worth ≈ 20 ms, 20 min ≈ 3 ms).
-    fn place_fine(&mut self) {
+    /// Where the fine chains should be centred now, if they should move: at the coarse vertex
+    /// once the coarse profile has settled, then wherever a profile puts the latency outside
+    /// them by more than max(spacing, 3σ) of that profile (so they do not wander on noise: a
+    /// 30 s profile is worth ≈ 20 ms, 20 min ≈ 3 ms).
+    fn fine_target(&mut self) -> Option<f64> {
         if self.options.mode != LatencyMode::Estimate || self.coarse.epochs < self.options.settle_epochs {
-            return;
+            return None;
         }
+        // The profiles change only when they gain common epochs.
+        let epochs = self.coarse.epochs + self.fine.as_ref().map_or(0, |f| f.epochs);
+        if epochs == self.checked_epochs {
+            return None;
+        }
+        self.checked_epochs = epochs;
         let range = self.options.range_s;
         let h = self.options.fine_spacing_s;
         let std = |sigma: Option<f64>| sigma.unwrap_or(f64::INFINITY);
@@ -880,56 +1086,65 @@ impl LatencyTracker {
                 }
             }
         };
-        let Some(centre) = target else {
+        target.map(|t| t.clamp(range.0 + h, range.1 - h))
+    }
+
+    /// Places (or moves) the fine chains when [`Self::fine_target`] says so.
+    fn place_fine(&mut self) {
+        let Some(centre) = self.fine_target() else {
             return;
         };
-        let centre = centre.clamp(range.0 + h, range.1 - h);
-        // The estimator to copy: the fine centre (it has learned at the nearest delay), else the
-        // coarse chain nearest the new centre.
-        let (template, sources) = {
-            let source = match &self.fine {
-                Some(f) => &f.chains[1],
-                None => {
-                    let dist = |c: &Chain| (c.delay_s - centre).abs();
-                    self.coarse
-                        .chains
-                        .iter()
-                        .min_by(|a, b| dist(a).total_cmp(&dist(b)))
-                        .expect("chains exist")
-                }
-            };
-            let st = source.asm.stats();
-            (source.est.clone_box(), (st.imu_source, st.feedback_source))
+        let h = self.options.fine_spacing_s;
+        let first = self.fine.is_none();
+        // Every chain expresses positions on the first chain's plane.
+        let plane = self.coarse.chains[0].asm.tangent_plane();
+        let (centre_chain, sources) = if self.shadowed && !first {
+            self.move_full_estimator()
+        } else {
+            self.copy_nearest_estimator(centre)
         };
-        if let Some(mut old) = self.fine.take() {
-            // What is in flight in the old centre chain's reorder queue goes to its estimator
-            // (it no longer counts towards the profile).
-            let mut c = old.chains.swap_remove(1);
-            c.asm.finish(&mut c.actions);
-            c.apply();
-        }
         let ingest = IngestConfig {
             imu_source: sources.0.or(self.ingest.imu_source),
             feedback_source: sources.1.or(self.ingest.feedback_source),
             ..self.ingest.clone()
         };
-        let mut chains: Vec<Chain> = [centre - h, centre, centre + h]
-            .iter()
-            .map(|d| {
-                let mut est = template.clone_box();
-                est.restart();
-                Chain::new(&ingest, *d, self.bias, self.noise, est)
-            })
-            .collect();
-        if self.reporter.is_none() {
-            chains[1].fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
-        } else if self.placements == 0 {
-            // The latency is located: the reporter starts afresh there (what it learned in the
-            // middle of the range was learned at the wrong latency).
-            let est = build_chain_estimator(self.method, &self.setup);
-            let mut rep = Self::reporter_chain(&ingest, centre, self.bias, self.noise, est);
-            rep.fit = self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior));
-            self.reporter = Some(rep);
+        let (mut est, fit, restarts, epochs_taken) = centre_chain;
+        est.restart();
+        if first && self.shadowed {
+            self.shadow_coarse_chains();
+            est.record_gains();
+        }
+        let side = |d: f64| {
+            let engine = if self.shadowed {
+                Engine::Shadow(ShadowEngine::new(Shadow::new()))
+            } else {
+                let mut copy = est.clone_box();
+                copy.restart();
+                Engine::Full(copy)
+            };
+            Chain::new(&ingest, d, self.bias, self.noise, engine)
+        };
+        let mut chains = vec![side(centre - h), side(centre + h)];
+        let mut centre_chain = Chain::full(&ingest, centre, self.bias, self.noise, est);
+        // The diagnostics start afresh at the first placement (what they saw was at a latency
+        // the profile may rule out) and carry across later moves, which are within max(spacing,
+        // 3σ) of the latency: they are told of the break as of a feedback gap.
+        centre_chain.fit = match (first, fit) {
+            (false, Some(mut f)) => {
+                f.restart();
+                Some(f)
+            }
+            _ => self.fit_template.map(|(config, prior)| FitMonitor::new(config, prior)),
+        };
+        if self.shadowed {
+            centre_chain.restarts = restarts.or_else(|| Some(VecDeque::new()));
+            centre_chain.log_estimator_errors = true;
+            centre_chain.log_stream_restarts = false;
+            centre_chain.epochs_taken = epochs_taken;
+        }
+        chains.insert(1, centre_chain);
+        for c in &mut chains {
+            c.asm.share_tangent_plane(plane);
         }
         // Only fine chains are reported from now on.
         for c in &mut self.coarse.chains {
@@ -940,69 +1155,88 @@ impl LatencyTracker {
         self.fine_centre_s = centre;
         self.placements += 1;
     }
-}
 
-impl LatencyTracker {
-    /// A chain for the reporter: not part of any profile; it logs its estimator's refusals.
-    fn reporter_chain(
-        ingest: &IngestConfig,
-        delay_s: f64,
-        bias: [BiasModel; 3],
-        noise: NoiseOverride,
-        est: Box<dyn ChainEstimator>,
-    ) -> Chain {
-        let mut c = Chain::new(ingest, delay_s, bias, noise, est);
-        c.profiled = false;
-        c.restarts = Some(VecDeque::new());
-        c.log_stream_restarts = false;
-        c
+    /// Takes the full estimator out of the fine centre chain, which retires, with its
+    /// diagnostics, restart log, epoch count and the sources its chain had chosen.
+    fn move_full_estimator(&mut self) -> (CentreParts, Sources) {
+        let mut old = self.fine.take().expect("the fine chains are placed");
+        // What is in flight in the old centre chain's reorder queue goes to its estimator (and
+        // its gains to the tape; it no longer counts towards the profile).
+        let mut c = old.chains.swap_remove(1);
+        c.asm.finish(&mut c.actions);
+        c.apply(&mut self.tape);
+        self.full_errors_before += c.estimator_errors();
+        let st = c.asm.stats();
+        Self::centre_parts(c, (st.imu_source, st.feedback_source))
     }
 
-    /// Moves the reporter to the latency estimate once it is more than max(spacing / 2, σ)
-    /// away (checked when a profile gained common epochs): a copy of itself, parameters and
-    /// information kept, state restarted, its diagnostics told of the break.
-    fn place_reporter(&mut self) {
-        let epochs = self.coarse.epochs + self.fine.as_ref().map_or(0, |f| f.epochs);
-        if self.placements == 0 || epochs == self.checked_epochs {
-            return;
-        }
-        self.checked_epochs = epochs;
-        let Some(rep) = self.reporter.as_ref() else {
-            return;
+    fn centre_parts(chain: Chain, sources: Sources) -> (CentreParts, Sources) {
+        let Engine::Full(est) = chain.engine else {
+            unreachable!("the centre chain runs the estimator");
         };
-        let (delay_s, std_s) = self.delay_estimate();
-        let h = self.options.fine_spacing_s;
-        if !std_s.is_finite() || (delay_s - rep.delay_s).abs() <= (0.5 * h).max(std_s) {
-            return;
-        }
-        let mut old = self.reporter.take().expect("checked");
-        old.asm.finish(&mut old.actions);
-        old.apply();
-        let st = self.coarse.chains[0].asm.stats();
-        let ingest = IngestConfig {
-            imu_source: st.imu_source.or(self.ingest.imu_source),
-            feedback_source: st.feedback_source.or(self.ingest.feedback_source),
-            ..self.ingest.clone()
+        ((est, chain.fit, chain.restarts, chain.epochs_taken), sources)
+    }
+
+    /// Without shadows: a copy of the estimator nearest the new centre (the fine centre, which
+    /// has learned at the nearest delay, else the nearest coarse chain), with the old centre's
+    /// diagnostics; the old fine chains retire.
+    fn copy_nearest_estimator(&mut self, centre: f64) -> (CentreParts, Sources) {
+        let source = match &self.fine {
+            Some(f) => &f.chains[1],
+            None => {
+                let dist = |c: &Chain| (c.delay_s - centre).abs();
+                self.coarse
+                    .chains
+                    .iter()
+                    .min_by(|a, b| dist(a).total_cmp(&dist(b)))
+                    .expect("chains exist")
+            }
         };
-        self.reporter_errors_before += old
-            .asm
-            .stats()
-            .restarts
-            .get(&RestartReason::EstimatorError)
-            .copied()
-            .unwrap_or(0);
-        let mut est = old.est;
-        est.restart();
-        let mut rep = Self::reporter_chain(&ingest, delay_s, self.bias, self.noise, est);
-        rep.fit = old.fit.map(|mut f| {
-            f.restart();
-            f
-        });
-        rep.restarts = old.restarts;
-        tracing::debug!(delay_s, std_s, "reported estimator moved to the latency estimate");
-        self.reporter = Some(rep);
+        let st = source.asm.stats();
+        let epochs_taken = source.epochs_taken;
+        let est = source
+            .estimator()
+            .expect("before shadows every chain runs the estimator")
+            .clone_box();
+        let mut fit = None;
+        if let Some(mut old) = self.fine.take() {
+            // What is in flight in the old centre chain's reorder queue goes to its estimator
+            // (it no longer counts towards the profile).
+            let mut c = old.chains.swap_remove(1);
+            c.asm.finish(&mut c.actions);
+            c.apply(&mut self.tape);
+            fit = c.fit.take();
+        }
+        ((est, fit, None, epochs_taken), (st.imu_source, st.feedback_source))
+    }
+
+    /// From the first placement on, the coarse chains are shadows of the fine centre's
+    /// estimator, each continuing from its own estimator's state; the first chain's refusals
+    /// before then are those of the reported estimator.
+    fn shadow_coarse_chains(&mut self) {
+        self.full_errors_before = self.coarse.chains[0].estimator_errors();
+        for c in &mut self.coarse.chains {
+            let shadow = c.estimator().and_then(|est| est.shadow()).unwrap_or_default();
+            c.engine = Engine::Shadow(ShadowEngine::new(shadow));
+            c.log_estimator_errors = false;
+        }
     }
 }
+
+/// What the fine centre chain takes over: the estimator, its diagnostics, restart log and
+/// epoch count.
+type CentreParts = (
+    Box<dyn ChainEstimator>,
+    Option<FitMonitor<STATES, AXES>>,
+    Option<VecDeque<(RestartReason, u64)>>,
+    u64,
+);
+
+/// The IMU and feedback sources a chain had chosen.
+type Sources = (
+    Option<crate::ingest::event::ImuSource>,
+    Option<crate::ingest::event::FeedbackSource>,
+);
 
 #[cfg(test)]
 mod tests {
@@ -1045,18 +1279,32 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.delays_s().len(), 5);
-        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
-        assert!(t.reporter.is_none());
-        // The white profile runs ml; the reported estimator is the one mlx, in the middle of the
-        // range until the latency is first located.
-        let white = LatencyOptions {
-            white_profile: true,
-            ..LatencyOptions::default()
-        };
-        let t = LatencyTracker::new(&cfg, bias, NoiseOverride::default(), Method::Mlx, &setup, white).unwrap();
+        // mlx runs on every chain until the latency is located, then shadows follow one.
+        assert!(t.shadowed);
+        assert!(
+            t.coarse
+                .chains
+                .iter()
+                .all(|c| c.estimator().is_some_and(|e| e.method() == Method::Mlx))
+        );
         assert_eq!(t.estimator().method(), Method::Mlx);
-        assert!((t.latency().compensated_s - 0.15).abs() < 1e-12);
-        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Ml));
+        // ml has no shadows: every chain runs it.
+        let t = LatencyTracker::new(
+            &cfg,
+            bias,
+            NoiseOverride::default(),
+            Method::Ml,
+            &setup,
+            LatencyOptions::default(),
+        )
+        .unwrap();
+        assert!(!t.shadowed);
+        assert!(
+            t.coarse
+                .chains
+                .iter()
+                .all(|c| c.estimator().is_some_and(|e| e.method() == Method::Ml))
+        );
         let t = LatencyTracker::new(
             &cfg,
             bias,
@@ -1070,6 +1318,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(t.estimator().method(), Method::Mlx);
-        assert!(t.coarse.chains.iter().all(|c| c.est.method() == Method::Mlx));
+        assert!(!t.shadowed);
+        assert_eq!(t.coarse.chains.len(), 1);
     }
 }

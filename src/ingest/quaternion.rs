@@ -38,6 +38,9 @@ pub fn quaternion_from_euler_zyx(roll_rad: f64, pitch_rad: f64, yaw_rad: f64) ->
     array(&UnitQuaternion::from_euler_angles(roll_rad, pitch_rad, yaw_rad))
 }
 
+/// cos of half of 1°: quaternions closer than this are interpolated linearly.
+const NLERP_MIN_COS_HALF_ANGLE: f64 = 0.999_961_923_064_171;
+
 /// Spherical linear interpolation from unit quaternion `q0` (at `t = 0`) to `q1` (at `t = 1`)
 /// along the shorter arc (q and −q are the same rotation); normalised linear interpolation when
 /// the two are so close that slerp's formula loses precision.
@@ -45,6 +48,12 @@ pub fn slerp(q0: [f64; 4], q1: [f64; 4], t: f64) -> [f64; 4] {
     let (a, mut b) = (unit(q0), unit(q1));
     if a.coords.dot(&b.coords) < 0.0 {
         b = UnitQuaternion::new_unchecked(-b.into_inner());
+    }
+    // Between attitude samples the rotation is small: below 1° normalised linear interpolation
+    // is within 3e-8 rad of the great arc (2.1e-8 at 1°; the error grows as the angle cubed) and
+    // needs no acos.
+    if a.coords.dot(&b.coords) > NLERP_MIN_COS_HALF_ANGLE {
+        return array(&a.nlerp(&b, t));
     }
     match a.try_slerp(&b, t, 1e-9) {
         Some(q) => array(&q),

@@ -353,6 +353,20 @@ impl Assembler {
         s
     }
 
+    /// The local tangent plane feedback positions are expressed on (set by the first geodetic
+    /// fix), if any yet.
+    pub fn tangent_plane(&self) -> Option<LocalTangentPlane> {
+        self.ltp
+    }
+
+    /// Expresses feedback positions on `ltp` from now on, instead of a plane at this assembler's
+    /// own first fix (chains compared on the same samples then see the same coordinates).
+    pub fn share_tangent_plane(&mut self, ltp: Option<LocalTangentPlane>) {
+        if ltp.is_some() {
+            self.ltp = ltp;
+        }
+    }
+
     /// Number of events waiting in the reorder queue (bounded by [`MAX_QUEUED_EVENTS`]).
     pub fn queued_events(&self) -> usize {
         self.queue.len()
