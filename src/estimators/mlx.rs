@@ -92,7 +92,7 @@
 use nalgebra::{SMatrix, SVector};
 
 mod shadow;
-pub use shadow::{EpochGains, MlxShadow};
+pub use shadow::{EpochGains, MeanInput, MlxShadow};
 
 use super::{EstimateError, Method, RowInnovation, Setup, SvEstimate, VrwEstimator};
 use crate::kalman::{FilterError, Innovation, KalmanState};
@@ -298,6 +298,24 @@ impl SparseF {
         symmetrise(out);
     }
 
+    /// The upper triangle (i ≤ j) of F M Fᵀ for symmetric M, into `out` (its lower triangle is
+    /// left stale): as [`Self::sandwich_into`], with the second product restricted to the
+    /// upper triangle and no symmetrising. For the sensitivities P', whose epoch reads only
+    /// their upper triangles and mirrors them at its end.
+    fn sandwich_upper_into(&self, m: &Mat, t: &mut Mat, tt: &mut Mat, out: &mut Mat) {
+        self.times_transpose_into(m, t);
+        t.transpose_to(tt);
+        out.as_mut_slice().fill(0.0);
+        let (src, dst) = (tt.as_slice(), out.as_mut_slice());
+        for &(k, j, f) in &self.entries {
+            let col = &src[j * STATES..j * STATES + k + 1];
+            let out = &mut dst[k * STATES..k * STATES + k + 1];
+            for (o, c) in out.iter_mut().zip(col) {
+                *o += f * c;
+            }
+        }
+    }
+
     /// `t` = M Fᵀ: column k is Σ_j F[k, j] M[:, j].
     fn times_transpose_into(&self, m: &Mat, t: &mut Mat) {
         t.as_mut_slice().fill(0.0);
@@ -444,12 +462,12 @@ impl Row {
     }
 
     /// M h for a symmetric M of which only the upper triangle is current (a dense row needs M
-    /// whole: its caller mirrors it first).
-    fn apply_upper(&self, m: &Mat) -> V {
+    /// whole: its caller mirrors it first), into `out` (zero on entry).
+    fn apply_upper_into(&self, m: &Mat, out: &mut V) {
         if let Some(d) = &self.dense {
-            return m * d;
+            m.mul_to(d, out);
+            return;
         }
-        let mut out = V::zeros();
         for k in 0..self.len {
             let (c, v) = (self.idx[k], self.val[k]);
             for i in 0..=c {
@@ -459,7 +477,6 @@ impl Row {
                 out[i] += v * m[(c, i)];
             }
         }
-        out
     }
 
     /// hᵀ v.
@@ -513,6 +530,17 @@ impl Filter {
     }
 }
 
+/// Buffers of the prediction's sparse products (each overwritten whole when used).
+#[derive(Debug, Clone)]
+struct Work {
+    /// P Fᵀ.
+    pft: Mat,
+    /// A transposed product.
+    tt: Mat,
+    /// P' Fᵀ.
+    scratch: Mat,
+}
+
 /// Likelihood terms of one epoch.
 #[derive(Debug, Clone, Copy)]
 struct Terms {
@@ -560,6 +588,8 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     innovations_spare: Vec<RowInnovation>,
     total_log_likelihood: f64,
     sparse: SparseF,
+    /// Buffers of the prediction's products.
+    work: Box<Work>,
     /// What shadows of this estimator need of its last epoch, when recorded
     /// ([`Self::record_gains`]): `Some(None)` while recording, before an epoch or after a
     /// refused one.
@@ -656,6 +686,11 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             innovations_spare: Vec::new(),
             total_log_likelihood: 0.0,
             sparse,
+            work: Box::new(Work {
+                pft: Mat::zeros(),
+                tt: Mat::zeros(),
+                scratch: Mat::zeros(),
+            }),
             gains: None,
         }
     }
@@ -893,18 +928,18 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         let mut u = V::zeros();
         u.fixed_rows_mut::<N>(0).copy_from(&iv.u);
         next.x = sp.times(&f.x) + u;
-        // P Fᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it.
-        let mut pft = Mat::zeros();
-        let mut tt = Mat::zeros();
-        sp.sandwich_into(&f.p, &mut pft, &mut tt, &mut next.p);
+        // P Fᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it. The products overwrite
+        // the buffers whole.
+        let Work { pft, tt, scratch } = &mut *self.work;
+        sp.sandwich_into(&f.p, pft, tt, &mut next.p);
         next.p += q;
-        let mut scratch = Mat::zeros();
         for a in 0..PARAMS {
             if !self.active[a] {
                 continue;
             }
             let dp = &mut next.dp[a];
-            sp.sandwich_into(&f.dp[a], &mut scratch, &mut tt, dp);
+            // Upper triangle only: the rows read no more, and the epoch mirrors it at its end.
+            sp.sandwich_upper_into(&f.dp[a], scratch, tt, dp);
             let dx = &mut next.dx[a];
             *dx = sp.times(&f.dx[a]);
             match a {
@@ -1005,7 +1040,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             if row.dense.is_some() {
                 mirror_upper(&mut f.dp[a]);
             }
-            w[a] = row.apply_upper(&f.dp[a]);
+            row.apply_upper_into(&f.dp[a], &mut w[a]);
             ds[a] = row.dot(&w[a]) + if scale == Some(a) { r } else { 0.0 };
             de[a] = -row.dot(&f.dx[a]);
         }

@@ -95,18 +95,22 @@
 //! the reported estimator.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
+
+use nalgebra::{SMatrix, SVector};
 
 use crate::config::IngestConfig;
 use crate::diagnostics::{DiagnosticsConfig, FitMonitor};
 use crate::estimators::cm::CovarianceMatching;
 use crate::estimators::ml::MaximumLikelihood;
-use crate::estimators::mlx::{EpochGains, ExtendedMl, MlxShadow};
+use crate::estimators::mlx::{EpochGains, ExtendedMl, MeanInput, MlxShadow};
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
+use crate::ingest::accel_log::{AccelerationLog, Window};
 use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
 use crate::ingest::event::Event;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::strapdown::{AXES, STATES};
-use crate::model::BiasModel;
+use crate::model::{BiasModel, Observation, POS, STATES_PER_AXIS, VEL};
 
 /// Largest number of keyed log-likelihood terms a chain holds while waiting for the others.
 const MAX_PENDING: usize = 4096;
@@ -293,78 +297,25 @@ fn build_chain_estimator(method: Method, setup: &Setup<STATES, AXES>) -> Box<dyn
     }
 }
 
-/// The full chain's gains of one epoch, keyed by its feedback sample.
+/// What shadows need of one epoch of the full chain: its feedback sample and its gains.
 struct GainRecord {
     /// The feedback sample's message time (µs): effective time + delay.
     key_us: u64,
+    /// The previous epoch's key, when this one continues a stack.
+    prev_key_us: Option<u64>,
     /// The full chain's delay (s).
     delay_s: f64,
+    /// The base F of the full chain's interval: it differs from a shadow's only through the
+    /// attitude over the shift, in the bias coupling (≈ 1e-5 m/s per epoch for a bias of
+    /// 1 mm/s² turning 10° within the shift), which a shadow ignores.
+    f: SMatrix<f64, STATES, STATES>,
+    /// The feedback rows: the same sample, on the plane every chain shares.
+    obs: Observation<STATES>,
     gains: EpochGains,
 }
 
-/// Where a shadow's epoch stands against the tape.
-enum Lookup<'a> {
-    Found(&'a GainRecord),
-    /// The full chain went past this sample without an epoch for it.
-    Passed,
-    /// The full chain has not reached this sample yet.
-    NotYet,
-}
-
-/// The gain records of the recent epochs of the full chain, in key order: shadows at a longer
-/// latency reach a sample before the full chain does (they need less IMU data), shadows at a
-/// shorter one after it.
-struct Tape {
-    records: VecDeque<GainRecord>,
-    /// How far behind the newest record the oldest is kept (µs).
-    span_us: u64,
-}
-
-/// Largest number of gain records kept.
-const MAX_GAIN_RECORDS: usize = 1024;
-/// Largest number of epochs a shadow holds waiting for the full chain.
+/// Largest number of gain records a shadow holds waiting for the IMU to cover its window.
 const MAX_QUEUED: usize = 256;
-
-impl Tape {
-    fn new(span_s: f64) -> Self {
-        Self {
-            records: VecDeque::new(),
-            span_us: (span_s * 1e6) as u64,
-        }
-    }
-
-    fn insert(&mut self, key_us: u64, delay_s: f64, gains: &EpochGains) {
-        let rec = GainRecord {
-            key_us,
-            delay_s,
-            gains: gains.clone(),
-        };
-        // One chain records in time order; after the full chain moves, the old chain's last
-        // epochs and the new one's first may interleave.
-        let i = self.records.partition_point(|r| r.key_us < key_us);
-        match self.records.get_mut(i) {
-            Some(r) if r.key_us == key_us => *r = rec,
-            _ => self.records.insert(i, rec),
-        }
-        let newest = self.records.back().map_or(0, |r| r.key_us);
-        while self
-            .records
-            .front()
-            .is_some_and(|r| r.key_us + self.span_us < newest || self.records.len() > MAX_GAIN_RECORDS)
-        {
-            self.records.pop_front();
-        }
-    }
-
-    fn find(&self, key_us: u64) -> Lookup<'_> {
-        let i = self.records.partition_point(|r| r.key_us < key_us);
-        match self.records.get(i) {
-            Some(r) if r.key_us == key_us => Lookup::Found(r),
-            _ if self.records.back().is_some_and(|r| r.key_us > key_us) => Lookup::Passed,
-            _ => Lookup::NotYet,
-        }
-    }
-}
 
 /// What a chain runs: the estimator itself, or a shadow of the full chain's.
 enum Engine {
@@ -372,10 +323,11 @@ enum Engine {
     Shadow(Box<ShadowEngine>),
 }
 
-/// A shadow and the epochs it holds until the full chain's gains for them are recorded.
+/// A shadow and the full chain's records it holds until the IMU covers their windows at its
+/// delay.
 struct ShadowEngine {
     filter: Shadow,
-    queue: VecDeque<Queued>,
+    queue: VecDeque<Arc<GainRecord>>,
 }
 
 impl ShadowEngine {
@@ -385,12 +337,6 @@ impl ShadowEngine {
             queue: VecDeque::new(),
         })
     }
-}
-
-enum Queued {
-    Epoch(Box<Epoch>),
-    /// The chain's own stream broke.
-    Break,
 }
 
 /// One assembler + estimator (or shadow) at one delay.
@@ -418,6 +364,12 @@ struct Chain {
     /// Epochs the estimator took (carried with it when it moves to another chain), or the
     /// shadow took.
     epochs_taken: u64,
+    /// Whether events go to this chain's assembler: every chain running the estimator, and the
+    /// first chain (the stream's counts, restarts and IMU pieces); other shadows integrate no
+    /// IMU themselves.
+    listens: bool,
+    /// The key of the full estimator's last epoch in this chain's stack.
+    last_key_us: Option<u64>,
 }
 
 impl Chain {
@@ -440,6 +392,8 @@ impl Chain {
             log_stream_restarts: true,
             log_estimator_errors: true,
             epochs_taken: 0,
+            listens: true,
+            last_key_us: None,
         }
     }
 
@@ -486,15 +440,18 @@ impl Chain {
         }
     }
 
-    fn push(&mut self, event: Event, tape: &mut Tape) {
-        self.asm.push(event, &mut self.actions);
-        self.apply(tape);
+    fn push(&mut self, event: Event, records: &mut Vec<Arc<GainRecord>>) {
+        if self.listens {
+            self.asm.push(event, &mut self.actions);
+            self.apply(records);
+        }
     }
 
     /// Feeds the actions to the estimator (an epoch it refuses restarts it), keys the
-    /// log-likelihood each epoch added, records its gains on `tape` when it has shadows, and
-    /// shows each accepted epoch to the diagnostics; a shadow queues them for [`Self::drain`].
-    fn apply(&mut self, tape: &mut Tape) {
+    /// log-likelihood each epoch added, appends its gain records to `records` when it has
+    /// shadows, and shows each accepted epoch to the diagnostics. A shadow's own epochs only
+    /// reach the observer: it runs on the full chain's records ([`Self::drain`]).
+    fn apply(&mut self, records: &mut Vec<Arc<GainRecord>>) {
         let mut actions = std::mem::take(&mut self.actions);
         for action in actions.drain(..) {
             match action {
@@ -518,8 +475,17 @@ impl Chain {
                                         }
                                     }
                                     if let Some(g) = est.gains() {
-                                        tape.insert(key_us, self.delay_s, g);
+                                        let prev_key_us = if g.starts_stack() { None } else { self.last_key_us };
+                                        records.push(Arc::new(GainRecord {
+                                            key_us,
+                                            prev_key_us,
+                                            delay_s: self.delay_s,
+                                            f: ep.interval.as_ref().map_or_else(SMatrix::identity, |iv| iv.f),
+                                            obs: ep.obs.clone(),
+                                            gains: g.clone(),
+                                        }));
                                     }
+                                    self.last_key_us = Some(key_us);
                                     if let Some(fit) = self.fit.as_mut() {
                                         fit.epoch(ep.interval.as_ref(), &ep.obs, est.as_estimator());
                                     }
@@ -527,6 +493,7 @@ impl Chain {
                                 Err(e) => {
                                     tracing::debug!(error = %e, time_us = ep.time_us, delay_s = self.delay_s, "estimator refused an epoch; restarting it");
                                     est.restart();
+                                    self.last_key_us = None;
                                     if let Some(fit) = self.fit.as_mut() {
                                         fit.restart();
                                     }
@@ -535,24 +502,19 @@ impl Chain {
                                 }
                             }
                         }
-                        Engine::Shadow(sh) => {
-                            sh.queue.push_back(Queued::Epoch(Box::new(ep)));
-                            while sh.queue.len() > MAX_QUEUED {
-                                sh.queue.pop_front();
-                                sh.filter.desync();
-                            }
-                        }
+                        Engine::Shadow(_) => {}
                     }
                 }
                 Action::Restart { reason, time_us } => {
                     match &mut self.engine {
                         Engine::Full(est) => {
                             est.restart();
+                            self.last_key_us = None;
                             if let Some(fit) = self.fit.as_mut() {
                                 fit.restart();
                             }
                         }
-                        Engine::Shadow(sh) => sh.queue.push_back(Queued::Break),
+                        Engine::Shadow(_) => {}
                     }
                     self.note_restart(reason, time_us);
                 }
@@ -561,36 +523,71 @@ impl Chain {
         self.actions = actions;
     }
 
-    /// Runs a shadow's queued epochs whose gains are on `tape`, keying their log-likelihood;
-    /// epochs the full chain went past without gains break the shadow's chain.
-    fn drain(&mut self, tape: &Tape) {
-        let Engine::Shadow(sh) = &mut self.engine else {
-            return;
-        };
-        while let Some(front) = sh.queue.front() {
-            let Queued::Epoch(ep) = front else {
-                sh.filter.desync();
+    /// Hands a shadow the full chain's new records.
+    fn receive(&mut self, records: &[Arc<GainRecord>]) {
+        if let Engine::Shadow(sh) = &mut self.engine {
+            sh.queue.extend(records.iter().cloned());
+            while sh.queue.len() > MAX_QUEUED {
                 sh.queue.pop_front();
-                continue;
-            };
-            let key_us = ep.time_us + self.delay_us;
-            match tape.find(key_us) {
-                Lookup::NotYet => break,
-                Lookup::Passed => sh.filter.desync(),
-                Lookup::Found(rec) => {
-                    let lead_s = rec.delay_s - self.delay_s;
-                    if let Some(ll) = sh.filter.step(ep.interval.as_ref(), &ep.obs, &rec.gains, lead_s) {
-                        self.pending.push_back((key_us, ll));
-                        if self.pending.len() > MAX_PENDING {
-                            self.pending.pop_front();
-                        }
-                    }
-                    self.epochs_taken += 1;
-                }
+                sh.filter.desync();
             }
-            sh.queue.pop_front();
         }
     }
+}
+
+/// Runs a shadow at `delay_us` on its queued records whose windows `log` covers, keying their
+/// log-likelihood in `pending`; returns the epochs it took. A window without IMU data breaks
+/// the shadow's chain.
+fn drain_shadow(
+    sh: &mut ShadowEngine,
+    log: &AccelerationLog,
+    delay_us: u64,
+    pending: &mut VecDeque<(u64, f64)>,
+) -> u64 {
+    let delay_s = delay_us as f64 * 1e-6;
+    let mut taken = 0;
+    while let Some(rec) = sh.queue.front() {
+        let lead_s = rec.delay_s - delay_s;
+        let ll = match rec.prev_key_us {
+            _ if rec.gains.starts_stack() => sh.filter.step(None, &rec.obs, &rec.gains, lead_s),
+            None => {
+                sh.filter.desync();
+                None
+            }
+            Some(prev_us) => {
+                let (t0, t1) = (prev_us.saturating_sub(delay_us), rec.key_us.saturating_sub(delay_us));
+                match log.window(t0, t1) {
+                    Window::NotYet => break,
+                    Window::Missing => {
+                        sh.filter.desync();
+                        None
+                    }
+                    Window::Change { delta_p_m, delta_v_mps } => {
+                        let mut u = SVector::<f64, STATES>::zeros();
+                        for j in 0..AXES {
+                            u[STATES_PER_AXIS * j + POS] = delta_p_m[j];
+                            u[STATES_PER_AXIS * j + VEL] = delta_v_mps[j];
+                        }
+                        let mean = MeanInput {
+                            dt_s: (rec.key_us - prev_us) as f64 * 1e-6,
+                            f: rec.f,
+                            u,
+                        };
+                        sh.filter.step(Some(&mean), &rec.obs, &rec.gains, lead_s)
+                    }
+                }
+            }
+        };
+        if let Some(ll) = ll {
+            pending.push_back((rec.key_us, ll));
+            if pending.len() > MAX_PENDING {
+                pending.pop_front();
+            }
+        }
+        taken += 1;
+        sh.queue.pop_front();
+    }
+    taken
 }
 
 /// Common epochs per batch of the batch-means score variance.
@@ -638,30 +635,34 @@ impl Group {
         Some(var_sum.sqrt() / (-d2 / (h * h)))
     }
 
-    fn push(&mut self, event: Event, tape: &mut Tape) {
+    fn push(&mut self, event: Event, records: &mut Vec<Arc<GainRecord>>) {
         for c in &mut self.chains {
-            c.push(event, tape);
+            c.push(event, records);
         }
     }
 
-    fn finish(&mut self, tape: &mut Tape) {
-        for c in &mut self.chains {
+    fn finish(&mut self, records: &mut Vec<Arc<GainRecord>>) {
+        for c in self.chains.iter_mut().filter(|c| c.listens) {
             c.asm.finish(&mut c.actions);
-            c.apply(tape);
+            c.apply(records);
         }
     }
 
-    fn flush(&mut self, tape: &mut Tape) {
-        for c in &mut self.chains {
+    fn flush(&mut self, records: &mut Vec<Arc<GainRecord>>) {
+        for c in self.chains.iter_mut().filter(|c| c.listens) {
             c.asm.flush(&mut c.actions);
-            c.apply(tape);
+            c.apply(records);
         }
     }
 
-    /// Runs the shadows on what the full chain recorded, then sums the common epochs.
-    fn drain(&mut self, tape: &Tape) {
+    /// Runs the shadows on the full chain's records (their IMU windows from `log`), then sums
+    /// the common epochs.
+    fn drain(&mut self, records: &[Arc<GainRecord>], log: Option<&AccelerationLog>) {
         for c in &mut self.chains {
-            c.drain(tape);
+            c.receive(records);
+            if let (Engine::Shadow(sh), Some(log)) = (&mut c.engine, log) {
+                c.epochs_taken += drain_shadow(sh, log, c.delay_us, &mut c.pending);
+            }
         }
         self.match_epochs();
     }
@@ -765,8 +766,8 @@ pub struct LatencyTracker {
     /// Whether the profile runs one full chain and shadows of it (`mlx`), else every chain
     /// runs the method.
     shadowed: bool,
-    /// The full chain's gains, for the shadows.
-    tape: Tape,
+    /// The full chain's gain records not yet handed to the shadows.
+    records: Vec<Arc<GainRecord>>,
     /// Refusals of the full estimator in chains it has left.
     full_errors_before: u64,
     /// Common epochs of the profiles when the fine chains' place was last checked.
@@ -784,8 +785,9 @@ impl std::fmt::Debug for LatencyTracker {
     }
 }
 
-/// Extra span of the gain tape beyond the latency range (s): the reorder window and margin.
-const TAPE_MARGIN_S: f64 = 5.0;
+/// What the IMU acceleration log keeps beyond the latency range, the reorder window and the
+/// longest feedback interval (s).
+const ACCEL_LOG_MARGIN_S: f64 = 5.0;
 
 impl LatencyTracker {
     /// Chains for `options` behind assemblers configured by `ingest` (its `feedback_delay_s` is
@@ -840,7 +842,11 @@ impl LatencyTracker {
         // restarts (they come from the stream, the same in every chain; once shadows run, the
         // full chain reports its estimator's refusals).
         chains[0].restarts = Some(VecDeque::new());
-        let (lo, hi) = options.range_s;
+        if shadowed {
+            // The first chain's IMU pieces give the shadows their windows.
+            let keep_s = options.range_s.1 + ingest.reorder_window_s + ingest.max_gap_s + ACCEL_LOG_MARGIN_S;
+            chains[0].asm.log_accelerations(keep_s);
+        }
         Ok(Self {
             ingest: ingest.clone(),
             bias,
@@ -851,7 +857,7 @@ impl LatencyTracker {
             fine_centre_s: delays[0],
             placements: 0,
             shadowed,
-            tape: Tape::new(hi - lo + TAPE_MARGIN_S),
+            records: Vec::new(),
             full_errors_before: 0,
             checked_epochs: 0,
             fit_template: None,
@@ -909,20 +915,27 @@ impl LatencyTracker {
     /// Takes one event, in the order received (as [`Assembler::push`]), and runs every chain's
     /// estimator (or shadow) on what it produced.
     pub fn push(&mut self, event: Event) {
-        self.coarse.push(event, &mut self.tape);
+        self.coarse.push(event, &mut self.records);
         if let Some(f) = self.fine.as_mut() {
-            f.push(event, &mut self.tape);
+            f.push(event, &mut self.records);
         }
         self.drain();
         self.place_fine();
     }
 
-    /// The shadows catch up with the tape; the profiles sum their common epochs.
+    /// The shadows take the full chain's new records and run what the IMU covers; the profiles
+    /// sum their common epochs.
     fn drain(&mut self) {
-        self.coarse.drain(&self.tape);
+        let records = std::mem::take(&mut self.records);
+        // The first chain's acceleration log is lent to every shadow, its own included.
+        let log = self.coarse.chains[0].asm.take_acceleration_log();
+        self.coarse.drain(&records, log.as_ref());
         if let Some(f) = self.fine.as_mut() {
-            f.drain(&self.tape);
+            f.drain(&records, log.as_ref());
         }
+        self.coarse.chains[0].asm.put_acceleration_log(log);
+        self.records = records;
+        self.records.clear();
     }
 
     /// Counts messages skipped outside ingestion (as [`Assembler::count_skipped`]).
@@ -935,9 +948,9 @@ impl LatencyTracker {
 
     /// Ends the stream (as [`Assembler::finish`]).
     pub fn finish(&mut self) {
-        self.coarse.finish(&mut self.tape);
+        self.coarse.finish(&mut self.records);
         if let Some(f) = self.fine.as_mut() {
-            f.finish(&mut self.tape);
+            f.finish(&mut self.records);
         }
         self.drain();
     }
@@ -945,9 +958,9 @@ impl LatencyTracker {
     /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
     /// its chain of epochs.
     pub fn flush(&mut self) {
-        self.coarse.flush(&mut self.tape);
+        self.coarse.flush(&mut self.records);
         if let Some(f) = self.fine.as_mut() {
-            f.flush(&mut self.tape);
+            f.flush(&mut self.records);
         }
         self.drain();
     }
@@ -1122,7 +1135,9 @@ impl LatencyTracker {
                 copy.restart();
                 Engine::Full(copy)
             };
-            Chain::new(&ingest, d, self.bias, self.noise, engine)
+            let mut c = Chain::new(&ingest, d, self.bias, self.noise, engine);
+            c.listens = !self.shadowed;
+            c
         };
         let mut chains = vec![side(centre - h), side(centre + h)];
         let mut centre_chain = Chain::full(&ingest, centre, self.bias, self.noise, est);
@@ -1161,10 +1176,10 @@ impl LatencyTracker {
     fn move_full_estimator(&mut self) -> (CentreParts, Sources) {
         let mut old = self.fine.take().expect("the fine chains are placed");
         // What is in flight in the old centre chain's reorder queue goes to its estimator (and
-        // its gains to the tape; it no longer counts towards the profile).
+        // its records to the shadows; it no longer counts towards the profile).
         let mut c = old.chains.swap_remove(1);
         c.asm.finish(&mut c.actions);
-        c.apply(&mut self.tape);
+        c.apply(&mut self.records);
         self.full_errors_before += c.estimator_errors();
         let st = c.asm.stats();
         Self::centre_parts(c, (st.imu_source, st.feedback_source))
@@ -1204,7 +1219,7 @@ impl LatencyTracker {
             // (it no longer counts towards the profile).
             let mut c = old.chains.swap_remove(1);
             c.asm.finish(&mut c.actions);
-            c.apply(&mut self.tape);
+            c.apply(&mut self.records);
             fit = c.fit.take();
         }
         ((est, fit, None, epochs_taken), (st.imu_source, st.feedback_source))
@@ -1215,10 +1230,12 @@ impl LatencyTracker {
     /// before then are those of the reported estimator.
     fn shadow_coarse_chains(&mut self) {
         self.full_errors_before = self.coarse.chains[0].estimator_errors();
-        for c in &mut self.coarse.chains {
+        for (i, c) in self.coarse.chains.iter_mut().enumerate() {
             let shadow = c.estimator().and_then(|est| est.shadow()).unwrap_or_default();
             c.engine = Engine::Shadow(ShadowEngine::new(shadow));
             c.log_estimator_errors = false;
+            // Only the first keeps its assembler running (the stream's counts and IMU pieces).
+            c.listens = i == 0;
         }
     }
 }

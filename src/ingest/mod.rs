@@ -11,6 +11,7 @@
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
 //! - [`latency`]: the feedback latency estimated from a likelihood profile over parallel chains.
 
+pub mod accel_log;
 pub mod assemble;
 pub mod decode;
 pub mod event;

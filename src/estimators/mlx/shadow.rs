@@ -35,8 +35,32 @@
 //! the latency difference δ = d_full − d (r += δ v, v += δ Δv/T) and withholds its likelihood
 //! for [`RESYNC_EPOCHS`] epochs, while the remaining error of that start decays.
 
+use nalgebra::{SMatrix, SVector};
+
 use super::{BASE_AXES, Row, V};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
+
+/// What a shadow's mean needs of an interval: its length, the base F and the IMU input u.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeanInput<const N: usize> {
+    /// Length of the interval (s).
+    pub dt_s: f64,
+    /// State transition F of the base states.
+    pub f: SMatrix<f64, N, N>,
+    /// Known effect of the accelerometer input, G Δṽ.
+    pub u: SVector<f64, N>,
+}
+
+impl<const N: usize> MeanInput<N> {
+    /// The mean part of an estimator's interval.
+    pub fn of<const A: usize>(iv: &Interval<N, A>) -> Self {
+        Self {
+            dt_s: iv.dt_s,
+            f: iv.f,
+            u: iv.u,
+        }
+    }
+}
 
 /// Epochs a shadow started from the full filter's moved state contributes no likelihood.
 pub const RESYNC_EPOCHS: usize = 50;
@@ -134,7 +158,7 @@ impl<const N: usize, const A: usize> MlxShadow<N, A> {
     /// the epoch's log-likelihood when it counts.
     pub fn step(
         &mut self,
-        interval: Option<&Interval<N, A>>,
+        interval: Option<&MeanInput<N>>,
         obs: &Observation<N>,
         gains: &EpochGains,
         lead_s: f64,
@@ -156,7 +180,7 @@ impl<const N: usize, const A: usize> MlxShadow<N, A> {
                 true
             }
             (false, false, Some(iv)) => {
-                self.x = moved(&gains.prior, iv, lead_s);
+                self.x = moved::<N, A>(&gains.prior, iv, lead_s);
                 self.withhold = RESYNC_EPOCHS;
                 false
             }
@@ -187,7 +211,7 @@ impl<const N: usize, const A: usize> MlxShadow<N, A> {
     }
 
     /// x⁻ = F x + u: the base block from `iv`, the augmented entries from the full filter.
-    fn predict(&mut self, iv: &Interval<N, A>, gains: &EpochGains) {
+    fn predict(&mut self, iv: &MeanInput<N>, gains: &EpochGains) {
         let mut next = V::zeros();
         let base = iv.f * self.x.fixed_rows::<N>(0) + iv.u;
         next.fixed_rows_mut::<N>(0).copy_from(&base);
@@ -200,7 +224,7 @@ impl<const N: usize, const A: usize> MlxShadow<N, A> {
 
 /// The full filter's x⁻ at latency d_full moved to d = d_full − `lead_s`: the state then
 /// describes the vehicle `lead_s` later, r += δ v and v += δ a with a = Δv/T of the interval.
-fn moved<const N: usize, const A: usize>(x: &V, iv: &Interval<N, A>, lead_s: f64) -> V {
+fn moved<const N: usize, const A: usize>(x: &V, iv: &MeanInput<N>, lead_s: f64) -> V {
     let mut out = *x;
     for j in 0..A.min(BASE_AXES) {
         let o = STATES_PER_AXIS * j;
@@ -277,7 +301,8 @@ mod tests {
             full.step(interval, obs).expect("epoch");
             let gains = full.gains().expect("recorded").clone();
             assert_eq!(gains.starts_stack(), k == 0 || k == 300, "epoch {k}");
-            let ll = shadow.step(interval, obs, &gains, 0.0);
+            let mean = interval.map(MeanInput::of);
+            let ll = shadow.step(mean.as_ref(), obs, &gains, 0.0);
             assert!(shadow.is_synced(), "epoch {k}");
             let x = full.state().x;
             let dx = (shadow.x.fixed_rows::<9>(0) - x).amax();
@@ -313,7 +338,8 @@ mod tests {
                 continue;
             }
             let gains = full.gains().expect("recorded").clone();
-            let ll = shadow.step(interval, obs, &gains, 0.02);
+            let mean = interval.map(MeanInput::of);
+            let ll = shadow.step(mean.as_ref(), obs, &gains, 0.02);
             assert!(shadow.is_synced());
             counted += usize::from(ll.is_some());
             assert_eq!(ll.is_some(), k >= 10 + 1 + RESYNC_EPOCHS, "epoch {k}");

@@ -47,6 +47,9 @@ impl Assembler {
         self.newest_us = 0;
         self.released_until_us = None;
         self.attitude.clear();
+        if let Some(log) = self.accel_log.as_mut() {
+            log.clear();
+        }
         self.prev_imu = None;
         self.imu_time_us = None;
         self.waiting.clear();

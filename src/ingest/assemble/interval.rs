@@ -102,6 +102,7 @@ impl Assembler {
         loop {
             let cut = self.waiting.front().map(|(t, _)| *t).filter(|t| *t <= to_us);
             let end = cut.unwrap_or(to_us).max(from);
+            self.log_piece(from, end, held.as_ref());
             self.integrate_piece_from(from, end, held.as_ref());
             from = end;
             self.imu_time_us = Some(end);
@@ -110,6 +111,15 @@ impl Assembler {
             }
             let (t, obs) = self.waiting.pop_front().expect("front exists");
             self.close_epoch(t, obs, out);
+        }
+    }
+
+    /// Logs the piece [`from`, `to`) of the held sample, when the accelerations are logged.
+    fn log_piece(&mut self, from: u64, to: u64, held: Option<&Held>) {
+        let gravity = Vector3::new(0.0, 0.0, self.config.gravity_mps2);
+        if let Some(log) = self.accel_log.as_mut() {
+            let accel = held.and_then(|h| h.rot.map(|r| r * h.force_body_mps2 + gravity));
+            log.push(from, to, accel);
         }
     }
 

@@ -108,6 +108,7 @@ use reorder::{Entry, Queued};
 use tracing::info;
 
 use crate::config::IngestConfig;
+use crate::ingest::accel_log::AccelerationLog;
 use crate::ingest::event::{Event, FeedbackSource, ImuSource};
 use crate::ingest::geodetic::LocalTangentPlane;
 pub use crate::ingest::reason::RestartReason;
@@ -275,6 +276,8 @@ pub struct Assembler {
     spacing_count: usize,
     gap_limit_us: u64,
     ltp: Option<LocalTangentPlane>,
+    /// The IMU pieces' accelerations, when logged for other chains.
+    accel_log: Option<AccelerationLog>,
 
     chain: Chain,
     open: Option<OpenInterval>,
@@ -318,6 +321,7 @@ impl Assembler {
             spacing_count: 0,
             gap_limit_us: us(config.max_gap_s),
             ltp: None,
+            accel_log: None,
             chain: Chain::Idle,
             open: None,
             seen_imu: [0; IMU_STREAMS],
@@ -364,6 +368,32 @@ impl Assembler {
     pub fn share_tangent_plane(&mut self, ltp: Option<LocalTangentPlane>) {
         if ltp.is_some() {
             self.ltp = ltp;
+        }
+    }
+
+    /// Logs the acceleration of every IMU piece from now on, keeping the last `keep_s` seconds
+    /// (for chains at other delays that integrate no IMU themselves).
+    pub fn log_accelerations(&mut self, keep_s: f64) {
+        if self.accel_log.is_none() {
+            self.accel_log = Some(AccelerationLog::new(keep_s));
+        }
+    }
+
+    /// The acceleration log, when kept.
+    pub fn acceleration_log(&self) -> Option<&AccelerationLog> {
+        self.accel_log.as_ref()
+    }
+
+    /// Lends the acceleration log out (pieces are not logged meanwhile); give it back with
+    /// [`Self::put_acceleration_log`].
+    pub fn take_acceleration_log(&mut self) -> Option<AccelerationLog> {
+        self.accel_log.take()
+    }
+
+    /// Takes the lent acceleration log back.
+    pub fn put_acceleration_log(&mut self, log: Option<AccelerationLog>) {
+        if log.is_some() {
+            self.accel_log = log;
         }
     }
 
