@@ -5,7 +5,9 @@
 //! `cargo run --release --example fake_vehicle_verdicts -- [SEEDS] [DURATION_S] [IMU_HZ] [METHOD] [FIRST_SEED]`
 //! prints one line per seed (first recommendation, time to ±25 % and ±10 %, refused checkpoints
 //! after the first recommendation, the state at the end) and a tally of the refusal reasons.
-//! POS_STD_M, VEL_STD_MPS and GPS_HZ in the environment change the vehicle's GPS.
+//! POS_STD_M, VEL_STD_MPS and GPS_HZ in the environment change the vehicle's GPS. With VERBOSE
+//! set, every refused checkpoint prints the latency and its coarse profile (ℓ relative to the
+//! zero-latency chain) to stderr; with PROFILE set, every 100 s prints both profiles and S_v.
 
 use std::collections::BTreeMap;
 
@@ -90,6 +92,25 @@ fn main() {
             next_check_us += (STEP_S * 1e6) as u64;
             let t_s = (t_us - boot0_us) as f64 * 1e-6;
             let s = p.summary();
+            if std::env::var("PROFILE").is_ok() && (t_s as u64).is_multiple_of(100) {
+                let l = &s.latency;
+                let prof: Vec<String> = l
+                    .coarse
+                    .iter()
+                    .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.coarse[0].log_likelihood))
+                    .collect();
+                let fine: Vec<String> = l
+                    .fine
+                    .iter()
+                    .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.fine[0].log_likelihood))
+                    .collect();
+                eprintln!(
+                    "  t {t_s:.0} s: {l} coarse [{}] fine [{}] S_v {:?}",
+                    prof.join(" "),
+                    fine.join(" "),
+                    s.s_v
+                );
+            }
             let rel = s.recommendation.as_ref().map(|r| r.s_v_rel_std_max);
             if let Some(r) = rel {
                 first_rec.get_or_insert(t_s);
@@ -108,6 +129,19 @@ fn main() {
                 checks_after += 1;
                 if s.recommendation.is_none() {
                     refused_after += 1;
+                    if std::env::var("VERBOSE").is_ok() {
+                        let l = &s.latency;
+                        let prof: Vec<String> = l
+                            .coarse
+                            .iter()
+                            .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.coarse[0].log_likelihood))
+                            .collect();
+                        eprintln!(
+                            "  t {t_s:.0} s: {l} coarse [{}] reasons {:?}",
+                            prof.join(" "),
+                            s.verdict.reasons.iter().map(|r| shorten(r)).collect::<Vec<_>>()
+                        );
+                    }
                     for r in &s.verdict.reasons {
                         *reasons_tally.entry(shorten(r)).or_default() += 1;
                     }

@@ -2,9 +2,11 @@
 //! latency, the effects `mlx` models by a Wald statistic on their fitted size.
 //!
 //! - **Latency**: the coarse profile holds ℓ(d) at every chain over the same epochs, so
-//!   `Λ = 2 (ℓ(d_best) − ℓ(0))` is the likelihood-ratio statistic of "no latency" (χ²₁ under it;
-//!   each chain adapts its own S_v, so it is a profile likelihood ratio). Only when the search
-//!   range starts at 0.
+//!   `Λ = 2 (ℓ(d_best) − ℓ(0))` is the likelihood-ratio statistic of "no latency" (χ²₁ under it).
+//!   Until the latency is first located each chain adapts its own θ (a profile likelihood
+//!   ratio); after that the chains are shadows of one estimator, so the terms are at its θ̂
+//!   (conditional; latency and θ are asymptotically orthogonal, see `ingest::latency`). Only when
+//!   the search range starts at 0.
 //! - **`mlx`'s effects**: a noise-scale factor f (true white noise / reported) against 1,
 //!   `z = (f − 1)/σ_f`; a Gauss–Markov error's σ against 0, `z = σ/σ_σ`. σ on the boundary of its
 //!   range makes the Wald statistic approximate (Self & Liang 1987); it is reported as a size with
@@ -87,7 +89,8 @@ pub fn effects(latency: &LatencyEstimate, model: Option<&FeedbackModelEstimate>)
     out.push(factor("velocity noise / reported, horizontal", m.vel_std_factor_h));
     out.push(factor("velocity noise / reported, vertical", m.vel_std_factor_v));
     let gm = |effect, g: Option<GaussMarkovEstimate>| g.map(|g| wald(effect, g.sigma, g.sigma.value));
-    out.extend(gm("Gauss–Markov GPS velocity error σ (m/s)", m.vel_gm));
+    out.extend(gm("Gauss–Markov GPS velocity error σ, horizontal (m/s)", m.vel_gm));
+    out.extend(gm("Gauss–Markov GPS velocity error σ, vertical (m/s)", m.vel_gm_v));
     out.extend(gm("Gauss–Markov GPS position error σ (m)", m.pos_gm));
     out.extend(gm("attitude-error acceleration leak σ (m/s²)", m.tilt));
     out
@@ -162,6 +165,7 @@ mod tests {
                 sigma: ValueStd { value: 0.08, std: 0.01 },
                 tau_s: ValueStd { value: 1.0, std: 0.1 },
             }),
+            vel_gm_v: None,
             pos_gm: None,
             tilt: None,
         };
@@ -188,6 +192,7 @@ mod tests {
             vel_std_factor_h: one,
             vel_std_factor_v: one,
             vel_gm: None,
+            vel_gm_v: None,
             pos_gm: None,
             tilt: None,
         };

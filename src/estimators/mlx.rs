@@ -7,7 +7,7 @@
 //!
 //! `ml` stays the white-noise model on the Cramér–Rao bound ([`crate::crlb`] is its oracle).
 //! `mlx` holds that model as a special case (every added σ → 0, every R scale → 1) and costs more
-//! (17 states, 13 parameters). It takes the same [`Interval`] and [`Observation`] as every other
+//! (17 states, 15 parameters). It takes the same [`Interval`] and [`Observation`] as every other
 //! estimator ([`VrwEstimator`]) and augments them itself, so ingestion does not change.
 //!
 //! # Model
@@ -16,7 +16,10 @@
 //! unused ones stay zero), then
 //!
 //! ```text
-//! ε_v,j  (9–11)   GPS velocity error of navigation axis j, first-order Gauss–Markov
+//! ε_v,j  (9–11)   GPS velocity error of navigation axis j, first-order Gauss–Markov (north
+//!                 and east share σ, τ; down has its own: a receiver's vertical velocity is
+//!                 noisier and differently correlated, and on real ArduCopter logs one shared
+//!                 σ, τ let the vertical misfit leak into the horizontal axes)
 //! ε_p,j  (12–14)  GPS position error of navigation axis j, first-order Gauss–Markov (slow)
 //! ζ_j    (15–16)  horizontal acceleration error from attitude error, j = north, east
 //! ```
@@ -50,8 +53,8 @@
 //! # Parameters and sensitivities
 //!
 //! θ (all logarithms, so every parameter stays positive): `ln S_v,a` (3), `ln κ_pos,h`,
-//! `ln κ_pos,v`, `ln κ_vel,h`, `ln κ_vel,v`, `ln σ_εv²`, `ln τ_εv`, `ln σ_εp²`, `ln τ_εp`,
-//! `ln σ_ζ²`, `ln τ_ζ`. The recursion is that of [`crate::estimators::ml`] (Gupta & Mehra 1974;
+//! `ln κ_pos,v`, `ln κ_vel,h`, `ln κ_vel,v`, `ln σ_εv²`, `ln τ_εv` (horizontal), `ln σ_εp²`,
+//! `ln τ_εp`, `ln σ_ζ²`, `ln τ_ζ`, then the vertical `ln σ_εv²`, `ln τ_εv`. The recursion is that of [`crate::estimators::ml`] (Gupta & Mehra 1974;
 //! Ljung & Söderström 1983: score, Gauss–Newton information, forgetting profile, step applied
 //! as `p ← p (1 + Δ)`), generalised to parameters in F and R (`'` = ∂/∂θ_a):
 //!
@@ -70,7 +73,7 @@
 //! (`2 · nnz · M` multiply-adds instead of `2 M³`) in buffers the estimator keeps, measurement
 //! rows touch one or two states, and each P' takes its symmetric rank-two update
 //! `P' − K yᵀ − y Kᵀ` on its upper triangle only (the lower one is copied once per epoch). The
-//! filter with its 13 sensitivities (≈ 32 kB) is double-buffered: an epoch is computed into the
+//! filter with its 15 sensitivities (≈ 37 kB) is double-buffered: an epoch is computed into the
 //! spare buffer, which becomes the filter when the epoch is accepted, so a refused epoch still
 //! leaves the estimator as it was without a copy per epoch. Parameters not estimated carry no
 //! sensitivity work (the frozen held-out copies run the 17-state filter alone). `benches/ml.rs`
@@ -101,7 +104,7 @@ use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
 /// Number of augmented states.
 pub const STATES: usize = 17;
 /// Number of parameters.
-pub const PARAMS: usize = 13;
+pub const PARAMS: usize = 15;
 
 const BASE_AXES: usize = 3;
 const GV: usize = 9;
@@ -128,9 +131,9 @@ pub enum Param {
     VelScaleH,
     /// ln of the scale of the reported velocity variance, vertical rows.
     VelScaleV,
-    /// ln σ² of the Gauss–Markov velocity error (m²/s²).
+    /// ln σ² of the Gauss–Markov velocity error, horizontal axes (m²/s²).
     VelGmVar,
-    /// ln τ of the Gauss–Markov velocity error (s).
+    /// ln τ of the Gauss–Markov velocity error, horizontal axes (s).
     VelGmTau,
     /// ln σ² of the Gauss–Markov position error (m²).
     PosGmVar,
@@ -140,6 +143,10 @@ pub enum Param {
     TiltVar,
     /// ln τ of the tilt-leak acceleration error (s).
     TiltTau,
+    /// ln σ² of the Gauss–Markov velocity error, vertical axis (m²/s²).
+    VelGmVarV,
+    /// ln τ of the Gauss–Markov velocity error, vertical axis (s).
+    VelGmTauV,
 }
 
 impl Param {
@@ -157,6 +164,8 @@ impl Param {
             Param::PosGmTau => 10,
             Param::TiltVar => 11,
             Param::TiltTau => 12,
+            Param::VelGmVarV => 13,
+            Param::VelGmTauV => 14,
         }
     }
 }
@@ -270,8 +279,10 @@ pub struct FeedbackModelEstimate {
     pub vel_std_factor_h: ValueStd,
     /// √κ for velocity, vertical.
     pub vel_std_factor_v: ValueStd,
-    /// The GPS velocity error, if modelled.
+    /// The GPS velocity error of the horizontal axes, if modelled.
     pub vel_gm: Option<GaussMarkovEstimate>,
+    /// The GPS velocity error of the vertical axis, if modelled (and the vertical axis is).
+    pub vel_gm_v: Option<GaussMarkovEstimate>,
     /// The GPS position error, if modelled.
     pub pos_gm: Option<GaussMarkovEstimate>,
     /// The tilt-leak acceleration error, if modelled.
@@ -506,7 +517,7 @@ struct Resolved {
     /// κ for PosScaleH, PosScaleV, VelScaleH, VelScaleV.
     kappa: [f64; 4],
     /// (σ², τ) of velocity error, position error, tilt.
-    gm: [(f64, f64); 3],
+    gm: [(f64, f64); 4],
 }
 
 /// The augmented filter with its sensitivities (≈ 32 kB: kept boxed and double-buffered, so
@@ -643,6 +654,11 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         }
         let gms = [
             (options.vel_gm, Param::VelGmVar, Param::VelGmTau),
+            (
+                options.vel_gm.filter(|_| A > TILT_AXES),
+                Param::VelGmVarV,
+                Param::VelGmTauV,
+            ),
             (options.pos_gm, Param::PosGmVar, Param::PosGmTau),
             (options.tilt, Param::TiltVar, Param::TiltTau),
         ];
@@ -773,6 +789,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             vel_std_factor_h: exp_half(Param::VelScaleH),
             vel_std_factor_v: exp_half(Param::VelScaleV),
             vel_gm: gm(Param::VelGmVar, Param::VelGmTau),
+            vel_gm_v: gm(Param::VelGmVarV, Param::VelGmTauV),
             pos_gm: gm(Param::PosGmVar, Param::PosGmTau),
             tilt: gm(Param::TiltVar, Param::TiltTau),
         }
@@ -798,6 +815,7 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             ],
             gm: [
                 (e(Param::VelGmVar), e(Param::VelGmTau)),
+                (e(Param::VelGmVarV), e(Param::VelGmTauV)),
                 (e(Param::PosGmVar), e(Param::PosGmTau)),
                 (e(Param::TiltVar), e(Param::TiltTau)),
             ],
@@ -805,9 +823,17 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
     }
 
     /// The Gauss–Markov classes in use: (first state, number of states, σ² parameter, τ parameter).
-    fn gm_classes(&self) -> [(usize, usize, Param, Param, bool); 3] {
+    fn gm_classes(&self) -> [(usize, usize, Param, Param, bool); 4] {
+        let vel = self.options.vel_gm.is_some();
         [
-            (GV, A, Param::VelGmVar, Param::VelGmTau, self.options.vel_gm.is_some()),
+            (GV, A.min(TILT_AXES), Param::VelGmVar, Param::VelGmTau, vel),
+            (
+                GV + TILT_AXES,
+                A.saturating_sub(TILT_AXES),
+                Param::VelGmVarV,
+                Param::VelGmTauV,
+                vel && A > TILT_AXES,
+            ),
             (GP, A, Param::PosGmVar, Param::PosGmTau, self.options.pos_gm.is_some()),
             (
                 TILT,

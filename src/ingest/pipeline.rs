@@ -744,17 +744,21 @@ fn noise_factors_at_limit(m: &crate::estimators::mlx::FeedbackModelEstimate) -> 
 /// then only says "at least this", and S_v from the chain there is still inflated by the rest.
 ///
 /// Not when the profile cannot tell the end from no latency at all (its likelihood ratio against
-/// zero latency, [`crate::diagnostics::effects`], below the significance level): a flat profile's
+/// zero latency, [`crate::diagnostics::effects`], below the significance level), nor when it does
+/// not locate the latency within the range (σ_d above half the range's width): a flat profile's
 /// vertex wanders, to the end as anywhere, and where the data cannot see the latency it does not
 /// move S_v either. Measured on the fake vehicle (no latency, 1500 s, mlx): 2 of 60 good flights
-/// were refused for a vertex at 0.300 s before this rule.
+/// were refused for a vertex at 0.300 s before the first condition; with the shadow profile, a
+/// nearly flat coarse profile (σ_d 0.4–1.9 s) that rose by ≈ 25 in one step between 0.075 and
+/// 0.15 s made Λ ≈ 50 and withdrew the recommendation of 1 flight in 5 for minutes before the
+/// second: a step is not the curvature a located latency has.
 fn latency_at_range_end(latency: &LatencyEstimate, options: &LatencyOptions) -> Option<String> {
-    let hi = options.range_s.1;
+    let (lo, hi) = options.range_s;
     let indistinguishable_from_zero = crate::diagnostics::effects::effects(latency, None)
         .first()
         .is_some_and(|e| !e.significant);
     (latency.estimated
-        && latency.std_s.is_finite()
+        && latency.std_s < 0.5 * (hi - lo)
         && latency.delay_s >= hi - options.fine_spacing_s
         && !indistinguishable_from_zero)
         .then(|| {
@@ -799,6 +803,13 @@ mod tests {
         // Λ = 2: a flat profile whose vertex wandered to the end.
         let flat = latency_at_end([-101.0, -100.6, -100.2, -100.0]);
         assert_eq!(latency_at_range_end(&flat, &options), None);
+        // Λ = 40 from a step, with a curvature that does not locate the latency in the range.
+        let stepped = LatencyEstimate {
+            std_s: 0.4,
+            ..latency_at_end([-120.0, -119.0, -100.5, -100.0])
+        };
+        assert_eq!(latency_at_range_end(&stepped, &options), None);
+        assert!(latency_at_range_end(&LatencyEstimate { std_s: 0.1, ..stepped }, &options).is_some());
     }
 
     #[test]

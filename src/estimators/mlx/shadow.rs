@@ -29,15 +29,16 @@
 //! # Synchronisation
 //!
 //! A shadow starts unsynchronised. At a gain record that starts a stack (the full filter's
-//! first epoch after a restart) it starts exactly as the full filter did (the same prior mean,
-//! then the rows with their gains and its own z). A shadow whose own stream broke while the full
+//! first epoch after a restart) it starts as the full filter did (the same prior mean, then the
+//! rows with their gains and its own z), keeping its own slow error states (GPS position error,
+//! tilt leak) as the full filter keeps its own across a restart. A shadow whose own stream broke while the full
 //! filter's did not (a fine chain placed mid-stream) starts from the full filter's x⁻ moved by
 //! the latency difference δ = d_full − d (r += δ v, v += δ Δv/T) and withholds its likelihood
 //! for [`RESYNC_EPOCHS`] epochs, while the remaining error of that start decays.
 
 use nalgebra::{SMatrix, SVector};
 
-use super::{BASE_AXES, Row, V};
+use super::{BASE_AXES, GP, Row, TILT, TILT_AXES, V};
 use crate::model::{Interval, Observation, POS, STATES_PER_AXIS, VEL};
 
 /// What a shadow's mean needs of an interval: its length, the base F and the IMU input u.
@@ -170,8 +171,19 @@ impl<const N: usize, const A: usize> MlxShadow<N, A> {
             return None;
         }
         let counts = match (gains.first, self.synced, interval) {
-            (true, _, _) => {
+            (true, synced, _) => {
+                // The full filter's start: the prior mean, with the slow error states it carried
+                // over its restart. A shadow that was following carries its own instead (they
+                // are what its latency has learned: the tilt leak in particular absorbs what is
+                // left of a latency error, so the full chain's are wrong at another latency and
+                // would decay only over their τ).
+                let own = self.x;
                 self.x = gains.prior;
+                if synced {
+                    for i in (GP..GP + BASE_AXES).chain(TILT..TILT + TILT_AXES) {
+                        self.x[i] = own[i];
+                    }
+                }
                 self.withhold = 0;
                 false
             }
