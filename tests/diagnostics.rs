@@ -231,50 +231,34 @@ fn replay_sim(name: &str, extra: &[&str]) -> vrwcal::report::Summary {
 /// A 5-minute `sitl/make_tlog.py` flight (GPS 10 Hz, σ 0.05 m / 0.03 m/s, S_v 6e-4, 15 s on the
 /// ground at each end; `extra` overrides), replayed with `method` and the embedded config.
 fn replay_sim_with(name: &str, method: Method, extra: &[&str]) -> vrwcal::report::Summary {
-    use std::process::Command;
-    common::require_python();
     let dir = tempfile::tempdir().unwrap();
-    let tlog = dir.path().join(format!("{name}.tlog"));
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = Command::new("python3")
-        .arg(root.join("sitl/make_tlog.py"))
-        .arg("--out")
-        .arg(&tlog)
-        .arg("--truth-out")
-        .arg(dir.path().join("truth.json"))
-        .args([
-            "--duration-s",
-            "300",
-            "--feedback-rate-hz",
-            "10",
-            "--pos-std",
-            "0.05",
-            "--vel-std",
-            "0.03",
-            "--s-v",
-            "6e-4",
-            "6e-4",
-            "6e-4",
-            "--mavlink2",
-            "--manoeuvre",
-            "sines",
-            "--accel-amp-mps2",
-            "1.5",
-            "--attitude-model",
-            "thrust",
-            "--ground-s",
-            "15",
-            "--seed",
-            "7",
-        ])
-        .args(extra)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "make_tlog.py failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let mut args = vec![
+        "--duration-s",
+        "300",
+        "--feedback-rate-hz",
+        "10",
+        "--pos-std",
+        "0.05",
+        "--vel-std",
+        "0.03",
+        "--s-v",
+        "6e-4",
+        "6e-4",
+        "6e-4",
+        "--mavlink2",
+        "--manoeuvre",
+        "sines",
+        "--accel-amp-mps2",
+        "1.5",
+        "--attitude-model",
+        "thrust",
+        "--ground-s",
+        "15",
+        "--seed",
+        "7",
+    ];
+    args.extend_from_slice(extra);
+    let (tlog, _) = common::simulate_log("sitl/make_tlog.py", dir.path(), name, "tlog", &args);
     let options = vrwcal::replay::ReplayOptions {
         config: None,
         method,

@@ -8,7 +8,6 @@
 //! a minute in a debug build; the tolerances come from the reported σ, so they scale with it.
 
 mod common;
-use common::require_python;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -30,27 +29,11 @@ fn root() -> &'static Path {
 
 /// Writes a simulated tlog with `extra` arguments into `dir`; returns its path.
 fn simulate(dir: &Path, name: &str, extra: &[&str]) -> PathBuf {
-    require_python();
-    let tlog = dir.join(format!("{name}.tlog"));
-    let truth = dir.join(format!("{name}.json"));
     let s_v: Vec<String> = TRUTH.iter().map(|s| s.to_string()).collect();
-    let out = Command::new("python3")
-        .arg(root().join("sitl/make_tlog.py"))
-        .arg("--out")
-        .arg(&tlog)
-        .arg("--truth-out")
-        .arg(&truth)
-        .args(["--duration-s", "600", "--imu-rate-hz", "100", "--s-v"])
-        .args(&s_v)
-        .args(extra)
-        .output()
-        .expect("python3 runs");
-    assert!(
-        out.status.success(),
-        "make_tlog.py failed (run `pip install -r sitl/requirements.txt`?):\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    tlog
+    let mut args = vec!["--duration-s", "600", "--imu-rate-hz", "100", "--s-v"];
+    args.extend(s_v.iter().map(String::as_str));
+    args.extend_from_slice(extra);
+    common::simulate_log("sitl/make_tlog.py", dir, name, "tlog", &args).0
 }
 
 /// Runs `vrwcal replay FILE --config CONFIG --json ARGS`; returns the exit status, stdout, stderr.

@@ -2,7 +2,7 @@
 //! crate's and pymavlink's parsers, and a hand-written byte fixture.
 
 mod common;
-use common::{Lcg, mutate, require_python};
+use common::{Lcg, mutate};
 use std::io::{self, Read};
 
 use mavlink::dialects::ardupilotmega::{
@@ -593,22 +593,9 @@ fn fuzz_body_on_random_and_mutated_inputs() {
 /// Runs `sitl/make_tlog.py` (the independent Python vehicle); fails with the install command when
 /// python3 with pymavlink and numpy is missing.
 fn run_sim(args: &[&str]) -> (Vec<u8>, serde_json::Value) {
-    require_python();
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("sim.tlog");
-    let truth = dir.path().join("sim.json");
-    let status = std::process::Command::new("python3")
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/sitl/make_tlog.py"))
-        .arg("--out")
-        .arg(&out)
-        .arg("--truth-out")
-        .arg(&truth)
-        .args(args)
-        .status()
-        .unwrap();
-    assert!(status.success());
-    let truth: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
-    (std::fs::read(&out).unwrap(), truth)
+    let (log, truth) = common::simulate_log("sitl/make_tlog.py", dir.path(), "sim", "tlog", args);
+    (std::fs::read(log).unwrap(), truth)
 }
 
 #[test]
