@@ -63,6 +63,12 @@ async fn vehicle(config: FakeVehicleConfig) -> (FakeVehicle, SocketAddr) {
     (FakeVehicle::spawn(link, config), addr)
 }
 
+/// One real-time vehicle streaming at a time: both tests here stream a standing fake vehicle at
+/// its real rate over loopback UDP, and run side by side on a 2-core machine they lose datagrams
+/// (a dropped IMU sample held over two periods reads as extra noise: axis y came out +16 %,
+/// 3.6 σ, in one CI run).
+static REAL_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// The checks of one axis.
 fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
     let t = truth()[axis];
@@ -82,6 +88,7 @@ fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_written() {
+    let _one_at_a_time = REAL_TIME.lock().await;
     let (v, addr) = vehicle(standing_vehicle(11)).await;
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     socket.connect(addr).unwrap();
@@ -160,6 +167,7 @@ fn vrwcal(args: &[&std::ffi::OsStr], limit: Duration) -> (Option<i32>, String, S
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn run_at_rest_prints_the_at_rest_figure_draws_allan_png_and_never_writes() {
+    let _one_at_a_time = REAL_TIME.lock().await;
     let (v, addr) = vehicle(standing_vehicle(12)).await;
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("figures");
