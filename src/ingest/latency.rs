@@ -50,15 +50,19 @@
 //!
 //! **From then on, with `mlx`, one estimator runs** — the fine centre chain's, the one reported
 //! and diagnosed — and every other chain of both profiles is a **shadow** of it
-//! ([`crate::estimators::mlx::MlxShadow`]): its own assembler at its own delay, and the mean of
-//! the filter alone, run with the full estimator's gains for the same feedback sample. For a
+//! ([`crate::estimators::mlx::MlxShadow`]): the mean of the filter alone at its own delay, run
+//! with the full estimator's gains for the same feedback sample. A shadow integrates no IMU: its
+//! interval's Δv and Δp come from running integrals of the first chain's IMU pieces
+//! ([`crate::ingest::accel_log`]; exact for the piecewise-constant holds the assemblers
+//! integrate), and F and the feedback rows from the full chain's epoch (F differs between
+//! latencies only through the attitude over the shift, in the bias coupling). For a
 //! given θ the filter's covariance does not depend on the measured values, so a shadow's ℓ(d) is
 //! the likelihood at d under the full estimator's θ (a conditional profile; latency is a
 //! parameter of the mean and θ one of the covariance, so their cross information vanishes at the
 //! optimum and the curvature in d is that of the joint likelihood). Following the latency
-//! estimate with the full estimator is then coordinate ascent. The gains are kept on a short
-//! tape keyed by feedback sample: chains at a longer delay reach a sample before the full chain
-//! does (they need less IMU data) and wait for it. When the fine chains move, the full estimator
+//! estimate with the full estimator is then coordinate ascent. Every epoch of the full chain is
+//! a gain record handed to every shadow, which runs it once the first chain's IMU covers the
+//! window at its own delay. When the fine chains move, the full estimator
 //! moves with them (parameters and information kept, state restarted, its diagnostics carried
 //! across the move as across a feedback gap: a move is within max(spacing, 3σ) of the
 //! latency). Why not one estimator from the start: what `mlx` learns at a latency far from the
@@ -85,8 +89,9 @@
 //! ([`LatencyMode::Fixed`]) there is one chain and no overhead. `benches/replay.rs` measures it
 //! (`pipeline/default_per_feedback_epoch`).
 //!
-//! **Counts.** Every chain gets the same events, so [`LatencyTracker::stats`] (what ingestion
-//! saw, used, skipped and restarted) is the first coarse chain's, which sees the whole stream
+//! **Counts.** Every chain that runs an assembler gets the same events, so
+//! [`LatencyTracker::stats`] (what ingestion saw, used, skipped and restarted) is the first
+//! coarse chain's, whose assembler runs throughout and sees the whole stream
 //! and never retires. Fine chains are replaced when they move: the samples in flight in a
 //! retired chain's reorder queue (at most `reorder_window_s` + d of data) are finished there
 //! and not seen by the new chains. The fine chains have their sources fixed to
