@@ -18,6 +18,16 @@ use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::link::fake_vehicle::{FakeVehicleConfig, generate};
 use vrwcal::params::Autopilot;
 
+/// A latency profile as `delay:ℓ` pairs, ℓ relative to its first point.
+fn relative_profile(points: &[vrwcal::ingest::latency::ProfilePoint]) -> String {
+    let first = points.first().map_or(0.0, |p| p.log_likelihood);
+    let pairs: Vec<String> = points
+        .iter()
+        .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - first))
+        .collect();
+    pairs.join(" ")
+}
+
 /// Simulated seconds between two evaluations of the summary.
 const STEP_S: f64 = 2.5;
 
@@ -94,20 +104,10 @@ fn main() {
             let s = p.summary();
             if std::env::var("PROFILE").is_ok() && (t_s as u64).is_multiple_of(100) {
                 let l = &s.latency;
-                let prof: Vec<String> = l
-                    .coarse
-                    .iter()
-                    .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.coarse[0].log_likelihood))
-                    .collect();
-                let fine: Vec<String> = l
-                    .fine
-                    .iter()
-                    .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.fine[0].log_likelihood))
-                    .collect();
                 eprintln!(
                     "  t {t_s:.0} s: {l} coarse [{}] fine [{}] S_v {:?}",
-                    prof.join(" "),
-                    fine.join(" "),
+                    relative_profile(&l.coarse),
+                    relative_profile(&l.fine),
                     s.s_v
                 );
             }
@@ -131,14 +131,9 @@ fn main() {
                     refused_after += 1;
                     if std::env::var("VERBOSE").is_ok() {
                         let l = &s.latency;
-                        let prof: Vec<String> = l
-                            .coarse
-                            .iter()
-                            .map(|p| format!("{:.3}:{:.1}", p.delay_s, p.log_likelihood - l.coarse[0].log_likelihood))
-                            .collect();
                         eprintln!(
                             "  t {t_s:.0} s: {l} coarse [{}] reasons {:?}",
-                            prof.join(" "),
+                            relative_profile(&l.coarse),
                             s.verdict.reasons.iter().map(|r| shorten(r)).collect::<Vec<_>>()
                         );
                     }

@@ -743,6 +743,15 @@ impl Group {
         (Some(best.clamp(1, k - 2)), d_best)
     }
 
+    /// The chain whose delay is nearest `delay_s`.
+    fn nearest(&self, delay_s: f64) -> &Chain {
+        let dist = |c: &Chain| (c.delay_s - delay_s).abs();
+        self.chains
+            .iter()
+            .min_by(|a, b| dist(a).total_cmp(&dist(b)))
+            .expect("chains exist")
+    }
+
     fn profile(&self) -> Vec<ProfilePoint> {
         self.chains
             .iter()
@@ -1062,13 +1071,7 @@ impl LatencyTracker {
         if let Some(f) = self.fine.as_ref().filter(|f| f.chains[1].epochs_taken > 0) {
             return &f.chains[1];
         }
-        let v = self.delay_estimate().0;
-        let dist = |c: &Chain| (c.delay_s - v).abs();
-        self.coarse
-            .chains
-            .iter()
-            .min_by(|a, b| dist(a).total_cmp(&dist(b)))
-            .expect("chains exist")
+        self.coarse.nearest(self.delay_estimate().0)
     }
 
     /// Where the fine chains should be centred now, if they should move: at the coarse vertex
@@ -1203,14 +1206,7 @@ impl LatencyTracker {
     fn copy_nearest_estimator(&mut self, centre: f64) -> (CentreParts, Sources) {
         let source = match &self.fine {
             Some(f) => &f.chains[1],
-            None => {
-                let dist = |c: &Chain| (c.delay_s - centre).abs();
-                self.coarse
-                    .chains
-                    .iter()
-                    .min_by(|a, b| dist(a).total_cmp(&dist(b)))
-                    .expect("chains exist")
-            }
+            None => self.coarse.nearest(centre),
         };
         let st = source.asm.stats();
         let epochs_taken = source.epochs_taken;

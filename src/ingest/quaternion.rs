@@ -65,6 +65,25 @@ pub fn slerp(q0: [f64; 4], q1: [f64; 4], t: f64) -> [f64; 4] {
 mod tests {
     use super::*;
 
+    /// Below 1° slerp interpolates linearly; the comment there says within 3e-8 rad of the great
+    /// arc. Oracle: the closed-form rotation by t·Ω about the fixed axis.
+    #[test]
+    fn small_angles_stay_on_the_great_arc() {
+        let omega = 0.99_f64.to_radians();
+        let axis = Vector3::new(1.0, 2.0, -0.5).normalize();
+        let q = |angle: f64| {
+            let (s, c) = (0.5 * angle).sin_cos();
+            [c, s * axis.x, s * axis.y, s * axis.z]
+        };
+        for k in 0..=20 {
+            let t = k as f64 / 20.0;
+            let got = unit(slerp(q(0.0), q(omega), t));
+            let want = unit(q(t * omega));
+            let err = got.angle_to(&want);
+            assert!(err < 3e-8, "t = {t}: {err} rad off the arc");
+        }
+    }
+
     #[test]
     fn euler_quaternion_matches_the_zyx_rotation_matrix() {
         // Independent closed form: R = Rz(ψ) Ry(θ) Rx(φ).

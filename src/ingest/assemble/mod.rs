@@ -379,11 +379,6 @@ impl Assembler {
         }
     }
 
-    /// The acceleration log, when kept.
-    pub fn acceleration_log(&self) -> Option<&AccelerationLog> {
-        self.accel_log.as_ref()
-    }
-
     /// Lends the acceleration log out (pieces are not logged meanwhile); give it back with
     /// [`Self::put_acceleration_log`].
     pub fn take_acceleration_log(&mut self) -> Option<AccelerationLog> {
