@@ -17,10 +17,6 @@ use crate::ingest::latency::LatencyEstimate;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::params::{Autopilot, EkfParam};
 
-/// Relative standard error of S_v above which an estimate is not fit to tune an EKF with (a
-/// factor of ±1.5 in S_v at 2σ, ±25 % in the parameter √(S_v/dt)).
-pub const MAX_TRUSTED_REL_STD: f64 = 0.25;
-
 /// The IMU and feedback sources used.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Sources {
@@ -44,9 +40,34 @@ pub struct Recommendation {
     pub dt_s: f64,
     /// The S_v it comes from (m²/s³), after the axis rule.
     pub s_v_m2s3: f64,
-    /// The largest relative standard error of S_v over the axes: how converged the estimate
-    /// is (a live write waits until it is below its own, stricter bound).
+    /// The parameter's own relative standard error ([`crate::params::uncertainty`]): what the
+    /// recommendation and a live write decide on.
+    pub rel_std: f64,
+    /// The parameter's 68 % interval (m/s²).
+    pub interval_68: [f64; 2],
+    /// Per body axis, the probability that it is the one that sets the parameter.
+    pub p_sets: BTreeMap<String, f64>,
+    /// The largest relative standard error of S_v over all axes, for information (an axis that
+    /// cannot set the parameter does not block it).
     pub s_v_rel_std_max: f64,
+}
+
+#[cfg(test)]
+impl Recommendation {
+    /// An ArduPilot recommendation of `value` at 400 Hz known to ±2.5 % (unit tests of the
+    /// write path).
+    pub(crate) fn test_value(value: f64) -> Self {
+        Recommendation {
+            name: "EK3_ACC_P_NSE",
+            value,
+            dt_s: 0.0125,
+            s_v_m2s3: value * value * 0.0125,
+            rel_std: 0.025,
+            interval_68: [value * 0.975, value * 1.025],
+            p_sets: BTreeMap::new(),
+            s_v_rel_std_max: 0.05,
+        }
+    }
 }
 
 /// The summary of one stream (a log file or a live run).
@@ -194,7 +215,15 @@ impl fmt::Display for Summary {
         }
         write!(f, "{}", self.verdict)?;
         match &self.recommendation {
-            Some(r) => writeln!(f, "recommendation: {} = {:.4}", r.name, r.value)?,
+            Some(r) => writeln!(
+                f,
+                "recommendation: {} = {:.4} ± {:.1} % (68 % interval {:.4}–{:.4})",
+                r.name,
+                r.value,
+                100.0 * r.rel_std,
+                r.interval_68[0],
+                r.interval_68[1]
+            )?,
             None => writeln!(f, "recommendation: none (see the verdict and the warnings)")?,
         }
         for w in &self.warnings {

@@ -7,16 +7,20 @@
 //! latency can be simulated. Effects (issue 10): latency 0.12 s, a Gauss–Markov velocity error
 //! (0.08 m/s, τ 1 s), accuracy claims of half the real noise.
 //!
-//! Sizing: the family-wise level is 1 % per flight. `VRWCAL_DIAG_RUNS` (default 12) sets the
-//! number of good flights; with p = 0.01 the chance of more than 1 refusal in 12 is 0.6 %, so
-//! the test allows 1. The measured rates over many runs are in the README.
+//! Sizing: the family-wise level is 0.5 % per flight (the aim is at most 1 %). `VRWCAL_DIAG_RUNS`
+//! (default 12) sets the number of good 5-minute flights; the count allowed is the 99.9 %
+//! quantile of Binomial(n, 0.01), so a diagnostics whose false-refusal rate is within the aim
+//! fails this test at most once in a thousand runs, and one refusing several times more often
+//! fails it. Short flights (60, 150, 600 epochs) are judged too, since the burn-in ends by the
+//! estimator's own convergence rather than after a count. The measured rates over many runs are
+//! in the README.
 
 mod common;
 use nalgebra::SVector;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
-use vrwcal::diagnostics::verdict::{Verdict, judge};
+use vrwcal::diagnostics::verdict::{CheckName, CheckState, JudgeInput, StreamChecks, Verdict, judge};
 use vrwcal::diagnostics::{DiagnosticsConfig, Monitor};
 use vrwcal::estimators::{Method, Setup, build};
 use vrwcal::model::{BIAS, BiasModel, Interval, Observation, POS, STATES_PER_AXIS, VEL};
@@ -29,9 +33,13 @@ const S_V: f64 = 6e-4;
 const POS_STD_M: f64 = 0.05;
 const VEL_STD_MPS: f64 = 0.03;
 
-/// Effects added to the ideal flight.
+/// Effects added to the ideal flight, and its feedback interval and noise level.
 #[derive(Debug, Clone, Copy, Default)]
 struct Effects {
+    /// Feedback interval (s); 0: [`DT_S`].
+    dt_s: f64,
+    /// S_v (m²/s³); 0: [`S_V`].
+    s_v: f64,
     latency_s: f64,
     gm_vel_sigma_mps: f64,
     gm_vel_tau_s: f64,
@@ -46,7 +54,9 @@ fn normal(rng: &mut StdRng) -> f64 {
 /// One flight: (interval, observation) per epoch.
 fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>, Observation<N>)> {
     let mut rng = StdRng::seed_from_u64(seed);
-    let h = DT_S / SUBSTEPS as f64;
+    let dt_s = if fx.dt_s > 0.0 { fx.dt_s } else { DT_S };
+    let s_v = if fx.s_v > 0.0 { fx.s_v } else { S_V };
+    let h = dt_s / SUBSTEPS as f64;
     let periods = [11.0, 23.0, 61.0];
     let phases: [[f64; 3]; 3] = std::array::from_fn(|_| std::array::from_fn(|_| rng.gen_range_tau()));
     let accel = |t: f64, j: usize| -> f64 {
@@ -67,7 +77,7 @@ fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>,
     let (mut p, mut v) = ([0.0; 3], [0.0; 3]);
     let mut gm = [0.0; 3];
     let phi = if fx.gm_vel_tau_s > 0.0 {
-        (-DT_S / fx.gm_vel_tau_s).exp()
+        (-dt_s / fx.gm_vel_tau_s).exp()
     } else {
         0.0
     };
@@ -82,7 +92,7 @@ fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>,
             for _ in 0..SUBSTEPS {
                 for j in 0..3 {
                     let a = accel(t + h / 2.0, j);
-                    let n = normal(&mut rng) * (S_V * h).sqrt();
+                    let n = normal(&mut rng) * (s_v * h).sqrt();
                     p[j] += v[j] * h + a * h * h / 2.0;
                     v[j] += a * h;
                     dv[j] += a * h + n;
@@ -107,7 +117,7 @@ fn flight(seed: u64, epochs: usize, fx: Effects) -> Vec<(Option<Interval<N, A>>,
         let obs = Observation::pos_vel(&pos, &vel);
         // The accelerometer's noise drives the truth through −ν: here the truth follows the
         // true acceleration and the measured delta-v carries the noise, the same model.
-        let iv = (k > 0).then(|| Interval::published(DT_S, &dv, &bias));
+        let iv = (k > 0).then(|| Interval::published(dt_s, &dv, &bias));
         out.push((iv, obs));
     }
     out
@@ -124,6 +134,11 @@ impl TauRange for StdRng {
 }
 
 fn judge_flight(seed: u64, fx: Effects) -> Verdict {
+    judge_flight_of(seed, 3000, fx)
+}
+
+/// One flight of `epochs` epochs from the exact generator, judged with one `ml` estimator.
+fn judge_flight_of(seed: u64, epochs: usize, fx: Effects) -> Verdict {
     let mut prior_std = SVector::<f64, N>::zeros();
     for j in 0..A {
         prior_std[STATES_PER_AXIS * j + POS] = 10.0;
@@ -138,14 +153,47 @@ fn judge_flight(seed: u64, fx: Effects) -> Verdict {
     let mut est = build::<N, A>(Method::Ml, &setup);
     let config = DiagnosticsConfig::default();
     let mut monitor = Monitor::<N, A>::new(config, prior_std);
-    for (iv, obs) in flight(seed, 3000, fx) {
+    for (iv, obs) in flight(seed, epochs, fx) {
         est.step(iv.as_ref(), &obs)
             .expect("the flight follows the model's shapes");
         monitor.epoch(iv.as_ref(), &obs, &*est);
     }
     let s = est.s_v();
     let d = monitor.diagnostics(&Default::default(), Some(std::array::from_fn(|a| s[a].s_v_m2s3)), None);
-    judge(Some(&s), &initial, None, d, &config)
+    judge(
+        JudgeInput {
+            estimates: Some(&s),
+            initial_s_v_m2s3: &initial,
+            param: None,
+            axis_rule: Default::default(),
+            diagnostics: d,
+            imu_stream_given: false,
+            stream: StreamChecks::without_pipeline(),
+        },
+        &config,
+    )
+}
+
+/// The 99.9 % quantile of Binomial(n, p): the most refusals a rate p allows in n flights, but
+/// for one run in a thousand.
+fn binomial_allowance(n: u64, p: f64) -> u64 {
+    let mut cdf = 0.0;
+    let mut pmf = (1.0 - p).powi(n as i32);
+    for k in 0..=n {
+        cdf += pmf;
+        if cdf >= 0.999 {
+            return k;
+        }
+        pmf *= (n - k) as f64 / (k + 1) as f64 * p / (1.0 - p);
+    }
+    n
+}
+
+/// True when a statistical test of the fit refused (not a data-limited refusal).
+fn refused_by_a_test(v: &Verdict) -> bool {
+    [CheckName::Nis, CheckName::Whiteness, CheckName::HeldOut]
+        .iter()
+        .any(|&n| v.check(n).state == CheckState::Failed)
 }
 
 fn runs() -> u64 {
@@ -166,13 +214,64 @@ fn good_flights_are_rarely_refused() {
         }
     }
     eprintln!("good flights refused: {} of {n}: {refused:#?}", refused.len());
-    // Binomial(n, 0.01): allow the 99.4 % quantile for n = 12 (1), scaled for larger n.
-    let allowed = 1 + (n as f64 * 0.01 + 3.0 * (n as f64 * 0.01).sqrt()) as usize;
+    let allowed = binomial_allowance(n, 0.01);
     assert!(
-        refused.len() <= allowed,
-        "{} of {n} good flights refused",
+        refused.len() as u64 <= allowed,
+        "{} of {n} good flights refused (allowed {allowed})",
         refused.len()
     );
+}
+
+/// Issue 16: the burn-in ends by information, so short flights are tested on what they hold,
+/// with the tests sized for that length: an onboard log's 2 Hz GPS and the in-flight noise the
+/// real ArduCopter flights showed (S_v 3e-2, domain notes), 60, 150 and 600 epochs (30 s, 75 s,
+/// 5 minutes). A flight too short to converge is refused by the convergence check alone, saying
+/// so; from 150 epochs every flight is tested; a statistical test refuses at most at the
+/// binomial allowance of the 1 % aim.
+#[test]
+fn short_good_flights_are_tested_on_what_they_hold_and_rarely_refused_by_a_test() {
+    let n = 4 * runs();
+    for epochs in [60usize, 150, 600] {
+        let (mut tested, mut by_test, mut converged) = (0u64, Vec::new(), Vec::new());
+        for seed in 0..n {
+            let fx = Effects {
+                dt_s: 0.5,
+                s_v: 3e-2,
+                ..Default::default()
+            };
+            let v = judge_flight_of(5000 + seed, epochs, fx);
+            if let Some(b) = v.diagnostics.burn_in_epochs {
+                converged.push(b);
+            }
+            let convergence = v.check(CheckName::Convergence);
+            if convergence.state != CheckState::Passed {
+                assert!(
+                    convergence.reason.as_ref().is_some_and(|r| r.contains("too little data")),
+                    "{convergence:?}"
+                );
+            } else {
+                tested += 1;
+                if refused_by_a_test(&v) {
+                    by_test.push((seed, v.reasons.clone()));
+                }
+            }
+        }
+        eprintln!(
+            "{epochs} epochs: {} of {n} converged (at epochs {converged:?}), {tested} tested, {} refused by a test: \
+             {by_test:#?}",
+            converged.len(),
+            by_test.len()
+        );
+        if epochs >= 150 {
+            assert_eq!(tested, n, "{epochs} epochs: every good flight is long enough to test");
+        }
+        let allowed = binomial_allowance(tested, 0.01);
+        assert!(
+            by_test.len() as u64 <= allowed,
+            "{epochs} epochs: {} of {tested} tested good flights refused by a test (allowed {allowed})",
+            by_test.len()
+        );
+    }
 }
 
 fn caught(name: &str, fx: Effects) {

@@ -185,9 +185,10 @@ pub struct Args {
     /// Write the vehicle even while it is armed.
     #[arg(long)]
     pub allow_armed: bool,
-    /// Write only once the estimate has converged: the largest relative standard error of S_v
-    /// over the axes at most this fraction (0.1 gives ±5 % in the parameter at 1σ; at most 0.25,
-    /// ±12.5 %, which is reached about six times sooner).
+    /// Write only once the parameter is known: its own relative standard error (the
+    /// recommendation's `rel_std`, from every axis that could set it) at most this fraction
+    /// (0.05: ±5 % at 1σ; at most 0.125, which is reached about four times sooner). Axes that
+    /// cannot set the parameter do not hold the write back.
     #[arg(long, value_name = "FRACTION", default_value_t = crate::link::write_guard::DEFAULT_MAX_REL_STD)]
     pub max_rel_std: f64,
     /// A write needs the new value to differ from the vehicle's by more than this fraction.

@@ -88,15 +88,20 @@ pub struct HeldOut<const N: usize, const A: usize> {
 }
 
 impl<const N: usize, const A: usize> HeldOut<N, A> {
-    /// Checks whose first checkpoint is at epoch `first_checkpoint`, filters started from
-    /// `prior_std` as the estimators are.
-    pub fn new(first_checkpoint: u64, prior_std: SVector<f64, N>) -> Self {
+    /// Checks with filters started from `prior_std` as the estimators are; no checkpoint until
+    /// [`HeldOut::start`] places the first (the estimator has converged).
+    pub fn new(prior_std: SVector<f64, N>) -> Self {
         Self {
             prior_std,
             epochs: 0,
-            next_checkpoint: first_checkpoint.max(1) as f64,
+            next_checkpoint: f64::INFINITY,
             filters: Vec::with_capacity(LIVE_FILTERS + 1),
         }
+    }
+
+    /// Places the first checkpoint at epoch `first_checkpoint` (later ones follow at ×1.5).
+    pub fn start(&mut self, first_checkpoint: u64) {
+        self.next_checkpoint = first_checkpoint.max(self.epochs + 1) as f64;
     }
 
     /// One epoch as the estimator saw it; `estimate` gives the estimate in force after it (asked
@@ -268,7 +273,8 @@ mod tests {
 
     fn run(s_frozen: f64, s_true: f64) -> HeldOutResult {
         let data = record(s_true, 3000, 21);
-        let mut h = HeldOut::<3, 1>::new(600, SVector::repeat(1.0));
+        let mut h = HeldOut::<3, 1>::new(SVector::repeat(1.0));
+        h.start(600);
         for (k, (iv, obs)) in data.iter().enumerate() {
             h.step((k > 0).then_some(iv), obs, || {
                 [SvEstimate {

@@ -25,8 +25,16 @@
 //! ([`DiagnosticsConfig::family_alpha`], 0.5 % per flight) by Šidák's correction over the number
 //! of tests actually run. The level is half the issue's 1 % aim because the tests' distributions
 //! are asymptotic: at a nominal 1 % the exact generator of `tests/diagnostics.rs` refused 8 of 600
-//! good flights (1.3 %), at 0.5 % it refused 3 of 600. The first [`DiagnosticsConfig::burn_in_epochs`] epochs are not tested: the
-//! estimator is still converging there and its innovations follow the estimate, not the data.
+//! good flights (1.3 %), at 0.5 % it refused 3 of 600.
+//!
+//! **Burn-in by information, not by count.** The epochs before the estimator has converged by
+//! its own measure are not tested: its innovations there follow the moving estimate, not the
+//! data. Testing starts at the first epoch (after at least
+//! [`DiagnosticsConfig::min_burn_in_epochs`]) at which the axis with the largest Ŝ_v (the one
+//! that sets the EKF parameter) has a relative standard error at most
+//! [`DiagnosticsConfig::burn_in_rel_std`] (50 %): 30 s of 10 Hz GPS and 2 minutes of 2 Hz GPS
+//! are then both tested on what they hold, where a fixed count of 300 epochs refused every
+//! flight with fewer.
 
 pub mod balance;
 pub mod clock;
@@ -119,14 +127,19 @@ pub struct DiagnosticsConfig {
     /// Probability that a flight following the model is refused by the statistical tests
     /// together (Šidák over the tests run).
     pub family_alpha: f64,
-    /// Epochs not tested at the start (the estimator converging).
-    pub burn_in_epochs: u64,
+    /// Testing starts once the largest axis' relative standard error of Ŝ_v is at most this
+    /// (the estimator has converged by its own measure).
+    pub burn_in_rel_std: f64,
+    /// ... and not before this many epochs (a first estimate's σ can be small by chance).
+    pub min_burn_in_epochs: u64,
     /// Lags of the whiteness test (≤ [`MAX_LAG`]).
     pub lags: usize,
     /// Largest Ŝ_v / noise floor accepted.
     pub max_floor_ratio: f64,
-    /// Largest relative standard error of Ŝ_v accepted on any axis.
-    pub max_relative_std: f64,
+    /// Largest relative standard error of the EKF parameter √(S/dt) accepted for a
+    /// recommendation ([`crate::params::uncertainty`]): by default
+    /// [`crate::params::uncertainty::MAX_TRUSTED_PARAM_REL_STD`].
+    pub max_param_rel_std: f64,
     /// Above this relative standard error an axis is reported with a multiplicative interval.
     pub log_interval_above: f64,
     /// Accelerometer low-pass cutoff when the vehicle does not report it (Hz).
@@ -139,10 +152,11 @@ impl Default for DiagnosticsConfig {
     fn default() -> Self {
         Self {
             family_alpha: 0.005,
-            burn_in_epochs: 300,
+            burn_in_rel_std: 0.5,
+            min_burn_in_epochs: 10,
             lags: MAX_LAG,
             max_floor_ratio: 30.0,
-            max_relative_std: 0.25,
+            max_param_rel_std: crate::params::uncertainty::MAX_TRUSTED_PARAM_REL_STD,
             log_interval_above: 0.30,
             // ArduCopter's INS_ACCEL_FILTER default (2nd order).
             accel_filter_hz: 20.0,
@@ -159,8 +173,13 @@ pub const ACCEL_FILTER_PARAMS: [&str; 2] = ["INS_ACCEL_FILTER", "IMU_ACCEL_CUTOF
 pub struct Diagnostics {
     /// Epochs the estimator processed.
     pub epochs: u64,
-    /// Epochs not tested at the start.
-    pub burn_in_epochs: u64,
+    /// The epoch from which the fit is tested (the estimator converged there); `None` while it
+    /// has not converged.
+    pub burn_in_epochs: Option<u64>,
+    /// The relative standard error of the largest axis that ends the burn-in.
+    pub burn_in_rel_std: f64,
+    /// Before the burn-in ended: the largest axis' relative standard error at the last epoch.
+    pub converging_rel_std: Option<f64>,
     /// The family-wise false-refusal probability of the statistical tests.
     pub family_alpha: f64,
     /// Statistical tests run.
@@ -194,11 +213,24 @@ pub struct Diagnostics {
 pub struct FitMonitor<const N: usize, const A: usize> {
     config: DiagnosticsConfig,
     epochs: u64,
+    /// The epoch at which the burn-in ended.
+    burned_in_at: Option<u64>,
+    /// The largest axis' relative σ at the last epoch of the burn-in.
+    converging_rel_std: Option<f64>,
     nis: [NisAccumulator; Component::COUNT],
     white: [Autocorrelation; Component::COUNT],
     noise: [NoiseSums; Component::COUNT],
     held_out: HeldOut<N, A>,
+    /// Σ (s − r)/s per component over the tested epochs: the share of the innovation variance
+    /// that the state's uncertainty (driven by S_v) makes up.
+    state_share: [f64; Component::COUNT],
+    /// Σ σ_ln² and the count of the largest axis' relative σ, sampled every
+    /// [`SIGMA_SAMPLE_EPOCHS`] tested epochs.
+    sigma_ln2: (f64, u64),
 }
+
+/// Tested epochs between two samples of the estimate's relative σ for the NIS interval.
+const SIGMA_SAMPLE_EPOCHS: u64 = 10;
 
 impl<const N: usize, const A: usize> FitMonitor<N, A> {
     /// Diagnostics for an estimator started with `prior_std` (the held-out filter uses it).
@@ -206,10 +238,37 @@ impl<const N: usize, const A: usize> FitMonitor<N, A> {
         Self {
             config,
             epochs: 0,
+            burned_in_at: None,
+            converging_rel_std: None,
             nis: Default::default(),
             white: Default::default(),
             noise: Default::default(),
-            held_out: HeldOut::new(2 * config.burn_in_epochs.max(1), prior_std),
+            held_out: HeldOut::new(prior_std),
+            state_share: [0.0; Component::COUNT],
+            sigma_ln2: (0.0, 0),
+        }
+    }
+
+    /// The epoch from which the fit is tested, once the estimator has converged.
+    pub fn burned_in_at(&self) -> Option<u64> {
+        self.burned_in_at
+    }
+
+    /// Ends the burn-in at this epoch when the estimator has converged by its own measure: the
+    /// axis with the largest Ŝ_v at most [`DiagnosticsConfig::burn_in_rel_std`] (a NaN or
+    /// infinite σ has not).
+    fn check_burn_in(&mut self, estimator: &dyn VrwEstimator<N, A>) {
+        let s_v = estimator.s_v();
+        let Some(largest) = s_v.iter().max_by(|a, b| a.s_v_m2s3.total_cmp(&b.s_v_m2s3)) else {
+            return;
+        };
+        let rel = largest.std_m2s3 / largest.s_v_m2s3;
+        self.converging_rel_std = Some(rel);
+        if self.epochs >= self.config.min_burn_in_epochs && rel <= self.config.burn_in_rel_std {
+            self.burned_in_at = Some(self.epochs);
+            self.sigma_ln2 = (rel * rel, 1);
+            // The held-out split comes after twice the burn-in, as the fit needs data too.
+            self.held_out.start(2 * self.epochs);
         }
     }
 
@@ -229,10 +288,20 @@ impl<const N: usize, const A: usize> FitMonitor<N, A> {
         self.epochs += 1;
         self.held_out
             .step_with_model(interval, obs, || estimator.s_v(), || estimator.frozen_copy());
-        let innovations = estimator.innovations();
-        if self.epochs <= self.config.burn_in_epochs {
+        if self.burned_in_at.is_none() {
+            self.check_burn_in(estimator);
             return;
         }
+        if let Some(b) = self.burned_in_at
+            && (self.epochs - b).is_multiple_of(SIGMA_SAMPLE_EPOCHS)
+            && let Some(e) = estimator.s_v().iter().max_by(|a, b| a.s_v_m2s3.total_cmp(&b.s_v_m2s3))
+            && let rel = e.std_m2s3 / e.s_v_m2s3
+            && rel.is_finite()
+        {
+            self.sigma_ln2.0 += rel * rel;
+            self.sigma_ln2.1 += 1;
+        }
+        let innovations = estimator.innovations();
         for row in innovations {
             let Some(c) = row.state.and_then(Component::of_state) else {
                 continue;
@@ -241,7 +310,23 @@ impl<const N: usize, const A: usize> FitMonitor<N, A> {
             self.nis[c as usize].push(e, s);
             self.white[c as usize].push(e / s.sqrt());
             self.noise[c as usize].push(e, s, row.r);
+            self.state_share[c as usize] += (s - row.r) / s;
         }
+    }
+
+    /// The variance the estimate's own uncertainty adds to component `c`'s mean NIS: a relative
+    /// error ε of Ŝ_v moves it by ≈ −c·ε, c the mean state share of the innovation variance, and
+    /// ε changes slowly, so (c·σ_ln)² with σ_ln the RMS relative σ over the tested epochs (as
+    /// the held-out check does for its frozen value). Without it short flights, whose estimate
+    /// is still ±15–25 %, were refused by the NIS 4 % of the time at a 0.5 % level.
+    fn estimate_variance_term(&self, c: Component) -> f64 {
+        let n = self.nis[c as usize].samples();
+        let (sum, count) = self.sigma_ln2;
+        if n == 0 || count == 0 {
+            return 0.0;
+        }
+        let share = self.state_share[c as usize] / n as f64;
+        share * share * sum / count as f64
     }
 
     /// The chain of epochs broke (the estimator restarts its state).
@@ -314,8 +399,15 @@ pub fn diagnostics<const N: usize, const A: usize>(
     let stream = imu_source
         .and_then(|src| ImuSource::ALL.iter().position(|s| *s == src))
         .and_then(|i| streams.imu[i].as_deref());
-    let lags = config.lags.clamp(1, MAX_LAG);
-    let sum_r2 = |c: Component| fit.white[c as usize].sum_r2(lags);
+    // The whiteness test is sized for the record: at most one lag per 5 innovations (the
+    // Ljung–Box statistic's χ² approximation needs n ≫ h), so a short flight is tested on the
+    // lags it can support instead of not at all.
+    let max_lags = config.lags.clamp(1, MAX_LAG);
+    let lags_of = |c: Component| -> usize {
+        let n = fit.white[c as usize].samples() as usize;
+        (n / whiteness::SAMPLES_PER_LAG).clamp(1, max_lags)
+    };
+    let sum_r2 = |c: Component| fit.white[c as usize].sum_r2(lags_of(c));
     // Count the tests first: Šidák needs their number.
     let nis_comps: Vec<Component> = Component::ALL
         .into_iter()
@@ -323,7 +415,7 @@ pub fn diagnostics<const N: usize, const A: usize>(
         .collect();
     let white_comps: Vec<Component> = Component::ALL
         .into_iter()
-        .filter(|c| fit.white[*c as usize].result(lags, 0.5).is_some())
+        .filter(|c| fit.white[*c as usize].result(lags_of(*c), 0.5).is_some())
         .collect();
     let held_out_tests = fit.held_out.result(0.5, sum_r2).map_or(0, |h| h.nis.len());
     let tests = nis_comps.len() + white_comps.len() + held_out_tests;
@@ -345,22 +437,30 @@ pub fn diagnostics<const N: usize, const A: usize>(
         (Some(f), Some(s)) => Some(std::array::from_fn(|a| s[a] / f.s_v_floor_m2s3[a])),
         _ => None,
     };
-    let imu_sampling = noise_floor
-        .as_ref()
-        .map(|f| ImuSamplingCheck::new(f.rate_hz, cutoff_hz, order, origin));
+    // From the measured rate and the cutoff alone: a stream too slow for the spectrum's band is
+    // exactly the one this check must not lose.
+    let imu_sampling = stream
+        .and_then(|s| s.floor.sample_rate_hz())
+        .map(|rate_hz| ImuSamplingCheck::new(rate_hz, cutoff_hz, order, origin));
     Diagnostics {
         epochs: fit.epochs,
-        burn_in_epochs: config.burn_in_epochs,
+        burn_in_epochs: fit.burned_in_at,
+        burn_in_rel_std: config.burn_in_rel_std,
+        converging_rel_std: fit.burned_in_at.is_none().then_some(fit.converging_rel_std).flatten(),
         family_alpha: config.family_alpha,
         tests,
         per_test_alpha: alpha,
         nis: nis_comps
             .iter()
-            .filter_map(|&c| fit.nis[c as usize].result(sum_r2(c), alpha).map(|r| (c, r)))
+            .filter_map(|&c| {
+                fit.nis[c as usize]
+                    .result_with_extra_variance(sum_r2(c), fit.estimate_variance_term(c), alpha)
+                    .map(|r| (c, r))
+            })
             .collect(),
         whiteness: white_comps
             .iter()
-            .filter_map(|&c| fit.white[c as usize].result(lags, alpha).map(|r| (c, r)))
+            .filter_map(|&c| fit.white[c as usize].result(lags_of(c), alpha).map(|r| (c, r)))
             .collect(),
         held_out: fit.held_out.result(alpha, sum_r2),
         noise_floor,

@@ -234,6 +234,13 @@ impl NoiseFloor {
         self.dt_sum_s += dt;
     }
 
+    /// The IMU's sample rate (Hz): the median spacing of the first samples at the rate now in
+    /// force; `None` before [`RATE_PROBE`] samples. Known long before the first whole segment,
+    /// and whatever the band holds, so the IMU-sampling check never waits for the spectrum.
+    pub fn sample_rate_hz(&self) -> Option<f64> {
+        self.nominal_dt_s.map(|dt| 1.0 / dt)
+    }
+
     /// The band [low, high] (Hz) used at sample rate `rate_hz` behind an `order`-th order
     /// low-pass at `cutoff_hz`.
     pub fn band_hz(rate_hz: f64, cutoff_hz: f64, order: u32) -> [f64; 2] {

@@ -18,6 +18,8 @@ use serde::Serialize;
 
 use super::stats::chi2_sf;
 
+/// Innovations needed per lag of the Ljung–Box test.
+pub const SAMPLES_PER_LAG: usize = 5;
 /// Largest lag tested (epochs).
 pub const MAX_LAG: usize = 10;
 
@@ -100,7 +102,7 @@ impl Autocorrelation {
     /// 5·`lags` values (the χ² approximation needs n ≫ h).
     pub fn result(&self, lags: usize, alpha: f64) -> Option<WhitenessResult> {
         let lags = lags.clamp(1, MAX_LAG);
-        if self.samples < 5 * lags as u64 || self.sum_sq <= 0.0 {
+        if self.samples < (SAMPLES_PER_LAG * lags) as u64 || self.sum_sq <= 0.0 {
             return None;
         }
         let q = self.ljung_box_q(lags);

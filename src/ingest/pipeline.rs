@@ -34,10 +34,13 @@
 //!
 //! # When a value is recommended
 //!
-//! [`Summary::recommendation`] is `None` unless every axis has an estimate whose relative
-//! standard error is at most [`MAX_TRUSTED_REL_STD`], the feedback was not the autopilot's own
-//! filter output (already fused with this IMU, so S_v comes out low), and √(S_v/dt) lies inside
-//! the parameter's range without clamping; each failed condition is one warning.
+//! [`Summary::recommendation`] is `None` unless the verdict is ok: every check of
+//! [`crate::diagnostics::verdict::CheckName::ALL`] passed or was not applicable, among them the
+//! parameter's own relative standard error at most
+//! [`crate::diagnostics::DiagnosticsConfig::max_param_rel_std`] (the axes that cannot set it do
+//! not block), feedback that is not the autopilot's own filter output (already fused with this
+//! IMU, so S_v comes out low), and √(S_v/dt) inside the parameter's range without clamping; each
+//! refusing check gives one reason.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -48,18 +51,18 @@ use mavlink::dialects::ardupilotmega::{MavAutopilot, MavMessage};
 
 use crate::config::{Checked, ConfigError, Scenario};
 use crate::diagnostics::selection::{DataSelector, SelectionConfig};
-use crate::diagnostics::verdict::judge;
+use crate::diagnostics::verdict::{Check, CheckName, JudgeInput, StreamChecks, judge};
 use crate::diagnostics::{DiagnosticsConfig, FitMonitor, StreamMonitor, diagnostics};
 use crate::estimators::{Method, SvEstimate};
 use crate::ingest::assemble::{IngestStats, NoiseOverride};
-use crate::ingest::event::{Event, FlightState};
+use crate::ingest::event::{Event, FeedbackSource, FlightState};
 pub use crate::ingest::latency::EpochObserver;
 use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
 use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::strapdown::AXES;
-use crate::params::{Autopilot, EkfConfig, ekf_param};
-use crate::report::{MAX_TRUSTED_REL_STD, Recommendation, Sources, Summary};
+use crate::params::{Autopilot, AxisRule, EkfConfig, ekf_param};
+use crate::report::{Recommendation, Sources, Summary};
 
 /// Largest number of notes kept between two [`Pipeline::drain_notes`] calls; older ones are
 /// dropped (they are also in the summary's counters).
@@ -551,50 +554,18 @@ impl Pipeline {
         let axes = &self.config.checked.axes;
         let estimate = self.estimate();
         let mut warnings = Vec::new();
-        if stats.used_autopilot_output {
-            warnings.push(
-                "feedback includes the autopilot's own filter output, already fused with this IMU: S_v is biased \
-                 low, so no value is recommended"
-                    .to_string(),
-            );
-        }
         let per_axis = |f: &dyn Fn(&SvEstimate) -> f64| -> BTreeMap<String, f64> {
             match &estimate {
                 Some(e) => axes.iter().zip(e).map(|(a, e)| (a.clone(), f(e))).collect(),
                 None => BTreeMap::new(),
             }
         };
-        let mut usable = estimate.is_some();
-        if let Some(e) = &estimate {
-            for (axis, e) in axes.iter().zip(e) {
-                let rel = e.std_m2s3 / e.s_v_m2s3;
-                // A NaN or infinite σ (no information yet) counts as uncertain too.
-                if rel.is_nan() || rel > MAX_TRUSTED_REL_STD {
-                    usable = false;
-                    warnings.push(format!(
-                        "S_v,{axis} is uncertain (±{:.0} % at 1σ): record longer, or with more feedback, before \
-                         tuning the EKF",
-                        rel * 100.0
-                    ));
-                }
-            }
-        }
         let ekf = self.ekf_config();
         let params = match (&ekf, &estimate) {
             (Some((ekf, _)), Some(e)) => {
                 let s_v: Vec<f64> = e.iter().map(|e| e.s_v_m2s3).collect();
                 match ekf_param(ekf, &s_v) {
-                    Ok(p) => {
-                        if p.clamped {
-                            usable = false;
-                            warnings.push(format!(
-                                "{} = {:.4} is outside the autopilot's range and was clamped to {}: a clamped value \
-                                 is never recommended",
-                                p.name, p.unclamped, p.value
-                            ));
-                        }
-                        Some(p)
-                    }
+                    Ok(p) => Some(p),
                     Err(e) => {
                         warnings.push(format!("no EKF parameter: {e}"));
                         None
@@ -603,7 +574,6 @@ impl Pipeline {
             }
             _ => None,
         };
-        // Issue 10: every diagnostic must pass as well (the verdict's reasons say what failed).
         let empty_fit;
         let fit = match self.tracker.fit() {
             Some(fit) => fit,
@@ -620,34 +590,27 @@ impl Pipeline {
             stats.imu_source,
         );
         diagnostics.selection = Some(self.selector.report());
-        let mut verdict = judge(
-            estimate.as_ref(),
-            &self.config.checked.initial_s_v_m2s3,
-            params.as_ref(),
-            diagnostics,
+        let latency = self.tracker.latency();
+        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
+        let stream = StreamChecks {
+            independent_feedback: independent_feedback_check(stats.used_autopilot_output, stats.feedback_source),
+            latency_range: latency_range_check(&latency, &self.config.latency),
+            latency_settled: latency_settled_check(&latency, &diagnostics),
+            noise_factors: noise_factors_check(feedback_model.as_ref(), self.config.method),
+        };
+        let axis_rule = ekf.as_ref().map_or(AxisRule::Max, |(e, _)| e.axis_rule);
+        let verdict = judge(
+            JudgeInput {
+                estimates: estimate.as_ref(),
+                initial_s_v_m2s3: &self.config.checked.initial_s_v_m2s3,
+                param: params.as_ref(),
+                axis_rule,
+                diagnostics,
+                imu_stream_given: stats.imu_source.is_some(),
+                stream,
+            },
             &self.config.diagnostics,
         );
-        let latency = self.tracker.latency();
-        if let Some(reason) = latency_at_range_end(&latency, &self.config.latency) {
-            verdict.reasons.push(reason);
-            verdict.ok = false;
-        }
-        let feedback_model = estimate.and(self.tracker.estimator().feedback_model());
-        if let Some(m) = &feedback_model {
-            for reason in noise_factors_at_limit(m) {
-                verdict.reasons.push(reason);
-                verdict.ok = false;
-            }
-        }
-        let d = &verdict.diagnostics;
-        if latency.placements > 1 && d.epochs <= 2 * d.burn_in_epochs {
-            verdict.reasons.push(format!(
-                "the latency estimate kept moving: the fine chains were placed {} times, the last only {} epochs \
-                 before the end, and the diagnostics start again with each placement; the feedback timing may be irregular",
-                latency.placements, d.epochs
-            ));
-            verdict.ok = false;
-        }
         if let Some(note) = &self.config.latency_note {
             warnings.push(note.clone());
         }
@@ -656,20 +619,23 @@ impl Pipeline {
             .zip(&verdict.axes)
             .filter_map(|(name, a)| a.s_v_interval.map(|i| (name.clone(), i)))
             .collect();
-        let recommendation = params
-            .as_ref()
-            .filter(|_| usable && !stats.used_autopilot_output && verdict.ok)
-            .map(|p| Recommendation {
+        let recommendation = match (&params, &verdict.combined) {
+            (Some(p), Some(c)) if verdict.ok => Some(Recommendation {
                 name: p.name,
                 value: p.value,
                 dt_s: p.dt_s,
                 s_v_m2s3: p.s_v_m2s3,
+                rel_std: c.param_rel_std(),
+                interval_68: c.param_interval_68_mps2(p.dt_s),
+                p_sets: axes.iter().cloned().zip(c.p_sets.iter().copied()).collect(),
                 s_v_rel_std_max: estimate
                     .iter()
                     .flatten()
                     .map(|e| e.std_m2s3 / e.s_v_m2s3)
                     .fold(0.0, f64::max),
-            });
+            }),
+            _ => None,
+        };
         Summary {
             file: self.input.clone(),
             config: self.config.origin.to_string(),
@@ -715,6 +681,79 @@ pub fn autopilot_of(msg: &MavMessage) -> Option<Autopilot> {
             _ => None,
         },
         _ => None,
+    }
+}
+
+/// [`CheckName::IndependentFeedback`]: the autopilot's own filter output as feedback is already
+/// fused with this IMU, so S_v comes out low.
+fn independent_feedback_check(used_autopilot_output: bool, source: Option<FeedbackSource>) -> Check {
+    let name = CheckName::IndependentFeedback;
+    let source = source.map_or("none", |s| s.name());
+    if used_autopilot_output {
+        Check::failed(
+            name,
+            format!("feedback {source} includes the autopilot's own filter output"),
+            "feedback includes the autopilot's own filter output, already fused with this IMU: S_v is biased \
+             low, so no value is recommended; stream GPS_RAW_INT (or an external pose) instead",
+        )
+    } else {
+        Check::passed(name, format!("feedback {source}: the receiver's or an external sensor's own"))
+    }
+}
+
+/// [`CheckName::LatencyRange`]: see [`latency_at_range_end`].
+fn latency_range_check(latency: &LatencyEstimate, options: &LatencyOptions) -> Check {
+    let name = CheckName::LatencyRange;
+    if !latency.estimated {
+        return Check::not_applicable(name, format!("latency fixed at {:.3} s, not estimated", latency.delay_s));
+    }
+    let detail = format!(
+        "latency {:.3} s in [{}, {}] s",
+        latency.delay_s, options.range_s.0, options.range_s.1
+    );
+    match latency_at_range_end(latency, options) {
+        Some(reason) => Check::failed(name, detail, reason),
+        None => Check::passed(name, detail),
+    }
+}
+
+/// [`CheckName::LatencySettled`]: the fine chains moved more than once, and the fit that is
+/// reported has not had twice its burn-in since.
+fn latency_settled_check(latency: &LatencyEstimate, d: &crate::diagnostics::Diagnostics) -> Check {
+    let name = CheckName::LatencySettled;
+    if !latency.estimated {
+        return Check::not_applicable(name, "latency fixed, not estimated");
+    }
+    let detail = format!("fine chains placed {} times", latency.placements);
+    match d.burn_in_epochs {
+        Some(b) if latency.placements > 1 && d.epochs <= 2 * b => Check::failed(
+            name,
+            detail,
+            format!(
+                "the latency estimate kept moving: the fine chains were placed {} times, the last only {} epochs \
+                 before the end; the feedback timing may be irregular",
+                latency.placements, d.epochs
+            ),
+        ),
+        _ => Check::passed(name, detail),
+    }
+}
+
+/// [`CheckName::NoiseFactors`]: see [`noise_factors_at_limit`].
+fn noise_factors_check(model: Option<&crate::estimators::mlx::FeedbackModelEstimate>, method: Method) -> Check {
+    let name = CheckName::NoiseFactors;
+    let Some(m) = model else {
+        return Check::not_applicable(name, format!("method {method} has no feedback noise model"));
+    };
+    let detail = format!(
+        "noise factors: position {:.2} / {:.2}, velocity {:.2} / {:.2} (horizontal / vertical)",
+        m.pos_std_factor_h.value, m.pos_std_factor_v.value, m.vel_std_factor_h.value, m.vel_std_factor_v.value
+    );
+    let reasons = noise_factors_at_limit(m);
+    if reasons.is_empty() {
+        Check::passed(name, detail)
+    } else {
+        Check::failed(name, detail, reasons.join("; "))
     }
 }
 

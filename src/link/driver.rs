@@ -41,6 +41,7 @@ use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::link::connection::{Link, LinkCounts, LinkError};
 use crate::link::session::{LinkPhase, Session, SessionAction, SessionConfig, SessionEvent, SessionReport};
 use crate::link::state_file::{self, RevertConfig, RevertReport, RevertSession, SavedParams, VehicleKey};
+use crate::link::status_line::{FlightStatus, StatusLine, compose_flight};
 use crate::link::write_guard::Recommendation;
 
 /// Period of `Session::on_tick` and of the liveness checks.
@@ -410,7 +411,7 @@ impl Driver {
             .on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
         self.act(actions)?;
         self.drain_notes()?;
-        self.record_estimate()?;
+        self.record_estimate(recommendation.as_ref())?;
         self.watch_signing(link)?;
         self.at_rest_progress()?;
         if self.options.status_line
@@ -418,12 +419,21 @@ impl Driver {
         {
             self.status.draw_at_rest(&a.progress());
         } else if self.options.status_line {
-            self.status.draw(
-                &self.session,
-                self.pipeline.as_ref(),
-                recommendation.as_ref(),
-                link.counts(),
-            );
+            let state = self.session.state();
+            let rates = self.session.report().rates;
+            let text = compose_flight(&FlightStatus {
+                phase: state.phase,
+                frames_refused: link.counts().frames_refused(),
+                recommendation: recommendation.as_ref(),
+                waiting: state.waiting.as_ref(),
+                s_v: self
+                    .pipeline
+                    .as_ref()
+                    .and_then(Pipeline::estimate)
+                    .map(|e| e.map(|e| (e.s_v_m2s3, e.std_m2s3))),
+                rates: &rates,
+            });
+            self.status.draw(&text);
         }
         Ok(())
     }
@@ -612,7 +622,7 @@ impl Driver {
         Ok(())
     }
 
-    fn record_estimate(&mut self) -> Result<(), RunError> {
+    fn record_estimate(&mut self, recommendation: Option<&Recommendation>) -> Result<(), RunError> {
         let Some(estimate) = self
             .pipeline
             .as_ref()
@@ -626,12 +636,15 @@ impl Driver {
         if self.last_logged != Some(values) {
             self.last_logged = Some(values);
             if let Some(log) = &mut self.log {
+                // The parameter and its own σ, when a recommendation stands: what a write decides on.
                 log.line(
                     t_s,
                     "estimate",
                     serde_json::json!({
                         "s_v": values.map(|v| v.0),
                         "s_v_std": values.map(|v| finite_or_null(v.1)),
+                        "param": recommendation.map(|r| r.value),
+                        "param_rel_std": recommendation.map(|r| r.rel_std),
                     }),
                 )?;
             }
@@ -943,97 +956,6 @@ pub async fn run(
         warn!("writer did not finish within the send timeout");
     }
     report
-}
-
-/// The one-line status on stderr (only when it is a terminal; the caller decides).
-#[derive(Debug, Default)]
-struct StatusLine {
-    drawn: bool,
-    last: Option<Instant>,
-}
-
-impl StatusLine {
-    fn clear(&mut self) {
-        if self.drawn {
-            eprint!("\r\x1b[2K");
-            self.drawn = false;
-        }
-    }
-
-    /// `--at-rest`: duration and S_v ± σ so far.
-    fn draw_at_rest(&mut self, p: &crate::at_rest::AtRestProgress) {
-        if self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
-            return;
-        }
-        self.last = Some(Instant::now());
-        let estimate = match (p.s_v, p.s_v_std) {
-            (Some(v), Some(sd)) => ["x", "y", "z"]
-                .iter()
-                .enumerate()
-                .map(|(j, a)| format!("{a} {:.2e}±{:.0}%", v[j], 100.0 * sd[j] / v[j]))
-                .collect::<Vec<_>>()
-                .join(" "),
-            _ => "-".into(),
-        };
-        eprint!("\r\x1b[2Kat rest {:.0} s | S_v {estimate}", p.duration_s);
-        self.drawn = true;
-    }
-
-    fn draw(
-        &mut self,
-        session: &Session,
-        pipeline: Option<&Pipeline>,
-        recommendation: Option<&Recommendation>,
-        counts: LinkCounts,
-    ) {
-        if self.last.is_some_and(|t| t.elapsed() < Duration::from_millis(500)) {
-            return;
-        }
-        self.last = Some(Instant::now());
-        let state = session.state();
-        let report = session.report();
-        let rates: Vec<String> = report
-            .rates
-            .iter()
-            .map(|r| {
-                let measured = r.measured_hz.map_or("-".to_string(), |hz| format!("{hz:.0}"));
-                let again = r
-                    .rerequest_interval_s
-                    .map_or(String::new(), |s| format!(" (asking again every {s:.0} s)"));
-                format!("{} {measured}/{:.0} Hz{again}", r.measured_message, r.requested_hz)
-            })
-            .collect();
-        let estimate = pipeline.and_then(Pipeline::estimate).map_or_else(
-            || "Ŝ_v: -".to_string(),
-            |e| {
-                let axes = ["x", "y", "z"];
-                let parts: Vec<String> = e
-                    .iter()
-                    .zip(axes)
-                    .map(|(a, name)| format!("{name} {:.2e}±{:.0e}", a.s_v_m2s3, a.std_m2s3))
-                    .collect();
-                format!("Ŝ_v {}", parts.join(" "))
-            },
-        );
-        let target = match (recommendation, &state.waiting) {
-            (Some(r), Some(why)) => format!("{} → {:.3} (waits: {why})", r.name, r.value),
-            (Some(r), None) => format!("{} → {:.3}", r.name, r.value),
-            (None, Some(why)) => format!("no value yet ({why})"),
-            (None, None) => "no value yet".to_string(),
-        };
-        let phase = match state.phase {
-            LinkPhase::Searching => "searching",
-            LinkPhase::Connected => "connected",
-            LinkPhase::Lost if counts.frames_refused() > 0 => "lost (frames refused by signing)",
-            LinkPhase::Lost => "lost",
-        };
-        eprint!(
-            "\r\x1b[2K{phase} | {} frames | {} | {estimate} | {target}",
-            counts.frames_accepted,
-            rates.join(", ")
-        );
-        self.drawn = true;
-    }
 }
 
 /// Everything `vrwcal revert` needs.

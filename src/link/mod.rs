@@ -40,6 +40,7 @@ pub mod param_read;
 pub mod param_write;
 pub mod session;
 pub mod state_file;
+pub mod status_line;
 pub mod streams;
 pub mod write_guard;
 

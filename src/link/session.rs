@@ -417,7 +417,7 @@ pub struct LinkState {
 }
 
 impl std::fmt::Display for LinkState {
-    /// `connected, waiting: armed` / `lost` / `searching` / `connected, ready to write`.
+    /// `connected, waiting for: disarm` / `lost` / `searching` / `connected, ready to write`.
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let phase = match self.phase {
             LinkPhase::Searching => "searching",
@@ -1252,13 +1252,7 @@ mod tests {
     }
 
     fn rec(value: f64) -> Recommendation {
-        Recommendation {
-            name: "EK3_ACC_P_NSE",
-            value,
-            dt_s: 0.0125,
-            s_v_m2s3: value * value * 0.0125,
-            s_v_rel_std_max: 0.05,
-        }
+        Recommendation::test_value(value)
     }
 
     /// A scripted ArduPilot vehicle (system 1, component 1) and a session, advanced in 100 ms ticks.
@@ -1509,10 +1503,9 @@ mod tests {
         rig.heartbeats = true;
         let r = Recommendation {
             name: "EKF2_ACC_NOISE",
-            value: 0.2,
             dt_s: 0.01,
             s_v_m2s3: 0.2 * 0.2 * 0.01,
-            s_v_rel_std_max: 0.05,
+            ..Recommendation::test_value(0.2)
         };
         rig.run(10, Some(&r));
         let sets = rig.param_sets();
@@ -1983,6 +1976,6 @@ mod tests {
             phase: LinkPhase::Connected,
             waiting: Some(WaitReason::Armed),
         };
-        assert_eq!(st.to_string(), "connected, waiting: armed");
+        assert_eq!(st.to_string(), "connected, waiting for: disarm");
     }
 }

@@ -122,6 +122,8 @@ pub struct StreamStatus {
     pub requested_hz: f64,
     /// Rate measured in the last complete window (Hz), if any.
     pub measured_hz: Option<f64>,
+    /// The clock `measured_hz` is on.
+    pub clock: RateClock,
     /// How it was asked for.
     pub method: RequestMethod,
     /// Where the request stands.
@@ -184,16 +186,32 @@ fn vehicle_time_us(msg: &MavMessage) -> Option<u64> {
     })
 }
 
+/// Which clock a stream's rate was measured on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RateClock {
+    /// The vehicle's own time: the message's stamp, or (for a message without one, such as
+    /// EXTENDED_SYS_STATE) the newest stamp the vehicle sent before it. A simulated vehicle
+    /// running faster than real time then reads its own rate, like every other stream.
+    #[default]
+    Vehicle,
+    /// The receive time: nothing from the vehicle carried a stamp yet.
+    Wall,
+}
+
 /// Message counts of one measurement window.
 #[derive(Debug, Clone, Copy, Default)]
 struct Meter {
     count: u64,
     first_t_us: Option<u64>,
     last_t_us: Option<u64>,
+    /// Some message of the window was counted at receive time.
+    wall: bool,
 }
 
 impl Meter {
-    fn add(&mut self, t_us: u64) {
+    fn add(&mut self, t_us: u64, clock: RateClock) {
+        self.wall |= clock == RateClock::Wall;
         if let Some(last) = self.last_t_us
             && t_us < last
         {
@@ -230,6 +248,7 @@ struct Stream {
     result: Option<String>,
     meter: Meter,
     measured_hz: Option<f64>,
+    clock: RateClock,
     rerequests: u32,
     /// Interval between re-requests while the rate is low (µs; 0: the rate is fine).
     backoff_us: u64,
@@ -250,6 +269,8 @@ pub struct Streams {
     in_flight: Option<usize>,
     fallback: bool,
     window_start_us: Option<u64>,
+    /// The newest vehicle time stamp seen (µs), for messages that carry none.
+    vehicle_time_us: Option<u64>,
 }
 
 /// The REQUEST_DATA_STREAM group ArduPilot sends a message in, and the message it really sends.
@@ -310,6 +331,7 @@ impl Streams {
                 sent_us: 0,
                 result: None,
                 meter: Meter::default(),
+                clock: RateClock::Vehicle,
                 measured_hz: None,
                 rerequests: 0,
                 backoff_us: 0,
@@ -328,6 +350,7 @@ impl Streams {
             in_flight: None,
             fallback: false,
             window_start_us: None,
+            vehicle_time_us: None,
         }
     }
 
@@ -361,6 +384,7 @@ impl Streams {
                 measured_message: s.measured_message,
                 requested_hz: s.rate_hz,
                 measured_hz: s.measured_hz,
+                clock: s.clock,
                 method: s.method,
                 state: s.state,
                 result: s.result.clone(),
@@ -451,9 +475,19 @@ impl Streams {
             return;
         }
         let id = message_id(msg);
-        let t_us = vehicle_time_us(msg).unwrap_or(now_us);
+        // One clock for every stream: the vehicle's (a stamp-less message at the newest stamp
+        // before it); the receive time only before any stamp arrived.
+        // (GPS_RAW_INT's stamp may be Unix time, not boot time: it measures its own stream only.)
+        if let Some(t) = vehicle_time_us(msg).filter(|_| !matches!(msg, MavMessage::GPS_RAW_INT(_))) {
+            self.vehicle_time_us = Some(t);
+        }
+        let own_stamp = vehicle_time_us(msg).filter(|_| matches!(msg, MavMessage::GPS_RAW_INT(_)));
+        let (t_us, clock) = match own_stamp.or(self.vehicle_time_us) {
+            Some(t) => (t, RateClock::Vehicle),
+            None => (now_us, RateClock::Wall),
+        };
         for s in self.streams.iter_mut().filter(|s| s.measured_id == id) {
-            s.meter.add(t_us);
+            s.meter.add(t_us, clock);
         }
     }
 
@@ -610,6 +644,7 @@ impl Streams {
         for i in 0..self.streams.len() {
             let s = &mut self.streams[i];
             let rate_hz = s.meter.rate_hz(elapsed_us);
+            s.clock = if s.meter.wall { RateClock::Wall } else { RateClock::Vehicle };
             s.meter = Meter::default();
             let changed = s
                 .measured_hz

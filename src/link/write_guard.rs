@@ -18,21 +18,22 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::param_write::WriteFailure;
 
-use crate::report::MAX_TRUSTED_REL_STD;
+use crate::params::uncertainty::MAX_TRUSTED_PARAM_REL_STD;
 /// The value the pipeline would write (the summary's `recommendation`).
 pub use crate::report::Recommendation;
 
-/// The write guard's default convergence bound: largest relative standard error of S_v (issue 8:
-/// 10 %, so the parameter √(S_v/dt) is within ±5 % at 1σ).
-pub const DEFAULT_MAX_REL_STD: f64 = 0.10;
+/// The write guard's default convergence bound: the relative standard error of the parameter
+/// √(S/dt) itself, 5 % at 1σ (the same ±5 % as the earlier 10 % on S_v of the axis that sets it,
+/// now without waiting for axes that cannot set it).
+pub const DEFAULT_MAX_REL_STD: f64 = 0.05;
 
 /// Thresholds of the write guard.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GuardConfig {
-    /// A write needs the estimate converged: the largest relative standard error of S_v over
-    /// the axes at most this (default [`DEFAULT_MAX_REL_STD`], 0.10: ±5 % in the parameter
-    /// √(S_v/dt) at 1σ; at most the pipeline's readiness rule [`MAX_TRUSTED_REL_STD`], 0.25).
+    /// A write needs the parameter known: its relative standard error
+    /// ([`Recommendation::rel_std`]) at most this (default [`DEFAULT_MAX_REL_STD`], 0.05; at
+    /// most the pipeline's readiness rule [`MAX_TRUSTED_PARAM_REL_STD`], 0.125).
     pub max_rel_std: f64,
     /// A write needs |target − current| / current above this (default 0.10).
     pub min_rel_change: f64,
@@ -60,9 +61,10 @@ impl Default for GuardConfig {
 impl GuardConfig {
     /// Checks the thresholds; the message names the field and what is expected.
     pub fn check(&self) -> Result<(), String> {
-        if !(self.max_rel_std.is_finite() && self.max_rel_std > 0.0 && self.max_rel_std <= MAX_TRUSTED_REL_STD) {
+        if !(self.max_rel_std.is_finite() && self.max_rel_std > 0.0 && self.max_rel_std <= MAX_TRUSTED_PARAM_REL_STD) {
             return Err(format!(
-                "max_rel_std is {}; give a fraction in (0, {MAX_TRUSTED_REL_STD}] such as 0.1",
+                "max_rel_std is {}; give the parameter's relative σ as a fraction in (0, {MAX_TRUSTED_PARAM_REL_STD}] \
+                 such as 0.05",
                 self.max_rel_std
             ));
         }
@@ -124,9 +126,9 @@ pub enum WaitReason {
     },
     /// The pipeline has nothing to recommend yet (not converged, or the value needed clamping).
     NoRecommendation,
-    /// The estimate has not converged to the write bound yet.
+    /// The parameter is not yet known to the write bound.
     NotConverged {
-        /// The largest relative standard error of S_v now.
+        /// The parameter's relative standard error now.
         rel_std: f64,
         /// The bound ([`GuardConfig::max_rel_std`]).
         limit: f64,
@@ -191,36 +193,39 @@ pub enum WaitReason {
     ShuttingDown,
 }
 
+/// "waiting for: …" where the write comes once something happens, "not writing: …" where it
+/// does not come in this run (or is not meant to).
 impl fmt::Display for WaitReason {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "waiting: ")?;
+        const WAIT: &str = "waiting for: ";
+        const NOT: &str = "not writing: ";
         match self {
-            Self::NoVehicle => write!(f, "no vehicle"),
-            Self::LinkLost => write!(f, "link lost"),
-            Self::ReadingParams => write!(f, "reading parameters"),
-            Self::WritingDisabled { why } => write!(f, "writing disabled ({why})"),
-            Self::NoRecommendation => write!(f, "no recommendation"),
+            Self::NoVehicle => write!(f, "{WAIT}a vehicle"),
+            Self::LinkLost => write!(f, "{WAIT}the link (lost)"),
+            Self::ReadingParams => write!(f, "{WAIT}the vehicle's parameters"),
+            Self::WritingDisabled { why } => write!(f, "{NOT}disabled ({why})"),
+            Self::NoRecommendation => write!(f, "{WAIT}a recommendation"),
             Self::NotConverged { rel_std, limit } => write!(
                 f,
-                "converging (±{:.0} % at 1σ, writes at ±{:.0} %)",
+                "{WAIT}convergence (±{:.1} % of ±{:.1} %)",
                 rel_std * 100.0,
                 limit * 100.0
             ),
-            Self::NotAllowed { name } => write!(f, "{name} not on the allow-list"),
+            Self::NotAllowed { name } => write!(f, "{NOT}{name} not on the allow-list"),
             Self::Blocked { name, why } => match why {
-                BlockReason::WriteFailed { failure } => write!(f, "{name} not written again ({failure})"),
+                BlockReason::WriteFailed { failure } => write!(f, "{NOT}{name} not again ({failure})"),
                 BlockReason::ChangedElsewhere { seen, .. } => {
-                    write!(f, "{name} not written again (changed elsewhere to {seen})")
+                    write!(f, "{NOT}{name} not again (changed elsewhere to {seen})")
                 }
             },
-            Self::CurrentUnknown { name } => write!(f, "current {name} unknown"),
-            Self::CurrentUnusable { name, value } => write!(f, "current {name} = {value} unusable"),
+            Self::CurrentUnknown { name } => write!(f, "{WAIT}the current {name}"),
+            Self::CurrentUnusable { name, value } => write!(f, "{NOT}current {name} = {value} unusable"),
             Self::DtMismatch {
                 recommendation_dt_s,
                 vehicle_dt_s,
             } => write!(
                 f,
-                "dt mismatch ({:.2} ms computed, vehicle {:.2} ms)",
+                "{NOT}dt mismatch ({:.2} ms computed, vehicle {:.2} ms)",
                 recommendation_dt_s * 1e3,
                 vehicle_dt_s * 1e3
             ),
@@ -229,18 +234,18 @@ impl fmt::Display for WaitReason {
                 min_rel_change,
             } => write!(
                 f,
-                "change {:.1} % below {:.1} %",
+                "{NOT}change {:.1} % below {:.1} %",
                 rel_change * 100.0,
                 min_rel_change * 100.0
             ),
-            Self::Armed => write!(f, "armed"),
-            Self::ArmStateUnknown => write!(f, "arming state unknown"),
-            Self::TooSoon { wait_s } => write!(f, "last write too recent ({wait_s:.0} s)"),
-            Self::WriteInProgress => write!(f, "write in progress"),
-            Self::SavingOriginal => write!(f, "saving the original value"),
-            Self::AwaitingAnswer => write!(f, "awaiting answer"),
-            Self::WriteOff => write!(f, "--write off"),
-            Self::ShuttingDown => write!(f, "shutting down"),
+            Self::Armed => write!(f, "{WAIT}disarm"),
+            Self::ArmStateUnknown => write!(f, "{WAIT}the arming state"),
+            Self::TooSoon { wait_s } => write!(f, "{WAIT}the write interval ({wait_s:.0} s)"),
+            Self::WriteInProgress => write!(f, "{WAIT}the write's confirmation"),
+            Self::SavingOriginal => write!(f, "{WAIT}the original value to be saved"),
+            Self::AwaitingAnswer => write!(f, "{WAIT}your answer"),
+            Self::WriteOff => write!(f, "{NOT}--write off"),
+            Self::ShuttingDown => write!(f, "{NOT}shutting down"),
         }
     }
 }
@@ -292,11 +297,11 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
     // A NaN σ is not converged either.
-    let converged = rec.s_v_rel_std_max.partial_cmp(&config.max_rel_std) != Some(std::cmp::Ordering::Greater)
-        && !rec.s_v_rel_std_max.is_nan();
+    let converged = rec.rel_std.partial_cmp(&config.max_rel_std) != Some(std::cmp::Ordering::Greater)
+        && !rec.rel_std.is_nan();
     if !converged {
         return Err(WaitReason::NotConverged {
-            rel_std: rec.s_v_rel_std_max,
+            rel_std: rec.rel_std,
             limit: config.max_rel_std,
         });
     }
@@ -355,13 +360,7 @@ mod tests {
     use super::*;
 
     fn rec(value: f64) -> Recommendation {
-        Recommendation {
-            name: "EK3_ACC_P_NSE",
-            value,
-            dt_s: 0.0125,
-            s_v_m2s3: value * value * 0.0125,
-            s_v_rel_std_max: 0.05,
-        }
+        Recommendation::test_value(value)
     }
 
     /// A state in which every guard passes: disarmed, current 0.35, no earlier write.
@@ -404,15 +403,16 @@ mod tests {
     }
 
     #[test]
-    fn an_estimate_short_of_the_convergence_bound_is_not_written() {
-        // Regression: writes started at the pipeline's 25 % readiness rule, so the first value
-        // written could be 16 % off the truth; issue 8 wants 10 % by default.
+    fn a_parameter_short_of_the_convergence_bound_is_not_written() {
+        // The bound is on the parameter's own σ (5 % by default), not on every axis' S_v: an
+        // axis that cannot set the parameter may be as uncertain as it likes.
         let a = allow();
         let strict = GuardConfig::default();
-        assert_eq!(strict.max_rel_std, 0.10);
-        for rel_std in [0.11, 0.25, f64::NAN] {
+        assert_eq!(strict.max_rel_std, 0.05);
+        for rel_std in [0.051, 0.125, f64::NAN] {
             let r = Recommendation {
-                s_v_rel_std_max: rel_std,
+                rel_std,
+                s_v_rel_std_max: 0.01,
                 ..rec(0.5)
             };
             assert!(
@@ -421,17 +421,18 @@ mod tests {
             );
         }
         let r = Recommendation {
-            s_v_rel_std_max: 0.09,
+            rel_std: 0.049,
+            s_v_rel_std_max: 0.46,
             ..rec(0.5)
         };
         assert!(decide(&strict, &open(&r, &a)).is_ok());
         // A looser bound (up to the readiness rule) writes sooner.
         let loose = GuardConfig {
-            max_rel_std: 0.25,
+            max_rel_std: 0.125,
             ..GuardConfig::default()
         };
         let r = Recommendation {
-            s_v_rel_std_max: 0.2,
+            rel_std: 0.1,
             ..rec(0.5)
         };
         assert!(decide(&loose, &open(&r, &a)).is_ok());
@@ -439,6 +440,11 @@ mod tests {
             decide(&strict, &open(&r, &a)),
             Err(WaitReason::NotConverged { .. })
         ));
+        assert!(GuardConfig { max_rel_std: 0.2, ..GuardConfig::default() }.check().is_err());
+        assert_eq!(
+            WaitReason::NotConverged { rel_std: 0.06, limit: 0.05 }.to_string(),
+            "waiting for: convergence (±6.0 % of ±5.0 %)"
+        );
     }
 
     #[test]
@@ -587,7 +593,7 @@ mod tests {
     fn reasons_serialize_snake_case_and_read_on_the_status_line() {
         let json = serde_json::to_string(&WaitReason::TooSoon { wait_s: 3.0 }).unwrap();
         assert_eq!(json, r#"{"reason":"too_soon","wait_s":3.0}"#);
-        assert_eq!(WaitReason::Armed.to_string(), "waiting: armed");
+        assert_eq!(WaitReason::Armed.to_string(), "waiting for: disarm");
         let blocked = WaitReason::Blocked {
             name: "EK3_ACC_P_NSE".into(),
             why: BlockReason::ChangedElsewhere {
@@ -595,6 +601,10 @@ mod tests {
                 seen: 0.2,
             },
         };
+        assert_eq!(
+            blocked.to_string(),
+            "not writing: EK3_ACC_P_NSE not again (changed elsewhere to 0.2)"
+        );
         let v: serde_json::Value = serde_json::to_value(&blocked).unwrap();
         assert_eq!(v["reason"], "blocked");
         assert_eq!(v["why"], "changed_elsewhere");

@@ -28,7 +28,10 @@
 //! The EKFs use one value for all three axes; [`AxisRule`] says which per-axis S_v it is taken
 //! from (the largest by default: an EKF that assumes less noise than an axis has is
 //! over-confident on that axis). Both parameters are documented with the range 0.01 … 1.0 m/s²;
-//! a value outside is clamped to it and the result says so.
+//! a value outside is clamped to it and the result says so. [`uncertainty`] gives the
+//! distribution of that one value from the per-axis estimates, on which the decision rests.
+
+pub mod uncertainty;
 
 use serde::{Deserialize, Serialize};
 
