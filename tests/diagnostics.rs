@@ -246,7 +246,10 @@ fn short_good_flights_are_tested_on_what_they_hold_and_rarely_refused_by_a_test(
             let convergence = v.check(CheckName::Convergence);
             if convergence.state != CheckState::Passed {
                 assert!(
-                    convergence.reason.as_ref().is_some_and(|r| r.contains("too little data")),
+                    convergence
+                        .reason
+                        .as_ref()
+                        .is_some_and(|r| r.contains("too little data")),
                     "{convergence:?}"
                 );
             } else {
@@ -383,17 +386,25 @@ fn a_good_simulated_flight_is_recommended_and_its_ground_time_excluded() {
 
 #[test]
 fn a_filtered_imu_streamed_below_its_cutoff_is_refused_with_its_rate_named() {
-    // 20 Hz 2nd-order low-pass sampled at 25 Hz: delta-v variance 1.65× (issue 10).
-    let s = replay_sim("lp25", &["--imu-rate-hz", "25", "--imu-filter-hz", "20"]);
-    assert!(s.recommendation.is_none() && !s.verdict.ok);
-    assert!(
-        s.verdict
-            .reasons
-            .iter()
-            .any(|r| r.contains("25.0 Hz") && r.contains("20 Hz")),
-        "{:?}",
-        s.verdict.reasons
-    );
+    // 20 Hz 2nd-order low-pass sampled at 25 Hz: delta-v variance 1.65× (issue 10); at 10 Hz,
+    // 4.4×, where the noise floor has no spectrum segment to work on. Regression (issue 16): the
+    // IMU-sampling check was built from the floor's spectrum, so at 10 Hz it vanished, the
+    // verdict was ok and a value with S_v 4.1–4.5× the truth was recommended. It is computed
+    // from the measured rate and the cutoff alone now, and is always listed.
+    for (rate, name) in [("25", "lp25"), ("10", "lp10")] {
+        let s = replay_sim(name, &["--imu-rate-hz", rate, "--imu-filter-hz", "20"]);
+        assert!(s.recommendation.is_none() && !s.verdict.ok, "{rate} Hz");
+        let check = s.verdict.check(CheckName::ImuSampling);
+        assert_eq!(check.state, CheckState::Failed, "{rate} Hz: {check:?}");
+        assert!(
+            s.verdict
+                .reasons
+                .iter()
+                .any(|r| r.contains(&format!("{rate}.0 Hz")) && r.contains("20 Hz")),
+            "{:?}",
+            s.verdict.reasons
+        );
+    }
 }
 
 /// Issue 10's acceptance through the whole chain (an independent vehicle, `replay`'s

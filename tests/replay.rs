@@ -226,17 +226,24 @@ fn a_short_real_log_warns_that_the_estimate_is_not_fit_for_tuning() {
         &root().join("tests/fixtures/tlog/rust-mavlink-log.tlog"),
         &["--method", "ml", "--all-data"],
     );
-    let warnings: Vec<&str> = s["warnings"]
+    // Both are the verdict's reasons (each check that refuses says why once).
+    let reasons: Vec<&str> = s["verdict"]["reasons"]
         .as_array()
         .unwrap()
         .iter()
         .map(|w| w.as_str().unwrap())
         .collect();
-    assert!(warnings.iter().any(|w| w.contains("uncertain")), "{warnings:?}");
     assert!(
-        warnings.iter().any(|w| w.contains("autopilot's own filter output")),
-        "{warnings:?}"
+        reasons
+            .iter()
+            .any(|w| w.contains("too uncertain") || w.contains("no estimate") || w.contains("too little data")),
+        "{reasons:?}"
     );
+    assert!(
+        reasons.iter().any(|w| w.contains("autopilot's own filter output")),
+        "{reasons:?}"
+    );
+    assert!(s["recommendation"].is_null());
 }
 
 #[test]

@@ -40,7 +40,7 @@ const K_SIGMA: f64 = 3.0;
 const GOOD_GPS: [&str; 4] = ["--pos-std", "0.1", "--vel-std", "0.03"];
 /// The write bound of the scenarios about something else than accuracy (arming, retries,
 /// faults, routing): the loosest allowed, reached in about 250 s simulated, so each stays short.
-const LOOSE_BOUND: [&str; 2] = ["--max-rel-std", "0.25"];
+const LOOSE_BOUND: [&str; 2] = ["--max-rel-std", "0.125"];
 /// One `ml` chain at latency 0 for the scenarios about the write protocol (arming, retries):
 /// the mock has no latency, and the default `mlx` with the latency estimated reached the loose
 /// bound only at about 730 s of an 800 s flight on the mock's default GPS (a whiteness
@@ -169,7 +169,7 @@ fn assert_written_value_matches_truth(tag: &str, o: &Outcome) {
         assert_eq!(set["name"], name.as_str(), "{tag}: only {name} may be written: {set}");
     }
     let at_write = estimate_at_write(&o.log, written);
-    let (_, rel) = at_write.max_axis();
+    let rel = at_write.param_rel_std.expect("a recommendation stood at the write");
     assert_param_within_sigma(tag, held, truth, rel, K_SIGMA);
 }
 
@@ -596,7 +596,7 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         "revert restored what the vehicle had: holds {held}, had {had}"
     );
     let at_write = estimate_at_write(&log, written);
-    let (_, rel) = at_write.max_axis();
+    let rel = at_write.param_rel_std.expect("a recommendation stood at the write");
     let (_, truth_value) = truth_param(&truth);
     assert_param_within_sigma("faults", written, truth_value, rel, K_SIGMA);
 }

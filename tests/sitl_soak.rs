@@ -18,7 +18,8 @@ use sitl_support::{Vehicle, Vrwcal, estimates, num, param_sets, read_log, string
 /// maximum over a path.
 const K_SIGMA_PATH: f64 = 4.0;
 /// Relative σ of S_v on every axis from which an estimate counts as converged (the pipeline's own
-/// bound for recommending a value, `report::MAX_TRUSTED_REL_STD`).
+/// bound for recommending the parameter, `params::uncertainty::MAX_TRUSTED_PARAM_REL_STD`, is half
+/// this, as the parameter √(S/dt) has half the relative σ of S).
 const CONVERGED_REL_STD: f64 = 0.25;
 
 /// vrwcal's resident set size (kB), from /proc/PID/status.
@@ -88,7 +89,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             // The write bound at its loosest (25 %): at the default 10 % the mock's receiver
             // needs about 1500 s simulated, more than the 20-minute flight with its 5-minute cut.
             "--max-rel-std",
-            "0.25",
+            "0.125",
         ]),
         d,
         "soak.vrwcal",

@@ -449,7 +449,11 @@ fn axis_estimates(axes: &[AxisReport], rule: AxisRule) -> Check {
     let estimated: Vec<&str> = axes.iter().filter(|a| a.estimated).map(|a| a.axis).collect();
     let detail = format!(
         "estimated: {}",
-        if estimated.is_empty() { "none".to_string() } else { estimated.join(", ") }
+        if estimated.is_empty() {
+            "none".to_string()
+        } else {
+            estimated.join(", ")
+        }
     );
     let reasons = missing
         .iter()
@@ -640,7 +644,11 @@ fn held_out(d: &Diagnostics) -> Check {
         "last {} epochs, S_v frozen at epoch {}: NIS {}",
         h.held_out_epochs,
         h.split_epoch,
-        h.nis.values().map(|r| format!("{:.2}", r.mean)).collect::<Vec<_>>().join(" ")
+        h.nis
+            .values()
+            .map(|r| format!("{:.2}", r.mean))
+            .collect::<Vec<_>>()
+            .join(" ")
     );
     let reasons = h
         .nis
@@ -760,7 +768,10 @@ impl std::fmt::Display for Verdict {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let d = &self.diagnostics;
         let burn_in = match d.burn_in_epochs {
-            Some(b) => format!("tested from epoch {b}, when the largest axis reached ±{:.0} %", 100.0 * d.burn_in_rel_std),
+            Some(b) => format!(
+                "tested from epoch {b}, when the largest axis reached ±{:.0} %",
+                100.0 * d.burn_in_rel_std
+            ),
             None => "not converged: untested".to_string(),
         };
         writeln!(
@@ -934,16 +945,32 @@ mod tests {
         let cfg = DiagnosticsConfig::default();
         // z a third of x/y at 46 %: it cannot block; x/y at 15 % give the parameter ±7.5 %.
         let quiet_z = [est(6e-4, 0.9e-4), est(5.8e-4, 0.87e-4), est(2e-4, 0.92e-4)];
-        let v = judge(input(Some(&quiet_z), &[1.0; 3], None, empty_diagnostics(1000, Some(30)), false), &cfg);
+        let v = judge(
+            input(
+                Some(&quiet_z),
+                &[1.0; 3],
+                None,
+                empty_diagnostics(1000, Some(30)),
+                false,
+            ),
+            &cfg,
+        );
         let c = v.check(CheckName::ParameterUncertainty);
         assert_eq!(c.state, CheckState::Passed, "{c:?}");
         assert!(v.axes[2].p_sets_parameter.unwrap() < 0.02);
         // x at 30 %: the parameter at ±15 % > 12.5 %.
         let loud_x = [est(6e-4, 1.8e-4), est(3e-4, 0.3e-4), est(2e-4, 0.2e-4)];
-        let v = judge(input(Some(&loud_x), &[1.0; 3], None, empty_diagnostics(1000, Some(30)), false), &cfg);
+        let v = judge(
+            input(Some(&loud_x), &[1.0; 3], None, empty_diagnostics(1000, Some(30)), false),
+            &cfg,
+        );
         let c = v.check(CheckName::ParameterUncertainty);
         assert_eq!(c.state, CheckState::Failed, "{c:?}");
-        assert!(v.reasons.iter().any(|r| r.contains("parameter is too uncertain")), "{:?}", v.reasons);
+        assert!(
+            v.reasons.iter().any(|r| r.contains("parameter is too uncertain")),
+            "{:?}",
+            v.reasons
+        );
     }
 
     #[test]
@@ -967,7 +994,10 @@ mod tests {
             s_v_m2s3: 1e-3,
             dt_s: 0.0125,
         };
-        let v = judge(input(Some(&e), &[1.0; 3], Some(&p), empty_diagnostics(100, None), false), &cfg);
+        let v = judge(
+            input(Some(&e), &[1.0; 3], Some(&p), empty_diagnostics(100, None), false),
+            &cfg,
+        );
         assert!(!v.ok && v.reasons.len() == 2, "{:?}", v.reasons);
         assert!(v.reasons[0].contains("EK3_ACC_P_NSE") && v.reasons[1].contains("too little data"));
         let json = serde_json::to_value(&v).unwrap();

@@ -692,12 +692,15 @@ fn independent_feedback_check(used_autopilot_output: bool, source: Option<Feedba
     if used_autopilot_output {
         Check::failed(
             name,
-            format!("feedback {source} includes the autopilot's own filter output"),
+            format!("feedback {source}: fused with this IMU by the autopilot"),
             "feedback includes the autopilot's own filter output, already fused with this IMU: S_v is biased \
              low, so no value is recommended; stream GPS_RAW_INT (or an external pose) instead",
         )
     } else {
-        Check::passed(name, format!("feedback {source}: the receiver's or an external sensor's own"))
+        Check::passed(
+            name,
+            format!("feedback {source}: the receiver's or an external sensor's own"),
+        )
     }
 }
 
@@ -705,7 +708,10 @@ fn independent_feedback_check(used_autopilot_output: bool, source: Option<Feedba
 fn latency_range_check(latency: &LatencyEstimate, options: &LatencyOptions) -> Check {
     let name = CheckName::LatencyRange;
     if !latency.estimated {
-        return Check::not_applicable(name, format!("latency fixed at {:.3} s, not estimated", latency.delay_s));
+        return Check::not_applicable(
+            name,
+            format!("latency fixed at {:.3} s, not estimated", latency.delay_s),
+        );
     }
     let detail = format!(
         "latency {:.3} s in [{}, {}] s",

@@ -56,6 +56,10 @@ pub const HISTORY_INTERVAL: Duration = Duration::from_secs(1);
 /// At most this many history points (a day at one per second); older ones are thinned.
 pub const MAX_HISTORY: usize = 86_400;
 
+/// What the last estimate line of the event log said: Ŝ_v and σ per axis, and the
+/// recommended parameter's relative σ (a line is written when either changes).
+type LoggedEstimate = ([(f64, f64); 3], Option<f64>);
+
 /// Which scenario the pipeline runs.
 #[derive(Debug, Clone)]
 pub enum PipelineChoice {
@@ -354,7 +358,7 @@ struct Driver {
     log: Option<EventLog>,
     history: Vec<EstimatePoint>,
     last_history: Option<Instant>,
-    last_logged: Option<[(f64, f64); 3]>,
+    last_logged: Option<LoggedEstimate>,
     write_marks: Vec<WriteMark>,
     answers_tx: mpsc::UnboundedSender<bool>,
     refused_at_loss: Option<u64>,
@@ -633,8 +637,9 @@ impl Driver {
         };
         let values = estimate.map(|e| (e.s_v_m2s3, e.std_m2s3));
         let t_s = self.t_s();
-        if self.last_logged != Some(values) {
-            self.last_logged = Some(values);
+        let logged = (values, recommendation.map(|r| r.rel_std));
+        if self.last_logged != Some(logged) {
+            self.last_logged = Some(logged);
             if let Some(log) = &mut self.log {
                 // The parameter and its own σ, when a recommendation stands: what a write decides on.
                 log.line(

@@ -175,7 +175,10 @@ mod tests {
             text.starts_with("connected | EK3_ACC_P_NSE 0.476 ±2.5 % | waiting for: convergence (±6.0 % of ±5.0 %)"),
             "{text}"
         );
-        assert!(text.contains("RAW_IMU 100/100 Hz |") && text.ends_with("EXTENDED_SYS_STATE 2/2 Hz wall"), "{text}");
+        assert!(
+            text.contains("RAW_IMU 100/100 Hz |") && text.ends_with("EXTENDED_SYS_STATE 2/2 Hz wall"),
+            "{text}"
+        );
     }
 
     #[test]

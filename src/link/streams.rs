@@ -644,7 +644,11 @@ impl Streams {
         for i in 0..self.streams.len() {
             let s = &mut self.streams[i];
             let rate_hz = s.meter.rate_hz(elapsed_us);
-            s.clock = if s.meter.wall { RateClock::Wall } else { RateClock::Vehicle };
+            s.clock = if s.meter.wall {
+                RateClock::Wall
+            } else {
+                RateClock::Vehicle
+            };
             s.meter = Meter::default();
             let changed = s
                 .measured_hz

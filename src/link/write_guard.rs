@@ -297,8 +297,8 @@ pub fn bounded_step(old: f64, target: f64, max_factor: f64) -> f64 {
 pub fn decide(config: &GuardConfig, input: &GuardInput<'_>) -> Result<Proposal, WaitReason> {
     let rec = input.recommendation.ok_or(WaitReason::NoRecommendation)?;
     // A NaN σ is not converged either.
-    let converged = rec.rel_std.partial_cmp(&config.max_rel_std) != Some(std::cmp::Ordering::Greater)
-        && !rec.rel_std.is_nan();
+    let converged =
+        rec.rel_std.partial_cmp(&config.max_rel_std) != Some(std::cmp::Ordering::Greater) && !rec.rel_std.is_nan();
     if !converged {
         return Err(WaitReason::NotConverged {
             rel_std: rec.rel_std,
@@ -440,9 +440,20 @@ mod tests {
             decide(&strict, &open(&r, &a)),
             Err(WaitReason::NotConverged { .. })
         ));
-        assert!(GuardConfig { max_rel_std: 0.2, ..GuardConfig::default() }.check().is_err());
+        assert!(
+            GuardConfig {
+                max_rel_std: 0.2,
+                ..GuardConfig::default()
+            }
+            .check()
+            .is_err()
+        );
         assert_eq!(
-            WaitReason::NotConverged { rel_std: 0.06, limit: 0.05 }.to_string(),
+            WaitReason::NotConverged {
+                rel_std: 0.06,
+                limit: 0.05
+            }
+            .to_string(),
             "waiting for: convergence (±6.0 % of ±5.0 %)"
         );
     }

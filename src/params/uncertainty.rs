@@ -53,7 +53,9 @@ const SIMPSON_INTERVALS: usize = 600;
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum UncertaintyError {
     /// An axis the rule uses has no usable estimate, so nothing bounds the parameter.
-    #[error("axis {axis} has no usable estimate (S_v {s_v_m2s3:e}, σ {std_m2s3:e}) and the rule can take the parameter from it")]
+    #[error(
+        "axis {axis} has no usable estimate (S_v {s_v_m2s3:e}, σ {std_m2s3:e}) and the rule can take the parameter from it"
+    )]
     NoEstimate {
         /// Index of the axis.
         axis: usize,
@@ -119,8 +121,8 @@ pub fn combined_s_v(s_v_m2s3: &[f64], std_m2s3: &[f64], rule: AxisRule) -> Resul
     }
     let mut mu = Vec::with_capacity(used);
     let mut sigma = Vec::with_capacity(used);
-    for axis in 0..used {
-        let (s, sd) = (s_v_m2s3[axis], std_m2s3.get(axis).copied().unwrap_or(f64::NAN));
+    for (axis, &s) in s_v_m2s3.iter().enumerate().take(used) {
+        let sd = std_m2s3.get(axis).copied().unwrap_or(f64::NAN);
         if !(s.is_finite() && s > 0.0 && sd.is_finite() && sd > 0.0) {
             return Err(UncertaintyError::NoEstimate {
                 axis,
@@ -151,14 +153,17 @@ pub fn combined_s_v(s_v_m2s3: &[f64], std_m2s3: &[f64], rule: AxisRule) -> Resul
         });
     }
     // The largest ln S: its distribution function is the product of the axes'.
-    let cdf = |x: f64| -> f64 {
-        mu.iter()
-            .zip(&sigma)
-            .map(|(m, s)| normal_cdf((x - m) / s))
-            .product()
-    };
-    let lo = mu.iter().zip(&sigma).map(|(m, s)| m - 12.0 * s).fold(f64::INFINITY, f64::min);
-    let hi = mu.iter().zip(&sigma).map(|(m, s)| m + 12.0 * s).fold(f64::NEG_INFINITY, f64::max);
+    let cdf = |x: f64| -> f64 { mu.iter().zip(&sigma).map(|(m, s)| normal_cdf((x - m) / s)).product() };
+    let lo = mu
+        .iter()
+        .zip(&sigma)
+        .map(|(m, s)| m - 12.0 * s)
+        .fold(f64::INFINITY, f64::min);
+    let hi = mu
+        .iter()
+        .zip(&sigma)
+        .map(|(m, s)| m + 12.0 * s)
+        .fold(f64::NEG_INFINITY, f64::max);
     let quantile = |p: f64| -> f64 {
         let (mut a, mut b) = (lo, hi);
         for _ in 0..BISECTION_STEPS {

@@ -323,15 +323,8 @@ pub struct LoggedEstimate {
     pub s_v: [f64; 3],
     /// Standard error per axis (infinite while unknown).
     pub s_v_std: [f64; 3],
-}
-
-impl LoggedEstimate {
-    /// The axis with the largest Ŝ_v (the one the EKF parameter is taken from: `AxisRule::Max`)
-    /// and its relative standard error.
-    pub fn max_axis(&self) -> (usize, f64) {
-        let i = (0..3).max_by(|&a, &b| self.s_v[a].total_cmp(&self.s_v[b])).unwrap();
-        (i, self.s_v_std[i] / self.s_v[i])
-    }
+    /// The recommended parameter's own relative standard error, when a recommendation stood.
+    pub param_rel_std: Option<f64>,
 }
 
 /// Every estimate line of the log, in order.
@@ -343,6 +336,7 @@ pub fn estimates(log: &[Value]) -> Vec<LoggedEstimate> {
             t_s: l["t_s"].as_f64().unwrap(),
             s_v: [0, 1, 2].map(|i| axis(&l["s_v"], i)),
             s_v_std: [0, 1, 2].map(|i| axis(&l["s_v_std"], i)),
+            param_rel_std: l["param_rel_std"].as_f64(),
         })
         .collect()
 }
@@ -366,16 +360,13 @@ pub fn estimate_at_write(log: &[Value], value: f64) -> LoggedEstimate {
 }
 
 /// Asserts that the parameter a vehicle holds, `held`, is √(S_v/dt) of its truth, `truth`,
-/// within `k` standard errors of the estimate it was computed from.
-///
-/// The parameter p = √(S_v/dt), so to first order σ_p / p = ½ σ_S / S (the parameter's relative
-/// σ is half S_v's); `rel_std_s_v` is σ_S / S as the run itself reported it at the write.
-pub fn assert_param_within_sigma(what: &str, held: f64, truth: f64, rel_std_s_v: f64, k: f64) {
+/// within `k` standard errors of the parameter as the run itself reported it at the write
+/// (`rel_std_param`, the recommendation's `rel_std`).
+pub fn assert_param_within_sigma(what: &str, held: f64, truth: f64, rel_std_param: f64, k: f64) {
     assert!(
-        rel_std_s_v.is_finite() && rel_std_s_v > 0.0,
-        "{what}: no usable σ ({rel_std_s_v})"
+        rel_std_param.is_finite() && rel_std_param > 0.0,
+        "{what}: no usable σ ({rel_std_param})"
     );
-    let rel_std_param = 0.5 * rel_std_s_v;
     let tol = k * rel_std_param * truth;
     eprintln!(
         "{what}: holds {held:.4}, truth {truth:.4} ({:+.1} %, σ of the parameter {:.1} %)",
@@ -385,10 +376,10 @@ pub fn assert_param_within_sigma(what: &str, held: f64, truth: f64, rel_std_s_v:
     assert!(
         (held - truth).abs() <= tol,
         "{what}: the vehicle holds {held:.4}, truth √(S_v/dt) = {truth:.4}: off by {:.1} %, more than {k} σ = {:.1} % \
-         (σ of S_v {:.1} % at the write)",
+         (σ of the parameter {:.1} % at the write)",
         100.0 * (held - truth) / truth,
         100.0 * k * rel_std_param,
-        100.0 * rel_std_s_v
+        100.0 * rel_std_param
     );
 }
 
