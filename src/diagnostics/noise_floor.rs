@@ -235,7 +235,7 @@ impl NoiseFloor {
     }
 
     /// The IMU's sample rate (Hz): the median spacing of the first samples at the rate now in
-    /// force; `None` before [`RATE_PROBE`] samples. Known long before the first whole segment,
+    /// force; `None` before the first 33 samples. Known long before the first whole segment,
     /// and whatever the band holds, so the IMU-sampling check never waits for the spectrum.
     pub fn sample_rate_hz(&self) -> Option<f64> {
         self.nominal_dt_s.map(|dt| 1.0 / dt)
