@@ -23,7 +23,10 @@ Messages (boot time = the physics clock; record timestamps are unix_start + boot
 Armed: throughout, or with --ground-s G from 2 s before take-off to 2 s after landing; never with
 --stationary (a vehicle standing still on the bench, landed throughout).
 --corrupt-fraction damages that fraction of frames (half flip one byte, half lose a random
-tail); the truth JSON counts what was written intact. The physics options are listed under
+tail); --drop-fraction loses that fraction of frames after their sequence number was given (the
+tlog then has sequence gaps, as behind a lossy radio; drawn from their own random stream, so the
+physics and the frames kept are those of the lossless run); the truth JSON counts what was written
+intact and what was dropped, by message. The physics options are listed under
 "physics" and "real-world effects" in --help; the truth JSON records every one of them.
 """
 
@@ -56,6 +59,9 @@ def parse_args(argv):
     p.add_argument("--feedback-rate-hz", type=float, default=5.0)
     p.add_argument("--corrupt-fraction", type=float, default=0.0,
                    help="fraction of frames to damage (flip a byte or truncate)")
+    p.add_argument("--drop-fraction", type=float, default=0.0,
+                   help="fraction of frames lost on the link, at random after their sequence number was "
+                        "given (a lossy radio: the receiver sees sequence gaps)")
     p.add_argument("--outage", type=float, nargs=2, default=None, metavar=("START_S", "LENGTH_S"),
                    help="no feedback in [START_S, START_S + LENGTH_S) of boot time")
     p.add_argument("--mavlink2", action="store_true", help="MAVLink 2 frames (default MAVLink 1)")
@@ -80,6 +86,8 @@ def parse_args(argv):
         a.manoeuvre, a.heading_rate_dps, a.heading_amp_deg, a.tilt_deg = "static", 0.0, 0.0, 0.0
     if a.duration_s <= 0 or a.imu_rate_hz <= 0 or a.feedback_rate_hz <= 0 or a.attitude_rate_hz <= 0:
         p.error("durations and rates must be positive")
+    if not 0.0 <= a.drop_fraction < 1.0:
+        p.error("--drop-fraction is a probability in [0, 1)")
     if not 0.0 <= a.corrupt_fraction <= 1.0:
         p.error("--corrupt-fraction must be in [0, 1]")
     physics.check_physics_args(p, a)
@@ -223,8 +231,13 @@ def main(argv=None):
     u_val = rng.integers(1, 256, n_events)
     intact = {}
     corrupted = {"flip": 0, "truncate": 0}
+    drop = veh.rng("manoeuvre", k=98).random(n_events) < a.drop_fraction
+    dropped = {}
     chunks = []
     for k, (t_us, frame, name) in enumerate(events):
+        if drop[k]:
+            dropped[name] = dropped.get(name, 0) + 1
+            continue
         if corrupt[k]:
             frame = bytearray(frame)
             if kind_flip[k]:
@@ -319,7 +332,9 @@ def main(argv=None):
             "attitude_samples": len(t_att),
             "feedback_samples": n_fb,
             "frames_written": n_events,
-            "frames_corrupted": int(corrupt.sum()),
+            "frames_corrupted": int((corrupt & ~drop).sum()),
+            "frames_dropped": int(drop.sum()),
+            "dropped_by_message": dropped,
             "corrupted_by_kind": corrupted,
             "intact_by_message": intact,
         },

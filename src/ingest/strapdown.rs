@@ -40,6 +40,10 @@
 //! at 40 pieces per interval): negligible either way, so data simulated with held samples are
 //! fine.
 //!
+//! **Lost samples.** A hold stretched over lost samples carries more noise than its duration
+//! says under this model; the assembler scales such pieces' shape by a weight
+//! ([`IntervalAccumulator::add_weighted_piece`], `crate::ingest::assemble::bridge`).
+//!
 //! **Simplifications.** Local-level frame without Earth rotation, transport rate or Coriolis terms
 //! (2 Ω v ≈ 1.5·10⁻³ m/s² at 10 m/s: slowly varying, so it is absorbed like a bias rather than
 //! read as white noise), constant gravity magnitude (configurable; a wrong magnitude
@@ -273,6 +277,21 @@ impl IntervalAccumulator {
     /// Adds one piece: `dt_s` long, starting `start_s` after the interval's start, with specific
     /// force `f_body_mps2` held over it and the attitude `r_body_to_ned` that goes with it.
     pub fn add_piece(&mut self, start_s: f64, dt_s: f64, f_body_mps2: &Vector3<f64>, r_body_to_ned: &Matrix3<f64>) {
+        self.add_weighted_piece(start_s, dt_s, f_body_mps2, r_body_to_ned, 1.0);
+    }
+
+    /// [`Self::add_piece`] with the piece's noise shape scaled by `noise_weight`: a hold over
+    /// lost samples carries more noise than the continuous-white model gives its duration (the
+    /// weight is the assembler's, see `crate::ingest::assemble::bridge`). Δv, Δp and the bias
+    /// terms do not depend on it.
+    pub fn add_weighted_piece(
+        &mut self,
+        start_s: f64,
+        dt_s: f64,
+        f_body_mps2: &Vector3<f64>,
+        r_body_to_ned: &Matrix3<f64>,
+        noise_weight: f64,
+    ) {
         if dt_s <= 0.0 {
             return;
         }
@@ -295,7 +314,7 @@ impl IntervalAccumulator {
         let sums = self.cc0.iter_mut().zip(self.cc1.iter_mut()).zip(self.cc2.iter_mut());
         for (l, ((c0, c1), c2)) in sums.enumerate() {
             for (k, (a, b)) in UPPER.iter().enumerate() {
-                let cc = r[*a][l] * r[*b][l];
+                let cc = r[*a][l] * r[*b][l] * noise_weight;
                 c0[k] += cc * dt_s;
                 c1[k] += cc * dt_m;
                 c2[k] += cc * w2;

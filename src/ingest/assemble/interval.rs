@@ -5,6 +5,7 @@
 use nalgebra::{Matrix3, Vector3};
 use tracing::{debug, info};
 
+use super::bridge::{GRID_TOLERANCE, missing_samples};
 use super::{Action, Assembler, Epoch, MAX_WAITING_EPOCHS, PERIOD_HISTORY};
 use crate::ingest::event::{FeedbackSample, ImuSample};
 use crate::ingest::reason::{RestartReason, SkipReason};
@@ -22,12 +23,14 @@ pub(super) enum Chain {
     Running,
 }
 
-/// What an IMU sample's hold applies: its specific force and the attitude at its time (`None`
-/// when the attitude was stale).
+/// What an IMU sample's hold applies: its specific force, the attitude at its time (`None`
+/// when the attitude was stale) and the factor on the noise shape of the span it is held over
+/// (1, or the bridge weight of a span over lost samples: see [`super::bridge`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(super) struct Held {
     pub(super) force_body_mps2: Vector3<f64>,
     pub(super) rot: Option<Matrix3<f64>>,
+    pub(super) noise_weight: f64,
 }
 
 /// The interval being integrated since the last feedback epoch.
@@ -49,6 +52,7 @@ impl Assembler {
         let current = Held {
             force_body_mps2: Vector3::from(s.specific_force_body_mps2),
             rot,
+            noise_weight: 1.0,
         };
         match self.prev_imu.take() {
             Some((t_prev, prev)) => {
@@ -57,12 +61,32 @@ impl Assembler {
                     self.advance(s.time_us, None, out);
                 } else {
                     // Centred holds: the boundary between two samples is half way between them.
-                    self.advance(t_prev + dt / 2, Some(prev), out);
-                    self.advance(s.time_us, Some(current), out);
+                    // Over lost samples both halves carry the bridge's noise weight.
+                    let missing = missing_samples(dt, self.nominal_period_us);
+                    let noise_weight = match missing {
+                        0 => 1.0,
+                        k => self.second_differences.correlation().bridge_weight(k),
+                    };
+                    self.stats.imu_missing_samples += missing as u64;
+                    self.advance(t_prev + dt / 2, Some(Held { noise_weight, ..prev }), out);
+                    self.advance(
+                        s.time_us,
+                        Some(Held {
+                            noise_weight,
+                            ..current
+                        }),
+                        out,
+                    );
                 }
                 self.note_spacing(dt);
+                let regular = self.nominal_period_us > 0
+                    && dt.abs_diff(self.nominal_period_us) as f64 <= GRID_TOLERANCE * self.nominal_period_us as f64;
+                self.second_differences.push(s.specific_force_body_mps2, regular);
             }
-            None => self.advance(s.time_us, None, out),
+            None => {
+                self.advance(s.time_us, None, out);
+                self.second_differences.push(s.specific_force_body_mps2, false);
+            }
         }
         if let Some(open) = self.open.as_mut() {
             open.imu_samples += 1;
@@ -81,6 +105,7 @@ impl Assembler {
             let v = &mut v[..n];
             v.sort_unstable();
             let median = v[n / 2] as f64;
+            self.nominal_period_us = v[n / 2];
             self.gap_limit_us = ((median * self.config.imu_gap_periods) as u64).max(1);
         }
     }
@@ -146,10 +171,11 @@ impl Assembler {
             Some(Held {
                 force_body_mps2,
                 rot: Some(r),
+                noise_weight,
             }) => {
                 let start_s = (from - open.start_us) as f64 * 1e-6;
                 open.acc
-                    .add_piece(start_s, (to - from) as f64 * 1e-6, force_body_mps2, r);
+                    .add_weighted_piece(start_s, (to - from) as f64 * 1e-6, force_body_mps2, r, *noise_weight);
                 open.covered_us += to - from;
             }
         }

@@ -49,13 +49,17 @@
 //!    the next (the midpoint rule, second-order accurate for a smooth acceleration), so an epoch
 //!    can only be closed once the IMU sample after it has been released; released epochs wait
 //!    for it (at most [`MAX_WAITING_EPOCHS`]). Holds are cut at epochs ([`IntervalAccumulator`](crate::ingest::strapdown::IntervalAccumulator)).
-//!    A feedback sample closes the interval started by the previous one.
+//!    A feedback sample closes the interval started by the previous one. A spacing of k + 1
+//!    nominal periods (k samples lost, under the gap limit) is bridged by the two neighbours'
+//!    holds, whose noise shape is scaled so that the span carries the variance held samples
+//!    really have there ([`bridge`]; counted in [`IngestStats::imu_missing_samples`]).
 //!
 //! # Files
 //!
 //! One job each, all `impl Assembler` blocks over the state in this file: `clock.rs` (
 //! step 1), `select.rs` (step 2), `reorder.rs` (step 3), `interval.rs` (step 4, epochs and broken
-//! chains) and `observe.rs` (a feedback sample's rows and their noise).
+//! chains), `observe.rs` (a feedback sample's rows and their noise) and [`bridge`] (the noise
+//! weight of the holds that bridge lost IMU samples, from the samples' own correlation).
 //!
 //! # Restarts and skips
 //!
@@ -96,12 +100,14 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
+pub mod bridge;
 mod clock;
 mod interval;
 mod observe;
 mod reorder;
 mod select;
 
+use bridge::SecondDifferences;
 use interval::{Chain, Held, OpenInterval};
 use reorder::{Entry, Queued};
 
@@ -218,6 +224,9 @@ pub struct IngestStats {
     pub used_autopilot_output: bool,
     /// Effective time of the first and last epoch emitted (µs since boot).
     pub epoch_time_range_us: Option<(u64, u64)>,
+    /// IMU samples missing on the stream's own grid (spacings of a whole number of nominal
+    /// periods, under the gap limit) and bridged by holds with their noise weight.
+    pub imu_missing_samples: u64,
 }
 
 /// Number of IMU sources.
@@ -275,6 +284,11 @@ pub struct Assembler {
     spacings_us: [u64; PERIOD_HISTORY],
     spacing_count: usize,
     gap_limit_us: u64,
+    /// Median of the recent IMU spacings (µs); 0 until 3 are known.
+    nominal_period_us: u64,
+    /// The IMU samples' second differences, from which the noise weight of holds over lost
+    /// samples is read.
+    second_differences: SecondDifferences,
     ltp: Option<LocalTangentPlane>,
     /// The IMU pieces' accelerations, when logged for other chains.
     accel_log: Option<AccelerationLog>,
@@ -320,6 +334,8 @@ impl Assembler {
             spacings_us: [0; PERIOD_HISTORY],
             spacing_count: 0,
             gap_limit_us: us(config.max_gap_s),
+            nominal_period_us: 0,
+            second_differences: SecondDifferences::default(),
             ltp: None,
             accel_log: None,
             chain: Chain::Idle,
@@ -355,6 +371,12 @@ impl Assembler {
             })
             .collect();
         s
+    }
+
+    /// The nominal IMU sample period (µs): the median of the recent spacings; `None` until three
+    /// are known.
+    pub fn nominal_imu_period_us(&self) -> Option<u64> {
+        (self.nominal_period_us > 0).then_some(self.nominal_period_us)
     }
 
     /// The local tangent plane feedback positions are expressed on (set by the first geodetic
