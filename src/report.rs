@@ -15,6 +15,7 @@ use crate::estimators::Method;
 use crate::estimators::mlx::FeedbackModelEstimate;
 use crate::ingest::latency::LatencyEstimate;
 use crate::ingest::reason::{RestartReason, SkipReason};
+use crate::ingest::sequence::SequenceReport;
 use crate::params::{Autopilot, EkfParam};
 
 /// Relative standard error of S_v above which an estimate is not fit to tune an EKF with (a
@@ -80,6 +81,9 @@ pub struct Summary {
     pub sources: Sources,
     /// Breaks of the chain of epochs, by reason.
     pub restarts: BTreeMap<RestartReason, u64>,
+    /// Frames lost on the link (MAVLink sequence gaps) per sender and stream, and the IMU samples
+    /// bridged.
+    pub sequence_gaps: SequenceReport,
     /// The feedback latency: estimated with its profile, or the fixed value (σ 0).
     pub latency: LatencyEstimate,
     /// What `mlx` estimated of the feedback besides S_v (noise factors, Gauss–Markov errors,
@@ -137,6 +141,9 @@ impl fmt::Display for Summary {
         writeln!(f, "config: {}", self.config)?;
         writeln!(f, "skipped: {}", join_counts(&self.skipped))?;
         writeln!(f, "restarts: {}", join_counts(&self.restarts))?;
+        if self.sequence_gaps.any_loss() {
+            writeln!(f, "{}", self.sequence_gaps)?;
+        }
         writeln!(f, "{}", self.latency)?;
         for e in self.effects.iter().filter(|e| e.significant) {
             match (e.statistic, e.p_value) {

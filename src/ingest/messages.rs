@@ -16,12 +16,13 @@
 //! - a `time_usec` in Unix time is put on boot time with the Unix time at boot estimated from
 //!   the receive times of boot-stamped IMU and attitude messages.
 
-use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{MavLandedState, MavMessage, MavModeFlag};
+use mavlink::{MavHeader, Message};
 
 use crate::ingest::decode::{DecodeOptions, Decoded, Reject, decode};
 use crate::ingest::event::{Event, FlightState, LandedState};
 use crate::ingest::pipeline::autopilot_of;
+use crate::ingest::sequence::{SequenceMonitor, SequenceReport};
 use crate::params::Autopilot;
 
 /// What one message gave.
@@ -54,6 +55,8 @@ pub struct MessageEvents {
     seen: Option<Autopilot>,
     vehicle_system_id: Option<u32>,
     flight: FlightState,
+    /// Sequence gaps of every sender, attributed to the timed streams.
+    sequence: SequenceMonitor,
 }
 
 impl MessageEvents {
@@ -74,7 +77,13 @@ impl MessageEvents {
                 armed: None,
                 landed: None,
             },
+            sequence: SequenceMonitor::default(),
         }
+    }
+
+    /// The link's sequence gaps so far, per sender and per timed stream.
+    pub fn sequence_report(&self) -> SequenceReport {
+        self.sequence.report()
     }
 
     /// The vehicle's autopilot: the one its HEARTBEAT names, else the one given.
@@ -89,6 +98,25 @@ impl MessageEvents {
 
     /// One message as received at `rx_unix_us` (the tlog's stamp, or the wall clock live).
     pub fn push(&mut self, rx_unix_us: u64, header: &MavHeader, msg: &MavMessage) -> MessageItem {
+        let item = self.item(rx_unix_us, header, msg);
+        // The message's own time, for the streams that have one: the sequence monitor needs it
+        // to tell which stream lost the frames of a sequence gap.
+        let time_us = match &item {
+            MessageItem::Event(e) if !matches!(e, Event::Flight(_)) => Some(e.time_us()),
+            _ => None,
+        };
+        self.sequence.push(
+            header.system_id,
+            header.component_id,
+            header.sequence,
+            msg.message_id(),
+            msg.message_name(),
+            time_us,
+        );
+        item
+    }
+
+    fn item(&mut self, rx_unix_us: u64, header: &MavHeader, msg: &MavMessage) -> MessageItem {
         let from_vehicle = self.vehicle_system_id.is_none_or(|v| v == header.system_id);
         match msg {
             MavMessage::PARAM_VALUE(p) if from_vehicle => {

@@ -6,6 +6,7 @@
 //! - [`quaternion`]: attitude quaternions to rotations, Euler angles, slerp (nalgebra).
 //! - [`strapdown`]: IMU samples and attitude integrated into the 3-axis model of one interval.
 //! - [`reason`]: typed reasons for skipped data and broken chains.
+//! - [`sequence`]: MAVLink sequence gaps per sender, attributed to the streams that lost samples.
 //! - [`messages`]: a vehicle's MAVLink messages to events (the pipeline's front half), for at-rest calibration.
 //! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
@@ -21,4 +22,5 @@ pub mod messages;
 pub mod pipeline;
 pub mod quaternion;
 pub mod reason;
+pub mod sequence;
 pub mod strapdown;

@@ -57,6 +57,7 @@ pub use crate::ingest::latency::EpochObserver;
 use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
 use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::reason::{RestartReason, SkipReason};
+use crate::ingest::sequence::SequenceReport;
 use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, EkfConfig, ekf_param};
 use crate::report::{MAX_TRUSTED_REL_STD, Recommendation, Sources, Summary};
@@ -689,6 +690,10 @@ impl Pipeline {
                 feedback_is_autopilot_output: stats.used_autopilot_output,
             },
             restarts: stats.restarts.clone(),
+            sequence_gaps: SequenceReport {
+                imu_bridged_samples: stats.imu_missing_samples,
+                ..self.decoder.sequence_report()
+            },
             effects: crate::diagnostics::effects::effects(&latency, feedback_model.as_ref()),
             feedback_model,
             latency,
