@@ -503,6 +503,8 @@ pub struct RunSummary<'a> {
     pub elapsed_s: f64,
     /// Requested and measured stream rates.
     pub rates: &'a [crate::link::streams::StreamStatus],
+    /// What the link carries (bytes/s, RADIO_STATUS), the rates fitted to it and what follows.
+    pub link_capacity: &'a crate::link::capacity::LinkCapacity,
     /// Ŝ_v per body axis (m²/s³), once estimated.
     pub s_v: Option<[f64; 3]>,
     /// Standard errors (m²/s³).
@@ -548,6 +550,7 @@ pub fn summary_of(report: &RunReport) -> RunSummary<'_> {
         ended: report.ended,
         elapsed_s: report.elapsed_s,
         rates: &report.session.rates,
+        link_capacity: &report.session.link_capacity,
         s_v: report.final_s_v.map(|e| e.map(|a| a.0)),
         s_v_std: report.final_s_v.map(|e| e.map(|a| a.1.is_finite().then_some(a.1))),
         recommendation: &report.recommendation,
@@ -589,6 +592,7 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
             r.measured_message, r.requested_hz
         );
     }
+    print!("{}", s.link_capacity);
     match (s.s_v, s.s_v_std) {
         (Some(v), Some(sd)) => {
             for (axis, (value, std)) in ["x", "y", "z"].iter().zip(v.iter().zip(sd.iter())) {

@@ -559,6 +559,15 @@ impl Driver {
                 rerequests,
             } => info!(message, measured_hz, rerequests, "stream rate restored"),
             SessionEvent::LinkBack { lost_s } => info!(lost_s, "link back"),
+            SessionEvent::LinkLimited {
+                capacity_bytes_per_s,
+                imu_hz,
+                attitude_hz,
+                gps_hz,
+            } => warn!(
+                capacity_bytes_per_s,
+                imu_hz, attitude_hz, gps_hz, "the link cannot carry the streams; asked for rates that fit"
+            ),
             other => debug!(event = ?other, "session event"),
         }
         if self.options.status_line {
@@ -1027,8 +1036,13 @@ impl StatusLine {
             LinkPhase::Lost if counts.frames_refused() > 0 => "lost (frames refused by signing)",
             LinkPhase::Lost => "lost",
         };
+        // What a link too slow for the streams allows (link::capacity).
+        let link = report
+            .link_capacity
+            .status()
+            .map_or(String::new(), |s| format!(" | {s}"));
         eprint!(
-            "\r\x1b[2K{phase} | {} frames | {} | {estimate} | {target}",
+            "\r\x1b[2K{phase} | {} frames | {}{link} | {estimate} | {target}",
             counts.frames_accepted,
             rates.join(", ")
         );

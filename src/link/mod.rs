@@ -9,6 +9,7 @@
 //!   detection, write-back) composed of the machines below; [`Session`] is what a driver runs.
 //! - [`param_read`]: reading named parameters with PARAM_REQUEST_READ, retried, and what a missing
 //!   one means for writing.
+//! - [`capacity`]: the link's received byte rate and RADIO_STATUS, and the stream rates that fit it.
 //! - [`streams`]: asking for the messages the estimator needs at set rates
 //!   (MAV_CMD_SET_MESSAGE_INTERVAL, REQUEST_DATA_STREAM fallback) and checking the rates received.
 //! - [`write_guard`]: the pure decision whether a recommended value may be written now, and why not.
@@ -33,6 +34,7 @@
 //! [`Session::is_finished`] (at most the write's remaining tries, ~3 s) or call it again to
 //! abandon; then [`Session::report`].
 
+pub mod capacity;
 pub mod connection;
 pub mod driver;
 pub mod fake_vehicle;

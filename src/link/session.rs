@@ -28,10 +28,12 @@ use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType};
 use serde::{Deserialize, Serialize};
 
+use crate::link::capacity::{self, LinkCapacity, LinkMeter, Window};
+use crate::link::param_read::accel_cutoff_param;
 use crate::link::param_read::{self, ParamReader, ReadConfig, vehicle_prediction_dt_s, writing_blocker};
 use crate::link::param_write::{ParamWrite, WriteConfig, WriteFailure, WriteOutcome};
 use crate::link::state_file::{SavedParams, VehicleKey};
-use crate::link::streams::{StreamRates, StreamStatus, Streams};
+use crate::link::streams::{StreamRates, StreamStatus, Streams, vehicle_time_us};
 use crate::link::write_guard::{self, BlockReason, GuardConfig, GuardInput, Proposal, Recommendation, WaitReason};
 use crate::link::{param_name, same_f32};
 use crate::params::Autopilot;
@@ -311,6 +313,17 @@ pub enum SessionEvent {
         /// This measurement (Hz).
         to_hz: f64,
     },
+    /// The link cannot carry the streams asked for: they are asked for again at rates that fit.
+    LinkLimited {
+        /// The bytes per second the link was measured to carry.
+        capacity_bytes_per_s: f64,
+        /// IMU rate asked for now (Hz).
+        imu_hz: f64,
+        /// Attitude rate asked for now (Hz).
+        attitude_hz: f64,
+        /// GPS rate asked for now (Hz).
+        gps_hz: f64,
+    },
     /// A rate fell (or stays) below the request and was asked for again; sent when the interval
     /// between re-requests changes (it doubles while the rate stays low), not at every one.
     RateRerequest {
@@ -500,6 +513,8 @@ pub struct SessionReport {
     /// Ticks on which the guard let a write through, or would have but for `--write off`/`ask`
     /// or the vehicle being armed: how long a value stood ready to be written.
     pub write_ready_ticks: u64,
+    /// What the link carries and what follows from it.
+    pub link_capacity: LinkCapacity,
 }
 
 #[derive(Debug, Clone)]
@@ -537,6 +552,10 @@ pub struct Session {
     reboots: u32,
     events: u64,
     write_ready_ticks: u64,
+    /// Bytes and sequence gaps of the vehicle's frames per window of vehicle time.
+    meter: LinkMeter,
+    /// What the link was found to carry and the rates fitted to it.
+    capacity: LinkCapacity,
 }
 
 fn autopilot_of(a: MavAutopilot) -> Option<Autopilot> {
@@ -578,7 +597,76 @@ impl Session {
             reboots: 0,
             events: 0,
             write_ready_ticks: 0,
+            meter: LinkMeter::default(),
+            capacity: LinkCapacity::default(),
         }
+    }
+
+    /// A closed window of the link meter: records what arrived, and when the link cannot carry
+    /// the streams asked for, asks for rates that fit it ([`capacity`]). Rates are only lowered:
+    /// a link that carried less once is not trusted with more in the same run.
+    fn on_link_window(&mut self, window: Window, out: &mut Vec<SessionAction>) {
+        let Some(streams) = &mut self.streams else { return };
+        // Sizes as received; a stream that did not arrive at all is budgeted at its full frame.
+        let frame = |id: u32| -> f64 {
+            window
+                .frame_bytes
+                .get(&id)
+                .copied()
+                .unwrap_or_else(|| capacity::full_frame_bytes(id))
+        };
+        let requested = streams.requested();
+        let requested_ids: Vec<u32> = requested.iter().map(|(id, _)| *id).collect();
+        let other_bps: f64 = window
+            .by_message_bps
+            .iter()
+            .filter(|(id, _)| !requested_ids.contains(id))
+            .map(|(_, bps)| bps)
+            .sum();
+        let needed_bps = other_bps + requested.iter().map(|(id, hz)| hz * frame(*id)).sum::<f64>();
+        self.capacity.received_bytes_per_s = Some(window.received_bps);
+        self.capacity.needed_bytes_per_s = Some(needed_bps);
+        self.capacity.lost_fraction = Some(window.lost_fraction());
+        self.capacity.radio = self.meter.radio();
+        let Some(cap_bps) = capacity::saturated_capacity(&window, needed_bps, self.meter.radio()) else {
+            return;
+        };
+        let wanted = streams.estimator_rates();
+        let imu_id = requested_ids
+            .iter()
+            .copied()
+            .find(|id| matches!(id, 27 | 105))
+            .unwrap_or(27);
+        let bytes = [frame(imu_id), frame(31).max(frame(30)), frame(24)];
+        let budget_bps = capacity::MARGIN * cap_bps - other_bps;
+        let fitted = capacity::fit_rates(wanted, bytes, budget_bps);
+        if fitted == wanted {
+            return;
+        }
+        let autopilot = self.vehicle.map_or(Autopilot::Ardupilot, |v| v.autopilot);
+        let cutoff_hz = self
+            .params
+            .get(accel_cutoff_param(autopilot))
+            .copied()
+            .filter(|c| c.is_finite() && *c > 0.0)
+            .unwrap_or(20.0);
+        let original = *self.capacity.wanted.get_or_insert(wanted);
+        let (factor, notes) = capacity::consequences(cap_bps, original, fitted, cutoff_hz);
+        streams.refit(fitted);
+        self.capacity.saturated = true;
+        self.capacity.capacity_bytes_per_s = Some(cap_bps);
+        self.capacity.fitted = Some(fitted);
+        self.capacity.imu_variance_factor = Some(factor);
+        self.capacity.notes = notes;
+        self.emit(
+            out,
+            SessionEvent::LinkLimited {
+                capacity_bytes_per_s: cap_bps,
+                imu_hz: fitted.imu_hz,
+                attitude_hz: fitted.attitude_hz,
+                gps_hz: fitted.gps_hz,
+            },
+        );
     }
 
     fn emit(&mut self, out: &mut Vec<SessionAction>, event: SessionEvent) {
@@ -621,6 +709,11 @@ impl Session {
             return;
         }
         self.check_reboot(msg, out);
+        if self.is_from_target(header)
+            && let Some(window) = self.meter.on_frame(header.sequence, msg, vehicle_time_us(msg))
+        {
+            self.on_link_window(window, out);
+        }
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
             streams.on_message(now_us, header, msg, &mut msgs, &mut events);
@@ -1226,6 +1319,7 @@ impl Session {
             reboots: self.reboots,
             events: self.events,
             write_ready_ticks: self.write_ready_ticks,
+            link_capacity: self.capacity.clone(),
         }
     }
 }

@@ -36,6 +36,7 @@ use mavlink::dialects::ardupilotmega::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::link::capacity::FittedRates;
 use crate::link::message_id;
 use crate::link::param_read::accel_cutoff_param;
 use crate::link::session::SessionEvent;
@@ -172,7 +173,7 @@ pub fn is_imu_message(msg: &MavMessage) -> bool {
 }
 
 /// The vehicle-time stamp of a message (µs), for rate measurement.
-fn vehicle_time_us(msg: &MavMessage) -> Option<u64> {
+pub(crate) fn vehicle_time_us(msg: &MavMessage) -> Option<u64> {
     Some(match msg {
         MavMessage::RAW_IMU(m) => m.time_usec,
         MavMessage::HIGHRES_IMU(m) => m.time_usec,
@@ -350,6 +351,51 @@ impl Streams {
             .iter()
             .filter(|s| is_imu_id(s.message_id))
             .all(|s| matches!(s.state, RequestState::Accepted | RequestState::Refused))
+    }
+
+    /// The IMU, attitude and GPS rates asked for now (Hz; 0 for a stream not asked for).
+    pub fn estimator_rates(&self) -> FittedRates {
+        let rate = |ids: &[u32]| {
+            self.streams
+                .iter()
+                .filter(|s| ids.contains(&s.message_id))
+                .map(|s| s.rate_hz)
+                .fold(0.0, f64::max)
+        };
+        FittedRates {
+            imu_hz: rate(&[27, 105]),
+            attitude_hz: rate(&[31]),
+            gps_hz: rate(&[24]),
+        }
+    }
+
+    /// Every stream asked for as (message id measured, rate Hz), for the link's byte budget.
+    pub fn requested(&self) -> Vec<(u32, f64)> {
+        self.streams.iter().map(|s| (s.measured_id, s.rate_hz)).collect()
+    }
+
+    /// Asks for the IMU, attitude and GPS at `rates` instead (a link that cannot carry the
+    /// configured ones): every stream whose rate changes is requested again.
+    pub fn refit(&mut self, rates: FittedRates) {
+        for i in 0..self.streams.len() {
+            let s = &mut self.streams[i];
+            let new_hz = match s.message_id {
+                27 | 116 | 105 => rates.imu_hz,
+                31 => rates.attitude_hz,
+                24 => rates.gps_hz,
+                _ => continue,
+            };
+            if (new_hz - s.rate_hz).abs() < 0.5 || new_hz <= 0.0 {
+                continue;
+            }
+            s.rate_hz = new_hz;
+            s.state = RequestState::Queued;
+            s.backoff_us = 0;
+            s.next_rerequest_us = 0;
+            if self.in_flight != Some(i) && !self.queue.contains(&i) {
+                self.queue.push_back(i);
+            }
+        }
     }
 
     /// The streams, for the report.
