@@ -15,7 +15,8 @@
 //!   the local and remote signal strength, `rxerrors`, `fixed` the frames repaired by FEC).
 //! - The link is **saturated** when the requested streams would need more bytes than arrived
 //!   (below [`SATURATED_FRACTION`] of the need) and the link, not the vehicle, is the reason:
-//!   sequence gaps above [`LOSS_EVIDENCE_FRACTION`] of the frames, or the radio's buffer below
+//!   sequence gaps above [`LOSS_EVIDENCE_FRACTION`] of the frames whose bytes make up at least
+//!   [`LOSS_SHARE_OF_SHORTFALL`] of the shortfall, or the radio's buffer below
 //!   [`TXBUF_LOW_PERCENT`] free. The capacity is then the received byte rate.
 //! - [`fit_rates`] chooses rates that fit [`MARGIN`] × the capacity, less the vehicle's other
 //!   traffic: attitude is lowered first (down to [`MIN_ATTITUDE_HZ`]; the attitude is smooth and is
@@ -41,6 +42,9 @@ pub const MARGIN: f64 = 0.8;
 pub const SATURATED_FRACTION: f64 = 0.9;
 /// Sequence gaps above this fraction of the frames show that the link drops frames.
 pub const LOSS_EVIDENCE_FRACTION: f64 = 0.01;
+/// Lost bytes must make up at least this share of the shortfall for the losses to be the
+/// reason.
+pub const LOSS_SHARE_OF_SHORTFALL: f64 = 0.5;
 /// A radio reporting less free transmit buffer than this (%) is congested (SiK firmware; ArduPilot
 /// slows its streams below 50 %).
 pub const TXBUF_LOW_PERCENT: u8 = 50;
@@ -353,8 +357,13 @@ impl std::fmt::Display for LinkCapacity {
 /// Judges a closed window: the capacity to fit to when the link is saturated.
 pub fn saturated_capacity(window: &Window, needed_bps: f64, radio: Option<RadioReport>) -> Option<f64> {
     let short = window.received_bps < SATURATED_FRACTION * needed_bps;
-    let link_is_why =
-        window.lost_fraction() > LOSS_EVIDENCE_FRACTION || radio.is_some_and(|r| r.txbuf_percent < TXBUF_LOW_PERCENT);
+    // The frames lost must account for a good part of the shortfall: a vehicle that sends less
+    // than asked (an autopilot's rate cap) over a link that also loses a few frames is not a
+    // slow link, and fitting to what it sends would lower the rates for nothing.
+    let lost_bps = window.received_bps * window.lost_frames as f64 / window.frames.max(1) as f64;
+    let losses_explain = window.lost_fraction() > LOSS_EVIDENCE_FRACTION
+        && lost_bps >= LOSS_SHARE_OF_SHORTFALL * (needed_bps - window.received_bps);
+    let link_is_why = losses_explain || radio.is_some_and(|r| r.txbuf_percent < TXBUF_LOW_PERCENT);
     (short && link_is_why).then_some(window.received_bps)
 }
 
@@ -441,13 +450,17 @@ mod tests {
             frames: 900,
             lost_frames: 100,
         };
-        assert_eq!(saturated_capacity(&w, 7_000.0, None), Some(4_000.0));
+        // 100 of 1000 frames lost: 444 B/s, most of an 800 B/s shortfall.
+        assert_eq!(saturated_capacity(&w, 4_800.0, None), Some(4_000.0));
+        // The same losses against a 3000 B/s shortfall: the vehicle sends less than asked (a
+        // rate cap) and the link loses a little besides; not a slow link.
+        assert_eq!(saturated_capacity(&w, 7_000.0, None), None);
         // The vehicle sends less than asked, and nothing is lost: not the link.
         let quiet = Window {
             lost_frames: 0,
             ..w.clone()
         };
-        assert_eq!(saturated_capacity(&quiet, 7_000.0, None), None);
+        assert_eq!(saturated_capacity(&quiet, 4_800.0, None), None);
         // ... unless the radio says its buffer is full.
         let radio = RadioReport {
             rssi: 200,

@@ -2079,4 +2079,85 @@ mod tests {
         };
         assert_eq!(st.to_string(), "connected, waiting: armed");
     }
+
+    /// Issue 16, item 6, sans-IO: a link that passes 3 of every 5 frames for want of bytes.
+    /// The window shows the shortfall with sequence gaps as the evidence; the session asks for
+    /// rates that fit, and says that the IMU rate left is too low for its filter.
+    #[test]
+    fn a_link_that_loses_frames_for_want_of_bytes_gets_rates_that_fit() {
+        use mavlink::dialects::ardupilotmega::{ATTITUDE_QUATERNION_DATA, GPS_RAW_INT_DATA, RAW_IMU_DATA};
+        let mut rig = Rig::connected(SessionConfig::default());
+        let (mut seq, mut sent) = (0u8, 0u64);
+        for i in 0..700u64 {
+            rig.t += 10_000;
+            let t_us = 10_000_000 + i * 10_000;
+            // The vehicle sends what was asked for: IMU 100 Hz, attitude 50 Hz, GPS 10 Hz.
+            let mut frames = vec![MavMessage::RAW_IMU(RAW_IMU_DATA {
+                time_usec: t_us,
+                xacc: 12,
+                yacc: -7,
+                zacc: -1000,
+                ..RAW_IMU_DATA::DEFAULT
+            })];
+            if i % 2 == 0 {
+                frames.push(MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                    time_boot_ms: (t_us / 1000) as u32,
+                    q1: 1.0,
+                    q4: 0.01,
+                    ..ATTITUDE_QUATERNION_DATA::DEFAULT
+                }));
+            }
+            if i % 10 == 0 {
+                frames.push(MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+                    time_usec: t_us,
+                    lat: 302_672_000,
+                    lon: -977_431_000,
+                    alt: 150_000,
+                    vel: 120,
+                    ..GPS_RAW_INT_DATA::DEFAULT
+                }));
+            }
+            for m in frames {
+                // The link passes 3 of every 5 frames.
+                if sent % 5 < 3 {
+                    let header = MavHeader {
+                        system_id: 1,
+                        component_id: 1,
+                        sequence: seq,
+                    };
+                    let mut out = Vec::new();
+                    rig.s.on_message(rig.t, &header, &m, &mut out);
+                    rig.react(out);
+                }
+                seq = seq.wrapping_add(1);
+                sent += 1;
+            }
+        }
+        assert!(
+            rig.events()
+                .iter()
+                .any(|e| matches!(e, SessionEvent::LinkLimited { .. })),
+            "{:?}",
+            rig.events()
+        );
+        let c = rig.s.report().link_capacity;
+        assert!(c.saturated);
+        assert!((c.lost_fraction.unwrap() - 0.4).abs() < 0.02, "{c:?}");
+        let f = c.fitted.unwrap();
+        // Attitude gave way first, then GPS; the IMU keeps most of its rate, enough for its
+        // 20 Hz filter; fewer GPS epochs make a result take longer.
+        assert_eq!(f.attitude_hz, capacity::MIN_ATTITUDE_HZ, "{f:?}");
+        assert!(f.gps_hz < 10.0 && f.imu_hz >= 50.0, "{f:?}");
+        assert!(c.imu_variance_factor.unwrap() < crate::diagnostics::imu_sampling::MAX_VARIANCE_FACTOR);
+        assert!(c.notes.iter().any(|n| n.contains("as long")), "{:?}", c.notes);
+        assert!(c.status().unwrap().starts_with("link ≤ "));
+        let imu = rig
+            .s
+            .report()
+            .rates
+            .into_iter()
+            .find(|r| r.message == "RAW_IMU")
+            .unwrap();
+        assert_eq!(imu.requested_hz, f.imu_hz);
+    }
 }
