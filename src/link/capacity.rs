@@ -17,7 +17,8 @@
 //!   (below [`SATURATED_FRACTION`] of the need) and the link, not the vehicle, is the reason:
 //!   sequence gaps above [`LOSS_EVIDENCE_FRACTION`] of the frames whose bytes make up at least
 //!   [`LOSS_SHARE_OF_SHORTFALL`] of the shortfall, or the radio's buffer below
-//!   [`TXBUF_LOW_PERCENT`] free. The capacity is then the received byte rate.
+//!   [`TXBUF_LOW_PERCENT`] free, in [`SATURATED_WINDOWS`] consecutive windows. The capacity is
+//!   then the received byte rate.
 //! - [`fit_rates`] chooses rates that fit [`MARGIN`] × the capacity, less the vehicle's other
 //!   traffic: attitude is lowered first (down to [`MIN_ATTITUDE_HZ`]; the attitude is smooth and is
 //!   slerped to each IMU sample), then GPS (to [`MIN_GPS_HZ`]), then the IMU, which sets what the
@@ -48,6 +49,8 @@ pub const LOSS_SHARE_OF_SHORTFALL: f64 = 0.5;
 /// A radio reporting less free transmit buffer than this (%) is congested (SiK firmware; ArduPilot
 /// slows its streams below 50 %).
 pub const TXBUF_LOW_PERCENT: u8 = 50;
+/// Consecutive saturated windows before the rates are fitted (a burst of loss spoils one).
+pub const SATURATED_WINDOWS: u32 = 2;
 /// Lowest attitude rate fitted (Hz).
 pub const MIN_ATTITUDE_HZ: f64 = 10.0;
 /// Lowest GPS rate fitted (Hz).

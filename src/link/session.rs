@@ -556,6 +556,8 @@ pub struct Session {
     meter: LinkMeter,
     /// What the link was found to carry and the rates fitted to it.
     capacity: LinkCapacity,
+    /// Consecutive windows in which the link did not carry the streams.
+    short_windows: u32,
 }
 
 fn autopilot_of(a: MavAutopilot) -> Option<Autopilot> {
@@ -599,6 +601,7 @@ impl Session {
             write_ready_ticks: 0,
             meter: LinkMeter::default(),
             capacity: LinkCapacity::default(),
+            short_windows: 0,
         }
     }
 
@@ -629,8 +632,15 @@ impl Session {
         self.capacity.lost_fraction = Some(window.lost_fraction());
         self.capacity.radio = self.meter.radio();
         let Some(cap_bps) = capacity::saturated_capacity(&window, needed_bps, self.meter.radio()) else {
+            self.short_windows = 0;
             return;
         };
+        // A burst of loss (a receiver descheduled for a moment) spoils one window; a slow link
+        // spoils every one.
+        self.short_windows += 1;
+        if self.short_windows < capacity::SATURATED_WINDOWS {
+            return;
+        }
         let wanted = streams.estimator_rates();
         let imu_id = requested_ids
             .iter()
@@ -653,6 +663,8 @@ impl Session {
         let original = *self.capacity.wanted.get_or_insert(wanted);
         let (factor, notes) = capacity::consequences(cap_bps, original, fitted, cutoff_hz);
         streams.refit(fitted);
+        // The new rates get their own windows before any further fit.
+        self.short_windows = 0;
         self.capacity.saturated = true;
         self.capacity.capacity_bytes_per_s = Some(cap_bps);
         self.capacity.fitted = Some(fitted);
@@ -2088,7 +2100,8 @@ mod tests {
         use mavlink::dialects::ardupilotmega::{ATTITUDE_QUATERNION_DATA, GPS_RAW_INT_DATA, RAW_IMU_DATA};
         let mut rig = Rig::connected(SessionConfig::default());
         let (mut seq, mut sent) = (0u8, 0u64);
-        for i in 0..700u64 {
+        // Two windows of 5 s: one short window alone could be a burst of loss.
+        for i in 0..1_200u64 {
             rig.t += 10_000;
             let t_us = 10_000_000 + i * 10_000;
             // The vehicle sends what was asked for: IMU 100 Hz, attitude 50 Hz, GPS 10 Hz.
