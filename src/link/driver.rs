@@ -424,9 +424,10 @@ impl Driver {
             self.status.draw_at_rest(&a.progress());
         } else if self.options.status_line {
             let state = self.session.state();
-            let rates = self.session.report().rates;
+            let report = self.session.report();
             let text = compose_flight(&FlightStatus {
                 phase: state.phase,
+                link: report.link_capacity.status(),
                 frames_refused: link.counts().frames_refused(),
                 recommendation: recommendation.as_ref(),
                 waiting: state.waiting.as_ref(),
@@ -435,7 +436,7 @@ impl Driver {
                     .as_ref()
                     .and_then(Pipeline::estimate)
                     .map(|e| e.map(|e| (e.s_v_m2s3, e.std_m2s3))),
-                rates: &rates,
+                rates: &report.rates,
             });
             self.status.draw(&text);
         }
@@ -573,6 +574,15 @@ impl Driver {
                 rerequests,
             } => info!(message, measured_hz, rerequests, "stream rate restored"),
             SessionEvent::LinkBack { lost_s } => info!(lost_s, "link back"),
+            SessionEvent::LinkLimited {
+                capacity_bytes_per_s,
+                imu_hz,
+                attitude_hz,
+                gps_hz,
+            } => warn!(
+                capacity_bytes_per_s,
+                imu_hz, attitude_hz, gps_hz, "the link cannot carry the streams; asked for rates that fit"
+            ),
             other => debug!(event = ?other, "session event"),
         }
         if self.options.status_line {

@@ -28,10 +28,12 @@ use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState, MavType};
 use serde::{Deserialize, Serialize};
 
+use crate::link::capacity::{self, LinkCapacity, LinkMeter, Window};
+use crate::link::param_read::accel_cutoff_param;
 use crate::link::param_read::{self, ParamReader, ReadConfig, vehicle_prediction_dt_s, writing_blocker};
 use crate::link::param_write::{ParamWrite, WriteConfig, WriteFailure, WriteOutcome};
 use crate::link::state_file::{SavedParams, VehicleKey};
-use crate::link::streams::{StreamRates, StreamStatus, Streams};
+use crate::link::streams::{StreamRates, StreamStatus, Streams, vehicle_time_us};
 use crate::link::write_guard::{self, BlockReason, GuardConfig, GuardInput, Proposal, Recommendation, WaitReason};
 use crate::link::{param_name, same_f32};
 use crate::params::Autopilot;
@@ -311,6 +313,17 @@ pub enum SessionEvent {
         /// This measurement (Hz).
         to_hz: f64,
     },
+    /// The link cannot carry the streams asked for: they are asked for again at rates that fit.
+    LinkLimited {
+        /// The bytes per second the link was measured to carry.
+        capacity_bytes_per_s: f64,
+        /// IMU rate asked for now (Hz).
+        imu_hz: f64,
+        /// Attitude rate asked for now (Hz).
+        attitude_hz: f64,
+        /// GPS rate asked for now (Hz).
+        gps_hz: f64,
+    },
     /// A rate fell (or stays) below the request and was asked for again; sent when the interval
     /// between re-requests changes (it doubles while the rate stays low), not at every one.
     RateRerequest {
@@ -500,6 +513,8 @@ pub struct SessionReport {
     /// Ticks on which the guard let a write through, or would have but for `--write off`/`ask`
     /// or the vehicle being armed: how long a value stood ready to be written.
     pub write_ready_ticks: u64,
+    /// What the link carries and what follows from it.
+    pub link_capacity: LinkCapacity,
 }
 
 #[derive(Debug, Clone)]
@@ -537,6 +552,12 @@ pub struct Session {
     reboots: u32,
     events: u64,
     write_ready_ticks: u64,
+    /// Bytes and sequence gaps of the vehicle's frames per window of vehicle time.
+    meter: LinkMeter,
+    /// What the link was found to carry and the rates fitted to it.
+    capacity: LinkCapacity,
+    /// Consecutive windows in which the link did not carry the streams.
+    short_windows: u32,
 }
 
 fn autopilot_of(a: MavAutopilot) -> Option<Autopilot> {
@@ -578,7 +599,86 @@ impl Session {
             reboots: 0,
             events: 0,
             write_ready_ticks: 0,
+            meter: LinkMeter::default(),
+            capacity: LinkCapacity::default(),
+            short_windows: 0,
         }
+    }
+
+    /// A closed window of the link meter: records what arrived, and when the link cannot carry
+    /// the streams asked for, asks for rates that fit it ([`capacity`]). Rates are only lowered:
+    /// a link that carried less once is not trusted with more in the same run.
+    fn on_link_window(&mut self, window: Window, out: &mut Vec<SessionAction>) {
+        let Some(streams) = &mut self.streams else { return };
+        // Sizes as received; a stream that did not arrive at all is budgeted at its full frame.
+        let frame = |id: u32| -> f64 {
+            window
+                .frame_bytes
+                .get(&id)
+                .copied()
+                .unwrap_or_else(|| capacity::full_frame_bytes(id))
+        };
+        let requested = streams.requested();
+        let requested_ids: Vec<u32> = requested.iter().map(|(id, _)| *id).collect();
+        let other_bps: f64 = window
+            .by_message_bps
+            .iter()
+            .filter(|(id, _)| !requested_ids.contains(id))
+            .map(|(_, bps)| bps)
+            .sum();
+        let needed_bps = other_bps + requested.iter().map(|(id, hz)| hz * frame(*id)).sum::<f64>();
+        self.capacity.received_bytes_per_s = Some(window.received_bps);
+        self.capacity.needed_bytes_per_s = Some(needed_bps);
+        self.capacity.lost_fraction = Some(window.lost_fraction());
+        self.capacity.radio = self.meter.radio();
+        let Some(cap_bps) = capacity::saturated_capacity(&window, needed_bps, self.meter.radio()) else {
+            self.short_windows = 0;
+            return;
+        };
+        // A burst of loss (a receiver descheduled for a moment) spoils one window; a slow link
+        // spoils every one.
+        self.short_windows += 1;
+        if self.short_windows < capacity::SATURATED_WINDOWS {
+            return;
+        }
+        let wanted = streams.estimator_rates();
+        let imu_id = requested_ids
+            .iter()
+            .copied()
+            .find(|id| matches!(id, 27 | 105))
+            .unwrap_or(27);
+        let bytes = [frame(imu_id), frame(31).max(frame(30)), frame(24)];
+        let budget_bps = capacity::MARGIN * cap_bps - other_bps;
+        let fitted = capacity::fit_rates(wanted, bytes, budget_bps);
+        if fitted == wanted {
+            return;
+        }
+        let autopilot = self.vehicle.map_or(Autopilot::Ardupilot, |v| v.autopilot);
+        let cutoff_hz = self
+            .params
+            .get(accel_cutoff_param(autopilot))
+            .copied()
+            .filter(|c| c.is_finite() && *c > 0.0)
+            .unwrap_or(20.0);
+        let original = *self.capacity.wanted.get_or_insert(wanted);
+        let (factor, notes) = capacity::consequences(cap_bps, original, fitted, cutoff_hz);
+        streams.refit(fitted);
+        // The new rates get their own windows before any further fit.
+        self.short_windows = 0;
+        self.capacity.saturated = true;
+        self.capacity.capacity_bytes_per_s = Some(cap_bps);
+        self.capacity.fitted = Some(fitted);
+        self.capacity.imu_variance_factor = Some(factor);
+        self.capacity.notes = notes;
+        self.emit(
+            out,
+            SessionEvent::LinkLimited {
+                capacity_bytes_per_s: cap_bps,
+                imu_hz: fitted.imu_hz,
+                attitude_hz: fitted.attitude_hz,
+                gps_hz: fitted.gps_hz,
+            },
+        );
     }
 
     fn emit(&mut self, out: &mut Vec<SessionAction>, event: SessionEvent) {
@@ -621,6 +721,11 @@ impl Session {
             return;
         }
         self.check_reboot(msg, out);
+        if self.is_from_target(header)
+            && let Some(window) = self.meter.on_frame(header.sequence, msg, vehicle_time_us(msg))
+        {
+            self.on_link_window(window, out);
+        }
         if let Some(streams) = &mut self.streams {
             let (mut msgs, mut events) = (Vec::new(), Vec::new());
             streams.on_message(now_us, header, msg, &mut msgs, &mut events);
@@ -1226,6 +1331,7 @@ impl Session {
             reboots: self.reboots,
             events: self.events,
             write_ready_ticks: self.write_ready_ticks,
+            link_capacity: self.capacity.clone(),
         }
     }
 }
@@ -1977,5 +2083,87 @@ mod tests {
             waiting: Some(WaitReason::Armed),
         };
         assert_eq!(st.to_string(), "connected, waiting for: disarm");
+    }
+
+    /// Issue 16, item 6, sans-IO: a link that passes 3 of every 5 frames for want of bytes.
+    /// The window shows the shortfall with sequence gaps as the evidence; the session asks for
+    /// rates that fit, and says that the IMU rate left is too low for its filter.
+    #[test]
+    fn a_link_that_loses_frames_for_want_of_bytes_gets_rates_that_fit() {
+        use mavlink::dialects::ardupilotmega::{ATTITUDE_QUATERNION_DATA, GPS_RAW_INT_DATA, RAW_IMU_DATA};
+        let mut rig = Rig::connected(SessionConfig::default());
+        let (mut seq, mut sent) = (0u8, 0u64);
+        // Two windows of 5 s: one short window alone could be a burst of loss.
+        for i in 0..1_200u64 {
+            rig.t += 10_000;
+            let t_us = 10_000_000 + i * 10_000;
+            // The vehicle sends what was asked for: IMU 100 Hz, attitude 50 Hz, GPS 10 Hz.
+            let mut frames = vec![MavMessage::RAW_IMU(RAW_IMU_DATA {
+                time_usec: t_us,
+                xacc: 12,
+                yacc: -7,
+                zacc: -1000,
+                ..RAW_IMU_DATA::DEFAULT
+            })];
+            if i % 2 == 0 {
+                frames.push(MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+                    time_boot_ms: (t_us / 1000) as u32,
+                    q1: 1.0,
+                    q4: 0.01,
+                    ..ATTITUDE_QUATERNION_DATA::DEFAULT
+                }));
+            }
+            if i % 10 == 0 {
+                frames.push(MavMessage::GPS_RAW_INT(GPS_RAW_INT_DATA {
+                    time_usec: t_us,
+                    lat: 302_672_000,
+                    lon: -977_431_000,
+                    alt: 150_000,
+                    vel: 120,
+                    ..GPS_RAW_INT_DATA::DEFAULT
+                }));
+            }
+            for m in frames {
+                // The link passes 3 of every 5 frames.
+                if sent % 5 < 3 {
+                    let header = MavHeader {
+                        system_id: 1,
+                        component_id: 1,
+                        sequence: seq,
+                    };
+                    let mut out = Vec::new();
+                    rig.s.on_message(rig.t, &header, &m, &mut out);
+                    rig.react(out);
+                }
+                seq = seq.wrapping_add(1);
+                sent += 1;
+            }
+        }
+        assert!(
+            rig.events()
+                .iter()
+                .any(|e| matches!(e, SessionEvent::LinkLimited { .. })),
+            "{:?}",
+            rig.events()
+        );
+        let c = rig.s.report().link_capacity;
+        assert!(c.saturated);
+        assert!((c.lost_fraction.unwrap() - 0.4).abs() < 0.02, "{c:?}");
+        let f = c.fitted.unwrap();
+        // Attitude gave way first, then GPS; the IMU keeps most of its rate, enough for its
+        // 20 Hz filter; fewer GPS epochs make a result take longer.
+        assert_eq!(f.attitude_hz, capacity::MIN_ATTITUDE_HZ, "{f:?}");
+        assert!(f.gps_hz < 10.0 && f.imu_hz >= 50.0, "{f:?}");
+        assert!(c.imu_variance_factor.unwrap() < crate::diagnostics::imu_sampling::MAX_VARIANCE_FACTOR);
+        assert!(c.notes.iter().any(|n| n.contains("as long")), "{:?}", c.notes);
+        assert!(c.status().unwrap().starts_with("link ≤ "));
+        let imu = rig
+            .s
+            .report()
+            .rates
+            .into_iter()
+            .find(|r| r.message == "RAW_IMU")
+            .unwrap();
+        assert_eq!(imu.requested_hz, f.imu_hz);
     }
 }

@@ -20,12 +20,14 @@ pub const MIN_REDRAW: Duration = Duration::from_millis(500);
 pub const DEFAULT_WIDTH: usize = 80;
 
 /// What the flight status line shows.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct FlightStatus<'a> {
     /// Searching, connected or lost.
     pub phase: LinkPhase,
     /// Frames refused by signing (a lost link with refused frames is a wrong key).
     pub frames_refused: u64,
+    /// What a link too slow for the streams allows ([`crate::link::capacity`]), when it is.
+    pub link: Option<String>,
     /// The recommendation, if one stands.
     pub recommendation: Option<&'a Recommendation>,
     /// Why the write waits, if it does.
@@ -46,6 +48,7 @@ pub fn compose_flight(s: &FlightStatus<'_>) -> String {
         LinkPhase::Lost => "lost",
     };
     let mut parts = vec![phase.to_string()];
+    parts.extend(s.link.clone());
     if let Some(r) = s.recommendation {
         parts.push(format!("{} {:.3} ±{:.1} %", r.name, r.value, 100.0 * r.rel_std));
     }
@@ -166,6 +169,7 @@ mod tests {
         let text = compose_flight(&FlightStatus {
             phase: LinkPhase::Connected,
             frames_refused: 0,
+            link: None,
             recommendation: Some(&r),
             waiting: Some(&w),
             s_v: Some([(6.1e-4, 2.4e-5); 3]),
