@@ -463,3 +463,73 @@ fn every_effect_at_once_is_refused_by_the_white_model_and_modelled_by_mlx() {
         s.latency
     );
 }
+
+/// Issue 16: a quiet vertical axis (a third of x and y, as two real ArduCopter flights had it
+/// 7–17× below) does not hold the recommendation back: only the largest axis sets the parameter,
+/// so the decision is on the parameter's own σ. The default `mlx` on 10 minutes of the
+/// independent vehicle: recommended, z the least certain axis yet (almost) never the one that
+/// sets the parameter, x and y inside 3σ of the truth and the parameter inside 3 of its own σ.
+#[test]
+fn a_quiet_vertical_axis_does_not_hold_the_recommendation_back() {
+    let truth = [6e-4, 6e-4, 2e-4];
+    let s = replay_sim_with(
+        "quiet_z",
+        Method::Mlx,
+        &[
+            "--imu-rate-hz",
+            "100",
+            "--duration-s",
+            "600",
+            "--s-v",
+            "6e-4",
+            "6e-4",
+            "2e-4",
+        ],
+    );
+    let rec = s
+        .recommendation
+        .as_ref()
+        .unwrap_or_else(|| panic!("no recommendation: {:#?}", s.verdict.reasons));
+    let rel = |a: &str| s.s_v_std[a] / s.s_v[a];
+    eprintln!(
+        "rel σ x {:.3} y {:.3} z {:.3}; parameter {:.4} ± {:.1} %, p_sets {:?}",
+        rel("x"),
+        rel("y"),
+        rel("z"),
+        rec.value,
+        100.0 * rec.rel_std,
+        rec.p_sets
+    );
+    assert!(
+        rel("z") > rel("x") && rel("z") > rel("y"),
+        "{:?} {:?}",
+        s.s_v,
+        s.s_v_std
+    );
+    // The write gate that asked every axis for ≤ 10 % would still wait on z here (seed 7: 14 %);
+    // the parameter is known to the default write bound, ±5 %.
+    assert!(
+        rel("z") > 0.10 && rec.rel_std <= 0.05,
+        "z ±{:.3}, parameter ±{:.3}",
+        rel("z"),
+        rec.rel_std
+    );
+    assert!(rec.p_sets["z"] < 0.05, "{:?}", rec.p_sets);
+    for (a, t) in ["x", "y"].iter().zip(truth) {
+        let z = (s.s_v[*a] - t) / s.s_v_std[*a];
+        assert!(
+            z.abs() < 3.0,
+            "axis {a}: {:.3e} ± {:.1e}, truth {t:.1e}",
+            s.s_v[*a],
+            s.s_v_std[*a]
+        );
+    }
+    // The truth's parameter √(max S_v / dt) at ArduCopter's 12.5 ms.
+    let truth_param = (6e-4f64 / 0.0125).sqrt();
+    assert!(
+        (rec.value - truth_param).abs() <= 3.0 * rec.rel_std * truth_param,
+        "{} ± {:.1} % against {truth_param:.4}",
+        rec.value,
+        100.0 * rec.rel_std
+    );
+}
