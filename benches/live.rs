@@ -156,6 +156,7 @@ fn cpu_of_a_live_run(seconds: f64) {
                 connect_timeout: Duration::from_secs(10),
                 state_file: None,
                 log: None,
+                tlog: None,
                 status_line: false,
                 asker: None,
             };

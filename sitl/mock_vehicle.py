@@ -36,6 +36,15 @@ commands get COMMAND_ACK UNSUPPORTED. Message timestamps are boot time in simula
 --signing-key FILE signs every outgoing frame (MAVLink 2 signing, link id = link index) and
 refuses unsigned or badly signed frames unless --allow-unsigned (counted in the truth record).
 
+Pacing: --pace clock (default) runs simulated time at --speed times the wall clock. --pace
+lockstep runs it as fast as the ground station takes the data in: every 0.1 s simulated the
+vehicle sends TIMESYNC (tc1 0, ts1 = simulated ns since start) and never runs more than
+--lockstep-window-s ahead of the newest answered ts1 (a ground station answers after taking in
+everything sent before; vrwcal does). While blocked it keeps serving the link and re-sends its
+last TIMESYNC every 0.5 s of wall time (a datagram can be lost). While it sends nothing (link
+cut, reboot silence) there is nothing to pace by: that stretch runs at --speed. It prints
+"SIM_TIME_S T" on stdout every 10 simulated seconds (flushed) so a test can follow it.
+
 Faults: --drop P (each frame, both directions), --corrupt P (one byte of an outgoing frame
 flipped), --gps-outage T0:T1 (no GPS_RAW_INT), --link-cut T0:T1 (nothing sent, everything
 received is discarded), --reboot-at T (silent for --reboot-silence-s, then boot time restarts
@@ -103,7 +112,16 @@ def parse_args(argv):
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--listen", action="append", default=[], metavar="udp|tcp:HOST:PORT")
     p.add_argument("--connect", action="append", default=[], metavar="udpout|tcp:HOST:PORT")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall second (--pace clock; with --pace lockstep only while "
+                        "the vehicle sends nothing: link cut, reboot silence)")
+    p.add_argument("--pace", choices=["clock", "lockstep"], default="clock",
+                   help="clock: simulated time runs --speed times the wall clock (for people watching); "
+                        "lockstep: as fast as the ground station takes the data in, paced by its TIMESYNC "
+                        "answers (for tests: the outcome does not depend on the machine's load)")
+    p.add_argument("--lockstep-window-s", type=float, default=1.0,
+                   help="lockstep: run at most this many simulated seconds ahead of the newest answered "
+                        "TIMESYNC")
     p.add_argument("--duration", type=float, default=None, help="simulated seconds, then exit")
     p.add_argument("--armed", action="store_true", help="armed from the start")
     p.add_argument("--arm-at", type=float, default=None, metavar="T", help="arm at simulated time T")
@@ -140,6 +158,8 @@ def parse_args(argv):
         p.error("give at least one --listen or --connect")
     if a.speed <= 0 or (a.duration is not None and a.duration <= 0):
         p.error("--speed and --duration must be positive")
+    if not a.lockstep_window_s > 0:
+        p.error("--lockstep-window-s must be positive")
     if not (0 <= a.drop < 1 and 0 <= a.corrupt < 1):
         p.error("--drop and --corrupt are probabilities in [0, 1)")
     physics.check_physics_args(p, a)
@@ -335,6 +355,7 @@ class MockVehicle:
                 link.mav.signing.timestamp = stamp
                 link.mav.signing.allow_unsigned_callback = (lambda _mav, _id: True) if a.allow_unsigned else None
         self.faults["refused_signature"] = 0
+        self.pacer = None  # a LockstepPacer with --pace lockstep (set by run)
         self.tlog = open(a.tlog, "wb") if a.tlog else None
         self.unix_start_us = int(round(a.unix_start_s * 1e6))
 
@@ -496,6 +517,15 @@ class MockVehicle:
             handler = getattr(self, "on_" + name.lower(), None)
             if handler is not None:
                 handler(link, m, t)
+
+    def on_timesync(self, link, m, t):
+        """An answer to one of our TIMESYNC requests moves the lockstep pacer on."""
+        if m.tc1 != 0 and self.pacer is not None:
+            self.pacer.answered(m.ts1 * 1e-9)
+
+    def silent(self, t):
+        """Nothing goes out at t (link cut, reboot silence)."""
+        return self.in_cut(t) or t < self.silent_until
 
     def lost(self, m, t, outcome):
         if m.get_type() == "PARAM_SET":
@@ -682,6 +712,59 @@ class MockVehicle:
         }
 
 
+class LockstepPacer:
+    """--pace lockstep: how far simulated time may run, from the ground station's TIMESYNC answers.
+
+    Requests go out every SYNC_EVERY_S of simulated time (ts1 = simulated ns since start); the
+    vehicle may run up to WINDOW ahead of the newest answered ts1. While it is blocked, the last
+    request is sent again every RESEND_WALL_S of wall time. While the vehicle is silent (cut,
+    reboot) nothing can be answered, so simulated time runs at --speed from where it was."""
+
+    SYNC_EVERY_S = 0.1
+    RESEND_WALL_S = 0.5
+    STEP_S = 0.1
+
+    def __init__(self, v, window_s, speed):
+        self.v = v
+        self.window_s = window_s
+        self.speed = speed
+        self.answered_s = 0.0
+        self.next_sync_s = 0.0
+        self.last_sent_s = None
+        self.last_sent_wall = -math.inf
+        self.free_from = None  # (simulated s, wall s) where a silent stretch began
+
+    def answered(self, ts1_s):
+        if self.last_sent_s is not None and ts1_s <= self.last_sent_s + 1e-9:
+            self.answered_s = max(self.answered_s, ts1_s)
+
+    def request(self, t):
+        self.v.send(mavlink.MAVLink_timesync_message(0, int(round(t * 1e9))), t)
+        self.last_sent_s = t
+        self.last_sent_wall = time.monotonic()
+        self.next_sync_s = t + self.SYNC_EVERY_S
+
+    def target(self, t_done):
+        """The simulated time to produce up to now (> t_done when the vehicle may move on)."""
+        if self.v.silent(t_done):
+            if self.free_from is None:
+                self.free_from = (t_done, time.monotonic())
+            t0, w0 = self.free_from
+            return min(t0 + (time.monotonic() - w0) * self.speed, t_done + self.STEP_S)
+        self.free_from = None
+        return min(self.answered_s + self.window_s, t_done + self.STEP_S)
+
+    def after_step(self, t_done, blocked):
+        """Sends the periodic request, and re-sends the last one while blocked."""
+        if self.v.silent(t_done):
+            return
+        if t_done >= self.next_sync_s:
+            self.request(t_done)
+        elif blocked and (self.last_sent_s != t_done
+                          or time.monotonic() - self.last_sent_wall >= self.RESEND_WALL_S):
+            self.request(t_done)
+
+
 def run(a):
     links = [open_link(s, True) for s in a.listen] + [open_link(s, False) for s in a.connect]
     v = MockVehicle(a, links)
@@ -698,11 +781,17 @@ def run(a):
     # At most this much simulated time per step: a vehicle that falls behind (a loaded machine,
     # a high --speed) catches up in bounded steps instead of one large, memory-hungry batch.
     max_step_s = 0.25
+    pacer = v.pacer = LockstepPacer(v, a.lockstep_window_s, a.speed) if a.pace == "lockstep" else None
+    progress_every_s = 10.0
+    next_progress_s = progress_every_s
     while stop["reason"] is None:
-        t_clock = (time.monotonic() - wall0) * a.speed
+        if pacer is not None:
+            t_clock = pacer.target(t_done)
+        else:
+            t_clock = (time.monotonic() - wall0) * a.speed
         if a.duration is not None:
             t_clock = min(t_clock, a.duration)
-        t_now = min(t_clock, t_done + max_step_s)
+        t_now = max(t_done, min(t_clock, t_done + max_step_s))
         # Scheduled events (reboot, stream override) take effect at their own simulated time.
         for t_event in v.pending_events(t_done, t_now):
             v.produce(t_done, t_event)
@@ -714,9 +803,15 @@ def run(a):
             t_done = t_now
         if a.duration is not None and t_done >= a.duration:
             stop["reason"] = "duration"
+        if pacer is not None:
+            pacer.after_step(t_done, blocked=t_done >= pacer.target(t_done))
+        if t_done >= next_progress_s:
+            print(f"SIM_TIME_S {t_done:.3f}", flush=True)
+            next_progress_s = t_done + progress_every_s
         fds = [fd for link in links for fd in link.fds()]
+        busy = t_done < (pacer.target(t_done) if pacer is not None else t_clock)
         try:
-            readable, _, _ = select.select(fds, [], [], 0.0 if t_done < t_clock else tick_wall_s)
+            readable, _, _ = select.select(fds, [], [], 0.0 if busy else tick_wall_s)
         except InterruptedError:
             continue
         for link in links:

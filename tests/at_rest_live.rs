@@ -108,6 +108,7 @@ async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_wri
         connect_timeout: Duration::from_secs(5),
         state_file: None,
         log: None,
+        tlog: None,
         status_line: false,
         asker: None,
     };

@@ -74,6 +74,7 @@ fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {
         connect_timeout: Duration::from_secs(5),
         state_file: Some(state.to_path_buf()),
         log: None,
+        tlog: None,
         status_line: false,
         asker: None,
     }

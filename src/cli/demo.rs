@@ -128,6 +128,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             connect_timeout: Duration::from_secs(10),
             state_file: Some(state.clone()),
             log: Some(args.out.join("demo.jsonl")),
+            tlog: None,
             status_line: crate::cli::stderr_is_terminal(),
             asker: None,
         };

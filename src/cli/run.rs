@@ -220,6 +220,10 @@ pub struct Args {
     /// Event log: one JSON line per estimate update and per event.
     #[arg(long, value_name = "FILE.jsonl")]
     pub log: Option<PathBuf>,
+    /// Record what the estimator was given as a .tlog (each message with its receive time), so
+    /// that `vrwcal replay FILE` reproduces this run's estimate, verdict and recommendation.
+    #[arg(long, value_name = "FILE.tlog")]
+    pub tlog: Option<PathBuf>,
     /// Directory for the figure of Ŝ_v ± σ against time with the writes marked (run.png); with
     /// --at-rest also the Allan deviation (allan.png).
     #[arg(long, value_name = "DIR")]
@@ -389,6 +393,7 @@ impl Args {
             connect_timeout: link.connect_timeout,
             state_file: state_path,
             log: self.log.clone(),
+            tlog: self.tlog.clone(),
             status_line: crate::cli::stderr_is_terminal(),
             asker,
         };
@@ -453,7 +458,7 @@ pub fn run_error(e: RunError) -> anyhow::Error {
     let code = match &e {
         RunError::NoTraffic { .. } | RunError::NoVehicle { .. } => EXIT_NO_VEHICLE,
         RunError::RefusedBySigning { .. } => EXIT_SIGNING_REFUSED,
-        RunError::Log { .. } | RunError::StateFile { .. } | RunError::Link(_) => 1,
+        RunError::Log { .. } | RunError::Tlog { .. } | RunError::StateFile { .. } | RunError::Link(_) => 1,
     };
     Exit::new(code, anyhow::Error::new(e)).into()
 }

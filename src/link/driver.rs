@@ -39,8 +39,10 @@ use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::link::connection::{Link, LinkCounts, LinkError};
+use crate::link::recorder::InputRecorder;
 use crate::link::session::{LinkPhase, Session, SessionAction, SessionConfig, SessionEvent, SessionReport};
 use crate::link::state_file::{self, RevertConfig, RevertReport, RevertSession, SavedParams, VehicleKey};
+use crate::link::timesync;
 use crate::link::write_guard::Recommendation;
 
 /// Period of `Session::on_tick` and of the liveness checks.
@@ -96,6 +98,8 @@ pub struct RunOptions {
     pub state_file: Option<PathBuf>,
     /// One JSON line per estimate update and per event.
     pub log: Option<PathBuf>,
+    /// The pipeline's input recorded as a .tlog (`--tlog`; see [`InputRecorder`]).
+    pub tlog: Option<PathBuf>,
     /// Draw a status line on stderr (the caller checks that it is a terminal).
     pub status_line: bool,
     /// Who answers `--write ask` questions; `None` answers no.
@@ -112,6 +116,7 @@ impl std::fmt::Debug for RunOptions {
             .field("connect_timeout", &self.connect_timeout)
             .field("state_file", &self.state_file)
             .field("log", &self.log)
+            .field("tlog", &self.tlog)
             .field("status_line", &self.status_line)
             .field("asker", &self.asker.is_some())
             .finish()
@@ -163,6 +168,14 @@ pub enum RunError {
     #[error("event log {}: {source}", path.display())]
     Log {
         /// The log file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The pipeline-input recording (`--tlog`) could not be created or written.
+    #[error("tlog {}: {source}", path.display())]
+    Tlog {
+        /// The recording.
         path: PathBuf,
         /// The error.
         source: std::io::Error,
@@ -351,6 +364,8 @@ struct Driver {
     started: Instant,
     tx: mpsc::UnboundedSender<MavMessage>,
     log: Option<EventLog>,
+    /// `--tlog`: the pipeline's input as it is given.
+    recorder: Option<InputRecorder>,
     history: Vec<EstimatePoint>,
     last_history: Option<Instant>,
     last_logged: Option<[(f64, f64); 3]>,
@@ -386,15 +401,47 @@ impl Driver {
         // IMU's rate (the clock and noise-floor checks refused whole runs for it), and that
         // stretch is seconds long. Everything else (HEARTBEAT, parameters, landed state) goes in.
         let held_back = !self.imu_in_force && crate::link::streams::is_imu_message(msg);
-        if let Some(p) = self.pipeline.as_mut().filter(|_| !held_back) {
-            p.push_message(unix_now_us(), header, msg);
+        let rx_unix_us = unix_now_us();
+        let had_pipeline = self.pipeline.is_some();
+        if !held_back {
+            self.push_to_pipeline(rx_unix_us, header, msg)?;
         }
         if let Some(a) = self.at_rest.as_mut().filter(|_| !held_back) {
-            a.push_message(unix_now_us(), header, msg);
+            a.push_message(rx_unix_us, header, msg);
         }
         let mut actions = Vec::new();
         self.session.on_message(self.now_us(), header, msg, &mut actions);
-        self.act(actions)
+        self.act(actions)?;
+        // The HEARTBEAT that named the autopilot made the pipeline: it is the pipeline's first
+        // message, as it is a replay's (the recorded input then starts with it).
+        if !had_pipeline && !held_back {
+            self.push_to_pipeline(rx_unix_us, header, msg)?;
+        }
+        // Every message received before this one is in the pipeline now: a TIMESYNC answer says
+        // so to a vehicle that paces itself by them (see [`timesync`]).
+        if let Some(answer) = timesync::answer(header, msg, (rx_unix_us as i64).saturating_mul(1000)) {
+            let _ = self.tx.send(answer);
+        }
+        Ok(())
+    }
+
+    /// Gives the pipeline (once there is one) `msg` as received at `rx_unix_us`, and records it
+    /// with that stamp (`--tlog`), so that a replay of the recording sees exactly this input.
+    fn push_to_pipeline(
+        &mut self,
+        rx_unix_us: u64,
+        header: &mavlink::MavHeader,
+        msg: &MavMessage,
+    ) -> Result<(), RunError> {
+        let Some(p) = self.pipeline.as_mut() else { return Ok(()) };
+        p.push_message(rx_unix_us, header, msg);
+        if let Some(r) = &mut self.recorder {
+            r.record(rx_unix_us, header, msg).map_err(|source| RunError::Tlog {
+                path: r.path().to_path_buf(),
+                source,
+            })?;
+        }
+        Ok(())
     }
 
     fn on_tick(&mut self, link: &Link) -> Result<(), RunError> {
@@ -450,11 +497,10 @@ impl Driver {
                     self.session.on_save_result(self.now_us(), result, &mut more);
                     self.act(more)?;
                 }
-                SessionAction::LinkQuiet => {
-                    if let Some(p) = &mut self.pipeline {
-                        p.flush();
-                    }
-                }
+                // The pipeline is not flushed here: when the link went quiet is wall-clock timing,
+                // and the estimate must depend on the messages alone (their own times tell a gap,
+                // and the assembler restarts its chain on it), so a replay gives the same.
+                SessionAction::LinkQuiet => info!("link quiet; the pipeline waits for the next messages"),
                 SessionAction::Autopilot(autopilot) => {
                     if let PipelineChoice::AtRest(stop) = &self.options.pipeline
                         && self.at_rest.is_none()
@@ -764,6 +810,16 @@ pub async fn run(
     options: RunOptions,
 ) -> Result<RunReport, RunError> {
     let log = options.log.clone().map(EventLog::create).transpose()?;
+    let recorder = options
+        .tlog
+        .as_deref()
+        .map(|path| {
+            InputRecorder::create(path).map_err(|source| RunError::Tlog {
+                path: path.to_path_buf(),
+                source,
+            })
+        })
+        .transpose()?;
     let pipeline = match &options.pipeline {
         PipelineChoice::Given(config) => Some(Pipeline::new((**config).clone(), options.input.clone())),
         PipelineChoice::Embedded { .. } | PipelineChoice::AtRest(_) => None,
@@ -786,6 +842,7 @@ pub async fn run(
         started: Instant::now(),
         tx,
         log,
+        recorder,
         history: Vec::new(),
         last_history: None,
         last_logged: None,
@@ -890,6 +947,14 @@ pub async fn run(
         }
     };
     d.status.clear();
+    let flushed = match d.recorder.as_mut() {
+        Some(r) => r.flush().map_err(|source| RunError::Tlog {
+            path: r.path().to_path_buf(),
+            source,
+        }),
+        None => Ok(()),
+    };
+    let result = result.and(flushed);
     let report = result.map(|()| {
         if let Some(p) = &mut d.pipeline {
             p.finish();
@@ -1093,7 +1158,12 @@ pub async fn revert(
         }
         tokio::select! {
             received = link.recv() => match received {
-                Ok((header, msg)) => session.on_message(now_us(), &header, &msg, &mut actions),
+                Ok((header, msg)) => {
+                    session.on_message(now_us(), &header, &msg, &mut actions);
+                    if let Some(answer) = timesync::answer(&header, &msg, (unix_now_us() as i64).saturating_mul(1000)) {
+                        let _ = tx.send(answer);
+                    }
+                }
                 Err(e) => {
                     session.on_shutdown(&mut actions);
                     if !found {

@@ -16,6 +16,9 @@
 //! - [`state_file`]: the original values saved before the first write (atomic JSON file) and
 //!   [`RevertSession`], which restores them.
 //!
+//! - [`timesync`]: answering TIMESYNC requests (what paces a lockstep simulated vehicle).
+//! - [`recorder`]: `run --tlog`, the pipeline's input recorded for an identical replay.
+//!
 //! - [`connection`]: opening a link (address forms, our ids, signing checked and counted).
 //! - [`driver`]: the tokio driver of `run` and `revert` (the only async code).
 //! - [`fake_vehicle`]: a simulated ArduCopter for tests and `vrwcal demo`.
@@ -28,7 +31,7 @@
 //! [`Session::on_tick`] with `pipeline.summary().recommendation`. Then carry out the actions in
 //! order: `Send` with [`Session::own_header`] (one sender, never raced), `Event` to the log,
 //! `SaveOriginal` → [`state_file::save_atomic`] → [`Session::on_save_result`], `Ask` → the
-//! terminal → [`Session::on_user_answer`], `LinkQuiet` → `pipeline.flush()`, `Autopilot` → the
+//! terminal → [`Session::on_user_answer`], `LinkQuiet` → nothing for the pipeline (its input's own times tell the gap), `Autopilot` → the
 //! embedded configuration. At the end: [`Session::on_shutdown`], keep feeding until
 //! [`Session::is_finished`] (at most the write's remaining tries, ~3 s) or call it again to
 //! abandon; then [`Session::report`].
@@ -38,9 +41,11 @@ pub mod driver;
 pub mod fake_vehicle;
 pub mod param_read;
 pub mod param_write;
+pub mod recorder;
 pub mod session;
 pub mod state_file;
 pub mod streams;
+pub mod timesync;
 pub mod write_guard;
 
 pub use session::{
