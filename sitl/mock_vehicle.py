@@ -323,7 +323,13 @@ class MockVehicle:
         self.imus = {}
         self.gps = self.veh.gps_receiver()
         self.att = self.veh.attitude_reporter()
+        # Separate fault streams for the telemetry, for replies and for what comes in: the frames
+        # that come in (ground-station HEARTBEATs at 1 Hz of *wall* time, TIMESYNC answers) and the
+        # replies sent (resent TIMESYNC while blocked) depend on timing, and with one stream they
+        # shifted which telemetry frames were dropped or corrupted from run to run of one seed.
         self.fault_rng = self.veh.rng("manoeuvre", k=77)
+        self.reply_fault_rng = self.veh.rng("manoeuvre", k=78)
+        self.in_fault_rng = self.veh.rng("manoeuvre", k=79)
         self.params = dict(a.params)
         self.params_initial = dict(a.params)
         self.types = personality.param_types(self.ap)
@@ -406,7 +412,7 @@ class MockVehicle:
             out.extend((float(t), order, m) for t, m in zip(times, self.messages(name, times)))
         out.sort(key=lambda x: (x[0], x[1]))
         for t, _, m in out:
-            self.send(m, t)
+            self.send(m, t, telemetry=True)
 
     def messages(self, name, times):
         tb = [self.boot_s(t) for t in times.tolist()]
@@ -444,21 +450,23 @@ class MockVehicle:
         c = self.a.link_cut
         return c is not None and c[0] <= t < c[1]
 
-    def send(self, msg, t, links=None):
-        """Sends one message stamped at simulated time t on the given links (default all)."""
+    def send(self, msg, t, links=None, telemetry=False):
+        """Sends one message stamped at simulated time t on the given links (default all);
+        `telemetry`: a streamed sample (its faults come from the telemetry's own stream)."""
         name = msg.get_type()
         if self.in_cut(t) or t < self.silent_until:
             self.faults["cut_out"] += 1
             return
+        rng = self.fault_rng if telemetry else self.reply_fault_rng
         for i, link in enumerate(self.links if links is None else links):
             buf = msg.pack(link.mav)
             link.mav.seq = (link.mav.seq + 1) % 256
-            if self.a.drop and self.fault_rng.random() < self.a.drop:
+            if self.a.drop and rng.random() < self.a.drop:
                 self.faults["dropped_out"] += 1
                 continue
-            if self.a.corrupt and self.fault_rng.random() < self.a.corrupt:
+            if self.a.corrupt and rng.random() < self.a.corrupt:
                 b = bytearray(buf)
-                b[int(self.fault_rng.integers(0, len(b)))] ^= int(self.fault_rng.integers(1, 256))
+                b[int(rng.integers(0, len(b)))] ^= int(rng.integers(1, 256))
                 buf = bytes(b)
                 self.faults["corrupted"] += 1
             link.send(buf)
@@ -509,7 +517,7 @@ class MockVehicle:
                 self.faults["cut_in"] += 1
                 self.lost(m, t, "lost_link_cut")
                 continue
-            if self.a.drop and self.fault_rng.random() < self.a.drop:
+            if self.a.drop and self.in_fault_rng.random() < self.a.drop:
                 self.faults["dropped_in"] += 1
                 self.lost(m, t, "lost_dropped")
                 continue

@@ -3,12 +3,13 @@
 //! MAVProxy (a real ground station) in the loop, and MAVSDK's own parameter server as the vehicle.
 //!
 //! Each scenario starts its vehicle on a free loopback UDP port (`--listen udp:127.0.0.1:0`; the
-//! vehicle prints the port), lets it end by its own `--duration` (simulated seconds at
-//! `--speed 20`), then ends `vrwcal run` with Ctrl-C (SIGINT, a clean end with the summary). Every
-//! child is held by a guard that kills it on drop, and every wait is bounded ([`SCENARIO_LIMIT`]),
-//! so a hang fails the test instead of stalling CI. Independent scenarios of one test run on
-//! threads side by side (the machine's cores are mostly idle while vehicles simulate in real
-//! time).
+//! vehicle prints the port), lets it end by its own `--duration` (simulated seconds), then ends
+//! `vrwcal run` with Ctrl-C (SIGINT, a clean end with the summary). The pymavlink vehicles run
+//! `--pace lockstep`: simulated time moves only as fast as vrwcal answers their TIMESYNC requests
+//! (it answers once it has taken in everything sent before), so every deadline is in simulated
+//! seconds and a loaded machine makes a scenario slower, not different; independent scenarios
+//! therefore run side by side on threads. Every child is held by a guard that kills it on drop,
+//! and every wait is bounded by [`WALL_CEILING`], a hang guard only.
 //!
 //! Outcomes are read from the vehicle's truth record (`params_final`: what it holds at the end;
 //! `param_sets`: every PARAM_SET that reached it, with simulated time and outcome), from `vrwcal`'s
@@ -23,13 +24,13 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 use sitl_support::{
-    Finished, Proc, Vehicle, Vrwcal, assert_param_within_sigma, estimate_at_write, events, free_udp_port, num,
-    param_sets, read_log, strings, vrwcal,
+    Finished, LOCKSTEP, Proc, Vehicle, Vrwcal, WALL_CEILING, assert_param_within_sigma, estimate_at_write, events,
+    free_udp_port, num, param_sets, read_log, strings, vrwcal,
 };
 
-/// Wall-clock bound on one scenario, vehicle start to truth record.
-const SCENARIO_LIMIT: Duration = Duration::from_secs(90);
-/// The simulated vehicles run this many times real time.
+/// The lockstep vehicles' pace while they send nothing (link cut, reboot silence: there is no
+/// answer to pace by), simulated seconds per wall second. At 20 a 120 s cut is 6 s of silence,
+/// longer than vrwcal's 3 s link timeout.
 const SPEED: &str = "20";
 /// Standard errors allowed between the written parameter and the truth. With a fixed seed the
 /// outcome is nearly deterministic; 3σ keeps a correct estimator's false-failure rate at 0.3 %.
@@ -44,7 +45,8 @@ const LOOSE_BOUND: [&str; 2] = ["--max-rel-std", "0.25"];
 /// One `ml` chain at latency 0 for the scenarios about the write protocol (arming, retries):
 /// the mock has no latency, and the default `mlx` with the latency estimated reached the loose
 /// bound only at about 730 s of an 800 s flight on the mock's default GPS (a whiteness
-/// withdrawal on the way), too close to the end for a loaded machine.
+/// withdrawal on the way): a question of simulated data, not of wall time, so it stays pinned
+/// under lockstep pacing. The accuracy scenarios and the replay identity run the default.
 const ONE_ML_CHAIN: [&str; 4] = ["--method", "ml", "--latency", "0"];
 /// Guard ticks (100 ms) a value must stand ready to be written in a run that must not write it.
 const MIN_READY_TICKS: f64 = 50.0;
@@ -63,12 +65,16 @@ struct Outcome {
     finished: Finished,
 }
 
-/// Starts `script` (`mock_vehicle.py` …) with `vehicle_args`, then `vrwcal run --connect … --json
-/// --log … --state …` plus `run_args`; waits for the vehicle's own `--duration` to end, then
-/// Ctrl-C's `vrwcal`. Both within [`SCENARIO_LIMIT`].
+/// Starts `script` (`mock_vehicle.py` …) with `vehicle_args` (plus [`LOCKSTEP`] for the mock),
+/// then `vrwcal run --connect … --json --log … --state …` plus `run_args`; waits for the vehicle's
+/// own `--duration` to end, then Ctrl-C's `vrwcal`. Both within [`WALL_CEILING`].
 fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args: &[&str]) -> Outcome {
     let started = Instant::now();
-    let mut vehicle = Vehicle::start(script, &strings(vehicle_args), dir, tag);
+    let mut args = strings(vehicle_args);
+    if script == "mock_vehicle.py" {
+        args.extend(strings(&LOCKSTEP));
+    }
+    let mut vehicle = Vehicle::start(script, &args, dir, tag);
     let log_path = dir.join(format!("{tag}.jsonl"));
     let mut args = strings(&[
         "run",
@@ -84,13 +90,14 @@ fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args
         dir.join(format!("{tag}.state.json")).to_str().unwrap(),
     ]));
     // A backstop only: the run is ended below, when the vehicle's simulated flight is over.
-    args.extend(strings(&["--duration", &SCENARIO_LIMIT.as_secs().to_string()]));
+    args.extend(strings(&["--duration", &WALL_CEILING.as_secs().to_string()]));
     args.extend(strings(run_args));
     let run = Vrwcal::start(&args, dir, &format!("{tag}.vrwcal"));
-    let left = SCENARIO_LIMIT.saturating_sub(started.elapsed());
+    let left = WALL_CEILING.saturating_sub(started.elapsed());
     assert!(
         vehicle.wait_for_end(left),
-        "{tag}: the vehicle's flight did not end within {SCENARIO_LIMIT:?} (machine too loaded for --speed {SPEED}?)"
+        "{tag}: the vehicle's flight did not end within {WALL_CEILING:?} (reached {} s simulated)",
+        vehicle.sim_time_s()
     );
     let finished = run.interrupt();
     let truth = vehicle.finish();
@@ -187,24 +194,13 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                     &d1,
                     "ardupilot",
                     "mock_vehicle.py",
-                    &[
-                        "--autopilot",
-                        "ardupilot",
-                        "--speed",
-                        SPEED,
-                        "--duration",
-                        "1000",
-                        "--seed",
-                        "11",
-                        "--tlog",
-                        tlog.to_str().unwrap(),
-                        GOOD_GPS[0],
-                        GOOD_GPS[1],
-                        GOOD_GPS[2],
-                        GOOD_GPS[3],
-                    ],
-                    // One `ml` chain (the mock has no latency): see `assert_replay_matches_live`.
-                    &["--write", "auto", "--method", "ml", "--latency", "0"],
+                    &with(
+                        &["--autopilot", "ardupilot", "--duration", "1000", "--seed", "11"],
+                        &GOOD_GPS,
+                    ),
+                    // The default estimator (mlx, latency estimated); vrwcal records its
+                    // pipeline's input for `assert_replay_matches_live`.
+                    &["--write", "auto", "--tlog", tlog.to_str().unwrap()],
                 );
                 assert_eq!(o.truth["param"]["dt_s"], 0.0125, "ArduPilot at SCHED_LOOP_RATE 400");
                 assert_written_value_matches_truth("ardupilot", &o);
@@ -218,19 +214,7 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
                     &d2,
                     "px4",
                     "mock_vehicle.py",
-                    &with(
-                        &[
-                            "--autopilot",
-                            "px4",
-                            "--speed",
-                            SPEED,
-                            "--duration",
-                            "1000",
-                            "--seed",
-                            "12",
-                        ],
-                        &GOOD_GPS,
-                    ),
+                    &with(&["--autopilot", "px4", "--duration", "1000", "--seed", "12"], &GOOD_GPS),
                     &["--write", "auto"],
                 );
                 assert_eq!(o.truth["param"]["name"], "EKF2_ACC_NOISE");
@@ -244,58 +228,36 @@ fn ardupilot_and_px4_write_auto_the_truth_and_the_tlog_replays_to_the_same_estim
     ]);
 }
 
-/// `vrwcal replay` of the vehicle's own tlog (what it sent on the link, stamped in simulated
-/// time) gives the live run's estimate.
+/// `vrwcal replay` of what the live run's pipeline was given (`vrwcal run --tlog`) gives the live
+/// run's estimate, verdict and recommendation exactly, with the default estimator (mlx, the
+/// latency estimated).
 ///
-/// Both are driven by message time, through the same library pipeline, over the same frames: the
-/// vehicle ran to its end before the live run was stopped, so the live run saw every frame it
-/// sent. The one difference is the start: the live pipeline exists from the vehicle's first
-/// HEARTBEAT (it picks the embedded configuration of the autopilot it names) and takes IMU
-/// samples once the vehicle answered the IMU stream request, the replay everything from the
-/// first frame, so the replay holds a few simulated seconds more data out of 1000 s, a few ‰ of
-/// the sample. An estimate's dependence on one extra ‰ of the data is
-/// of order 10⁻³ of its σ·√N spread per sample, far below the tolerance used here: a tenth of the
-/// reported standard error per axis (anything systematic, such as the live path reading a clock
-/// the replay does not have, moves the estimate by much more).
-///
-/// Both run one estimator chain, `ml` at a fixed latency 0 (`--method ml --latency 0`): with
-/// the latency estimated the fine chains are placed after a count of common epochs and restart their state there, so a start a few seconds apart moves the placement and
-/// the estimate by up to a σ (measured: 0.85 σ), which is not what this compares.
+/// The pipeline's output is a function of its input messages and their stamps only: no wall
+/// clock reaches it (the link going quiet no longer flushes it; the receive stamps it was given
+/// are the recording's). Any difference here is a dependence on something else: arrival
+/// timing, scheduling, a clock.
 fn assert_replay_matches_live(dir: &Path, tlog: &Path, live: &Outcome) {
     let f = vrwcal(
-        &strings(&[
-            "replay",
-            tlog.to_str().unwrap(),
-            "--json",
-            "--method",
-            "ml",
-            "--latency",
-            "0",
-        ]),
+        &strings(&["replay", tlog.to_str().unwrap(), "--json"]),
         dir,
         "ardupilot.replay",
-        Duration::from_secs(60),
+        Duration::from_secs(120),
     );
     assert_eq!(f.code, Some(0), "replay: {}", f.stderr);
     let replay = f.json();
-    for (i, axis) in ["x", "y", "z"].iter().enumerate() {
-        let s_live = num(&live.summary["s_v"][i], "live s_v");
-        let sd_live = num(&live.summary["s_v_std"][i], "live s_v_std");
-        let s_replay = num(&replay["s_v"][axis], "replay s_v");
-        eprintln!(
-            "replay axis {axis}: live {s_live:.5e}, replay {s_replay:.5e}, {:.4} σ apart",
-            (s_live - s_replay).abs() / sd_live
-        );
-        assert!(
-            (s_live - s_replay).abs() <= 0.1 * sd_live,
-            "axis {axis}: live {s_live:.4e} vs replay {s_replay:.4e}, more than σ/10 = {:.2e} apart",
-            0.1 * sd_live
-        );
+    let estimate = &live.summary["estimate"];
+    let mut compared = 0;
+    for (key, value) in estimate.as_object().expect("the live summary's estimate") {
+        if key == "file" {
+            continue; // the input's name: the link's address live, the file in the replay
+        }
+        assert_eq!(&replay[key], value, "replay's {key} differs from the live run's");
+        compared += 1;
     }
-    assert_eq!(
-        replay["dt_source"], live.summary["estimate"]["dt_source"],
-        "both take dt from the vehicle's SCHED_LOOP_RATE"
-    );
+    for key in ["s_v", "s_v_std", "verdict", "recommendation", "latency", "messages"] {
+        assert!(estimate.get(key).is_some(), "the live estimate has {key}");
+    }
+    eprintln!("replay: {compared} summary fields identical to the live run's");
 }
 
 #[test]
@@ -458,9 +420,11 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
     let d = dir.path();
     let (cut0, cut1) = (100.0, 220.0);
     let started = Instant::now();
-    let vehicle = Vehicle::start(
+    let mut vehicle = Vehicle::start(
         "mock_vehicle.py",
         &strings(&[
+            LOCKSTEP[0],
+            LOCKSTEP[1],
             "--speed",
             SPEED,
             "--duration",
@@ -487,12 +451,15 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
     );
     let state = d.join("faults.state.json");
     let log_path = d.join("faults.jsonl");
-    // 60 s wall = 1200 s simulated: past the cut, the outage and the reboot and the default write
-    // bound (±10 %, about 900 s simulated with these faults), and shorter than the first write
-    // plus the guard's 30 s (600 s simulated) between writes, so one write is all a correct run
-    // makes. (At the loosest bound, 25 %, a write 40 % off the truth was seen here: frame loss
-    // and the gaps skew an early estimate more than its σ says.)
-    let run = vrwcal(
+    // The run is stopped at 1200 s simulated: past the cut, the outage and the reboot and the
+    // default write bound (±10 %, about 900 s simulated with these faults). The vehicle flies on
+    // (blocked in lockstep until someone answers it) for the revert below. The guard's time
+    // between writes is wall-clock, which lockstep pacing does not relate to simulated time, so
+    // it is set beyond the run: one write is all a correct run makes. (At the loosest bound, 25 %,
+    // a write 40 % off the truth was seen here: frame loss and the gaps skew an early estimate
+    // more than its σ says.)
+    let stop_at_s = 1200.0;
+    let run = Vrwcal::start(
         &strings(&[
             "run",
             "--connect",
@@ -501,7 +468,9 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
             "auto",
             "--json",
             "--duration",
-            "60",
+            &WALL_CEILING.as_secs().to_string(),
+            "--write-interval",
+            "86400",
             "--state",
             state.to_str().unwrap(),
             "--log",
@@ -509,8 +478,13 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         ]),
         d,
         "faults.vrwcal",
-        Duration::from_secs(80),
     );
+    assert!(
+        vehicle.wait_for_sim_time(stop_at_s, WALL_CEILING.saturating_sub(started.elapsed())),
+        "the vehicle did not reach {stop_at_s} s simulated within {WALL_CEILING:?} (at {} s)",
+        vehicle.sim_time_s()
+    );
+    let run = run.interrupt();
     assert_eq!(run.code, Some(0), "{}", run.stderr);
     let summary = run.json();
     let log = read_log(&log_path);
@@ -553,7 +527,7 @@ fn faults_in_one_run_converge_write_once_outside_the_cut_and_revert_restores() {
         revert.stdout,
         revert.stderr
     );
-    assert!(started.elapsed() < SCENARIO_LIMIT + Duration::from_secs(20));
+    assert!(started.elapsed() < WALL_CEILING);
     let truth = vehicle.finish();
     let name = truth["param"]["name"].as_str().unwrap();
 
@@ -606,12 +580,16 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let started = Instant::now();
-    // MAVProxy forwards about a thousand frames a second here (Python): at 5× real time the
-    // vehicle's ~170 frames per simulated second fit. Mocap-grade feedback converges in the
-    // simulated minutes that leaves (no real-world effects: the model holds).
+    // MAVProxy forwards about a thousand frames a second here (Python), and the vehicle sends
+    // ~170 per simulated second: in lockstep it runs as fast as MAVProxy and vrwcal take them
+    // (vrwcal's TIMESYNC answers travel back through MAVProxy, which forwards TIMESYNC and does
+    // not answer it itself). Mocap-grade feedback converges in 330 simulated s (no real-world
+    // effects: the model holds).
     let mut vehicle = Vehicle::start(
         "mock_vehicle.py",
         &strings(&[
+            LOCKSTEP[0],
+            LOCKSTEP[1],
             "--speed",
             "5",
             "--duration",
@@ -647,7 +625,7 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
             "auto",
             "--json",
             "--duration",
-            "90",
+            &WALL_CEILING.as_secs().to_string(),
             "--connect-timeout",
             "40",
             LOOSE_BOUND[0],
@@ -660,10 +638,11 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
         d,
         "mavproxy.vrwcal",
     );
-    let left = SCENARIO_LIMIT.saturating_sub(started.elapsed());
+    let left = WALL_CEILING.saturating_sub(started.elapsed());
     assert!(
         vehicle.wait_for_end(left),
-        "the vehicle's flight did not end within {SCENARIO_LIMIT:?}"
+        "the vehicle's flight did not end within {WALL_CEILING:?} (at {} s simulated)",
+        vehicle.sim_time_s()
     );
     let finished = run.interrupt();
     mavproxy.stop_with("TERM");

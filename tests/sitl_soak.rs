@@ -3,15 +3,29 @@
 //! that its memory stays flat (RSS sampled from /proc), that its estimate stays inside its own
 //! error bars throughout (from `--log`), and that nothing is written in any gap.
 //!
-//! By default the flight is 20 simulated minutes (about a minute of wall time); `VRWCAL_SOAK=1`
+//! By default the flight is 20 simulated minutes (one to two minutes of wall time); `VRWCAL_SOAK=1`
 //! makes it the full hour (`VRWCAL_SOAK=1 cargo test --release --test sitl_soak`, a few minutes).
-//! Every child is killed on drop, every wait bounded.
+//! The vehicle runs `--pace lockstep` (paced by vrwcal's TIMESYNC answers; its silent stretches,
+//! the link cut and the reboot, at 40× real time), so every bound is in simulated seconds and
+//! the wall clock is only a hang guard. Every child is killed on drop, every wait bounded.
+//!
+//! Regression (issue 17): this failed about one run in three with the same seed ("the estimate
+//! converged" on `None`). The flights differed: the vehicle drew its frame drops for telemetry,
+//! replies and incoming frames from one random stream, and the incoming frames (vrwcal's
+//! HEARTBEAT at 1 Hz of wall time) and the stream-request times depend on timing, so each run
+//! dropped other telemetry frames. The estimate then differed more than data noise explains: the
+//! latency profile moved its fine chains on a curvature σ that understates the scatter (the mock
+//! has no latency, the edge of the range), 5 times in one run against 2 in another, and the full
+//! estimator moved with them learned at a wrong latency what it took the rest of the flight to
+//! unlearn (first write at 865 s simulated instead of 280 s, final S_v 0.7 of the truth). Fixed
+//! in both places: separate fault streams in `sitl/mock_vehicle.py`, and moves only on a σ with
+//! the batch-means check (`src/ingest/latency.rs`).
 
 mod sitl_support;
 
 use std::time::{Duration, Instant};
 
-use sitl_support::{Vehicle, Vrwcal, estimates, num, param_sets, read_log, strings};
+use sitl_support::{LOCKSTEP, Vehicle, Vrwcal, WALL_CEILING, estimates, num, param_sets, read_log, strings};
 
 /// Standard errors an estimate may stray from the truth at any logged moment after it first
 /// converged. The log has thousands of strongly correlated lines: 4σ rather than 3σ for a
@@ -20,6 +34,13 @@ const K_SIGMA_PATH: f64 = 4.0;
 /// Relative σ of S_v on every axis from which an estimate counts as converged (the pipeline's own
 /// bound for recommending a value, `report::MAX_TRUSTED_REL_STD`).
 const CONVERGED_REL_STD: f64 = 0.25;
+/// The write bound this soak runs with (`--max-rel-std`, relative σ of S_v; the loosest).
+const WRITE_BOUND: &str = "0.25";
+/// The first write must reach the vehicle before this fraction of the flight, simulated time.
+/// Derived from the flight: the mock's receiver takes about 1500 s of data for ±10 % in S_v
+/// (`sitl_e2e.rs`, `GOOD_GPS`), so ±25 % takes (0.10/0.25)² of that, 240 s; 0.30 of the
+/// 20-minute flight is 360 s (1.5× that), where the link cut starts.
+const FIRST_WRITE_BY_FRACTION: f64 = 0.30;
 
 /// vrwcal's resident set size (kB), from /proc/PID/status.
 fn rss_kb(pid: u32) -> Option<u64> {
@@ -31,12 +52,11 @@ fn rss_kb(pid: u32) -> Option<u64> {
 #[test]
 fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     let hour = std::env::var("VRWCAL_SOAK").is_ok_and(|v| v == "1");
-    // (flight s, speed, wall limit): the hour at 40× is 90 s of wall time when the vehicle keeps
-    // up; it slows down (never skips) on a loaded machine, hence the limits.
+    // (flight s, speed of the silent stretches, wall-clock hang guard).
     let (flight_s, speed, limit) = if hour {
-        (3600.0, 40.0, Duration::from_secs(300))
+        (3600.0, 40.0, 3 * WALL_CEILING)
     } else {
-        (1200.0, 40.0, Duration::from_secs(120))
+        (1200.0, 40.0, WALL_CEILING)
     };
     let f = |x: f64| format!("{}", (x * flight_s).round());
     let gaps = [
@@ -50,6 +70,8 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     let mut vehicle = Vehicle::start(
         "mock_vehicle.py",
         &strings(&[
+            LOCKSTEP[0],
+            LOCKSTEP[1],
             "--speed",
             &speed.to_string(),
             "--duration",
@@ -88,7 +110,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             // The write bound at its loosest (25 %): at the default 10 % the mock's receiver
             // needs about 1500 s simulated, more than the 20-minute flight with its 5-minute cut.
             "--max-rel-std",
-            "0.25",
+            WRITE_BOUND,
         ]),
         d,
         "soak.vrwcal",
@@ -110,7 +132,8 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     }
     assert!(
         vehicle.wait_for_end(Duration::ZERO),
-        "the {flight_s} s flight did not end within {limit:?}"
+        "the {flight_s} s flight did not end within {limit:?} (at {} s simulated)",
+        vehicle.sim_time_s()
     );
     let finished = run.interrupt();
     let truth = vehicle.finish();
@@ -140,7 +163,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
     let first = path
         .iter()
         .position(|e| (0..3).all(|i| e.s_v_std[i] / e.s_v[i] <= CONVERGED_REL_STD))
-        .expect("the estimate converged");
+        .unwrap_or_else(|| panic!("the estimate never converged; last: {:?}", path.last()));
     for e in &path[first..] {
         for (i, truth_i) in s_true.iter().enumerate() {
             assert!(
@@ -152,6 +175,21 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             );
         }
     }
+
+    // The first recommendation, in simulated time: the first PARAM_SET the vehicle received (a
+    // recommendation within the write bound is written at the next guard tick; the vehicle is
+    // disarmed and the value moves by more than --min-change).
+    let first_write_s = param_sets(&truth)
+        .first()
+        .map(|s| num(&s["t_sim_s"], "t_sim_s"))
+        .unwrap_or(f64::INFINITY);
+    eprintln!("soak: first write at {first_write_s:.1} s simulated");
+    assert!(
+        first_write_s <= FIRST_WRITE_BY_FRACTION * flight_s,
+        "first write at {first_write_s} s simulated, later than {} s: {:#}",
+        FIRST_WRITE_BY_FRACTION * flight_s,
+        truth["param_sets"]
+    );
 
     // Writes: at least one confirmed, none in a gap.
     assert!(

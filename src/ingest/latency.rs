@@ -23,7 +23,14 @@
 //!   assemblers with the sources it had chosen. They move when a profile puts the latency
 //!   outside them by more than max(spacing, 3σ) of that profile: the fine one once it has
 //!   settled, else the coarse one (so they do not wander on noise: 30 s of a 10 Hz GPS under
-//!   1–2 m/s² manoeuvres pin the latency to ≈ 20 ms, 20 minutes to ≈ 3 ms).
+//!   1–2 m/s² manoeuvres pin the latency to ≈ 20 ms, 20 minutes to ≈ 3 ms). A profile moves
+//!   them only once its σ includes the batch-means check below (8 batches of 300 common
+//!   epochs, 4 minutes of a 10 Hz GPS): the curvature alone understates the scatter, and on a
+//!   vehicle without latency (the edge of the range) the chains then moved on noise, 0.05 →
+//!   0.01 → 0.08 → 0.035 → 0.01 s within the first 200 s of a soak flight; the full estimator,
+//!   moved with them, learned at 80 ms what took the rest of the flight to unlearn (its S_v
+//!   0.7 of the truth with twice the σ of a run whose chains stayed, on the same simulated
+//!   flight).
 //!
 //! A profile's vertex and σ come from the parabola through its best chain and the two
 //! neighbours (at an edge: the edge and the next two; the vertex is clamped into the range):
@@ -640,6 +647,13 @@ impl Group {
         Some(var_sum.sqrt() / (-d2 / (h * h)))
     }
 
+    /// Whether the profile's σ includes the batch-means check ([`MIN_SCORE_BATCHES`] batches):
+    /// before that it is the curvature's alone, which understates the scatter (see
+    /// [`Self::batch_std`]), and a move on it is a move on noise.
+    fn batch_checked(&self) -> bool {
+        self.batches.len() >= MIN_SCORE_BATCHES
+    }
+
     fn push(&mut self, event: Event, records: &mut Vec<Arc<GainRecord>>) {
         for c in &mut self.chains {
             c.push(event, records);
@@ -1097,10 +1111,10 @@ impl LatencyTracker {
             Some(f) => {
                 let c = self.fine_centre_s;
                 let (fine_v, fine_info) = f.vertex(range);
-                let fine_settled = f.epochs >= self.options.settle_epochs && fine_info.is_some();
+                let fine_settled = f.epochs >= self.options.settle_epochs && fine_info.is_some() && f.batch_checked();
                 if fine_settled && (fine_v - c).abs() > h.max(3.0 * std(fine_info)) {
                     Some(fine_v)
-                } else if (coarse_v - c).abs() > h.max(3.0 * std(coarse_info)) {
+                } else if self.coarse.batch_checked() && (coarse_v - c).abs() > h.max(3.0 * std(coarse_info)) {
                     Some(coarse_v)
                 } else {
                     None

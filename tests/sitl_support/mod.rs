@@ -12,13 +12,20 @@
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, mpsc};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
 /// How long a Python vehicle (or MAVProxy) may take to print its bound address.
 pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
+/// Wall-clock ceiling of any one scenario: a hang guard only. Outcomes are decided in simulated
+/// time (the vehicles run `--pace lockstep`, paced by vrwcal's TIMESYNC answers), so a busy
+/// machine makes a scenario slower, never different.
+pub const WALL_CEILING: Duration = Duration::from_secs(600);
+/// The vehicle option that paces simulated time by the ground station (see `sitl/README.md`).
+pub const LOCKSTEP: [&str; 2] = ["--pace", "lockstep"];
 /// How long a child may take to exit after SIGTERM / SIGINT before it is killed.
 pub const STOP_TIMEOUT: Duration = Duration::from_secs(20);
 
@@ -126,13 +133,21 @@ pub fn tail(s: &str, n: usize) -> String {
 }
 
 /// Reads the child's stdout lines on a thread (so a full pipe never blocks it) and returns the
-/// first line starting with `prefix`, within `limit`.
-fn first_line_with(child: &mut Child, prefix: &str, limit: Duration) -> Option<String> {
+/// first line starting with `prefix`, within `limit`; every later `SIM_TIME_S T` line the vehicle
+/// prints stores T (in ms) into `sim_time_ms`.
+fn first_line_with(child: &mut Child, prefix: &str, limit: Duration, sim_time_ms: Arc<AtomicU64>) -> Option<String> {
     let stdout = child.stdout.take().expect("piped stdout");
     let (tx, rx) = mpsc::channel();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines() {
             let Ok(line) = line else { break };
+            if let Some(t) = line
+                .strip_prefix("SIM_TIME_S ")
+                .and_then(|t| t.trim().parse::<f64>().ok())
+            {
+                sim_time_ms.store((t * 1e3) as u64, Ordering::Relaxed);
+                continue;
+            }
             if tx.send(line).is_err() {
                 // Nobody listens any more: keep draining so the child never blocks on stdout.
                 continue;
@@ -159,6 +174,8 @@ pub struct Vehicle {
     pub port: u16,
     /// Its truth record (`--truth-out`).
     pub truth_path: PathBuf,
+    /// The newest simulated time it reported (`SIM_TIME_S`, every 10 simulated s), ms.
+    sim_time_ms: Arc<AtomicU64>,
 }
 
 impl Vehicle {
@@ -174,20 +191,46 @@ impl Vehicle {
             .current_dir(dir)
             .stdout(Stdio::piped());
         let mut proc = Proc::spawn(cmd, &format!("{script} ({tag})"), dir, tag);
-        let line = first_line_with(&mut proc.child, "LISTENING udp ", STARTUP_TIMEOUT).unwrap_or_else(|| {
-            panic!(
-                "{} printed no LISTENING line within {STARTUP_TIMEOUT:?} (pip install -r sitl/requirements.txt?); \
+        let sim_time_ms = Arc::new(AtomicU64::new(0));
+        let line = first_line_with(&mut proc.child, "LISTENING udp ", STARTUP_TIMEOUT, sim_time_ms.clone())
+            .unwrap_or_else(|| {
+                panic!(
+                    "{} printed no LISTENING line within {STARTUP_TIMEOUT:?} (pip install -r sitl/requirements.txt?); \
                  stderr:\n{}",
-                proc.what,
-                proc.stderr()
-            )
-        });
+                    proc.what,
+                    proc.stderr()
+                )
+            });
         let port = line
             .rsplit(':')
             .next()
             .and_then(|p| p.trim().parse().ok())
             .unwrap_or_else(|| panic!("no port in {line:?}"));
-        Vehicle { proc, port, truth_path }
+        Vehicle {
+            proc,
+            port,
+            truth_path,
+            sim_time_ms,
+        }
+    }
+
+    /// The newest simulated time the vehicle reported, s (a multiple of 10 s; 0 before the
+    /// first report).
+    pub fn sim_time_s(&self) -> f64 {
+        self.sim_time_ms.load(Ordering::Relaxed) as f64 * 1e-3
+    }
+
+    /// Waits until the vehicle reports simulated time `t_s` or later, at most `limit` of wall
+    /// time; false if it did not get there (or ended first).
+    pub fn wait_for_sim_time(&mut self, t_s: f64, limit: Duration) -> bool {
+        let started = Instant::now();
+        while self.sim_time_s() < t_s {
+            if started.elapsed() >= limit || self.proc.wait_for(Duration::ZERO).is_some() {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        true
     }
 
     /// `udpout:127.0.0.1:PORT`, the address `vrwcal` connects to (its first HEARTBEAT tells the
