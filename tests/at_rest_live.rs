@@ -18,10 +18,14 @@ use std::time::{Duration, Instant};
 use vrwcal::at_rest::StopRule;
 use vrwcal::link::connection::{Link, LinkOptions};
 use vrwcal::link::driver::{self, PipelineChoice, RunEnd, RunOptions};
-use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Pace, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 
-/// Simulated seconds per wall second.
+/// Simulated seconds per wall second while the vehicle sends nothing (it runs in lockstep with
+/// the calibrator otherwise). Regression: at `speed` × the wall clock, these two tests side by
+/// side on a 2-core machine lost datagrams (a dropped IMU sample held over two periods reads as
+/// extra noise: axis y came out +16 %, 3.6 σ, in one CI run) and had to run one at a time; in
+/// lockstep at most a window of data is in flight, so nothing is lost and they run side by side.
 const FAST: f64 = 40.0;
 /// Upper bound on any one run (CI must never hang).
 const RUN_LIMIT: Duration = Duration::from_secs(150);
@@ -41,6 +45,7 @@ fn standing_vehicle(seed: u64) -> FakeVehicleConfig {
     FakeVehicleConfig {
         stationary: true,
         speed: FAST,
+        pace: Pace::LOCKSTEP,
         seed,
         s_v_m2s3: S_V,
         ..FakeVehicleConfig::default()
@@ -63,12 +68,6 @@ async fn vehicle(config: FakeVehicleConfig) -> (FakeVehicle, SocketAddr) {
     (FakeVehicle::spawn(link, config), addr)
 }
 
-/// One real-time vehicle streaming at a time: both tests here stream a standing fake vehicle at
-/// its real rate over loopback UDP, and run side by side on a 2-core machine they lose datagrams
-/// (a dropped IMU sample held over two periods reads as extra noise: axis y came out +16 %,
-/// 3.6 σ, in one CI run).
-static REAL_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
-
 /// The checks of one axis.
 fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
     let t = truth()[axis];
@@ -88,7 +87,6 @@ fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_written() {
-    let _one_at_a_time = REAL_TIME.lock().await;
     let (v, addr) = vehicle(standing_vehicle(11)).await;
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     socket.connect(addr).unwrap();
@@ -168,7 +166,6 @@ fn vrwcal(args: &[&std::ffi::OsStr], limit: Duration) -> (Option<i32>, String, S
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn run_at_rest_prints_the_at_rest_figure_draws_allan_png_and_never_writes() {
-    let _one_at_a_time = REAL_TIME.lock().await;
     let (v, addr) = vehicle(standing_vehicle(12)).await;
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("figures");

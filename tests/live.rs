@@ -16,12 +16,14 @@ use vrwcal::estimators::Method;
 use vrwcal::ingest::assemble::NoiseOverride;
 use vrwcal::link::connection::{Link, LinkOptions, Signing, SigningKey};
 use vrwcal::link::driver::{self, PipelineChoice, RevertOptions, RunError, RunOptions, RunReport};
-use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Pace, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 use vrwcal::link::state_file::{self, RevertConfig};
 
-/// Simulated seconds per wall second in the tests that need a converged estimate: the write
-/// bound (±10 % in S_v) takes about 1000 s simulated on the fake vehicle, 25 s of wall time.
+/// The tests that need a converged estimate run the vehicle in lockstep with the calibrator
+/// ([`Pace::LOCKSTEP`]: as fast as it takes the data in, whatever the machine's load; the write
+/// bound, ±10 % in S_v, takes about 1000 s simulated on the fake vehicle); this is its pace, in
+/// simulated seconds per wall second, while it sends nothing (a link cut).
 const FAST: f64 = 40.0;
 /// Upper bound on any one test's run (CI must never hang).
 const RUN_LIMIT: Duration = Duration::from_secs(150);
@@ -118,9 +120,20 @@ fn after_any_set(v: &FakeVehicle, settle: Duration) -> impl Future<Output = ()> 
     }
 }
 
+/// Resolves once the vehicle's simulated time reached `t_s` (a deadline in simulated seconds).
+fn after_sim_time(v: &FakeVehicle, t_s: f64) -> impl Future<Output = ()> + use<> {
+    let log = v.log_handle();
+    async move {
+        while log.lock().unwrap().sim_time_s < t_s {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+}
+
 fn fast(config: FakeVehicleConfig) -> FakeVehicleConfig {
     FakeVehicleConfig {
         speed: FAST,
+        pace: Pace::LOCKSTEP,
         seed: 7,
         ..config
     }
@@ -261,8 +274,8 @@ fn why_no_recommendation(report: &RunReport) -> String {
 }
 
 /// Guard ticks (100 ms) a value must have stood ready to be written, in a run that must not write,
-/// for "nothing was written" to mean something: 5 s of wall time, 200 s simulated at [`FAST`],
-/// 50 chances for a wrong guard to write.
+/// for "nothing was written" to mean something: 5 s of wall time (the guard ticks on the wall
+/// clock), 50 chances for a wrong guard to write.
 const MIN_READY_TICKS: u64 = 50;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -273,8 +286,7 @@ async fn write_off_and_armed_never_write_even_with_a_recommendation() {
     // proves is that a value stood ready to be written for many ticks and nothing was written.
     let dir = tempfile::tempdir().unwrap();
     // Both cases side by side; each runs long enough for the estimate to pass the write bound
-    // (±10 %, about 1000 s simulated, 25 s wall) and then for many write-guard ticks: 1600 s
-    // simulated.
+    // (±10 %, about 1000 s simulated) and then for many write-guard ticks: 1600 s simulated.
     let case = |armed: bool, mode: WriteMode, state: std::path::PathBuf| async move {
         let (v, addr) = vehicle(
             fast(FakeVehicleConfig {
@@ -285,7 +297,7 @@ async fn write_off_and_armed_never_write_even_with_a_recommendation() {
         )
         .await;
         let link = calibrator(addr, None).await;
-        let report = run_until(link, std::future::pending(), options(mode, 40.0, &state))
+        let report = run_until(link, after_sim_time(&v, 1600.0), options(mode, 140.0, &state))
             .await
             .unwrap();
         (report, v.stop().await.unwrap(), state)

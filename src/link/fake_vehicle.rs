@@ -17,8 +17,11 @@
 //! parameter (echo of the old value plus a STATUSTEXT), a link cut (both directions), standing
 //! still (`stationary`: p = 0, level, yaw 20°, on the ground; f_b = −R_nbᵀ g).
 //!
-//! Time: simulated time runs `speed` times the wall clock; message timestamps are simulated boot
-//! time.
+//! Time ([`Pace`]): simulated time runs `speed` times the tokio clock (`vrwcal demo`, for people
+//! watching), or in lockstep with the ground station (tests): TIMESYNC requests every 0.1 s
+//! simulated and never more than a window ahead of the newest answered one, as
+//! `sitl/mock_vehicle.py --pace lockstep` (see [`crate::link::timesync`]). Message timestamps are
+//! simulated boot time.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -30,7 +33,7 @@ use std::time::Duration;
 use mavlink::dialects::ardupilotmega::{
     ATTITUDE_QUATERNION_DATA, COMMAND_ACK_DATA, EXTENDED_SYS_STATE_DATA, GPS_RAW_INT_DATA, GpsFixType, HEARTBEAT_DATA,
     MavAutopilot, MavCmd, MavDataStream, MavLandedState, MavMessage, MavModeFlag, MavParamType, MavResult, MavSeverity,
-    MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA,
+    MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use nalgebra::{Matrix3, Vector3};
 use rand::SeedableRng;
@@ -58,13 +61,42 @@ const ID_GPS_RAW_INT: u32 = 24;
 const ID_HEARTBEAT: u32 = 0;
 const ID_EXTENDED_SYS_STATE: u32 = 245;
 
+/// How the fake vehicle's simulated time moves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// `speed` simulated seconds per second of the tokio clock.
+    Clock,
+    /// As fast as the ground station takes the data in: a TIMESYNC request every
+    /// [`LOCKSTEP_SYNC_S`] simulated, never more than `window_s` simulated seconds ahead of the
+    /// newest answered one, the last request again every [`LOCKSTEP_RESEND`] while blocked. A
+    /// silent stretch (link cut) has nothing to pace by and runs at `speed`.
+    Lockstep {
+        /// Simulated seconds the vehicle may run ahead of the newest answer.
+        window_s: f64,
+    },
+}
+
+impl Pace {
+    /// Lockstep with a one-second window (what the tests use).
+    pub const LOCKSTEP: Pace = Pace::Lockstep { window_s: 1.0 };
+}
+
+/// Simulated seconds between a lockstep vehicle's TIMESYNC requests.
+pub const LOCKSTEP_SYNC_S: f64 = 0.1;
+/// Wall time after which a blocked lockstep vehicle sends its last request again (a datagram
+/// can be lost).
+pub const LOCKSTEP_RESEND: Duration = Duration::from_millis(500);
+
 /// What the fake vehicle simulates and how it behaves.
 #[derive(Debug, Clone)]
 pub struct FakeVehicleConfig {
     /// Seed of the noise.
     pub seed: u64,
-    /// Simulated seconds per wall-clock second.
+    /// Simulated seconds per wall-clock second ([`Pace::Clock`], and a lockstep vehicle's silent
+    /// stretches).
     pub speed: f64,
+    /// How simulated time moves.
+    pub pace: Pace,
     /// True accelerometer white-noise PSD per body axis (two-sided), m²/s³.
     pub s_v_m2s3: [f64; 3],
     /// Constant accelerometer bias per body axis, m/s².
@@ -105,6 +137,7 @@ impl Default for FakeVehicleConfig {
         Self {
             seed: 1,
             speed: 1.0,
+            pace: Pace::Clock,
             s_v_m2s3: [2.0e-3, 2.0e-3, 4.0e-3],
             bias_mps2: [0.02, -0.015, 0.03],
             pos_std_m: 0.3,
@@ -675,6 +708,9 @@ async fn run_vehicle(
         max_imu_rate_hz,
         config,
     };
+    if let Pace::Lockstep { window_s } = sim.config.pace {
+        return run_lockstep(link, sim, boot0_us, window_s, log, stop).await;
+    }
     let started = tokio::time::Instant::now();
     let mut ticker = tokio::time::interval(STEP);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -715,6 +751,105 @@ async fn run_vehicle(
             let _ = link.send(&msg).await;
         }
         log.lock().expect("vehicle log lock").frames_sent += n;
+    }
+}
+
+/// The lockstep loop of [`Pace::Lockstep`]: produce while within the window, else wait for an
+/// answer (re-sending the last request every [`LOCKSTEP_RESEND`]); the link is served all along.
+async fn run_lockstep(
+    link: Link,
+    mut sim: Sim,
+    boot0_us: u64,
+    window_s: f64,
+    log: Arc<Mutex<VehicleLog>>,
+    mut stop: tokio::sync::oneshot::Receiver<()>,
+) -> Result<(), LinkError> {
+    let cut = |sim_s: f64, c: &FakeVehicleConfig| c.link_cut_s.is_some_and(|(a, b)| sim_s >= a && sim_s < b);
+    let step_s = STEP.as_secs_f64();
+    let mut sim_s = 0.0f64;
+    let mut answered_s = 0.0f64;
+    let mut next_sync_s = 0.0f64;
+    let mut last_request: Option<(f64, tokio::time::Instant)> = None;
+    // Where a silent stretch began (simulated s, wall instant): it runs at `speed` from there.
+    let mut silent_from: Option<(f64, tokio::time::Instant)> = None;
+    let mut outbox: Vec<MavMessage> = Vec::new();
+    loop {
+        let silent = cut(sim_s, &sim.config);
+        let target_s = if silent {
+            let (t0, w0) = *silent_from.get_or_insert((sim_s, tokio::time::Instant::now()));
+            t0 + w0.elapsed().as_secs_f64() * sim.config.speed
+        } else {
+            silent_from = None;
+            answered_s + window_s
+        };
+        let blocked = sim_s + step_s > target_s;
+        if !blocked {
+            // Up to one request interval of simulated time, in the clock loop's 5 ms steps.
+            let until_s = target_s.min(sim_s + LOCKSTEP_SYNC_S);
+            while sim_s + step_s <= until_s {
+                sim_s += step_s;
+                if let Some(t) = sim.config.arm_at_s
+                    && sim_s >= t
+                {
+                    sim.armed = true;
+                }
+                let now_us = boot0_us + (sim_s * 1e6) as u64;
+                let silent = cut(sim_s, &sim.config);
+                emit_due(&mut sim, now_us, silent, &mut outbox);
+            }
+            log.lock().expect("vehicle log lock").sim_time_s = sim_s;
+        }
+        let resend_due = last_request.is_none_or(|(t, at)| t != sim_s || at.elapsed() >= LOCKSTEP_RESEND);
+        if !cut(sim_s, &sim.config) && (sim_s >= next_sync_s || (blocked && resend_due)) {
+            outbox.push(MavMessage::TIMESYNC(TIMESYNC_DATA {
+                tc1: 0,
+                ts1: (sim_s * 1e9).round() as i64,
+                ..TIMESYNC_DATA::DEFAULT
+            }));
+            last_request = Some((sim_s, tokio::time::Instant::now()));
+            next_sync_s = sim_s + LOCKSTEP_SYNC_S;
+        }
+        let n = outbox.len() as u64;
+        for msg in outbox.drain(..) {
+            // A datagram that cannot be sent (nobody listening yet) is lost, as on a radio.
+            let _ = link.send(&msg).await;
+        }
+        log.lock().expect("vehicle log lock").frames_sent += n;
+        // Serve the link: whatever has arrived, without waiting while there is work; while
+        // blocked, until something arrives or the resend is due.
+        let mut wait = if blocked { STEP * 4 } else { Duration::ZERO };
+        loop {
+            let received = tokio::select! {
+                biased;
+                _ = &mut stop => return Ok(()),
+                received = link.recv() => Some(received?),
+                () = tokio::time::sleep(wait) => None,
+            };
+            let Some((header, msg)) = received else { break };
+            // Drain what else has arrived without waiting, then look at the window again.
+            wait = Duration::ZERO;
+            if cut(sim_s, &sim.config) {
+                continue;
+            }
+            if let MavMessage::TIMESYNC(t) = &msg
+                && t.tc1 != 0
+            {
+                let ts1_s = t.ts1 as f64 * 1e-9;
+                if last_request.is_some_and(|(sent, _)| ts1_s <= sent + 1e-9) {
+                    answered_s = answered_s.max(ts1_s);
+                }
+                continue;
+            }
+            let now_us = boot0_us + (sim_s * 1e6) as u64;
+            let sender = (header.system_id as u8, header.component_id);
+            let answers = {
+                let mut log = log.lock().expect("vehicle log lock");
+                sim.answer(&msg, sender, &mut log, sim_s, now_us)
+            };
+            for msg in answers {
+                let _ = link.send(&msg).await;
+            }
+        }
     }
 }
 
