@@ -23,7 +23,7 @@ pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(30);
 /// Wall-clock ceiling of any one scenario: a hang guard only. Outcomes are decided in simulated
 /// time (the vehicles run `--pace lockstep`, paced by vrwcal's TIMESYNC answers), so a busy
 /// machine makes a scenario slower, never different.
-pub const WALL_CEILING: Duration = Duration::from_secs(600);
+pub const WALL_CEILING: Duration = Duration::from_secs(900);
 /// The vehicle option that paces simulated time by the ground station (see `sitl/README.md`).
 pub const LOCKSTEP: [&str; 2] = ["--pace", "lockstep"];
 /// How long a child may take to exit after SIGTERM / SIGINT before it is killed.
