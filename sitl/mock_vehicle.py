@@ -768,7 +768,7 @@ class LockstepPacer:
             return
         if t_done >= self.next_sync_s:
             self.request(t_done)
-        elif blocked and (self.last_sent_s != t_done
+        elif blocked and (self.last_sent_s is None or abs(self.last_sent_s - t_done) > 1e-6
                           or time.monotonic() - self.last_sent_wall >= self.RESEND_WALL_S):
             self.request(t_done)
 

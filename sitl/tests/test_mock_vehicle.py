@@ -385,3 +385,40 @@ def test_signing_refuses_unsigned_frames_and_signs_its_own(mock, tmp_path):
     truth = m.stop()
     assert truth["counts"]["refused_signature"] >= 1
     assert [s["value"] for s in truth["param_sets"]] == [pytest.approx(0.25, abs=1e-7)]
+
+
+def test_lockstep_runs_only_as_far_as_the_answers_allow(mock):
+    """--pace lockstep: unanswered, the vehicle stops a window ahead and re-sends its last TIMESYNC
+    (about every 0.5 s of wall time); answered, it runs on, far faster than --speed."""
+    m = mock("--pace", "lockstep", "--speed", "1", "--lockstep-window-s", "1")
+    newest = None
+    end = time.monotonic() + 2.0
+    requests = []
+    while time.monotonic() < end:
+        msg = m.recv(["TIMESYNC", "RAW_IMU"], 0.5)
+        if msg is None:
+            continue
+        if msg.get_type() == "RAW_IMU":
+            newest = msg.time_usec
+        elif msg.tc1 == 0:
+            requests.append((time.monotonic(), msg.ts1))
+    # Blocked: no sample later than the window (boot time = simulated time here), and the same
+    # request again and again.
+    assert newest is not None and newest <= 1.0e6 + 1
+    blocked = [r for r in requests if r[1] == requests[-1][1]]
+    assert len(blocked) >= 2 and blocked[-1][1] <= 1.0e9 + 1
+    gaps = np.diff([r[0] for r in blocked])
+    assert np.all(gaps > 0.3), gaps
+    # Answered (tc1 = our clock, ts1 echoed), it moves on: 20 simulated s in under 10 s of wall
+    # time at --speed 1.
+    end = time.monotonic() + 10.0
+    t_sim = 0.0
+    while time.monotonic() < end and t_sim < 20.0:
+        msg = m.recv("TIMESYNC", 0.5, lambda t: t.tc1 == 0)
+        if msg is None:
+            continue
+        m.conn.mav.timesync_send(time.monotonic_ns(), msg.ts1)
+        t_sim = msg.ts1 * 1e-9
+    assert t_sim >= 20.0, t_sim
+    truth = m.stop()
+    assert truth["counts"]["received"].get("TIMESYNC", 0) >= 100
