@@ -42,6 +42,27 @@ const WRITE_BOUND: &str = "0.25";
 /// 20-minute flight is 360 s (1.5× that), where the link cut starts.
 const FIRST_WRITE_BY_FRACTION: f64 = 0.30;
 
+/// A scratch directory that is kept (and named on stderr) when the test fails: the vehicle's
+/// truth, vrwcal's summary, event log and `--tlog` (its pipeline's input, which `vrwcal replay`
+/// reproduces exactly) are the evidence of a failed soak.
+struct KeptOnFailure(Option<tempfile::TempDir>);
+
+impl KeptOnFailure {
+    fn path(&self) -> &std::path::Path {
+        self.0.as_ref().expect("the directory").path()
+    }
+}
+
+impl Drop for KeptOnFailure {
+    fn drop(&mut self) {
+        if std::thread::panicking()
+            && let Some(dir) = self.0.take()
+        {
+            eprintln!("soak: failed run kept in {}", dir.keep().display());
+        }
+    }
+}
+
 /// vrwcal's resident set size (kB), from /proc/PID/status.
 fn rss_kb(pid: u32) -> Option<u64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
@@ -64,7 +85,7 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
         ("gps outage", 0.50 * flight_s, 0.50 * flight_s + 90.0),
         ("reboot", 0.70 * flight_s, 0.70 * flight_s + 2.0),
     ];
-    let dir = tempfile::tempdir().unwrap();
+    let dir = KeptOnFailure(Some(tempfile::tempdir().unwrap()));
     let d = dir.path();
     let started = Instant::now();
     let mut vehicle = Vehicle::start(
@@ -107,6 +128,14 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             d.join("soak.state.json").to_str().unwrap(),
             "--log",
             log_path.to_str().unwrap(),
+            "--tlog",
+            d.join("soak.tlog").to_str().unwrap(),
+            // The guard's time between writes is wall-clock, which lockstep pacing does not tie
+            // to simulated time: one run made its second write 30 s of wall time after the first,
+            // at 660 s simulated, inside the GPS outage. One write per run keeps the flight's
+            // outcome independent of the machine's speed.
+            "--write-interval",
+            "86400",
             // The write bound at its loosest (25 %): at the default 10 % the mock's receiver
             // needs about 1500 s simulated, more than the 20-minute flight with its 5-minute cut.
             "--max-rel-std",

@@ -1187,7 +1187,13 @@ impl LatencyTracker {
         for c in &mut self.coarse.chains {
             c.fit = None;
         }
-        tracing::debug!(centre_s = centre, spacing_s = h, "latency fine chains placed");
+        tracing::debug!(
+            centre_s = centre,
+            spacing_s = h,
+            coarse_epochs = self.coarse.epochs,
+            coarse_vertex = ?self.coarse.vertex(self.options.range_s),
+            "latency fine chains placed"
+        );
         self.fine = Some(Group::new(chains));
         self.fine_centre_s = centre;
         self.placements += 1;
