@@ -674,6 +674,9 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
     );
 }
 
+/// The one scenario still paced by the wall clock (`--speed 10`): `sitl/mavsdk_vehicle.py` has no
+/// lockstep pacing yet (its GPS and attitude go out through MAVSDK's own threads, so a TIMESYNC
+/// answer would not mean they had arrived). 600 s simulated is 60 s of wall time.
 #[test]
 fn mavsdk_parameter_server_confirms_the_write() {
     let dir = tempfile::tempdir().unwrap();
