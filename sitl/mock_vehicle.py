@@ -327,7 +327,9 @@ class MockVehicle:
         # that come in (ground-station HEARTBEATs at 1 Hz of *wall* time, TIMESYNC answers) and the
         # replies sent (resent TIMESYNC while blocked) depend on timing, and with one stream they
         # shifted which telemetry frames were dropped or corrupted from run to run of one seed.
-        self.fault_rng = self.veh.rng("manoeuvre", k=77)
+        # Telemetry: one stream per message, so a rate change of one (EXTENDED_SYS_STATE asked
+        # for at 2 Hz) does not move which frames of another (RAW_IMU) are hit.
+        self.telemetry_fault_rngs = {}
         self.reply_fault_rng = self.veh.rng("manoeuvre", k=78)
         self.in_fault_rng = self.veh.rng("manoeuvre", k=79)
         self.params = dict(a.params)
@@ -457,7 +459,12 @@ class MockVehicle:
         if self.in_cut(t) or t < self.silent_until:
             self.faults["cut_out"] += 1
             return
-        rng = self.fault_rng if telemetry else self.reply_fault_rng
+        if telemetry:
+            rng = self.telemetry_fault_rngs.get(name)
+            if rng is None:
+                rng = self.telemetry_fault_rngs[name] = self.veh.rng("manoeuvre", k=1000 + msg_id(name))
+        else:
+            rng = self.reply_fault_rng
         for i, link in enumerate(self.links if links is None else links):
             buf = msg.pack(link.mav)
             link.mav.seq = (link.mav.seq + 1) % 256

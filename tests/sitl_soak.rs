@@ -19,7 +19,12 @@
 //! estimator moved with them learned at a wrong latency what it took the rest of the flight to
 //! unlearn (first write at 865 s simulated instead of 280 s, final S_v 0.7 of the truth). Fixed
 //! in both places: separate fault streams in `sitl/mock_vehicle.py`, and moves only on a σ with
-//! the batch-means check (`src/ingest/latency.rs`).
+//! the batch-means check (`src/ingest/latency.rs`). Even so, in lockstep, 2 of 13 runs wrote first
+//! at 758 and 995 s simulated: the rate requests still landed at different simulated times
+//! (1.3-13 s into the flight), which moved the IMU's sample grid and so the noise drawn: each run
+//! was another flight, and the time to the write bound has a long tail (one kept run: a single
+//! placement at 0.01 s, x and y S_v at 0.55 of the truth early with a σ of 30-50 %). The vehicle
+//! now starts at the rates vrwcal asks for, so one seed is one flight.
 
 mod sitl_support;
 
@@ -109,6 +114,14 @@ fn soak_memory_flat_estimate_inside_its_error_bars_no_write_in_a_gap() {
             &format!("{}:{}", f(0.50), (0.50 * flight_s + 90.0).round()),
             "--reboot-at",
             &f(0.70),
+            // The rates vrwcal asks for, from the start: its requests then change nothing, so
+            // when they arrive (wall timing) does not change the flight (see the module doc).
+            "--imu-rate-hz",
+            "100",
+            "--attitude-rate-hz",
+            "50",
+            "--gps-rate-hz",
+            "10",
         ]),
         d,
         "soak",
