@@ -142,6 +142,7 @@ async fn a_slow_link_is_measured_and_the_streams_are_fitted_to_it() {
         connect_timeout: Duration::from_secs(10),
         state_file: None,
         log: None,
+        tlog: None,
         status_line: false,
         asker: None,
     };

@@ -2,8 +2,8 @@
 //! the value asked about and "n" writes nothing; the status line never outgrows the terminal.
 //!
 //! The terminal is a real pseudo-terminal (`sitl/pty_run.py`, standard library only), 100
-//! columns wide; the vehicle is `sitl/mock_vehicle.py` (pymavlink, with its truth record as the
-//! outside oracle). `run` ends with Ctrl-C when the vehicle's simulated flight is over.
+//! columns wide; the vehicle is `sitl/mock_vehicle.py` in lockstep (pymavlink, with its truth
+//! record as the outside oracle). `run` ends with Ctrl-C when the vehicle's simulated flight is over.
 //!
 //! Needs `bash sitl/install.sh` (pymavlink, numpy); fails, never skips, without.
 
@@ -12,7 +12,7 @@ mod sitl_support;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use sitl_support::{Proc, Vehicle, num, param_sets, repo, strings};
+use sitl_support::{LOCKSTEP, Proc, Vehicle, num, param_sets, repo, strings};
 
 /// The pseudo-terminal's width.
 const COLUMNS: usize = 100;
@@ -35,7 +35,9 @@ fn ask(tag: &str, answer: &str) -> Asked {
     let d = dir.path();
     let vehicle = Vehicle::start(
         "mock_vehicle.py",
-        &strings(&["--speed", "20", "--duration", "700", "--seed", "31"]),
+        // Lockstep: simulated time moves as fast as `run` answers TIMESYNC, so a busy machine
+        // slows the flight down instead of changing it.
+        &strings(&[LOCKSTEP[0], LOCKSTEP[1], "--duration", "700", "--seed", "31"]),
         d,
         tag,
     );
