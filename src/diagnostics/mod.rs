@@ -532,7 +532,7 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
 /// of `y = b0 x + b1 x₁ + b2 x₂ − a1 y₁ − a2 y₂`: the simulated accelerometer filter of the
 /// sampling and noise-floor tests.
 #[cfg(test)]
-fn butterworth2_bilinear(fs: f64, fc: f64) -> ([f64; 3], [f64; 2]) {
+pub(crate) fn butterworth2_bilinear(fs: f64, fc: f64) -> ([f64; 3], [f64; 2]) {
     let k = (std::f64::consts::PI * fc / fs).tan();
     let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
     (

@@ -32,6 +32,8 @@ use super::imu_sampling::butterworth_power_gain;
 pub const SEGMENT_S: f64 = 2.5;
 /// Samples used to measure the sample period before the first segment.
 const RATE_PROBE: usize = 33;
+/// Most consecutive lost samples a segment is bridged over ([`NoiseFloor::push`]).
+pub const MAX_FILLED_SAMPLES: usize = 3;
 /// Aliases summed on each side in the filter correction.
 const ALIASES: i32 = 50;
 
@@ -46,6 +48,8 @@ pub struct NoiseFloorResult {
     pub segments: u64,
     /// Segments dropped because a sample spacing was irregular (a gap or a duplicate).
     pub broken_segments: u64,
+    /// Lost samples bridged by interpolation (a lossy link).
+    pub filled_samples: u64,
     /// Times the IMU stream changed rate; the floor is measured at the last rate only.
     pub rate_changes: u64,
     /// Frequency band used (Hz).
@@ -74,6 +78,8 @@ pub struct NoiseFloor {
     off_rate_dt_s: f64,
     /// Times the stream rate changed and the estimate started again at the new one.
     rate_changes: u64,
+    /// Lost samples filled by interpolation.
+    filled: u64,
 }
 
 impl Default for NoiseFloor {
@@ -109,13 +115,38 @@ impl NoiseFloor {
             off_rate_run: 0,
             off_rate_dt_s: 0.0,
             rate_changes: 0,
+            filled: 0,
         }
     }
 
     /// Adds one IMU sample (time µs, specific force in the body frame, m/s²).
+    ///
+    /// A gap of up to [`MAX_FILLED_SAMPLES`] lost samples (a lossy link drops single frames) is
+    /// filled by linear interpolation between its neighbours, so a segment survives it: at 2–5 %
+    /// random loss no segment of 256 samples is ever whole (0.95²⁵⁶ ≈ 2e-6), and the check
+    /// could not be computed at all. An interpolated sample carries half a white sample's
+    /// variance, so the floor reads low by about half the loss fraction (2.5 % at 5 % loss),
+    /// against a 30× limit.
     pub fn push(&mut self, time_us: u64, f_body_mps2: [f64; 3]) {
         if let (Some(&last), Some(dt)) = (self.times_us.last(), self.nominal_dt_s) {
             let step_s = time_us as f64 * 1e-6 - last as f64 * 1e-6;
+            let periods = (step_s / dt).round();
+            if periods >= 2.0 && periods <= (MAX_FILLED_SAMPLES + 1) as f64 && (step_s / dt - periods).abs() < 0.5 {
+                let previous: [f64; 3] = std::array::from_fn(|a| *self.samples[a].last().expect("with the time"));
+                let k = periods as u64;
+                for j in 1..k {
+                    let w = j as f64 / k as f64;
+                    let t = last + (j * (time_us - last)) / k;
+                    self.filled += 1;
+                    self.append(
+                        t,
+                        std::array::from_fn(|a| previous[a] + w * (f_body_mps2[a] - previous[a])),
+                    );
+                }
+                self.off_rate_run = 0;
+                self.append(time_us, f_body_mps2);
+                return;
+            }
             if !(step_s > 0.5 * dt && step_s < 1.5 * dt) {
                 if self.times_us.len() > 1 {
                     self.broken += 1;
@@ -130,6 +161,11 @@ impl NoiseFloor {
         {
             self.clear();
         }
+        self.append(time_us, f_body_mps2);
+    }
+
+    /// Appends one sample and processes a segment once one is whole.
+    fn append(&mut self, time_us: u64, f_body_mps2: [f64; 3]) {
         self.times_us.push(time_us);
         for (buf, v) in self.samples.iter_mut().zip(f_body_mps2) {
             buf.push(v);
@@ -160,10 +196,11 @@ impl NoiseFloor {
         self.off_rate_run += 1;
         if self.off_rate_run >= RATE_PROBE && step_s > 0.0 {
             // The sample being pushed starts the new rate's probe.
-            let (broken, changes) = (self.broken, self.rate_changes + 1);
+            let (broken, changes, filled) = (self.broken, self.rate_changes + 1, self.filled);
             *self = Self::new();
             self.broken = broken;
             self.rate_changes = changes;
+            self.filled = filled;
         }
     }
 
@@ -287,6 +324,7 @@ impl NoiseFloor {
             segment_samples: self.n,
             segments: self.segments,
             broken_segments: self.broken,
+            filled_samples: self.filled,
             rate_changes: self.rate_changes,
             band_hz: band,
             s_v_floor_m2s3,
@@ -318,6 +356,38 @@ mod tests {
     }
     use rand::SeedableRng;
     use rand_distr::{Distribution, StandardNormal};
+
+    /// Regression (issue 16/17): at 5 % random frame loss no 256-sample segment was ever whole,
+    /// the floor was never computed, and the verdict (which now refuses a check it cannot
+    /// compute) refused every lossy flight. Single lost samples are bridged: the floor is
+    /// computed and reads the white PSD within the interpolation's ~½·loss low bias and the
+    /// estimate's own spread (≈ 1/√(segments · bins) ≈ 1 %).
+    #[test]
+    fn a_lossy_stream_still_gives_its_floor() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let (rate, s_v) = (100.0f64, 1e-3);
+        let sd = (s_v * rate).sqrt();
+        let mut floor = NoiseFloor::new();
+        let mut dropped = 0u64;
+        for i in 0..60_000u64 {
+            let n: [f64; 3] = std::array::from_fn(|_| {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                sd * z
+            });
+            let u: f64 = rand::RngExt::random(&mut rng);
+            if i > 100 && u < 0.05 {
+                dropped += 1;
+                continue;
+            }
+            floor.push(i * 10_000, [n[0], n[1], -9.8 + n[2]]);
+        }
+        let r = floor.result(f64::INFINITY, 2).expect("the floor of a lossy stream");
+        assert!(r.filled_samples > dropped * 9 / 10, "{} of {dropped}", r.filled_samples);
+        for a in 0..3 {
+            let ratio = r.s_v_floor_m2s3[a] / s_v;
+            assert!((0.93..1.03).contains(&ratio), "axis {a}: {ratio}");
+        }
+    }
 
     #[test]
     fn white_noise_of_known_psd_gives_its_two_sided_psd() {

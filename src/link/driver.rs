@@ -457,12 +457,14 @@ impl Driver {
             self.recommendation_history
                 .observe(t_s, recommendation.is_some(), || withdrawal_reasons(summary));
         }
+        // The estimate line first: a write this tick lets through is logged after the estimate
+        // (and the parameter's σ) it was decided on.
+        self.record_estimate(recommendation.as_ref())?;
         let mut actions = Vec::new();
         self.session
             .on_tick(self.now_us(), recommendation.as_ref(), &mut actions);
         self.act(actions)?;
         self.drain_notes()?;
-        self.record_estimate(recommendation.as_ref())?;
         self.watch_signing(link)?;
         self.at_rest_progress()?;
         if self.options.status_line

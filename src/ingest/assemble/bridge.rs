@@ -310,13 +310,7 @@ mod tests {
         assert!((d.correlation().bridge_weight(1) - 1.75).abs() < 0.05);
         // 20 Hz low-pass at a 1 kHz internal rate, sampled at 100 Hz.
         let (fs, fc) = (1000.0_f64, 20.0_f64);
-        let k = (std::f64::consts::PI * fc / fs).tan();
-        let norm = 1.0 + std::f64::consts::SQRT_2 * k + k * k;
-        let b = [k * k / norm, 2.0 * k * k / norm, k * k / norm];
-        let a = [
-            2.0 * (k * k - 1.0) / norm,
-            (1.0 - std::f64::consts::SQRT_2 * k + k * k) / norm,
-        ];
+        let (b, a) = crate::diagnostics::butterworth2_bilinear(fs, fc);
         let mut d = SecondDifferences::default();
         let (mut x, mut y) = ([[0.0; 3]; 2], [[0.0; 3]; 2]);
         for i in 0..400_000 {
