@@ -21,12 +21,12 @@ use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, MavlinkReader};
 use vrwcal::estimators::Method;
 use vrwcal::ingest::assemble::NoiseOverride;
-use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::link::connection::{Link, LinkOptions};
 use vrwcal::link::driver::{self, PipelineChoice, RunOptions};
 use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, generate};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 use vrwcal::params::Autopilot;
+use vrwcal::pipeline::{Pipeline, PipelineConfig};
 
 /// The recorded stream as the bytes a socket would deliver, and its message count.
 fn recorded_stream(duration_s: f64) -> (Vec<u8>, usize) {
@@ -150,7 +150,7 @@ fn cpu_of_a_live_run(seconds: f64) {
                 pipeline: PipelineChoice::Embedded {
                     method: Method::Ml,
                     noise: NoiseOverride::default(),
-                    latency: Some(vrwcal::ingest::latency::LatencyMode::Fixed(0.0)), // one chain: what the README row measures
+                    latency: Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)), // one chain: what the README row measures
                 },
                 duration: Some(Duration::from_secs_f64(seconds)),
                 connect_timeout: Duration::from_secs(10),
@@ -202,8 +202,8 @@ fn main() {
 /// README's performance table measures. The default estimates the latency with 8 chains; its
 /// cost per feedback epoch is in the README's real-data section.
 fn single_chain(config: PipelineConfig) -> PipelineConfig {
-    config.with_latency(vrwcal::ingest::latency::LatencyOptions {
-        mode: vrwcal::ingest::latency::LatencyMode::Fixed(0.0),
+    config.with_latency(vrwcal::ingest::latency_options::LatencyOptions {
+        mode: vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0),
         ..Default::default()
     })
 }

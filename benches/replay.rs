@@ -41,10 +41,10 @@ use rand_distr::{Distribution, StandardNormal};
 use vrwcal::estimators::Method;
 use vrwcal::ingest::decode::{DecodeOptions, Decoded, decode};
 use vrwcal::ingest::geodetic::{LocalTangentPlane, WGS84_A_M, WGS84_E2};
-use vrwcal::ingest::latency::{LatencyMode, LatencyOptions};
-use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
+use vrwcal::ingest::latency_options::{LatencyMode, LatencyOptions};
 use vrwcal::ingest::quaternion::{quaternion_from_euler_zyx, rotation_from_quaternion};
 use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;
+use vrwcal::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::tlog::{TlogItem, TlogReader, TlogWriter};
 
 const UNIX_START_US: u64 = 1_700_000_000_000_000;

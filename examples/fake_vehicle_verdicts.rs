@@ -14,12 +14,12 @@ use std::collections::BTreeMap;
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{EXTENDED_SYS_STATE_DATA, MavLandedState, MavMessage, MavVtolState};
 use vrwcal::estimators::Method;
-use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::link::fake_vehicle::{FakeVehicleConfig, generate};
 use vrwcal::params::Autopilot;
+use vrwcal::pipeline::{Pipeline, PipelineConfig};
 
 /// A latency profile as `delay:ℓ` pairs, ℓ relative to its first point.
-fn relative_profile(points: &[vrwcal::ingest::latency::ProfilePoint]) -> String {
+fn relative_profile(points: &[vrwcal::ingest::latency_options::ProfilePoint]) -> String {
     let first = points.first().map_or(0.0, |p| p.log_likelihood);
     let pairs: Vec<String> = points
         .iter()

@@ -48,8 +48,8 @@ use crate::allan::{self, AllanPoint, WhiteNoiseFit};
 use crate::estimators::SvEstimate;
 use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSource, LandedState, Position};
 use crate::ingest::messages::{MessageEvents, MessageItem};
-use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::params::{Autopilot, EkfConfig, EkfParam, ekf_param};
+use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::plot::PlotError;
 use crate::plot::allan::{AllanAxis, AllanLine, draw_allan_png};
 
@@ -517,8 +517,8 @@ pub enum AtRestError {
 pub fn at_rest_config(autopilot: Autopilot) -> PipelineConfig {
     // Zero-velocity feedback is synthesised at the IMU's own time: it has no latency.
     PipelineConfig::embedded(autopilot, crate::estimators::Method::Cm)
-        .with_latency(crate::ingest::latency::LatencyOptions {
-            mode: crate::ingest::latency::LatencyMode::Fixed(0.0),
+        .with_latency(crate::ingest::latency_options::LatencyOptions {
+            mode: crate::ingest::latency_options::LatencyMode::Fixed(0.0),
             ..Default::default()
         })
         .with_selection(crate::diagnostics::selection::SelectionConfig {

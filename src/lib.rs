@@ -44,6 +44,7 @@ pub mod link;
 pub mod logs;
 pub mod model;
 pub mod params;
+pub mod pipeline;
 pub mod plot;
 pub mod replay;
 pub mod report;

@@ -12,10 +12,11 @@ use std::path::{Path, PathBuf};
 use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
-use crate::ingest::latency::LatencyMode;
-use crate::ingest::pipeline::{IngestError, Pipeline, PipelineConfig, autopilot_of};
+use crate::ingest::decode::autopilot_of;
+use crate::ingest::latency_options::LatencyMode;
 use crate::ingest::reason::SkipReason;
 use crate::params::Autopilot;
+use crate::pipeline::{IngestError, Pipeline, PipelineConfig};
 use crate::report::Summary;
 use crate::tlog::{TlogItem, TlogReader};
 

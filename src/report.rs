@@ -1,7 +1,7 @@
 //! What `replay` and `run` report: the summary of one stream of vehicle data, its JSON form, and
 //! the table a person reads.
 //!
-//! The summary is built by [`crate::ingest::pipeline::Pipeline::summary`]; the CLI only prints
+//! The summary is built by [`crate::pipeline::Pipeline::summary`]; the CLI only prints
 //! it (`--json`: [`serde_json`]; otherwise [`Summary`]'s `Display`, the table).
 
 use std::collections::BTreeMap;
@@ -13,7 +13,7 @@ use crate::diagnostics::effects::Effect;
 use crate::diagnostics::verdict::Verdict;
 use crate::estimators::Method;
 use crate::estimators::mlx::FeedbackModelEstimate;
-use crate::ingest::latency::LatencyEstimate;
+use crate::ingest::latency_options::LatencyEstimate;
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::sequence::SequenceReport;
 use crate::params::{Autopilot, EkfParam};
@@ -30,7 +30,7 @@ pub struct Sources {
 }
 
 /// The EKF parameter the data support, and what it stands for. Only present when the estimate
-/// is usable: see [`crate::ingest::pipeline::Pipeline::summary`].
+/// is usable: see [`crate::pipeline::Pipeline::summary`].
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Recommendation {
     /// Parameter name (EK3_ACC_P_NSE or EKF2_ACC_NOISE).

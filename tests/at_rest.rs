@@ -146,8 +146,8 @@ fn a_flying_tlog_has_no_at_rest_figure_and_says_why() {
 fn message_events_are_the_events_the_pipeline_makes_of_the_same_messages() {
     use vrwcal::estimators::Method;
     use vrwcal::ingest::messages::{MessageEvents, MessageItem};
-    use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
     use vrwcal::params::Autopilot;
+    use vrwcal::pipeline::{Pipeline, PipelineConfig};
     use vrwcal::tlog::{TlogItem, TlogReader};
 
     let dir = tempfile::tempdir().unwrap();
@@ -166,7 +166,7 @@ fn message_events_are_the_events_the_pipeline_makes_of_the_same_messages() {
         ],
     );
     let config = PipelineConfig::embedded(Autopilot::Ardupilot, Method::Ml)
-        .with_latency_mode(Some(vrwcal::ingest::latency::LatencyMode::Fixed(0.0)));
+        .with_latency_mode(Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)));
     let mut whole = Pipeline::new(config.clone(), "messages");
     let mut by_events = Pipeline::new(config, "events");
     let mut events = MessageEvents::new(Some(Autopilot::Ardupilot));

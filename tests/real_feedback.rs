@@ -21,9 +21,10 @@ use vrwcal::config::IngestConfig;
 use vrwcal::estimators::{Method, Setup};
 use vrwcal::ingest::assemble::NoiseOverride;
 use vrwcal::ingest::event::{AttitudeSample, Event, FeedbackSample, FeedbackSource, ImuSample, ImuSource, Position};
-use vrwcal::ingest::latency::{LatencyMode, LatencyOptions, LatencyTracker};
+use vrwcal::ingest::latency_options::{LatencyMode, LatencyOptions};
 use vrwcal::ingest::strapdown::STANDARD_GRAVITY_MPS2;
 use vrwcal::model::BiasModel;
+use vrwcal::pipeline::latency::LatencyTracker;
 
 /// Standard normal quantile at 0.9995 (two-sided 0.999).
 const Z999: f64 = 3.29;

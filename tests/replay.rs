@@ -14,9 +14,9 @@ use std::process::Command;
 use serde_json::Value;
 use vrwcal::config::{Checked, Scenario};
 use vrwcal::estimators::Method;
-use vrwcal::ingest::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::ingest::strapdown::{Interval3, STATES};
 use vrwcal::model::Observation;
+use vrwcal::pipeline::{Pipeline, PipelineConfig};
 use vrwcal::tlog::{TlogItem, TlogReader};
 
 /// True S_v per body axis (m²/s³) of every simulated log here.

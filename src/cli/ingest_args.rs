@@ -2,8 +2,8 @@
 //! vertical apart, and how the feedback latency is found.
 
 use crate::ingest::assemble::NoiseOverride;
-use crate::ingest::latency::LatencyMode;
-use crate::ingest::pipeline::PipelineConfig;
+use crate::ingest::latency_options::LatencyMode;
+use crate::pipeline::PipelineConfig;
 
 /// `--latency`: estimated, or a fixed value in seconds.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use crate::diagnostics::selection::SelectionConfig;
 use crate::estimators::Method;
-use crate::ingest::pipeline::PipelineConfig;
+use crate::pipeline::PipelineConfig;
 
 /// Arguments of `vrwcal replay`.
 #[derive(Debug, clap::Args)]

@@ -10,11 +10,11 @@ use serde::Serialize;
 
 use crate::cli::{Exit, MethodArg};
 use crate::estimators::Method;
-use crate::ingest::pipeline::PipelineConfig;
 use crate::link::connection::{Address, Link, LinkOptions, Signing, SigningKey};
 use crate::link::driver::{self, Asker, PipelineChoice, RunError, RunOptions, RunReport};
 use crate::link::session::{SessionConfig, WriteMode};
 use crate::link::state_file;
+use crate::pipeline::PipelineConfig;
 use crate::plot::{LineStyle, Panel, Series};
 
 /// Exit codes of `run`, `revert` and `demo` (also in `--help`).
@@ -459,7 +459,7 @@ pub fn run_error(e: RunError) -> anyhow::Error {
     let code = match &e {
         RunError::NoTraffic { .. } | RunError::NoVehicle { .. } => EXIT_NO_VEHICLE,
         RunError::RefusedBySigning { .. } => EXIT_SIGNING_REFUSED,
-        RunError::Log { .. } | RunError::Tlog { .. } | RunError::StateFile { .. } | RunError::Link(_) => 1,
+        RunError::Log(_) | RunError::Tlog { .. } | RunError::StateFile { .. } | RunError::Link(_) => 1,
     };
     Exit::new(code, anyhow::Error::new(e)).into()
 }

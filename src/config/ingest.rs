@@ -32,7 +32,7 @@ use crate::ingest::event::{FeedbackSource, ImuSource};
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum LatencySetting {
-    /// Estimated from the likelihood profile ([`crate::ingest::latency`]).
+    /// Estimated from the likelihood profile ([`crate::pipeline::latency`]).
     Estimate,
     /// Fixed at `feedback_delay_s`.
     Fixed,
@@ -168,8 +168,8 @@ impl IngestConfig {
     }
 
     /// The latency search these keys describe.
-    pub fn latency_options(&self) -> crate::ingest::latency::LatencyOptions {
-        use crate::ingest::latency::{LatencyMode, LatencyOptions};
+    pub fn latency_options(&self) -> crate::ingest::latency_options::LatencyOptions {
+        use crate::ingest::latency_options::{LatencyMode, LatencyOptions};
         LatencyOptions {
             mode: match self.latency {
                 LatencySetting::Estimate => LatencyMode::Estimate,

@@ -5,7 +5,7 @@
 //!   `Λ = 2 (ℓ(d_best) − ℓ(0))` is the likelihood-ratio statistic of "no latency" (χ²₁ under it).
 //!   Until the latency is first located each chain adapts its own θ (a profile likelihood
 //!   ratio); after that the chains are shadows of one estimator, so the terms are at its θ̂
-//!   (conditional; latency and θ are asymptotically orthogonal, see `ingest::latency`). Only when
+//!   (conditional; latency and θ are asymptotically orthogonal, see `pipeline::latency`). Only when
 //!   the search range starts at 0.
 //! - **`mlx`'s effects**: a noise-scale factor f (true white noise / reported) against 1,
 //!   `z = (f − 1)/σ_f`; a Gauss–Markov error's σ against 0, `z = σ/σ_σ`. σ on the boundary of its
@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use super::stats::chi2_sf;
 use crate::estimators::mlx::{FeedbackModelEstimate, GaussMarkovEstimate, ValueStd};
-use crate::ingest::latency::LatencyEstimate;
+use crate::ingest::latency_options::LatencyEstimate;
 
 /// |z| (or the χ²₁ equivalent) beyond which an effect is called significant: a two-sided 0.27 %.
 pub const SIGNIFICANT_Z: f64 = 3.0;
@@ -120,7 +120,7 @@ fn wald(effect: &'static str, v: ValueStd, distance: f64) -> Effect {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ingest::latency::ProfilePoint;
+    use crate::ingest::latency_options::ProfilePoint;
 
     fn latency(ll: [f64; 3]) -> LatencyEstimate {
         LatencyEstimate {

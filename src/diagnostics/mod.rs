@@ -208,7 +208,7 @@ pub struct Diagnostics {
 
 /// The diagnostics of one estimator's fit: what it was fed epoch by epoch and the innovations it
 /// produced (NIS, whiteness, measured noise, held-out check). One per estimator chain: with the
-/// latency estimated ([`crate::ingest::latency`]) every chain that may be reported has its own.
+/// latency estimated ([`crate::pipeline::latency`]) every chain that may be reported has its own.
 #[derive(Debug)]
 pub struct FitMonitor<const N: usize, const A: usize> {
     config: DiagnosticsConfig,

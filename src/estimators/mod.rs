@@ -136,7 +136,7 @@ pub trait VrwEstimator<const N: usize, const A: usize> {
     /// The log-likelihood of every epoch so far (each at the parameters in use at its epoch), for
     /// methods that have one (`None` for covariance matching). Differences between epochs give a
     /// likelihood profile over anything the epochs were built with, such as the feedback latency
-    /// ([`crate::ingest::latency`]).
+    /// ([`crate::pipeline::latency`]).
     fn log_likelihood(&self) -> Option<f64> {
         None
     }

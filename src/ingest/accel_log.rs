@@ -1,7 +1,7 @@
 //! Running integrals of the kinematic acceleration of the recent IMU pieces, so the velocity
 //! and position change over any recent window cost a lookup instead of an integration.
 //!
-//! The latency profile's shadow chains ([`crate::ingest::latency`]) need, for every feedback
+//! The latency profile's shadow chains ([`crate::pipeline::latency`]) need, for every feedback
 //! epoch, the IMU input over the interval between two feedback samples shifted by their own
 //! delay. The IMU stream is the same for every delay, so one assembler logs its pieces here
 //! (`a = R f + g`, NED, held constant over each piece: the same pieces its own intervals

@@ -519,3 +519,11 @@ pub fn param_value(autopilot: crate::params::Autopilot, v: &mavlink::dialects::a
         (crate::params::Autopilot::Px4, _) => f64::from(v.param_value),
     }
 }
+
+/// The autopilot a HEARTBEAT names, if it is one this tool knows; `None` for any other message.
+pub fn autopilot_of(msg: &MavMessage) -> Option<crate::params::Autopilot> {
+    match msg {
+        MavMessage::HEARTBEAT(h) => crate::params::Autopilot::from_mav(h.autopilot),
+        _ => None,
+    }
+}

@@ -1,7 +1,7 @@
 //! MAVLink messages of one vehicle → ingestion events, with the state that needs (which system
 //! is the vehicle, its autopilot, its armed and landed state, the Unix time of its boot).
 //!
-//! This is the front half of [`crate::ingest::pipeline::Pipeline::push_message`] (the pipeline
+//! This is the front half of [`crate::pipeline::Pipeline::push_message`] (the pipeline
 //! holds one), and it serves consumers that need the events themselves rather than an estimate:
 //! the at-rest calibration of a tlog or of a live link ([`crate::at_rest`]) finds still segments
 //! in them and feeds its own zero-velocity pipeline. Every message is turned into an event by the
@@ -19,9 +19,9 @@
 use mavlink::dialects::ardupilotmega::{MavLandedState, MavMessage, MavModeFlag};
 use mavlink::{MavHeader, Message};
 
+use crate::ingest::decode::autopilot_of;
 use crate::ingest::decode::{DecodeOptions, Decoded, Reject, decode};
 use crate::ingest::event::{Event, FlightState, LandedState};
-use crate::ingest::pipeline::autopilot_of;
 use crate::ingest::sequence::{SequenceMonitor, SequenceReport};
 use crate::params::Autopilot;
 

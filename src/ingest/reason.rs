@@ -27,7 +27,7 @@ pub enum RestartReason {
     SourceSwitch,
     /// The estimator refused an epoch.
     EstimatorError,
-    /// The link went quiet ([`crate::ingest::pipeline::Pipeline::flush`]).
+    /// The link went quiet ([`crate::pipeline::Pipeline::flush`]).
     LinkQuiet,
 }
 

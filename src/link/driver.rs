@@ -37,14 +37,16 @@ use tracing::{debug, info, warn};
 use crate::at_rest::{AtRest, LiveAtRest, StopRule};
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
-use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::link::connection::{Link, LinkCounts, LinkError};
+use crate::link::event_log::{EventLog, EventLogError, finite_or_null, unix_now_us};
+pub use crate::link::recommendation_history::RecommendationHistory;
 use crate::link::recorder::InputRecorder;
 use crate::link::session::{LinkPhase, Session, SessionAction, SessionConfig, SessionEvent, SessionReport};
 use crate::link::state_file::{self, RevertConfig, RevertReport, RevertSession, SavedParams, VehicleKey};
 use crate::link::status_line::{FlightStatus, StatusLine, compose_flight};
 use crate::link::timesync;
 use crate::link::write_guard::Recommendation;
+use crate::pipeline::{Pipeline, PipelineConfig};
 
 /// Period of `Session::on_tick` and of the liveness checks.
 pub const TICK: Duration = Duration::from_millis(100);
@@ -73,7 +75,7 @@ pub enum PipelineChoice {
         /// Feedback noise overrides (`--pos-std`, `--vel-std`).
         noise: NoiseOverride,
         /// `--latency`, when given (else the configuration's).
-        latency: Option<crate::ingest::latency::LatencyMode>,
+        latency: Option<crate::ingest::latency_options::LatencyMode>,
     },
     /// A configuration given by the user (`--config`), used from the first message.
     Given(Box<PipelineConfig>),
@@ -170,13 +172,8 @@ pub enum RunError {
         target: String,
     },
     /// The event log could not be created or written.
-    #[error("event log {}: {source}", path.display())]
-    Log {
-        /// The log file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Log(#[from] EventLogError),
     /// The pipeline-input recording (`--tlog`) could not be created or written.
     #[error("tlog {}: {source}", path.display())]
     Tlog {
@@ -236,58 +233,6 @@ pub struct WriteMark {
     pub confirmed: bool,
 }
 
-/// How the pipeline's recommendation stood over a run: the verdict is re-judged at every tick on
-/// all data so far, so a recommendation can come, go (a diagnostic refuses) and come back.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
-pub struct RecommendationHistory {
-    /// Ticks on which the pipeline recommended a value.
-    pub ticks: u64,
-    /// When the first recommendation came (s since the run started).
-    pub first_s: Option<f64>,
-    /// Since when the recommendation in force at the end has stood without a break (s since the
-    /// run started); `None` when there is none at the end.
-    pub recommended_since_s: Option<f64>,
-    /// Times a recommendation was withdrawn (the verdict refused, or the estimate's σ grew).
-    pub withdrawals: u32,
-    /// The verdict's reasons and the summary's warnings at the last withdrawal.
-    pub last_withdrawal_reasons: Vec<String>,
-    /// Ticks without a recommendation once an estimate existed, per kind of reason (see
-    /// [`reason_kind`]; at most [`MAX_REASON_KINDS`] kinds, the rest under "other").
-    pub refused_ticks: std::collections::BTreeMap<String, u64>,
-}
-
-/// Kinds of reasons [`RecommendationHistory::refused_ticks`] keeps apart.
-pub const MAX_REASON_KINDS: usize = 32;
-
-impl RecommendationHistory {
-    /// One tick at `t_s` with an estimate: a recommendation stands or not; `reasons` (asked only
-    /// when there is none) say why not.
-    pub fn observe(&mut self, t_s: f64, recommended: bool, reasons: impl FnOnce() -> Vec<String>) {
-        if recommended {
-            self.ticks += 1;
-            if self.recommended_since_s.is_none() {
-                self.first_s.get_or_insert(t_s);
-                self.recommended_since_s = Some(t_s);
-            }
-            return;
-        }
-        let reasons = reasons();
-        for reason in &reasons {
-            let kind = reason_kind(reason);
-            let key = if self.refused_ticks.len() < MAX_REASON_KINDS || self.refused_ticks.contains_key(&kind) {
-                kind
-            } else {
-                "other".to_string()
-            };
-            *self.refused_ticks.entry(key).or_default() += 1;
-        }
-        if self.recommended_since_s.take().is_some() {
-            self.withdrawals += 1;
-            self.last_withdrawal_reasons = reasons;
-        }
-    }
-}
-
 /// What a run did.
 #[derive(Debug, Clone, Serialize)]
 pub struct RunReport {
@@ -317,48 +262,6 @@ pub struct RunReport {
     pub at_rest_reason: Option<String>,
     /// `--at-rest`: doubts about the run (the vehicle did not look still).
     pub at_rest_warnings: Vec<String>,
-}
-
-/// JSONL event log: one object per line, `t_s` (since start) and `unix_us` on each.
-struct EventLog {
-    path: PathBuf,
-    out: std::io::BufWriter<std::fs::File>,
-}
-
-impl EventLog {
-    fn create(path: PathBuf) -> Result<Self, RunError> {
-        let file = std::fs::File::create(&path).map_err(|source| RunError::Log {
-            path: path.clone(),
-            source,
-        })?;
-        Ok(Self {
-            path,
-            out: std::io::BufWriter::new(file),
-        })
-    }
-
-    fn line(&mut self, t_s: f64, kind: &str, body: serde_json::Value) -> Result<(), RunError> {
-        let mut obj = serde_json::Map::new();
-        obj.insert("t_s".into(), serde_json::json!((t_s * 1e3).round() / 1e3));
-        obj.insert("unix_us".into(), serde_json::json!(unix_now_us()));
-        obj.insert("kind".into(), serde_json::json!(kind));
-        if let serde_json::Value::Object(fields) = body {
-            obj.extend(fields);
-        }
-        let text = serde_json::Value::Object(obj).to_string();
-        writeln!(self.out, "{text}")
-            .and_then(|()| self.out.flush())
-            .map_err(|source| RunError::Log {
-                path: self.path.clone(),
-                source,
-            })
-    }
-}
-
-fn unix_now_us() -> u64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_micros() as u64)
 }
 
 /// The driver's state between wake-ups.
@@ -789,29 +692,6 @@ impl Driver {
     }
 }
 
-/// A reason without its measurements, so that ticks group by kind: the text up to its first
-/// colon with every number in it written `#` ("S_v,x is uncertain (±# % at #σ)"); digits inside
-/// a name (EK3_ACC_P_NSE) stay.
-pub fn reason_kind(reason: &str) -> String {
-    let head = reason.split(':').next().unwrap_or(reason);
-    let mut kind = String::with_capacity(head.len());
-    let mut prev: Option<char> = None;
-    for c in head.chars() {
-        let in_number = c.is_ascii_digit() || (c == '.' && prev == Some('#'));
-        let starts_number = c.is_ascii_digit() && !prev.is_some_and(|p| p.is_alphanumeric() || p == '_');
-        if in_number && (starts_number || prev == Some('#')) {
-            if prev != Some('#') {
-                kind.push('#');
-            }
-            prev = Some('#');
-            continue;
-        }
-        kind.push(c);
-        prev = Some(c);
-    }
-    kind
-}
-
 /// Why a summary has no recommendation: the verdict's reasons, then the summary's warnings.
 fn withdrawal_reasons(summary: &crate::report::Summary) -> Vec<String> {
     summary
@@ -821,14 +701,6 @@ fn withdrawal_reasons(summary: &crate::report::Summary) -> Vec<String> {
         .chain(&summary.warnings)
         .cloned()
         .collect()
-}
-
-fn finite_or_null(x: f64) -> serde_json::Value {
-    if x.is_finite() {
-        serde_json::json!(x)
-    } else {
-        serde_json::Value::Null
-    }
 }
 
 /// Runs the calibrator on `link` until `shutdown` resolves, `--duration` passes or a stream
@@ -1139,43 +1011,4 @@ pub async fn revert(
         })?;
     }
     Ok(session.report())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn reason_kinds_drop_the_numbers_but_keep_names() {
-        assert_eq!(
-            reason_kind("S_v,x is uncertain (±102 % at 1σ): record longer"),
-            "S_v,x is uncertain (±# % at #σ)"
-        );
-        assert_eq!(
-            reason_kind("EK3_ACC_P_NSE would be 1.036 m/s², outside its range: check"),
-            "EK3_ACC_P_NSE would be # m/s², outside its range"
-        );
-        assert_eq!(reason_kind("no colon here"), "no colon here");
-    }
-
-    #[test]
-    fn recommendation_history_tracks_since_when_it_stands_and_why_it_went() {
-        let mut h = RecommendationHistory::default();
-        let never = || -> Vec<String> { panic!("reasons asked while recommended") };
-        h.observe(0.1, false, || vec!["too uncertain: 40 %".to_string()]);
-        assert_eq!((h.ticks, h.first_s, h.withdrawals), (0, None, 0));
-        assert_eq!(h.refused_ticks["too uncertain"], 1);
-        h.observe(0.2, true, never);
-        h.observe(0.3, true, never);
-        assert_eq!((h.ticks, h.first_s, h.recommended_since_s), (2, Some(0.2), Some(0.2)));
-        h.observe(0.4, false, || vec!["the verdict refused".to_string()]);
-        assert_eq!(h.recommended_since_s, None);
-        assert_eq!(h.withdrawals, 1);
-        assert_eq!(h.last_withdrawal_reasons, ["the verdict refused"]);
-        h.observe(0.5, false, || vec!["the verdict refused".to_string()]);
-        assert_eq!(h.refused_ticks["the verdict refused"], 2);
-        h.observe(0.6, true, never);
-        assert_eq!((h.ticks, h.first_s, h.recommended_since_s), (3, Some(0.2), Some(0.6)));
-        assert_eq!(h.withdrawals, 1);
-    }
 }

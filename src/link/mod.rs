@@ -40,15 +40,19 @@
 pub mod capacity;
 pub mod connection;
 pub mod driver;
+pub mod event_log;
+pub mod events;
 pub mod fake_vehicle;
 pub mod param_read;
 pub mod param_write;
+pub mod recommendation_history;
 pub mod recorder;
 pub mod session;
 pub mod state_file;
 pub mod status_line;
 pub mod streams;
 pub mod timesync;
+pub mod vehicle;
 pub mod write_guard;
 
 pub use session::{

@@ -30,8 +30,9 @@ use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{MavMessage, MavModeFlag, MavType};
 use serde::{Deserialize, Serialize};
 
+use crate::link::events::{SessionAction, SessionEvent, WriteRecord};
 use crate::link::param_write::{ParamWrite, WriteConfig, WriteFailure, WriteOutcome};
-use crate::link::session::{HEARTBEAT_PERIOD_US, SessionAction, SessionEvent, VehicleInfo, WriteRecord};
+use crate::link::vehicle::{HEARTBEAT_PERIOD_US, VehicleInfo};
 use crate::params::Autopilot;
 
 /// The state file format version written.
@@ -218,7 +219,8 @@ pub struct RevertConfig {
     pub own_system_id: u8,
     /// Our component id (default 191).
     pub own_component_id: u8,
-    /// Only this (system, component) is the vehicle; `None`: the first autopilot HEARTBEAT.
+    /// Only this (system, component) is the vehicle (component 0: any component of that system,
+    /// as `run` takes it: [`VehicleInfo::from_heartbeat`]); `None`: the first autopilot HEARTBEAT.
     pub target: Option<(u8, u8)>,
     /// Our HEARTBEAT's type.
     pub heartbeat_type: MavType,
@@ -287,20 +289,10 @@ impl RevertSession {
         }
         if self.vehicle.is_none() {
             if let MavMessage::HEARTBEAT(hb) = msg {
-                let autopilot = match hb.autopilot {
-                    mavlink::dialects::ardupilotmega::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Autopilot::Ardupilot,
-                    mavlink::dialects::ardupilotmega::MavAutopilot::MAV_AUTOPILOT_PX4 => Autopilot::Px4,
-                    _ => return,
-                };
-                let (sys, comp) = (header.system_id as u8, header.component_id);
-                if hb.mavtype == MavType::MAV_TYPE_GCS || self.config.target.is_some_and(|t| t != (sys, comp)) {
+                let Some(v) = VehicleInfo::from_heartbeat(header, hb, self.config.target) else {
                     return;
-                }
-                let v = VehicleInfo {
-                    system_id: sys,
-                    component_id: comp,
-                    autopilot,
                 };
+                let (sys, comp, autopilot) = (v.system_id, v.component_id, v.autopilot);
                 self.vehicle = Some(v);
                 out.push(SessionAction::Event(SessionEvent::VehicleFound {
                     system_id: sys,

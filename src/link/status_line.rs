@@ -10,7 +10,7 @@
 
 use std::time::{Duration, Instant};
 
-use crate::link::session::LinkPhase;
+use crate::link::events::LinkPhase;
 use crate::link::streams::{RateClock, StreamStatus};
 use crate::link::write_guard::{Recommendation, WaitReason};
 

@@ -37,9 +37,9 @@ use mavlink::dialects::ardupilotmega::{
 use serde::{Deserialize, Serialize};
 
 use crate::link::capacity::FittedRates;
+use crate::link::events::SessionEvent;
 use crate::link::message_id;
 use crate::link::param_read::accel_cutoff_param;
-use crate::link::session::SessionEvent;
 use crate::params::Autopilot;
 
 /// The rates asked for and the timing of the requests.

@@ -17,13 +17,13 @@ use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::ingest::event::{Event, LandedState};
 use crate::ingest::messages::{MessageEvents, MessageItem};
-use crate::ingest::pipeline::{Pipeline, PipelineConfig};
 use crate::ingest::reason::SkipReason;
 use crate::logs::onboard_ekf::{OnboardEkfSummary, OnboardInnovations};
 use crate::logs::{
     BatchInstance, ImuInstance, LogError, LogItem, LogKind, LogOptions, LogStats, detect_file, read_log,
 };
 use crate::params::Autopilot;
+use crate::pipeline::{Pipeline, PipelineConfig};
 use crate::plot::allan::AllanAxis;
 use crate::replay::{ReplayError, ReplayOptions, read_tlog, tlog_config};
 use crate::report::Summary;
@@ -39,7 +39,7 @@ pub struct FileOptions {
     /// Noise overrides (without `config`).
     pub noise: NoiseOverride,
     /// `--latency` (without `config`).
-    pub latency: Option<crate::ingest::latency::LatencyMode>,
+    pub latency: Option<crate::ingest::latency_options::LatencyMode>,
     /// Which IMU instance of an onboard log (`--imu N`).
     pub imu_instance: u8,
     /// Take the whole recording as at rest (`--at-rest`, a bench recording).

@@ -103,6 +103,19 @@ pub enum Autopilot {
     Px4,
 }
 
+impl Autopilot {
+    /// The autopilot a HEARTBEAT's `autopilot` field names, if it is one this tool knows (the one
+    /// place this mapping is made: the pipeline, `run` and `revert` all use it).
+    pub fn from_mav(autopilot: mavlink::dialects::ardupilotmega::MavAutopilot) -> Option<Self> {
+        use mavlink::dialects::ardupilotmega::MavAutopilot;
+        match autopilot {
+            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Self::Ardupilot),
+            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Self::Px4),
+            _ => None,
+        }
+    }
+}
+
 /// How the single EKF parameter is derived from the per-axis S_v.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -1,5 +1,5 @@
 //! Shadows: the means of the `mlx` filter at other feedback latencies, run with the gains of one
-//! full estimator ([`crate::ingest::latency`] profiles the latency with them).
+//! full estimator ([`crate::pipeline::latency`] profiles the latency with them).
 //!
 //! # Why the gains can be shared
 //!

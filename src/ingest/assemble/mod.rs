@@ -87,7 +87,7 @@
 //! # Extension points
 //!
 //! - **Feedback latency** is applied here (`feedback_delay_s`), before ordering: the estimator
-//!   only sees effective times. [`crate::ingest::latency::LatencyTracker`] estimates it by
+//!   only sees effective times. [`crate::pipeline::latency::LatencyTracker`] estimates it by
 //!   running assemblers at several constant delays and comparing their likelihoods.
 //! - **Correlated feedback error and estimated R** are modelled by the estimator
 //!   ([`crate::estimators::mlx`]: Gauss–Markov states appended to the state, R = κ · the

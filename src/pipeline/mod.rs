@@ -12,7 +12,7 @@
 //! ```
 //!
 //! The [`LatencyTracker`] holds one assembler + estimator chain for a fixed latency, or the
-//! chains of the latency search ([`crate::ingest::latency`]); the summary reports the chain at
+//! chains of the latency search ([`crate::pipeline::latency`]); the summary reports the chain at
 //! the estimated latency, with its diagnostics.
 //!
 //! [`Pipeline`] is sans-IO: it takes one message at a time in the order received, holds bounded
@@ -42,12 +42,14 @@
 //! IMU, so S_v comes out low), and √(S_v/dt) inside the parameter's range without clamping; each
 //! refusing check gives one reason.
 
+pub mod latency;
+
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 
 use mavlink::MavHeader;
 use mavlink::Message;
-use mavlink::dialects::ardupilotmega::{MavAutopilot, MavMessage};
+use mavlink::dialects::ardupilotmega::MavMessage;
 
 use crate::config::{Checked, ConfigError, Scenario};
 use crate::diagnostics::selection::{DataSelector, SelectionConfig};
@@ -56,13 +58,14 @@ use crate::diagnostics::{DiagnosticsConfig, FitMonitor, StreamMonitor, diagnosti
 use crate::estimators::{Method, SvEstimate};
 use crate::ingest::assemble::{IngestStats, NoiseOverride};
 use crate::ingest::event::{Event, FeedbackSource, FlightState};
-pub use crate::ingest::latency::EpochObserver;
-use crate::ingest::latency::{LatencyEstimate, LatencyMode, LatencyOptions, LatencyTracker};
+use crate::ingest::latency_options::{LatencyEstimate, LatencyMode, LatencyOptions};
 use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::ingest::reason::{RestartReason, SkipReason};
 use crate::ingest::sequence::SequenceReport;
 use crate::ingest::strapdown::AXES;
 use crate::params::{Autopilot, AxisRule, EkfConfig, ekf_param};
+pub use crate::pipeline::latency::EpochObserver;
+use crate::pipeline::latency::LatencyTracker;
 use crate::report::{Recommendation, Sources, Summary};
 
 /// Largest number of notes kept between two [`Pipeline::drain_notes`] calls; older ones are
@@ -677,18 +680,6 @@ impl Pipeline {
     }
 }
 
-/// The autopilot a HEARTBEAT names, if it is one this tool knows.
-pub fn autopilot_of(msg: &MavMessage) -> Option<Autopilot> {
-    match msg {
-        MavMessage::HEARTBEAT(h) => match h.autopilot {
-            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::Ardupilot),
-            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(Autopilot::Px4),
-            _ => None,
-        },
-        _ => None,
-    }
-}
-
 /// [`CheckName::IndependentFeedback`]: the autopilot's own filter output as feedback is already
 /// fused with this IMU, so S_v comes out low.
 fn independent_feedback_check(used_autopilot_output: bool, source: Option<FeedbackSource>) -> Check {
@@ -835,10 +826,12 @@ mod tests {
             coarse: [0.0, 0.1, 0.2, 0.3]
                 .iter()
                 .zip(coarse_ll)
-                .map(|(&delay_s, log_likelihood)| crate::ingest::latency::ProfilePoint {
-                    delay_s,
-                    log_likelihood,
-                })
+                .map(
+                    |(&delay_s, log_likelihood)| crate::ingest::latency_options::ProfilePoint {
+                        delay_s,
+                        log_likelihood,
+                    },
+                )
                 .collect(),
             fine: Vec::new(),
         }
