@@ -7,13 +7,17 @@
 //! latency can be simulated. Effects (issue 10): latency 0.12 s, a Gauss–Markov velocity error
 //! (0.08 m/s, τ 1 s), accuracy claims of half the real noise.
 //!
-//! Sizing: the family-wise level is 0.5 % per flight (the aim is at most 1 %). `VRWCAL_DIAG_RUNS`
-//! (default 12) sets the number of good 5-minute flights; the count allowed is the 99.9 %
-//! quantile of Binomial(n, 0.01), so a diagnostics whose false-refusal rate is within the aim
-//! fails this test at most once in a thousand runs, and one refusing several times more often
-//! fails it. Short flights (60, 150, 600 epochs) are judged too, since the burn-in ends by the
-//! estimator's own convergence rather than after a count. The measured rates over many runs are
-//! in the README.
+//! Sizing: the family-wise level is 0.5 % per flight (the aim is at most 1 %). The count of
+//! refusals allowed among n good 5-minute flights is the 99.9 % quantile of Binomial(n, 0.01), so
+//! a diagnostics whose false-refusal rate is within the aim fails the test at most once in a
+//! thousand seedings. That alone says nothing about the aim when n is small: at n = 12 it allows
+//! 2 refusals (17 %) and a diagnostics refusing 10 % of good flights passes 89 % of the time. So
+//! n is sized as well ([`good_flight_count`]): the fewest flights at which a diagnostics refusing
+//! 5× the aim (5 %) fails with probability ≥ 90 % (282 flights, allowance 9, about 30 s; the
+//! diagnostics refused 1 of them when this was written).
+//! `VRWCAL_DIAG_RUNS` (default 12) can raise that count and sets the other tests' counts. Short
+//! flights (60, 150, 600 epochs) are judged too, since the burn-in ends by the estimator's own
+//! convergence rather than after a count. The measured rates over many runs are in the README.
 
 mod common;
 use nalgebra::SVector;
@@ -174,19 +178,34 @@ fn judge_flight_of(seed: u64, epochs: usize, fx: Effects) -> Verdict {
     )
 }
 
+/// P(X ≤ k) for X ~ Binomial(n, p).
+fn binomial_cdf(n: u64, p: f64, k: u64) -> f64 {
+    let mut cdf = 0.0;
+    let mut pmf = (1.0 - p).powi(n as i32);
+    for i in 0..=k.min(n) {
+        cdf += pmf;
+        pmf *= (n - i) as f64 / (i + 1) as f64 * p / (1.0 - p);
+    }
+    cdf.min(1.0)
+}
+
 /// The 99.9 % quantile of Binomial(n, p): the most refusals a rate p allows in n flights, but
 /// for one run in a thousand.
 fn binomial_allowance(n: u64, p: f64) -> u64 {
-    let mut cdf = 0.0;
-    let mut pmf = (1.0 - p).powi(n as i32);
-    for k in 0..=n {
-        cdf += pmf;
-        if cdf >= 0.999 {
-            return k;
-        }
-        pmf *= (n - k) as f64 / (k + 1) as f64 * p / (1.0 - p);
-    }
-    n
+    (0..=n).find(|&k| binomial_cdf(n, p, k) >= 0.999).unwrap_or(n)
+}
+
+/// The refusal rate the diagnostics aims at, per good flight.
+const AIM: f64 = 0.01;
+
+/// The fewest good flights at which the allowance at [`AIM`] also tests the aim: a diagnostics
+/// refusing 5× as often exceeds the allowance with probability ≥ 90 %. The search starts at 12,
+/// the count this test ran before it was sized (n = 282, allowance 9; checked against
+/// scipy.stats.binom).
+fn good_flight_count() -> u64 {
+    (12..)
+        .find(|&n| 1.0 - binomial_cdf(n, 5.0 * AIM, binomial_allowance(n, AIM)) >= 0.9)
+        .expect("some n has the power")
 }
 
 /// True when a statistical test of the fit refused (not a data-limited refusal).
@@ -205,7 +224,12 @@ fn runs() -> u64 {
 
 #[test]
 fn good_flights_are_rarely_refused() {
-    let n = runs();
+    let n = runs().max(good_flight_count());
+    assert_eq!(
+        (good_flight_count(), binomial_allowance(good_flight_count(), AIM)),
+        (282, 9),
+        "the sizing the module's comment states"
+    );
     let mut refused = Vec::new();
     for seed in 0..n {
         let v = judge_flight(1000 + seed, Effects::default());
@@ -214,10 +238,11 @@ fn good_flights_are_rarely_refused() {
         }
     }
     eprintln!("good flights refused: {} of {n}: {refused:#?}", refused.len());
-    let allowed = binomial_allowance(n, 0.01);
+    let allowed = binomial_allowance(n, AIM);
     assert!(
         refused.len() as u64 <= allowed,
-        "{} of {n} good flights refused (allowed {allowed})",
+        "{} of {n} good flights refused (allowed {allowed}: the 99.9 % quantile of \
+         Binomial({n}, {AIM}))",
         refused.len()
     );
 }
@@ -268,7 +293,7 @@ fn short_good_flights_are_tested_on_what_they_hold_and_rarely_refused_by_a_test(
         if epochs >= 150 {
             assert_eq!(tested, n, "{epochs} epochs: every good flight is long enough to test");
         }
-        let allowed = binomial_allowance(tested, 0.01);
+        let allowed = binomial_allowance(tested, AIM);
         assert!(
             by_test.len() as u64 <= allowed,
             "{epochs} epochs: {} of {tested} tested good flights refused by a test (allowed {allowed})",
