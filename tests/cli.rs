@@ -1,5 +1,8 @@
 //! Whole-program behaviour of `vrwcal simulate` and `vrwcal estimate`.
 
+#[path = "common/figure.rs"]
+mod figure;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -64,15 +67,15 @@ fn simulate_writes_figures_and_a_deterministic_summary() {
     assert_eq!(by_state.len(), 6);
     assert!((pooled - by_state.iter().sum::<f64>() / 6.0).abs() < 1e-12);
     assert!(all <= by_state.iter().copied().fold(1.0, f64::min) && all > 0.0);
+    // Each figure is two panels (one per axis) with the runs' curves drawn: decoded and looked
+    // at, not sized (thresholds in tests/common/figure.rs).
     for file in [
         "position_error.png",
         "velocity_error.png",
         "bias_error.png",
         "s_v_error.png",
-        "s_v_runs.csv",
     ] {
-        let meta = std::fs::metadata(out.join(file)).unwrap_or_else(|_| panic!("{file} written"));
-        assert!(meta.len() > 1000, "{file} is not empty");
+        figure::assert_drawn(&out.join(file), 2, 0.02);
     }
     let trajectories = std::fs::read_to_string(out.join("s_v_runs.csv")).unwrap();
     assert!(trajectories.starts_with("run,step,s_v_x_m2s3,s_v_y_m2s3,s_v_std_x_m2s3,s_v_std_y_m2s3\n"));
@@ -173,12 +176,12 @@ fn accuracy_compares_every_method_with_the_bound() {
         "--steps",
         "800",
         "--runs",
-        "6",
+        &RUNS.to_string(),
         "--json",
         "--out",
         dir.path().to_str().unwrap(),
     ]));
-    assert_eq!(out["runs"], 6);
+    assert_eq!(out["runs"], RUNS);
     for axis in ["x", "y"] {
         let bound = out["crlb_rel_std"][axis].as_f64().unwrap();
         assert!(bound > 0.0 && bound < 1.0, "{axis}: bound {bound}");
@@ -188,16 +191,41 @@ fn accuracy_compares_every_method_with_the_bound() {
                 assert!(m[key][axis].as_f64().unwrap().is_finite(), "{method}.{key}.{axis}");
             }
         }
-        // No unbiased estimator beats the bound by more than the spread of a 6-run estimate of
-        // a standard deviation allows: (n−1)·s²/σ² is χ²(5), whose 0.1 % quantile is 0.2102
-        // (scipy.stats.chi2.ppf(0.001, 5)), so s/σ ≥ √(0.2102/5) = 0.205 at 99.9 % for an
-        // estimator on the bound. The published method is far above it.
-        const CHI2_5_Q001: f64 = 0.2102;
-        let lower = (CHI2_5_Q001 / 5.0_f64).sqrt();
+        // ml's spread s over the runs against the bound, both ways. For normal errors
+        // (n−1)·s²/σ² is χ²(n−1), so at 99.9 % each way s/σ lies in [√(q₀.₀₀₁/(n−1)),
+        // √(q₀.₉₉₉/(n−1))] = [0.665, 1.359] for n = 40 (`CHI2_39`). Below: no unbiased
+        // estimator has σ under the bound, so s ≥ 0.665·bound. Above: ml is efficient up to the
+        // short record's excess, σ ≤ `ML_EFFICIENCY`·bound, so s ≤ 1.3·1.359 = 1.77·bound; an
+        // estimator 2× the bound fails, 10× far outside. (6 runs, as before, would allow
+        // 1.3·2.03 = 2.6× the bound.) Its mean error is inside 3.29 standard errors of zero.
         let ml = out["methods"]["ml"]["rel_error_std"][axis].as_f64().unwrap();
+        let ml_mean = out["methods"]["ml"]["rel_error_mean"][axis].as_f64().unwrap();
         let cm = out["methods"]["cm"]["rel_error_std"][axis].as_f64().unwrap();
-        assert!(ml > lower * bound, "{axis}: ml {ml} vs bound {bound}");
+        let dof = (RUNS - 1) as f64;
+        let (lower, upper) = ((CHI2_39.0 / dof).sqrt(), ML_EFFICIENCY * (CHI2_39.1 / dof).sqrt());
+        assert!(
+            ml >= lower * bound && ml <= upper * bound,
+            "{axis}: ml's spread {ml:.4} is {:.2}× the bound {bound:.4}, outside [{lower:.2}, {upper:.2}]× \
+             for {RUNS} runs",
+            ml / bound
+        );
+        let se = ML_EFFICIENCY * bound / (RUNS as f64).sqrt();
+        assert!(
+            ml_mean.abs() <= 3.29 * se,
+            "{axis}: ml's mean relative error {ml_mean:+.4}, standard error {se:.4}"
+        );
         assert!(cm > 3.0 * bound, "{axis}: cm {cm} vs bound {bound}");
     }
-    assert!(std::fs::metadata(dir.path().join("accuracy.png")).unwrap().len() > 1000);
+    // Two panels (x, y), each with the methods' and the bound's curves.
+    figure::assert_drawn(&dir.path().join("accuracy.png"), 2, 0.02);
 }
+
+/// Monte Carlo runs of the accuracy test: 40 make the χ² interval of a spread [0.665, 1.359]×σ
+/// (6 made it [0.205, 2.03]×σ) for about 0.6 s of simulation.
+const RUNS: u64 = 40;
+/// χ²(39) quantiles at 0.001 and 0.999 (scipy.stats.chi2.ppf(0.001, 39), .ppf(0.999, 39)).
+const CHI2_39: (f64, f64) = (17.2616, 72.0547);
+/// ml's σ over the bound allowed at 800 epochs. The bound is asymptotic and ml's measured excess
+/// at this record length is 1.14–1.20× (300 runs, seeds 1000–1299, x and y; 1.04–1.08× at 1600
+/// epochs and more); 1.3 leaves room for that measurement's own ±4 % and no more.
+const ML_EFFICIENCY: f64 = 1.3;
