@@ -8,8 +8,10 @@
 //! physically (the leak corrupts the accelerometer input, the receiver errors the measurement).
 //!
 //! Tolerances: a single run's estimate is within `Z999` of its own reported σ of the truth (the
-//! two-sided 0.999 level, so a correct estimator fails one axis in a thousand); relative σ and
-//! bound ratios are compared with limits stated next to each test.
+//! two-sided 0.999 level, so a correct estimator fails one axis in a thousand), and, since a
+//! reported σ can be as wrong as the estimate, within `Z999` of the σ cap the test sets
+//! ([`single_effect_cap`], or issue 10's 25 % for all effects at once) whatever σ it reports;
+//! relative σ and bound ratios are compared with limits stated next to each test.
 
 use nalgebra::SVector;
 use rand::SeedableRng;
@@ -200,8 +202,18 @@ fn white_bound<const N: usize, const A: usize>(fx: &Effects, epochs: usize) -> [
 /// 20 minutes at 10 Hz.
 const EPOCHS_20_MIN: usize = 12_000;
 
-/// Checks one effect: mlx's estimate within Z999 of its σ on every axis and its relative σ at
-/// most `max_rel_std`; returns (mlx estimate, σ, white-model estimate) of axis 0 for the table.
+/// The cap on mlx's relative σ with one effect, for 20 minutes: 3× the white model's bound on the
+/// ideal vehicle (3 × 4.95 % = 14.8 %). mlx pays for its extra parameters: 1.06× the bound on the
+/// ideal data here (at most 2× is asserted there), and with one effect at a time up to 10.7 %
+/// (2.2×) over seeds 11–15 and 31–34 on both axes, the largest with the slow position error.
+fn single_effect_cap() -> f64 {
+    3.0 * white_bound::<6, 2>(&Effects::ideal(), EPOCHS_20_MIN)[0]
+}
+
+/// Checks one effect on every axis: mlx's estimate within Z999 of its own σ; its relative σ at
+/// most `max_rel_std`; and, whatever σ it reports, its relative error at most Z999·`max_rel_std`
+/// (a reported σ is no licence: an estimate 80 % off with a 25 % σ passed the first two). Returns
+/// (mlx estimate, σ, white-model estimate) of axis 0 for the table.
 fn check_effect(name: &str, fx: &Effects, seed: u64, max_rel_std: f64) -> (f64, f64, f64) {
     let record = simulate::<6, 2>(fx, seed, EPOCHS_20_MIN);
     let mut mlx = ExtendedMl::<6, 2>::new(&setup(3.0 * fx.s_v));
@@ -227,7 +239,21 @@ fn check_effect(name: &str, fx: &Effects, seed: u64, max_rel_std: f64) -> (f64, 
             "{name}, axis {a}: {s:.3e} ± {std:.1e}, truth {:.1e} (z = {z:.2})",
             fx.s_v
         );
-        assert!(std / s <= max_rel_std, "{name}, axis {a}: relative σ {:.3}", std / s);
+        assert!(
+            std / s <= max_rel_std,
+            "{name}, axis {a}: relative σ {:.3} (at most {max_rel_std:.3})",
+            std / s
+        );
+        let err = s / fx.s_v - 1.0;
+        assert!(
+            err.abs() <= Z999 * max_rel_std,
+            "{name}, axis {a}: {s:.3e} is {:+.1} % off the truth {:.1e} (at most ±{:.1} % = {Z999} × \
+             the σ cap {:.1} %)",
+            100.0 * err,
+            fx.s_v,
+            100.0 * Z999 * max_rel_std,
+            100.0 * max_rel_std
+        );
     }
     (got[0].0, got[0].1, white_got[0].0)
 }
@@ -238,7 +264,7 @@ fn ideal_data_stay_near_the_white_bound() {
     // information, but the reported σ stays within 2× the white model's bound.
     let fx = Effects::ideal();
     let bound = white_bound::<6, 2>(&fx, EPOCHS_20_MIN);
-    let (s, std, _) = check_effect("ideal", &fx, 11, 0.25);
+    let (s, std, _) = check_effect("ideal", &fx, 11, single_effect_cap());
     let rel = std / s;
     println!(
         "ideal: white bound {:.4}, mlx reported {:.4} ({:.2}×)",
@@ -260,7 +286,7 @@ fn understated_receiver_accuracy() {
         accuracy_claim: 0.5,
         ..Effects::ideal()
     };
-    check_effect("accuracy claim 0.5", &fx, 12, 0.25);
+    check_effect("accuracy claim 0.5", &fx, 12, single_effect_cap());
 }
 
 #[test]
@@ -269,7 +295,7 @@ fn gauss_markov_velocity_error() {
         vel_gm: (0.08, 1.0),
         ..Effects::ideal()
     };
-    check_effect("GM velocity 0.08, 1 s", &fx, 13, 0.25);
+    check_effect("GM velocity 0.08, 1 s", &fx, 13, single_effect_cap());
 }
 
 #[test]
@@ -278,7 +304,7 @@ fn slow_position_error() {
         pos_gm: (0.3, 60.0),
         ..Effects::ideal()
     };
-    check_effect("GM position 0.3, 60 s", &fx, 14, 0.25);
+    check_effect("GM position 0.3, 60 s", &fx, 14, single_effect_cap());
 }
 
 #[test]
@@ -288,7 +314,7 @@ fn attitude_error_leak() {
         tilt: (0.05, 30.0),
         ..Effects::ideal()
     };
-    check_effect("tilt 0.05 m/s², 30 s", &fx, 15, 0.25);
+    check_effect("tilt 0.05 m/s², 30 s", &fx, 15, single_effect_cap());
 }
 
 #[test]
@@ -300,6 +326,10 @@ fn all_effects_combined() {
         tilt: (0.05, 30.0),
         ..Effects::ideal()
     };
+    // Issue 10's acceptance, relative σ ≤ 25 %, so the error's cap is ±82 %: an estimate 80 % off
+    // still passes here. No tighter cap is derivable for 20 minutes: mlx's σ with every effect is
+    // 24.5 % on this seed and 33–73 % on seeds 17–19 (13–29 % at 60 minutes), against a white
+    // bound of 8.8 % at the effects' total noise.
     check_effect("all combined", &fx, 16, 0.25);
 }
 
@@ -329,3 +359,4 @@ fn white_options_reduce_to_ml() {
     );
     assert!((w[0].1 / x[0].1 - 1.0).abs() < 0.01, "ml {:?} vs mlx {:?}", w[0], x[0]);
 }
+
