@@ -24,10 +24,9 @@
 //! ([`LinkCounts::frames_refused`]), so a wrong key never looks like a dead link.
 
 use std::future::Future;
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use serde::Serialize;

@@ -2,7 +2,7 @@
 //! [`crate::link::state_file::RevertSession`]) ask the driver to do, and the events they report.
 
 use mavlink::dialects::ardupilotmega::MavMessage;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use crate::link::param_write::WriteFailure;
 use crate::link::write_guard::WaitReason;

@@ -26,7 +26,6 @@ use std::collections::BTreeMap;
 
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{HEARTBEAT_DATA, MavAutopilot, MavMessage, MavModeFlag, MavState};
-use serde::{Deserialize, Serialize};
 
 use crate::link::capacity::{self, LinkCapacity, LinkMeter, Window};
 use crate::link::param_name;

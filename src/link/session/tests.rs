@@ -1,6 +1,9 @@
 //! The session state machine driven by a scripted vehicle.
 
 use super::*;
+use crate::link::param_write::WriteFailure;
+use crate::link::state_file::VehicleKey;
+use mavlink::dialects::ardupilotmega::MavType;
 use crate::link::test_support::{hdr, heartbeat, param_value};
 use mavlink::dialects::ardupilotmega::{ATTITUDE_DATA, PARAM_SET_DATA};
 
