@@ -352,12 +352,12 @@ impl Driver {
     }
 
     fn on_tick(&mut self, link: &Link) -> Result<(), RunError> {
-        let summary = self.pipeline.as_ref().map(Pipeline::summary);
-        let recommendation = summary.as_ref().and_then(|s| s.recommendation.clone());
-        if let Some(summary) = summary.as_ref().filter(|s| !s.s_v.is_empty()) {
-            let t_s = self.t_s();
+        let t_s = self.t_s();
+        let decision = self.pipeline.as_mut().map(|p| p.decision().clone());
+        let recommendation = decision.as_ref().and_then(|d| d.recommendation.clone());
+        if let Some(d) = decision.filter(|d| d.has_estimate) {
             self.recommendation_history
-                .observe(t_s, recommendation.is_some(), || withdrawal_reasons(summary));
+                .observe(t_s, d.recommendation.is_some(), || d.reasons);
         }
         // The estimate line first: a write this tick lets through is logged after the estimate
         // (and the parameter's σ) it was decided on.
@@ -394,8 +394,8 @@ impl Driver {
         Ok(())
     }
 
-    fn recommendation(&self) -> Option<Recommendation> {
-        self.pipeline.as_ref()?.summary().recommendation
+    fn recommendation(&mut self) -> Option<Recommendation> {
+        self.pipeline.as_mut()?.decision().recommendation.clone()
     }
 
     fn act(&mut self, actions: Vec<SessionAction>) -> Result<(), RunError> {
@@ -689,17 +689,6 @@ impl Driver {
             RunError::NoTraffic { waited_s }
         }
     }
-}
-
-/// Why a summary has no recommendation: the verdict's reasons, then the summary's warnings.
-fn withdrawal_reasons(summary: &crate::report::Summary) -> Vec<String> {
-    summary
-        .verdict
-        .reasons
-        .iter()
-        .chain(&summary.warnings)
-        .cloned()
-        .collect()
 }
 
 /// Runs the calibrator on `link` until `shutdown` resolves, `--duration` passes or a stream

@@ -293,6 +293,31 @@ pub enum IngestError {
     },
 }
 
+/// What the pipeline decides at a moment ([`Pipeline::decision`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Decision {
+    /// The value to write, when the verdict is ok.
+    pub recommendation: Option<Recommendation>,
+    /// Why there is none: the verdict's reasons, then the summary's warnings (empty while a
+    /// value is recommended).
+    pub reasons: Vec<String>,
+    /// Whether there is an estimate at all (before the first epoch there is nothing to refuse).
+    pub has_estimate: bool,
+}
+
+/// The estimate and what was judged on it, before it is laid out as a [`Summary`].
+struct Judged {
+    stats: IngestStats,
+    estimate: Option<[SvEstimate; AXES]>,
+    ekf: Option<(EkfConfig, String)>,
+    params: Option<crate::params::EkfParam>,
+    latency: LatencyEstimate,
+    feedback_model: Option<crate::estimators::mlx::FeedbackModelEstimate>,
+    warnings: Vec<String>,
+    verdict: crate::diagnostics::verdict::Verdict,
+    recommendation: Option<Recommendation>,
+}
+
 /// The ingestion pipeline: see the module documentation.
 pub struct Pipeline {
     config: PipelineConfig,
@@ -310,6 +335,11 @@ pub struct Pipeline {
     notes: VecDeque<Note>,
     selector: DataSelector,
     streams: StreamMonitor,
+    /// Bumped whenever a vehicle parameter changes (they can change the EKF's dt and range).
+    params_version: u64,
+    /// The decision as last brought up to date, and the (epochs, params_version) it was made at.
+    decision: Decision,
+    decided_at: Option<(u64, u64)>,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -356,6 +386,9 @@ impl Pipeline {
             notes: VecDeque::new(),
             selector,
             streams: StreamMonitor::default(),
+            params_version: 0,
+            decision: Decision::default(),
+            decided_at: None,
         }
     }
 
@@ -417,6 +450,7 @@ impl Pipeline {
             return;
         }
         self.vehicle_params.insert(name.to_string(), value);
+        self.params_version += 1;
         self.note(Note::VehicleParam {
             name: name.to_string(),
             value,
@@ -551,19 +585,13 @@ impl Pipeline {
         Some((ekf, source))
     }
 
-    /// The summary as `replay` and `run` print it; see the module documentation for when it
-    /// carries a recommendation.
-    pub fn summary(&self) -> Summary {
+    /// The estimate judged: the EKF parameter, the verdict on every check, the recommendation
+    /// when the verdict is ok. One path for [`Pipeline::summary`] and [`Pipeline::decision`].
+    fn judged(&self) -> Judged {
         let stats = self.ingest_stats();
         let axes = &self.config.checked.axes;
         let estimate = self.estimate();
         let mut warnings = Vec::new();
-        let per_axis = |f: &dyn Fn(&SvEstimate) -> f64| -> BTreeMap<String, f64> {
-            match &estimate {
-                Some(e) => axes.iter().zip(e).map(|(a, e)| (a.clone(), f(e))).collect(),
-                None => BTreeMap::new(),
-            }
-        };
         let ekf = self.ekf_config();
         let params = match (&ekf, &estimate) {
             (Some((ekf, _)), Some(e)) => {
@@ -618,11 +646,6 @@ impl Pipeline {
         if let Some(note) = &self.config.latency_note {
             warnings.push(note.clone());
         }
-        let s_v_interval = axes
-            .iter()
-            .zip(&verdict.axes)
-            .filter_map(|(name, a)| a.s_v_interval.map(|i| (name.clone(), i)))
-            .collect();
         let recommendation = match (&params, &verdict.combined) {
             (Some(p), Some(c)) if verdict.ok => Some(Recommendation {
                 name: p.name,
@@ -640,6 +663,65 @@ impl Pipeline {
             }),
             _ => None,
         };
+        Judged {
+            stats,
+            estimate,
+            ekf,
+            params,
+            latency,
+            feedback_model,
+            warnings,
+            verdict,
+            recommendation,
+        }
+    }
+
+    /// The recommendation in force and, when there is none, why: brought up to date when an
+    /// epoch or a vehicle parameter arrived since it was last read, else as it stood (what the
+    /// live driver reads at every tick; the whole [`Summary`] is built only when asked for).
+    pub fn decision(&mut self) -> &Decision {
+        let key = (self.tracker.stats().epochs, self.params_version);
+        if self.decided_at != Some(key) {
+            let j = self.judged();
+            self.decision = Decision {
+                has_estimate: j.estimate.is_some(),
+                reasons: if j.recommendation.is_some() {
+                    Vec::new()
+                } else {
+                    j.verdict.reasons.iter().chain(&j.warnings).cloned().collect()
+                },
+                recommendation: j.recommendation,
+            };
+            self.decided_at = Some(key);
+        }
+        &self.decision
+    }
+
+    /// Everything known now, judged (see the module doc): what `replay` prints and `run` reports.
+    pub fn summary(&self) -> Summary {
+        let Judged {
+            stats,
+            estimate,
+            ekf,
+            params,
+            latency,
+            feedback_model,
+            warnings,
+            verdict,
+            recommendation,
+        } = self.judged();
+        let axes = &self.config.checked.axes;
+        let per_axis = |f: &dyn Fn(&SvEstimate) -> f64| -> BTreeMap<String, f64> {
+            match &estimate {
+                Some(e) => axes.iter().zip(e).map(|(a, e)| (a.clone(), f(e))).collect(),
+                None => BTreeMap::new(),
+            }
+        };
+        let s_v_interval = axes
+            .iter()
+            .zip(&verdict.axes)
+            .filter_map(|(name, a)| a.s_v_interval.map(|i| (name.clone(), i)))
+            .collect();
         Summary {
             file: self.input.clone(),
             config: self.config.origin.to_string(),
