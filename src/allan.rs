@@ -13,10 +13,10 @@
 //! variance S_v/τ₀, gives σ²(τ) = S_v/τ: a line of slope −1/2 on a log-log plot whose value at
 //! τ = 1 s is N = √S_v (m/s/√s, Kalibr's "noise density"). With one-sided h₀ = 2 S_v this is
 //! the textbook σ² = h₀/(2τ). The conversions to the units people quote:
-//! VRW (m/s/√h) = 60 √S_v, and a datasheet's one-sided density (µg/√Hz) = √(2 S_v) / 9.80665e-6.
+//! VRW (m/s/√h) = 60 √S_v, and a datasheet's one-sided density (µg/√Hz) = √(2 S_v) / 9.80665e-6
+//! ([`crate::units`] holds the conversions).
 
 /// Standard gravity (m/s²), for µg.
-pub const STANDARD_GRAVITY_MPS2: f64 = 9.80665;
 
 /// Errors of the Allan analysis.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -243,27 +243,10 @@ pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanErro
     Ok(WhiteNoiseFit {
         n_mps_per_rts: n,
         s_v_m2s3: n * n,
-        vrw_mps_per_rth: vrw_mps_per_rth(n * n),
+        vrw_mps_per_rth: crate::units::vrw_mps_per_rthour(n * n),
         tau_range_s: (used[0].tau_s, used[used.len() - 1].tau_s),
         n_rel_std: 1.0 / (2.0 * best_edf).sqrt(),
     })
-}
-
-/// Velocity random walk in m/s/√h from S_v (m²/s³): 60 √S_v (1 m/s/√s = 60 m/s/√h).
-pub fn vrw_mps_per_rth(s_v_m2s3: f64) -> f64 {
-    60.0 * s_v_m2s3.sqrt()
-}
-
-/// The datasheet's one-sided noise density in µg/√Hz from the two-sided S_v (m²/s³):
-/// S_v = N₁²/2 with N₁ in (m/s²)/√Hz, so N₁ = √(2 S_v), divided by 1 µg = 9.80665e-6 m/s².
-pub fn density_ug_per_rthz(s_v_m2s3: f64) -> f64 {
-    (2.0 * s_v_m2s3).sqrt() / (STANDARD_GRAVITY_MPS2 * 1e-6)
-}
-
-/// S_v (m²/s³) from a datasheet density in µg/√Hz: the inverse of [`density_ug_per_rthz`].
-pub fn s_v_from_density_ug_per_rthz(density: f64) -> f64 {
-    let n1 = density * STANDARD_GRAVITY_MPS2 * 1e-6;
-    n1 * n1 / 2.0
 }
 
 #[cfg(test)]
@@ -345,11 +328,11 @@ mod tests {
     #[test]
     fn unit_conversions_follow_domain_definitions() {
         // 1 m/s/√s is 60 m/s/√h.
-        assert_eq!(vrw_mps_per_rth(1.0), 60.0);
+        assert_eq!(crate::units::vrw_mps_per_rthour(1.0), 60.0);
         // A 100 µg/√Hz part: N₁ = 9.80665e-4 m/s²/√Hz, S_v = N₁²/2.
-        let s_v = s_v_from_density_ug_per_rthz(100.0);
+        let s_v = crate::units::s_v_from_density_ug_per_rthz(100.0);
         assert!((s_v - 9.80665e-4f64.powi(2) / 2.0).abs() < 1e-18);
-        assert!((density_ug_per_rthz(s_v) - 100.0).abs() < 1e-9);
+        assert!((crate::units::density_ug_per_rthz(s_v) - 100.0).abs() < 1e-9);
     }
 
     #[test]

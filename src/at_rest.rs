@@ -69,8 +69,6 @@ pub const POSITION_HOLD_STD_M: f64 = 1e-7;
 /// Most samples per axis kept for the Allan deviation (2²⁰: 44 min at 400 Hz); the estimator
 /// sees the whole segment.
 pub const MAX_ALLAN_SAMPLES: usize = 1 << 20;
-/// Standard gravity (m/s²).
-const GRAVITY_MPS2: f64 = 9.80665;
 
 /// When a window counts as at rest.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -312,7 +310,7 @@ impl RestDetector {
         let sem = var.map(|v| (v / n).sqrt());
         let quiet = var.iter().all(|v| v.sqrt() <= self.criteria.max_std_mps2);
         let norm = mean.iter().map(|m| m * m).sum::<f64>().sqrt();
-        let gravity_ok = (norm - GRAVITY_MPS2).abs() <= self.criteria.gravity_tolerance_mps2;
+        let gravity_ok = (norm - crate::units::STANDARD_GRAVITY_MPS2).abs() <= self.criteria.gravity_tolerance_mps2;
         let still = match self.prev_mean {
             Some((pm, psem)) => (0..3).all(|j| {
                 let allow = self.criteria.max_mean_step_mps2 + 6.0 * (sem[j] * sem[j] + psem[j] * psem[j]).sqrt();
@@ -707,8 +705,8 @@ impl AtRestCalibrator {
             quantisation_s_v: (milli_g && imu_rate_hz > 0.0).then(|| lsb_mps2 * lsb_mps2 / (12.0 * imu_rate_hz)),
             s_v,
             s_v_std: est.map(|e| e.std_m2s3),
-            vrw_mps_per_rth: s_v.map(allan::vrw_mps_per_rth),
-            density_ug_per_rthz: s_v.map(allan::density_ug_per_rthz),
+            vrw_mps_per_rth: s_v.map(crate::units::vrw_mps_per_rthour),
+            density_ug_per_rthz: s_v.map(crate::units::density_ug_per_rthz),
             allan_vrw: std::array::from_fn(|j| fits[j].1.map(|f| f.vrw_mps_per_rth)),
             allan_s_v,
             allan_to_estimate_ratio: std::array::from_fn(|j| allan_s_v[j].map(|a: f64| (a / s_v[j]).sqrt())),
@@ -880,7 +878,7 @@ mod tests {
     fn standing_vehicle(duration_s: f64, moving_s: f64, s_v: [f64; 3], seed: u64) -> Vec<Event> {
         let rate = 400.0;
         let q = UnitQuaternion::from_euler_angles(0.02, -0.035, 1.1);
-        let f_rest = q.inverse() * Vector3::new(0.0, 0.0, -GRAVITY_MPS2);
+        let f_rest = q.inverse() * Vector3::new(0.0, 0.0, -crate::units::STANDARD_GRAVITY_MPS2);
         let bias = [0.03, -0.02, 0.05];
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let noise: Vec<Normal<f64>> = s_v
@@ -962,7 +960,7 @@ mod tests {
                 "axis {j}: Allan {allan} vs {}",
                 s_v[j]
             );
-            assert!((r.density_ug_per_rthz[j] - allan::density_ug_per_rthz(r.s_v[j])).abs() < 1e-9);
+            assert!((r.density_ug_per_rthz[j] - crate::units::density_ug_per_rthz(r.s_v[j])).abs() < 1e-9);
         }
     }
 

@@ -43,6 +43,7 @@ pub mod kalman;
 pub mod link;
 pub mod logs;
 pub mod model;
+pub mod monte_carlo;
 pub mod params;
 pub mod pipeline;
 pub mod plot;

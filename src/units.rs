@@ -19,6 +19,12 @@ pub fn density_ug_per_rthz(s_v_m2s3: f64) -> f64 {
     (2.0 * s_v_m2s3.max(0.0)).sqrt() / (STANDARD_GRAVITY_MPS2 * 1e-6)
 }
 
+/// S_v (m²/s³) from a datasheet density in µg/√Hz: the inverse of [`density_ug_per_rthz`].
+pub fn s_v_from_density_ug_per_rthz(density: f64) -> f64 {
+    let n1 = density * STANDARD_GRAVITY_MPS2 * 1e-6;
+    n1 * n1 / 2.0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -359,4 +359,3 @@ fn white_options_reduce_to_ml() {
     );
     assert!((w[0].1 / x[0].1 - 1.0).abs() < 0.01, "ml {:?} vs mlx {:?}", w[0], x[0]);
 }
-

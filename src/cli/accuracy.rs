@@ -12,7 +12,7 @@ use crate::model::{Interval, Observation};
 use crate::plot::{LineStyle, Panel, Series};
 use crate::sim::{SimSpec, run_seed, simulate};
 
-use super::simulate::mean_std;
+use crate::monte_carlo::mean_std;
 
 /// Arguments of `vrwcal accuracy`.
 #[derive(Debug, clap::Args)]

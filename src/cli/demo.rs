@@ -11,7 +11,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::cli::Exit;
-use crate::cli::run::{RunSummary, bad_args, draw_run_figure, summary_of};
+use crate::cli::run::{RunSummary, bad_args, draw_run_figure, link_runtime, summary_of};
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::link::connection::{Link, LinkOptions};
@@ -83,11 +83,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let state = args.out.join("state.json");
     // A fresh demo starts from the vehicle's default, not from an earlier demo's originals.
     let _ = std::fs::remove_file(&state);
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("cannot start the tokio runtime")?;
+    let runtime = link_runtime()?;
     let vehicle_config = FakeVehicleConfig {
         seed: args.seed,
         speed: args.speed,

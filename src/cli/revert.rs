@@ -6,7 +6,9 @@ use std::sync::Arc;
 use anyhow::Context;
 
 use crate::cli::Exit;
-use crate::cli::run::{EXIT_CODES_HELP, EXIT_NOT_RESTORED, LinkArgs, bad_args, ctrl_c, open_link, run_error};
+use crate::cli::run::{
+    EXIT_CODES_HELP, EXIT_NOT_RESTORED, LinkArgs, bad_args, ctrl_c, link_runtime, open_link, run_error,
+};
 use crate::link::driver::{self, RevertOptions};
 use crate::link::state_file::{self, RevertConfig};
 
@@ -38,11 +40,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         state_file: path,
         connect_timeout: link.connect_timeout,
     };
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("cannot start the tokio runtime")?;
+    let runtime = link_runtime()?;
     let report = runtime.block_on(async {
         let l = Arc::new(open_link(&link).await?);
         driver::revert(l, ctrl_c(), options).await.map_err(run_error)

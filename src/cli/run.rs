@@ -437,6 +437,16 @@ fn ask_on_terminal(name: &str, old: f64, new: f64) -> bool {
     matches!(line.trim().to_ascii_lowercase().as_str(), "y" | "yes")
 }
 
+/// The tokio runtime `run`, `revert` and `demo` drive their link on: two workers (the link's
+/// reader and the driver), timers and sockets.
+pub fn link_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the tokio runtime")
+}
+
 /// Opens the link within the connect timeout (a `tcpin` waits for its client).
 pub async fn open_link(link: &CheckedLink) -> anyhow::Result<Link> {
     match tokio::time::timeout(link.connect_timeout, Link::open(&link.address, link.options.clone())).await {
@@ -474,11 +484,7 @@ pub async fn ctrl_c() {
 /// Runs `vrwcal run`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let checked = args.check()?;
-    let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .context("cannot start the tokio runtime")?;
+    let runtime = link_runtime()?;
     let report = runtime.block_on(async {
         let link = Arc::new(open_link(&checked.link).await?);
         driver::run(link, ctrl_c(), checked.options).await.map_err(run_error)

@@ -57,7 +57,11 @@ impl Image {
         for p in self.rgb.chunks_exact(3) {
             *counts.entry((p[0], p[1], p[2])).or_insert(0usize) += 1;
         }
-        counts.into_iter().max_by_key(|&(_, n)| n).map(|(c, _)| c).expect("pixels")
+        counts
+            .into_iter()
+            .max_by_key(|&(_, n)| n)
+            .map(|(c, _)| c)
+            .expect("pixels")
     }
 
     /// The fraction of pixels that are not the background colour.

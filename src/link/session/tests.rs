@@ -3,8 +3,8 @@
 use super::*;
 use crate::link::param_write::WriteFailure;
 use crate::link::state_file::VehicleKey;
-use mavlink::dialects::ardupilotmega::MavType;
 use crate::link::test_support::{hdr, heartbeat, param_value};
+use mavlink::dialects::ardupilotmega::MavType;
 use mavlink::dialects::ardupilotmega::{ATTITUDE_DATA, PARAM_SET_DATA};
 
 const S: u64 = 1_000_000;

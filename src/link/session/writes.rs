@@ -2,7 +2,6 @@
 //! original is saved, the user asked (`Ask`), the PARAM_SET confirmed by its echo; a parameter
 //! changed by someone else stops being written.
 
-
 use crate::link::param_read::vehicle_prediction_dt_s;
 use crate::link::param_write::{ParamWrite, WriteOutcome};
 use crate::link::same_f32;
