@@ -11,7 +11,8 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::cli::Exit;
-use crate::cli::run::{RunSummary, bad_args, draw_run_figure, link_runtime, summary_of};
+use crate::cli::run::{RunSummary, bad_args, link_runtime, summary_of};
+use crate::link::run_figure::draw_run_figure;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::link::connection::{Link, LinkOptions};

@@ -47,6 +47,7 @@ pub mod param_read;
 pub mod param_write;
 pub mod recommendation_history;
 pub mod recorder;
+pub mod run_figure;
 pub mod session;
 pub mod state_file;
 pub mod status_line;
