@@ -1,6 +1,26 @@
 // Shared by `fuzz/fuzz_targets/tlog_decode.rs` (cargo-fuzz) and `tests/tlog.rs` (stable CI), via
 // `include!`, so both exercise exactly the same checks.
 
+/// A `Read` that returns 1-7 bytes per call, sizes drawn from the input itself (both fuzz bodies
+/// read every input whole and in these chunks).
+#[allow(dead_code)]
+struct Chunks<'a> {
+    data: &'a [u8],
+    state: u32,
+}
+
+impl std::io::Read for Chunks<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.state = self.state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+        let n = (1 + (self.state >> 16) as usize % 7)
+            .min(buf.len())
+            .min(self.data.len());
+        buf[..n].copy_from_slice(&self.data[..n]);
+        self.data = &self.data[n..];
+        Ok(n)
+    }
+}
+
 /// The fuzz body for the .tlog reader and the decoder: any bytes, read whole and in 1-7 byte
 /// chunks, must give the same items, account for every byte, decode without panicking, and never
 /// panic anywhere.
@@ -11,22 +31,6 @@ pub fn tlog_fuzz_body(data: &[u8]) {
     use vrwcal::ingest::decode::{DecodeOptions, decode};
     use vrwcal::tlog::{TlogItem, TlogReader};
 
-    /// A `Read` that returns 1-7 bytes per call, sizes drawn from the input itself.
-    struct Chunks<'a> {
-        data: &'a [u8],
-        state: u32,
-    }
-    impl Read for Chunks<'_> {
-        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-            self.state = self.state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-            let n = (1 + (self.state >> 16) as usize % 7)
-                .min(buf.len())
-                .min(self.data.len());
-            buf[..n].copy_from_slice(&self.data[..n]);
-            self.data = &self.data[n..];
-            Ok(n)
-        }
-    }
 
     let options = [
         DecodeOptions::default(),
@@ -72,22 +76,6 @@ pub fn logs_fuzz_body(data: &[u8]) {
     use vrwcal::logs::dataflash::{DataflashReader, Item};
     use vrwcal::logs::{LogOptions, detect_bytes, px4, ulog};
 
-    /// A `Read` that returns 1-7 bytes per call, sizes drawn from the input itself.
-    struct Chunks<'a> {
-        data: &'a [u8],
-        state: u32,
-    }
-    impl Read for Chunks<'_> {
-        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-            self.state = self.state.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-            let n = (1 + (self.state >> 16) as usize % 7)
-                .min(buf.len())
-                .min(self.data.len());
-            buf[..n].copy_from_slice(&self.data[..n]);
-            self.data = &self.data[n..];
-            Ok(n)
-        }
-    }
     fn describe<R: Read>(mut r: DataflashReader<R>) -> (Vec<String>, u64) {
         let mut out = Vec::new();
         while let Some(item) = r.next_item().expect("reading a slice cannot fail") {

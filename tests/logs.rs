@@ -2,7 +2,7 @@
 //! DFReader and pyulog) on the same files, and the conversion to ingestion events.
 
 mod common;
-use common::{Lcg, mutate};
+use common::{Lcg, mutate, require_python_modules as require_python};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -18,19 +18,6 @@ use vrwcal::logs::{LogError, LogItem, LogKind, LogOptions, LogStats, read_log};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-/// Fails with the install line when python3 lacks the oracle packages.
-fn require_python(modules: &str) {
-    let ok = Command::new("python3")
-        .args(["-c", &format!("import {modules}")])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    assert!(
-        ok,
-        "python3 with {modules} is required by these tests: run `python3 -m pip install -r sitl/requirements.txt`"
-    );
 }
 
 /// Runs a Python script of sitl/parity and parses its JSON output.

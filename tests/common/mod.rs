@@ -49,14 +49,20 @@ pub fn mutate(valid: &[u8], rng: &mut Lcg) -> Vec<u8> {
 
 /// Fails (never skips) when the simulator's Python dependencies are missing.
 pub fn require_python() {
+    require_python_modules("pymavlink, numpy");
+}
+
+/// Fails (never skips) with the install line when python3 cannot import `modules` (a
+/// comma-separated list, e.g. "numpy, pyulog").
+pub fn require_python_modules(modules: &str) {
     let ok = std::process::Command::new("python3")
-        .args(["-c", "import pymavlink, numpy"])
+        .args(["-c", &format!("import {modules}")])
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false);
     assert!(
         ok,
-        "python3 with pymavlink and numpy is required by these tests: run `bash sitl/install.sh` \
+        "python3 with {modules} is required by these tests: run `bash sitl/install.sh` \
          (or `pip install -r sitl/requirements.txt`)"
     );
 }
