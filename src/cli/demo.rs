@@ -12,12 +12,12 @@ use serde::Serialize;
 
 use crate::cli::Exit;
 use crate::cli::run::{RunSummary, bad_args, link_runtime, summary_of};
-use crate::link::run_figure::draw_run_figure;
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
 use crate::link::connection::{Link, LinkOptions};
 use crate::link::driver::{self, PipelineChoice, RunOptions};
 use crate::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Truth, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use crate::link::run_figure::draw_run_figure;
 use crate::link::session::{SessionConfig, WriteMode};
 
 /// Arguments of `vrwcal demo`.

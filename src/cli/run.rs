@@ -12,8 +12,8 @@ use crate::cli::{Exit, MethodArg};
 use crate::estimators::Method;
 use crate::link::connection::{Address, Link, LinkOptions, Signing, SigningKey};
 use crate::link::driver::{self, Asker, PipelineChoice, RunError, RunOptions, RunReport};
-use crate::link::session::{SessionConfig, WriteMode};
 use crate::link::run_figure::draw_run_figure;
+use crate::link::session::{SessionConfig, WriteMode};
 use crate::link::state_file;
 use crate::pipeline::PipelineConfig;
 
@@ -674,4 +674,3 @@ fn print_summary(report: &RunReport, json: bool) -> anyhow::Result<()> {
     );
     Ok(())
 }
-

@@ -11,9 +11,7 @@ use serde::Deserialize;
 use crate::model::BiasModel;
 use crate::params::{Autopilot, EkfConfig};
 
-pub mod ingest;
-
-pub use ingest::IngestConfig;
+pub use crate::ingest::config::IngestConfig;
 
 /// The embedded scenario for ArduPilot telemetry (`config/ardupilot.toml`).
 pub const ARDUPILOT_TOML: &str = include_str!("../../config/ardupilot.toml");
@@ -293,7 +291,11 @@ impl Scenario {
             .as_ref()
             .map(|t| per_axis("truth.s_v_m2s3", &t.s_v_m2s3))
             .transpose()?;
-        self.ingest.check(path)?;
+        self.ingest.check().map_err(|e| ConfigError::Invalid {
+            path: path.into(),
+            key: e.key,
+            problem: e.problem,
+        })?;
         if let Some(ekf) = &self.ekf {
             ekf.check().map_err(|e| match e {
                 crate::params::ParamsError::BadConfig { key, problem } => invalid(&format!("ekf.{key}"), problem),

@@ -23,24 +23,7 @@ use serde::Serialize;
 /// parameter, √S). For a 2nd-order 20 Hz filter that is f_s ≥ 42 Hz.
 pub const MAX_VARIANCE_FACTOR: f64 = 1.10;
 
-/// |H(f)|² of an `order`-th order Butterworth low-pass with cutoff `cutoff_hz`.
-pub fn butterworth_power_gain(f_hz: f64, cutoff_hz: f64, order: u32) -> f64 {
-    1.0 / (1.0 + (f_hz / cutoff_hz).abs().powi(2 * order as i32))
-}
-
-/// 1 + 2 Σ_{m≥1} |H(m f_s)|²: how much more delta-velocity variance the held samples carry than
-/// the full-rate signal.
-pub fn delta_v_variance_factor(rate_hz: f64, cutoff_hz: f64, order: u32) -> f64 {
-    // Direct sum to M, then the integral of the tail ∫_{M+½}^∞ (f_c/(x f_s))^{2n} dx, which is
-    // below 1e-12 of the sum's terms for n ≥ 1 at M = 10⁴.
-    const M: u32 = 10_000;
-    let sum: f64 = (1..=M)
-        .map(|m| butterworth_power_gain(m as f64 * rate_hz, cutoff_hz, order))
-        .sum();
-    let two_n = 2.0 * order as f64;
-    let tail = (cutoff_hz / rate_hz).powf(two_n) * (M as f64 + 0.5).powf(1.0 - two_n) / (two_n - 1.0);
-    1.0 + 2.0 * (sum + tail)
-}
+pub use crate::ingest::imu_filter::{butterworth_power_gain, delta_v_variance_factor};
 
 /// Where the filter cutoff came from.
 #[derive(Debug, Clone, PartialEq, Serialize)]

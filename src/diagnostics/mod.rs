@@ -527,22 +527,8 @@ impl<const N: usize, const A: usize> Monitor<N, A> {
     }
 }
 
-/// Test helper: the 2nd-order Butterworth low-pass (bilinear transform, cutoff prewarped) at
-/// cutoff `fc` for sample rate `fs`, as difference-equation coefficients `([b0, b1, b2], [a1, a2])`
-/// of `y = b0 x + b1 x₁ + b2 x₂ − a1 y₁ − a2 y₂`: the simulated accelerometer filter of the
-/// sampling and noise-floor tests.
 #[cfg(test)]
-pub(crate) fn butterworth2_bilinear(fs: f64, fc: f64) -> ([f64; 3], [f64; 2]) {
-    let k = (std::f64::consts::PI * fc / fs).tan();
-    let norm = 1.0 / (1.0 + std::f64::consts::SQRT_2 * k + k * k);
-    (
-        [k * k * norm, 2.0 * k * k * norm, k * k * norm],
-        [
-            2.0 * (k * k - 1.0) * norm,
-            (1.0 - std::f64::consts::SQRT_2 * k + k * k) * norm,
-        ],
-    )
-}
+pub(crate) use crate::ingest::imu_filter::butterworth2_bilinear;
 
 #[cfg(test)]
 mod tests {

@@ -14,9 +14,11 @@
 
 pub mod accel_log;
 pub mod assemble;
+pub mod config;
 pub mod decode;
 pub mod event;
 pub mod geodetic;
+pub mod imu_filter;
 pub mod latency_options;
 pub mod messages;
 pub mod quaternion;

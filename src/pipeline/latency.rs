@@ -111,7 +111,6 @@ use std::sync::Arc;
 
 use nalgebra::{SMatrix, SVector};
 
-use crate::config::IngestConfig;
 use crate::diagnostics::{DiagnosticsConfig, FitMonitor};
 use crate::estimators::cm::CovarianceMatching;
 use crate::estimators::ml::MaximumLikelihood;
@@ -119,6 +118,7 @@ use crate::estimators::mlx::{EpochGains, ExtendedMl, MeanInput, MlxShadow};
 use crate::estimators::{Method, Setup, SvEstimate, VrwEstimator};
 use crate::ingest::accel_log::{AccelerationLog, Window};
 use crate::ingest::assemble::{Action, Assembler, Epoch, IngestStats, NoiseOverride};
+use crate::ingest::config::IngestConfig;
 use crate::ingest::event::Event;
 use crate::ingest::latency_options::{LatencyEstimate, LatencyMode, LatencyOptions, ProfilePoint};
 use crate::ingest::reason::{RestartReason, SkipReason};

@@ -261,7 +261,7 @@ mod tests {
         let c = SampleCorrelation::butterworth2(fc, p);
         // The IMU-sampling factor of the same filter (Poisson summation, computed in the
         // frequency domain there): the time-domain α agrees.
-        let factor = crate::diagnostics::imu_sampling::delta_v_variance_factor(1.0 / p, fc, 2);
+        let factor = crate::ingest::imu_filter::delta_v_variance_factor(1.0 / p, fc, 2);
         assert!((c.alpha() - factor).abs() < 1e-3, "{} vs {factor}", c.alpha());
         let n = 41;
         let k = 20;
@@ -310,7 +310,7 @@ mod tests {
         assert!((d.correlation().bridge_weight(1) - 1.75).abs() < 0.05);
         // 20 Hz low-pass at a 1 kHz internal rate, sampled at 100 Hz.
         let (fs, fc) = (1000.0_f64, 20.0_f64);
-        let (b, a) = crate::diagnostics::butterworth2_bilinear(fs, fc);
+        let (b, a) = crate::ingest::imu_filter::butterworth2_bilinear(fs, fc);
         let mut d = SecondDifferences::default();
         let (mut x, mut y) = ([[0.0; 3]; 2], [[0.0; 3]; 2]);
         for i in 0..400_000 {

@@ -113,8 +113,8 @@ use reorder::{Entry, Queued};
 
 use tracing::info;
 
-use crate::config::IngestConfig;
 use crate::ingest::accel_log::AccelerationLog;
+use crate::ingest::config::IngestConfig;
 use crate::ingest::event::{Event, FeedbackSource, ImuSource};
 use crate::ingest::geodetic::LocalTangentPlane;
 pub use crate::ingest::reason::RestartReason;

@@ -21,11 +21,8 @@
 //! default_vel_std_mps = [0.3, 0.3, 0.5] # N, E, D; when the source reports no accuracy
 //! ```
 
-use std::path::Path;
-
 use serde::Deserialize;
 
-use super::ConfigError;
 use crate::ingest::event::{FeedbackSource, ImuSource};
 
 /// Whether the feedback latency is estimated or taken as `feedback_delay_s`.
@@ -100,11 +97,19 @@ impl Default for IngestConfig {
     }
 }
 
+/// A key of `[ingest]` holding a value it cannot take (the configuration adds the file).
+#[derive(Debug, Clone, PartialEq)]
+pub struct InvalidKey {
+    /// The key, prefixed `ingest.`.
+    pub key: String,
+    /// What is wrong with it and what to do.
+    pub problem: String,
+}
+
 impl IngestConfig {
-    /// Checks every value; the error names the key (prefixed `ingest.`) and the file `path`.
-    pub fn check(&self, path: &Path) -> Result<(), ConfigError> {
-        let invalid = |key: &str, problem: String| ConfigError::Invalid {
-            path: path.into(),
+    /// Checks every value; the error names the key (prefixed `ingest.`) and what to do.
+    pub fn check(&self) -> Result<(), InvalidKey> {
+        let invalid = |key: &str, problem: String| InvalidKey {
             key: format!("ingest.{key}"),
             problem,
         };
@@ -203,7 +208,7 @@ mod tests {
         assert_eq!(w.ingest.imu_source, Some(ImuSource::ScaledImu2));
         assert_eq!(w.ingest.feedback_source, Some(FeedbackSource::GpsRawInt));
         assert_eq!(w.ingest.max_gap_s, 1.0);
-        assert!(w.ingest.check(Path::new("x.toml")).is_ok());
+        assert!(w.ingest.check().is_ok());
     }
 
     #[test]
@@ -217,10 +222,7 @@ mod tests {
             feedback_delay_s: -0.1,
             ..Default::default()
         };
-        let err = c.check(Path::new("x.toml")).unwrap_err();
-        assert!(
-            matches!(&err, ConfigError::Invalid { key, .. } if key == "ingest.feedback_delay_s"),
-            "{err}"
-        );
+        let err = c.check().unwrap_err();
+        assert_eq!(err.key, "ingest.feedback_delay_s", "{err:?}");
     }
 }
