@@ -307,7 +307,7 @@ mod tests {
         // Below ~0.3 s the curve lies under √(S_v/τ) (0.82× in variance at 0.04 s) with local
         // slopes that pass for −1/2; fitted from 0.01 s the line came out 11-14 % low.
         let (s_v, fs, fc, rate) = (4e-6, 2000.0f64, 20.0f64, 100.0);
-        let (b, a) = crate::diagnostics::butterworth2_bilinear(fs, fc);
+        let (b, a) = crate::ingest::imu_filter::butterworth2_bilinear(fs, fc);
         let x = white(2000 * 300, s_v, fs, 21);
         let (mut x1, mut x2, mut y1, mut y2) = (x[0], x[0], x[0], x[0]);
         let mut y = Vec::new();
