@@ -150,7 +150,7 @@ fn cpu_of_a_live_run(seconds: f64) {
                 pipeline: PipelineChoice::Embedded {
                     method: Method::Ml,
                     noise: NoiseOverride::default(),
-                    latency: Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)), // one chain: what the README row measures
+                    latency: Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)), // one chain: what the docs/performance.md row measures
                 },
                 duration: Some(Duration::from_secs_f64(seconds)),
                 connect_timeout: Duration::from_secs(10),
@@ -199,8 +199,8 @@ fn main() {
 }
 
 /// The per-message path with one estimator chain (the latency fixed, as `--latency 0`): what the
-/// README's performance table measures. The default estimates the latency with 8 chains; its
-/// cost per feedback epoch is in the README's real-data section.
+/// performance table of docs/performance.md measures. The default estimates the latency with 8 chains; its
+/// cost per feedback epoch is in docs/real-data-and-verdict.md.
 fn single_chain(config: PipelineConfig) -> PipelineConfig {
     config.with_latency(vrwcal::ingest::latency_options::LatencyOptions {
         mode: vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0),

@@ -1,7 +1,7 @@
 //! Throughput of the DataFlash reader, alone and with every record turned into ingestion events,
 //! on an in-memory log of 60 s of a current-format ArduPilot log: two IMUs at 400 Hz, ATT at
 //! 50 Hz, GPS + GPA at 5 Hz (≈ 52 000 records, 2.5 MB). The side-by-side with pymavlink's
-//! DFReader on a 30-minute log is in README.md.
+//! DFReader on a 30-minute log is in docs/performance.md.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Measures vrwcal on real ArduCopter 3.1.3 DataFlash logs that may not be committed (no licence):
-# github:joeydouglas/dataflash_logs. Reproduces the figures in README.md ("Onboard logs", measured).
+# github:joeydouglas/dataflash_logs. Reproduces the figures in docs/onboard-logs-and-at-rest.md ("Onboard logs", measured).
 #
 #   git clone --bare https://github.com/joeydouglas/dataflash_logs /tmp/dataflash_logs.git
 #   sitl/measure_dataflash_logs.sh /tmp/dataflash_logs.git [OUT_DIR]

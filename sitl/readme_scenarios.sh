@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduces README.md's table of the six 20-minute make_tlog scenarios ("20 min, one effect"):
+# Reproduces docs/methods-and-accuracy.md's table of the six 20-minute make_tlog scenarios ("20 min, one effect"):
 # seeds 11-16, the default `vrwcal replay` (mlx, latency estimated). Prints per scenario S_v/truth
 # on x, y, z with the relative σ, the latency found and the recommended EK3_ACC_P_NSE.
 #

@@ -74,13 +74,22 @@ fn every_module_uses_only_lower_floors() {
     let mut violations = Vec::new();
     for file in files {
         let rel = file.strip_prefix(&src).expect("under src/");
-        let first = rel.components().next().expect("a path").as_os_str().to_string_lossy().to_string();
+        let first = rel
+            .components()
+            .next()
+            .expect("a path")
+            .as_os_str()
+            .to_string_lossy()
+            .to_string();
         let module = first.trim_end_matches(".rs").to_string();
         if module == "lib" || module == "main" || module == "bin" {
             continue;
         }
         let Some(&floor) = floors.get(module.as_str()) else {
-            violations.push(format!("{}: module `{module}` has no floor in tests/architecture.rs", rel.display()));
+            violations.push(format!(
+                "{}: module `{module}` has no floor in tests/architecture.rs",
+                rel.display()
+            ));
             continue;
         };
         let text = std::fs::read_to_string(&file).expect("a source file is readable");
@@ -99,8 +108,15 @@ fn every_module_uses_only_lower_floors() {
         }
         checked += 1;
     }
-    assert!(checked > 50, "only {checked} files checked: is src/ where it should be?");
-    assert!(violations.is_empty(), "imports that run up or sideways:\n{}", violations.join("\n"));
+    assert!(
+        checked > 50,
+        "only {checked} files checked: is src/ where it should be?"
+    );
+    assert!(
+        violations.is_empty(),
+        "imports that run up or sideways:\n{}",
+        violations.join("\n")
+    );
 }
 
 #[test]

@@ -17,7 +17,7 @@
 //! diagnostics refused 1 of them when this was written).
 //! `VRWCAL_DIAG_RUNS` (default 12) can raise that count and sets the other tests' counts. Short
 //! flights (60, 150, 600 epochs) are judged too, since the burn-in ends by the estimator's own
-//! convergence rather than after a count. The measured rates over many runs are in the README.
+//! convergence rather than after a count. The measured rates over many runs are in docs/real-data-and-verdict.md.
 
 mod common;
 use nalgebra::SVector;
