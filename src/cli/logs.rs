@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
+use crate::logs::pool::{FlightEstimate, pool};
 use crate::logs::replay::{
     FileOptions, FleetRow, collect_logs, file_json, fleet_csv, fleet_table, replay_file, replay_files,
 };
@@ -65,6 +66,48 @@ pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool, out:
         failed == 0,
         "{failed} of {} files could not be replayed (their rows say why)",
         files.len()
+    );
+    Ok(())
+}
+
+/// Replays `paths` as flights of one vehicle and prints the pooled table (or its JSON). Fails
+/// (after printing) when a file could not be replayed.
+pub fn run_pooled(paths: &[PathBuf], options: &FileOptions, json: bool) -> anyhow::Result<()> {
+    let files = collect_logs(paths).context("listing the logs")?;
+    anyhow::ensure!(
+        files.len() >= 2,
+        "--pool needs at least two flights; {} found under {paths:?}",
+        files.len()
+    );
+    let bar = super::progress_bar(files.len() as u64, "files");
+    let results = replay_files(&files, options, 0, &|_| bar.inc(1));
+    bar.finish_and_clear();
+    let flights = files
+        .iter()
+        .zip(&results)
+        .filter_map(|(p, r)| {
+            r.as_ref()
+                .ok()
+                .map(|s| FlightEstimate::from_summary(p.display().to_string(), &s.summary))
+        })
+        .collect();
+    let pooled = pool(flights);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&pooled)?);
+    } else {
+        print!("{pooled}");
+    }
+    let failed: Vec<String> = files
+        .iter()
+        .zip(&results)
+        .filter_map(|(p, r)| r.as_ref().err().map(|e| format!("{}: {e}", p.display())))
+        .collect();
+    anyhow::ensure!(
+        failed.is_empty(),
+        "{} of {} files could not be replayed:\n{}",
+        failed.len(),
+        files.len(),
+        failed.join("\n")
     );
     Ok(())
 }

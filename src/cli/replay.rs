@@ -54,6 +54,11 @@ pub struct Args {
     /// segment (or --at-rest); with several files `<file name>.allan.png` each.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// The files are flights of one vehicle: one estimate from all of them (each flight with its
+    /// own latency and feedback noise), unless they disagree beyond their errors; the table
+    /// lists every flight and the pooled result.
+    #[arg(long, conflicts_with_all = ["csv", "at_rest"])]
+    pub pool: bool,
     /// Use every sample, on the ground, disarmed and at any tilt too (a bench log); by default
     /// only in-air data within --max-tilt-deg count. --from/--to still apply.
     #[arg(long)]
@@ -95,5 +100,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         force_at_rest: args.at_rest,
         selection,
     };
+    if args.pool {
+        return super::logs::run_pooled(&args.files, &options, args.json);
+    }
     super::logs::run(&args.files, &options, args.json, args.csv, args.out.as_deref())
 }

@@ -17,6 +17,7 @@ pub mod ardupilot;
 pub mod dataflash;
 pub mod detect;
 pub mod onboard_ekf;
+pub mod pool;
 pub mod px4;
 pub mod replay;
 pub mod ulog;
