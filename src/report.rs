@@ -107,6 +107,8 @@ pub struct Summary {
     pub sequence_gaps: SequenceReport,
     /// The feedback latency: estimated with its profile, or the fixed value (σ 0).
     pub latency: LatencyEstimate,
+    /// The latency beside the GPS delay the vehicle's EKF is configured with, when both are known.
+    pub gps_delay: Option<crate::diagnostics::gps_delay::GpsDelayComparison>,
     /// What `mlx` estimated of the feedback besides S_v (noise factors, Gauss–Markov errors,
     /// attitude-error leak); null for other methods.
     pub feedback_model: Option<FeedbackModelEstimate>,
@@ -166,6 +168,9 @@ impl fmt::Display for Summary {
             writeln!(f, "{}", self.sequence_gaps)?;
         }
         writeln!(f, "{}", self.latency)?;
+        if let Some(d) = &self.gps_delay {
+            writeln!(f, "{d}")?;
+        }
         for e in self.effects.iter().filter(|e| e.significant) {
             match (e.statistic, e.p_value) {
                 (Some(statistic), Some(p)) => writeln!(

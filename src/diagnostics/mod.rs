@@ -39,6 +39,7 @@
 pub mod balance;
 pub mod clock;
 pub mod effects;
+pub mod gps_delay;
 pub mod held_out;
 pub mod imu_sampling;
 pub mod nis;

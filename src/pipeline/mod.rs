@@ -747,6 +747,7 @@ impl Pipeline {
             },
             effects: crate::diagnostics::effects::effects(&latency, feedback_model.as_ref()),
             feedback_model,
+            gps_delay: crate::diagnostics::gps_delay::compare(&self.vehicle_params, &latency),
             latency,
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),
