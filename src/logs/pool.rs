@@ -310,8 +310,8 @@ impl std::fmt::Display for Pooled {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(
             f,
-            "{:<40} {:>7}  {}",
-            "flight", "epochs", "S_v per axis (m²/s³) ± σ, or why not pooled"
+            "{:<40} {:>7}  S_v per axis (m²/s³) ± σ, or why not pooled",
+            "flight", "epochs"
         )?;
         for r in &self.flights {
             let fl = &r.flight;
