@@ -100,6 +100,18 @@ fn print_log_extras(s: &crate::logs::replay::FileSummary) {
     if s.gyro_batches > 0 {
         println!("gyro batches: {}", s.gyro_batches);
     }
+    for g in &s.gps_receivers {
+        let id = match (g.device_id, g.instance) {
+            (Some(d), _) => format!("device {d}"),
+            (None, Some(i)) => format!("instance {i}"),
+            (None, None) => "-".into(),
+        };
+        let used = if g.used { " (used)" } else { "" };
+        println!(
+            "GPS {id}: {} fixes ({} in vehicle_gps_position, {} in sensor_gps){used}",
+            g.distinct_fixes, g.vehicle_gps_position_fixes, g.sensor_gps_fixes
+        );
+    }
     if let Some(t) = s.time_in_air_s {
         println!("time in air: {t:.0} s");
     }

@@ -48,10 +48,9 @@ pub enum FeedbackSource {
     DataflashGps0,
     /// DataFlash GPS instance 1 (GPS2, or GPS with `I` = 1).
     DataflashGps1,
-    /// ULog `sensor_gps`: the receiver's own solution.
-    UlogSensorGps,
-    /// ULog `vehicle_gps_position`: PX4's selected (or blended) receiver solution.
-    UlogVehicleGpsPosition,
+    /// ULog `vehicle_gps_position` and `sensor_gps` of one receiver, merged into one stream of
+    /// its fixes (`crate::logs::px4_gps`): the receiver's own solution.
+    UlogGps,
     /// Zero velocity and a held position: a vehicle known to be at rest ([`crate::at_rest`]).
     ZeroVelocity,
 }
@@ -106,7 +105,7 @@ impl FeedbackSource {
     /// (ODOMETRY before VISION_POSITION_ESTIMATE because it carries velocity).
     /// [`FeedbackSource::rank`] is the index here.
     /// Onboard-log and at-rest sources come last: they never share a stream with MAVLink ones.
-    pub const ALL: [FeedbackSource; 11] = [
+    pub const ALL: [FeedbackSource; 10] = [
         FeedbackSource::GpsRawInt,
         FeedbackSource::AttPosMocap,
         FeedbackSource::Odometry,
@@ -115,8 +114,7 @@ impl FeedbackSource {
         FeedbackSource::GlobalPositionInt,
         FeedbackSource::DataflashGps0,
         FeedbackSource::DataflashGps1,
-        FeedbackSource::UlogSensorGps,
-        FeedbackSource::UlogVehicleGpsPosition,
+        FeedbackSource::UlogGps,
         FeedbackSource::ZeroVelocity,
     ];
 
@@ -131,8 +129,7 @@ impl FeedbackSource {
             FeedbackSource::GlobalPositionInt => "GLOBAL_POSITION_INT",
             FeedbackSource::DataflashGps0 => "DATAFLASH_GPS0",
             FeedbackSource::DataflashGps1 => "DATAFLASH_GPS1",
-            FeedbackSource::UlogSensorGps => "ULOG_SENSOR_GPS",
-            FeedbackSource::UlogVehicleGpsPosition => "ULOG_VEHICLE_GPS_POSITION",
+            FeedbackSource::UlogGps => "ULOG_GPS",
             FeedbackSource::ZeroVelocity => "ZERO_VELOCITY",
         }
     }
@@ -148,9 +145,8 @@ impl FeedbackSource {
             FeedbackSource::GlobalPositionInt => 5,
             FeedbackSource::DataflashGps0 => 6,
             FeedbackSource::DataflashGps1 => 7,
-            FeedbackSource::UlogSensorGps => 8,
-            FeedbackSource::UlogVehicleGpsPosition => 9,
-            FeedbackSource::ZeroVelocity => 10,
+            FeedbackSource::UlogGps => 8,
+            FeedbackSource::ZeroVelocity => 9,
         }
     }
 

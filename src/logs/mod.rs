@@ -7,6 +7,7 @@
 //!   estimator_innovations), summarised.
 //! - [`ulog`]: the streaming ULog visitor over PX4's `px4-ulog` parser.
 //! - [`px4`]: ULog topics to ingestion events.
+//! - [`px4_gps`]: one GPS receiver's fixes from PX4's two GPS topics as one feedback stream.
 //! - [`replay`]: one file or a fleet of files through the pipeline, with the at-rest calibration.
 //!
 //! Both readers give [`LogItem`]s in file order: an ingestion [`Event`] (IMU, attitude,
@@ -18,6 +19,7 @@ pub mod dataflash;
 pub mod detect;
 pub mod onboard_ekf;
 pub mod px4;
+pub mod px4_gps;
 pub mod replay;
 pub mod ulog;
 
@@ -124,6 +126,8 @@ pub struct LogStats {
     pub accel_batches: BTreeMap<u8, BatchInstance>,
     /// Gyro batches (counted, not read).
     pub gyro_batches: u64,
+    /// Every GPS receiver of a ULog with its 3-D fixes, the one used marked ([`px4_gps`]).
+    pub gps_receivers: Vec<px4_gps::GpsReceiverReport>,
     /// The vehicle's firmware description (`ArduCopter V3.1.3 (92cdd2a3)`, `PX4_FMU_V5 …`).
     pub vehicle: Option<String>,
     /// How the log ended when not cleanly.

@@ -4,7 +4,7 @@
 //! | --- | --- | --- |
 //! | sensor_combined (`accelerometer_m_s2[3]`, m/s², body FRD) | [`Event::Imu`] | time = `timestamp` + `accelerometer_timestamp_relative` |
 //! | vehicle_attitude (`q[4]`, w x y z, body FRD → NED) | [`Event::Attitude`] | `timestamp_sample` when logged |
-//! | sensor_gps, vehicle_gps_position | [`Event::Feedback`] | `fix_type` ≥ 3; `vel_n/e/d_m_s`; `eph`/`epv`, `s_variance_m_s` (a speed σ, m/s, despite its name) as the receiver's σ |
+//! | sensor_gps, vehicle_gps_position | [`Event::Feedback`], one receiver's fixes as one stream ([`px4_gps`](crate::logs::px4_gps)) | `fix_type` ≥ 3; `vel_n/e/d_m_s`; `eph`/`epv`, `s_variance_m_s` (a speed σ, m/s, despite its name) as the receiver's σ |
 //! | vehicle_land_detected (`landed`) | [`Event::Flight`] | |
 //! | vehicle_status (`arming_state` 2 = armed) | [`Event::Flight`] | |
 //! | parameters | [`LogItem::Param`] | initial values and changes |
@@ -14,6 +14,9 @@
 //! PX4's `sensor_combined` accelerometer is the integrated delta velocity over
 //! `accelerometer_integral_dt` divided by it (PX4's `VehicleIMU`), so it is an average over its
 //! interval rather than a filtered point sample; its time is the interval's end.
+//!
+//! The log is read twice: a first pass counts the GPS receivers' fixes ([`GpsCensus`]) so the
+//! second, which gives the items, uses one receiver from its first fix on.
 
 use std::io::{Read, Seek};
 
@@ -25,6 +28,7 @@ use crate::ingest::event::{
 };
 use crate::ingest::reason::SkipReason;
 use crate::logs::onboard_ekf::{EkfRecord, OnboardFilter};
+use crate::logs::px4_gps::{GpsCensus, GpsHeader, GpsTopic, Receiver, RecentFixes, SampleTime};
 use crate::logs::ulog::{self, UlogEnd, UlogError, UlogMsg, field_f64, field_u64};
 use crate::logs::{LogItem, LogOptions, LogStats};
 use crate::tlog::TlogSkip;
@@ -47,17 +51,32 @@ const ACCEL_LIMIT_MPS2: f64 = 156.9;
 
 /// Reads the ULog `source`, giving every item to `sink` in file order; returns what was read.
 pub fn read_ulog<R: Read + Seek>(
-    source: R,
+    mut source: R,
     options: &LogOptions,
     sink: &mut dyn FnMut(LogItem),
 ) -> Result<LogStats, UlogError> {
-    let mut stats = LogStats::default();
+    let mut census = GpsCensus::default();
+    ulog::visit(&mut source, &mut |m| {
+        if let UlogMsg::Data(d) = m
+            && let Some(h) = gps_header(d)
+        {
+            census.count(&h);
+        }
+    })?;
+    let mut stats = LogStats {
+        gps_receivers: census.reports(),
+        ..LogStats::default()
+    };
+    let mut gps = GpsMerge {
+        receiver: census.chosen(),
+        recent: RecentFixes::default(),
+    };
     let mut sys_name = None;
     let mut ver_sw = None;
-    let end = ulog::visit(source, &mut |m| match m {
+    let end = ulog::visit(&mut source, &mut |m| match m {
         UlogMsg::Data(d) => {
             stats.records += 1;
-            if let Some(item) = data_item(d, options, &mut stats) {
+            if let Some(item) = data_item(d, options, &mut stats, &mut gps) {
                 sink(item);
             }
         }
@@ -96,8 +115,54 @@ pub fn read_ulog<R: Read + Seek>(
     Ok(stats)
 }
 
+/// The second pass's GPS state: the receiver in use and its fixes already given.
+struct GpsMerge {
+    receiver: Option<Receiver>,
+    recent: RecentFixes,
+}
+
+/// The merge's view of a GPS message (`None` for other topics and messages without a
+/// `timestamp`).
+fn gps_header(d: &DataMessage<'_>) -> Option<GpsHeader> {
+    let topic = match d.flattened_format.message_name() {
+        "sensor_gps" => GpsTopic::SensorGps,
+        "vehicle_gps_position" => GpsTopic::VehicleGpsPosition,
+        _ => return None,
+    };
+    // device_id is a uint32: read through f64, exact for every u32.
+    let receiver = match field_f64(d, "device_id").filter(|&id| id > 0.0) {
+        Some(id) => Receiver::Device(id as u32),
+        None if topic == GpsTopic::SensorGps => Receiver::Instance(d.multi_id.value()),
+        None => Receiver::Instance(0),
+    };
+    let sample_time = match (field_u64(d, "timestamp_sample"), field_u64(d, "time_utc_usec")) {
+        (Some(t), _) if t > 0 => Some(SampleTime::Boot(t)),
+        (_, Some(t)) if t > 0 => Some(SampleTime::Utc(t)),
+        _ => None,
+    };
+    let position = ["lat", "lon", "alt"].map(|f| field_f64(d, f).unwrap_or(f64::NAN));
+    let position = if position.iter().all(|v| v.is_finite()) {
+        position
+    } else {
+        ["latitude_deg", "longitude_deg", "altitude_msl_m"].map(|f| field_f64(d, f).unwrap_or(f64::NAN))
+    };
+    Some(GpsHeader {
+        topic,
+        receiver,
+        sample_time,
+        log_time_us: field_u64(d, "timestamp")?,
+        position,
+        has_3d_fix: field_f64(d, "fix_type").unwrap_or(0.0) >= 3.0,
+    })
+}
+
 /// The item one data sample makes, if any.
-fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats) -> Option<LogItem> {
+fn data_item(
+    d: &DataMessage<'_>,
+    options: &LogOptions,
+    stats: &mut LogStats,
+    gps: &mut GpsMerge,
+) -> Option<LogItem> {
     let reject = |r| Some(LogItem::Skipped(SkipReason::Rejected(r)));
     let timestamp = field_u64(d, "timestamp")?;
     let sample_time = || field_u64(d, "timestamp_sample").filter(|&t| t > 0).unwrap_or(timestamp);
@@ -152,16 +217,16 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats) ->
                 q_body_to_ned: q.map(|v| v / norm),
             })))
         }
-        name @ ("sensor_gps" | "vehicle_gps_position") => {
-            if d.multi_id.value() != 0 {
-                return None;
+        "sensor_gps" | "vehicle_gps_position" => {
+            let header = gps_header(d)?;
+            match gps.receiver {
+                // No 3-D fix in the whole log: every GPS message says so.
+                None => return reject(Reject::NoFix),
+                // Another receiver's: reported in `gps_receivers`, not used.
+                Some(r) if r != header.receiver => return None,
+                Some(_) => {}
             }
-            let source = if name == "sensor_gps" {
-                FeedbackSource::UlogSensorGps
-            } else {
-                FeedbackSource::UlogVehicleGpsPosition
-            };
-            if field_f64(d, "fix_type").unwrap_or(0.0) < 3.0 {
+            if !header.has_3d_fix {
                 return reject(Reject::NoFix);
             }
             let (lat, lon, alt) = match (field_f64(d, "latitude_deg"), field_f64(d, "longitude_deg")) {
@@ -190,9 +255,12 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats) ->
                 _ => None,
             };
             let vel_std_mps = field_f64(d, "s_variance_m_s").filter(|s| *s > 0.0 && s.is_finite());
+            if gps.recent.is_duplicate(&header) {
+                return Some(LogItem::Skipped(SkipReason::Duplicate));
+            }
             Some(LogItem::Event(Event::Feedback(FeedbackSample {
                 time_us: sample_time(),
-                source,
+                source: FeedbackSource::UlogGps,
                 position: Some(Position::Geodetic {
                     lat_deg: lat,
                     lon_deg: lon,

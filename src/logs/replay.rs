@@ -97,6 +97,8 @@ pub struct FileSummary {
     pub accel_batches: BTreeMap<u8, BatchInstance>,
     /// Its gyro batches (counted).
     pub gyro_batches: u64,
+    /// Every GPS receiver of a ULog with its fixes, the one used as feedback marked.
+    pub gps_receivers: Vec<crate::logs::px4_gps::GpsReceiverReport>,
 }
 
 impl FileSummary {
@@ -467,6 +469,7 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
         onboard_ekf_reason,
         accel_batches: stats.accel_batches.clone(),
         gyro_batches: stats.gyro_batches,
+        gps_receivers: stats.gps_receivers.clone(),
     })
 }
 
