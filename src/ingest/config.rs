@@ -8,7 +8,8 @@
 //! feedback_source = "GPS_RAW_INT"   # optional; otherwise chosen from the stream
 //! selection_window_s = 2.0          # look-ahead before choosing sources
 //! reorder_window_s = 0.5            # events are put in time order within this window
-//! max_gap_s = 1.0                   # longer feedback gaps restart the measurement stack
+//! feedback_gap_intervals = 3.0      # a feedback interval longer than this many of the stream's spacings is a gap
+//! max_gap_s = 3.0                   # and any longer than this (s), whatever the stream's rate
 //! imu_gap_periods = 3.0             # an IMU gap longer than this many periods breaks an interval
 //! attitude_max_age_s = 0.2          # attitude further away than this is stale
 //! reboot_max_boot_time_s = 60.0     # a clock jumping back to below this is a reboot
@@ -24,6 +25,9 @@
 use serde::Deserialize;
 
 use crate::ingest::event::{FeedbackSource, ImuSource};
+
+/// The largest `max_gap_s` accepted (s).
+pub const MAX_GAP_CEILING_S: f64 = 10.0;
 
 /// Whether the feedback latency is estimated or taken as `feedback_delay_s`.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, serde::Serialize)]
@@ -50,7 +54,19 @@ pub struct IngestConfig {
     /// Events are put back in time order within this window (s); an event older than that when it
     /// arrives is dropped as late.
     pub reorder_window_s: f64,
-    /// A feedback gap longer than this (s) restarts the measurement stack.
+    /// A feedback interval longer than this many nominal spacings of its stream (the upper
+    /// quartile of the last 16) is a gap and restarts the measurement stack
+    /// ([`crate::ingest::assemble::gap`]).
+    pub feedback_gap_intervals: f64,
+    /// The ceiling on a usable feedback interval (s), whatever the stream's rate.
+    ///
+    /// 3 s by default: PX4 logs the GPS at 0.5–2 Hz, so 2 s intervals (with their jitter) must
+    /// pass, and an interval of 3 s is still one the model describes: every IMU sample is rotated
+    /// with the logged attitude of its own time (20–250 Hz throughout), the bias (τ = 1 h) is
+    /// constant over it, the white-noise covariance (S_v·T on velocity, S_v·T³/3 on position) is
+    /// exact for any T, and the attitude error's effect (g·δθ·T) is the extended model's tilt
+    /// state; what grows with T is only the span a single bad sample can spoil. Beyond
+    /// [`MAX_GAP_CEILING_S`] it is refused.
     pub max_gap_s: f64,
     /// An IMU gap longer than this many nominal sample periods makes the interval unusable.
     pub imu_gap_periods: f64,
@@ -82,7 +98,8 @@ impl Default for IngestConfig {
             feedback_source: None,
             selection_window_s: 2.0,
             reorder_window_s: 0.5,
-            max_gap_s: 1.0,
+            feedback_gap_intervals: 3.0,
+            max_gap_s: 3.0,
             imu_gap_periods: 3.0,
             attitude_max_age_s: 0.2,
             reboot_max_boot_time_s: 60.0,
@@ -116,6 +133,7 @@ impl IngestConfig {
         let positive = [
             ("selection_window_s", self.selection_window_s),
             ("reorder_window_s", self.reorder_window_s),
+            ("feedback_gap_intervals", self.feedback_gap_intervals),
             ("max_gap_s", self.max_gap_s),
             ("imu_gap_periods", self.imu_gap_periods),
             ("attitude_max_age_s", self.attitude_max_age_s),
@@ -146,6 +164,25 @@ impl IngestConfig {
                 format!(
                     "is {}; give 3 to 16 (each chain is an estimator run on every epoch)",
                     self.latency_chains
+                ),
+            ));
+        }
+        if self.max_gap_s > MAX_GAP_CEILING_S {
+            return Err(invalid(
+                "max_gap_s",
+                format!(
+                    "is {} s; give at most {MAX_GAP_CEILING_S} s: over longer intervals the attitude and bias \
+                     errors of the pre-integrated IMU are no longer small next to its noise",
+                    self.max_gap_s
+                ),
+            ));
+        }
+        if self.feedback_gap_intervals < 1.5 {
+            return Err(invalid(
+                "feedback_gap_intervals",
+                format!(
+                    "is {}; below 1.5 spacings ordinary timing jitter counts as a gap",
+                    self.feedback_gap_intervals
                 ),
             ));
         }
@@ -207,13 +244,36 @@ mod tests {
             toml::from_str("[ingest]\nimu_source = \"SCALED_IMU2\"\nfeedback_source = \"GPS_RAW_INT\"").unwrap();
         assert_eq!(w.ingest.imu_source, Some(ImuSource::ScaledImu2));
         assert_eq!(w.ingest.feedback_source, Some(FeedbackSource::GpsRawInt));
-        assert_eq!(w.ingest.max_gap_s, 1.0);
+        assert_eq!(w.ingest.max_gap_s, 3.0);
+        assert_eq!(w.ingest.feedback_gap_intervals, 3.0);
         assert!(w.ingest.check().is_ok());
     }
 
     #[test]
     fn unknown_key_is_refused() {
         assert!(toml::from_str::<Wrap>("[ingest]\nmax_gap = 2.0").is_err());
+    }
+
+    #[test]
+    fn gap_keys_are_bounded() {
+        for (c, key) in [
+            (
+                IngestConfig {
+                    max_gap_s: 30.0,
+                    ..Default::default()
+                },
+                "ingest.max_gap_s",
+            ),
+            (
+                IngestConfig {
+                    feedback_gap_intervals: 1.0,
+                    ..Default::default()
+                },
+                "ingest.feedback_gap_intervals",
+            ),
+        ] {
+            assert_eq!(c.check().unwrap_err().key, key);
+        }
     }
 
     #[test]

@@ -53,6 +53,7 @@ impl Assembler {
         self.prev_imu = None;
         self.imu_time_us = None;
         self.waiting.clear();
+        self.feedback_gap.forget_last();
     }
 
     /// True (and counted) when the stream already released an event at this time.

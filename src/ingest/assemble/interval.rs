@@ -183,6 +183,7 @@ impl Assembler {
 
     pub(super) fn on_feedback(&mut self, f: FeedbackSample, out: &mut Vec<Action>) {
         self.stats.feedback_samples += 1;
+        self.feedback_gap.note(f.time_us);
         let Some(obs) = self.observation(&f) else {
             return;
         };
@@ -212,7 +213,7 @@ impl Assembler {
             return;
         }
         let t_us = t - open.start_us;
-        let fault = if t_us > self.max_gap_us {
+        let fault = if t_us > self.feedback_gap.limit_us() {
             Some(RestartReason::FeedbackGap)
         } else if open.fault.is_some() {
             open.fault

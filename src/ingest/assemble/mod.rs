@@ -58,13 +58,16 @@
 //!
 //! One job each, all `impl Assembler` blocks over the state in this file: `clock.rs` (
 //! step 1), `select.rs` (step 2), `reorder.rs` (step 3), `interval.rs` (step 4, epochs and broken
-//! chains), `observe.rs` (a feedback sample's rows and their noise) and [`bridge`] (the noise
-//! weight of the holds that bridge lost IMU samples, from the samples' own correlation).
+//! chains), [`gap`] (when a feedback interval is a gap), `observe.rs` (a feedback sample's rows
+//! and their noise) and [`bridge`] (the noise weight of the holds that bridge lost IMU samples,
+//! from the samples' own correlation).
 //!
 //! # Restarts and skips
 //!
 //! An interval is unusable, and the chain of epochs is broken, when:
-//! - `feedback_gap`: T > `max_gap_s`;
+//! - `feedback_gap`: T > `feedback_gap_intervals` × the feedback stream's nominal spacing (the
+//!   upper quartile of its last 16 spacings), or T > `max_gap_s`, the ceiling that keeps the
+//!   pre-integration valid ([`gap`]);
 //! - `imu_gap`: two consecutive IMU samples are further apart than `imu_gap_periods` nominal
 //!   periods (median of the last 16 sample spacings; `max_gap_s` until 3 are known), or no sample
 //!   covers part of the interval (its start lies before the first sample);
@@ -102,12 +105,14 @@ use std::collections::{BTreeMap, VecDeque};
 
 pub mod bridge;
 mod clock;
+pub mod gap;
 mod interval;
 mod observe;
 mod reorder;
 mod select;
 
 use bridge::SecondDifferences;
+use gap::FeedbackGapRule;
 use interval::{Chain, Held, OpenInterval};
 use reorder::{Entry, Queued};
 
@@ -255,7 +260,8 @@ pub struct Assembler {
     noise: NoiseOverride,
     reorder_us: u64,
     delay_us: u64,
-    max_gap_us: u64,
+    /// When a feedback interval is too long to use ([`gap`]).
+    feedback_gap: FeedbackGapRule,
     attitude_max_age_us: u64,
     reboot_us: u64,
 
@@ -313,7 +319,7 @@ impl Assembler {
             noise,
             reorder_us: us(config.reorder_window_s),
             delay_us: config.feedback_delay_us(),
-            max_gap_us: us(config.max_gap_s),
+            feedback_gap: FeedbackGapRule::new(config.feedback_gap_intervals, us(config.max_gap_s)),
             attitude_max_age_us: us(config.attitude_max_age_s),
             reboot_us: us(config.reboot_max_boot_time_s),
             selecting,
