@@ -749,7 +749,7 @@ fn replay_configs_start_from_the_default_parameter() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(file);
         let sc = Scenario::load(&path).unwrap();
         let checked = sc.check::<3>(&path).unwrap();
-        sc.ingest.check(&path).unwrap();
+        sc.ingest.check().unwrap();
         let ekf = sc.ekf.clone().expect("[ekf] section");
         let p = ekf_param(&ekf, &checked.initial_s_v_m2s3).unwrap();
         assert_eq!(p.name, name);
