@@ -181,7 +181,7 @@ type TopicSummary = BTreeMap<String, (u64, BTreeMap<String, (f64, f64, f64)>)>;
 
 /// Per topic/multi-id counts and per-field sums from the Rust ULog visitor.
 fn rust_ulog_summary(path: &Path) -> (TopicSummary, u64, f64) {
-    const FIELDS: [&str; 26] = [
+    const FIELDS: [&str; 28] = [
         "timestamp",
         "timestamp_sample",
         "accelerometer_timestamp_relative",
@@ -206,6 +206,8 @@ fn rust_ulog_summary(path: &Path) -> (TopicSummary, u64, f64) {
         "epv",
         "s_variance_m_s",
         "fix_type",
+        "device_id",
+        "time_utc_usec",
         "landed",
         "arming_state",
     ];
@@ -248,10 +250,13 @@ fn rust_ulog_summary(path: &Path) -> (TopicSummary, u64, f64) {
 }
 
 #[test]
-fn ulog_reader_matches_pyulog_on_its_sample_log() {
+fn ulog_reader_matches_pyulog_on_its_sample_log_and_two_real_flights() {
     require_python("numpy, pyulog");
-    let path = repo().join("tests/fixtures/logs/px4-sample-log-small.ulg");
-    let mut files = vec![path];
+    let mut files = vec![
+        repo().join("tests/fixtures/logs/px4-sample-log-small.ulg"),
+        repo().join("tests/fixtures/ulog_real/log_61_2024-2-6-16-27-02.ulg"),
+        repo().join("tests/fixtures/ulog_real/log_123_2024-3-1-14-47-02.ulg"),
+    ];
     if let Some(extra) = std::env::var_os("VRWCAL_PARITY_LOGS") {
         files.extend(std::env::split_paths(&extra).filter(|p| p.extension().is_some_and(|e| e == "ulg")));
     }

@@ -16,7 +16,8 @@ TOPICS = ["sensor_combined", "vehicle_attitude", "vehicle_gps_position", "sensor
 FIELDS = ["timestamp", "timestamp_sample", "accelerometer_timestamp_relative", "accelerometer_m_s2[0]",
           "accelerometer_m_s2[1]", "accelerometer_m_s2[2]", "accelerometer_integral_dt", "q[0]", "q[1]",
           "q[2]", "q[3]", "lat", "lon", "alt", "latitude_deg", "longitude_deg", "altitude_msl_m", "vel_n_m_s",
-          "vel_e_m_s", "vel_d_m_s", "eph", "epv", "s_variance_m_s", "fix_type", "landed", "arming_state"]
+          "vel_e_m_s", "vel_d_m_s", "eph", "epv", "s_variance_m_s", "fix_type", "device_id", "time_utc_usec",
+          "landed", "arming_state"]
 
 
 def summarise(path):
