@@ -414,6 +414,41 @@ fn feedback_gap_restarts_once_and_counts_the_lost_samples() {
 }
 
 #[test]
+fn a_1_hz_gps_restarts_only_at_its_real_gaps() {
+    // PX4's logged GPS: 1 Hz with a few ms of jitter either way (the old fixed 1 s limit broke
+    // every interval over 1.000 s). Fix 20 is lost (a 2 s interval: still a valid one, under the
+    // 3 s ceiling), fixes 40-43 too (a 5 s interval: a real gap).
+    let base = Stream {
+        fb_period_us: 1_000_000,
+        ..Stream::new(T0_US, 60.0)
+    };
+    let mut k = 0u64;
+    let ev: Vec<Event> = base
+        .events()
+        .into_iter()
+        .filter_map(|e| match e {
+            Event::Feedback(mut f) => {
+                k += 1;
+                if k == 20 || (40..=43).contains(&k) {
+                    return None;
+                }
+                // Jitter of ±4 ms, alternating, on the IMU's 2.5 ms grid or off it.
+                f.time_us = if k % 2 == 0 { f.time_us + 4_000 } else { f.time_us - 4_000 };
+                Some(Event::Feedback(f))
+            }
+            e => Some(e),
+        })
+        .collect();
+    let (actions, stats) = run(&IngestConfig::default(), ev);
+    assert_eq!(restarts(&actions), vec![RestartReason::FeedbackGap], "{:?}", stats.restarts);
+    // 60 fixes less 5 lost; the one after the 5 s gap starts a chain, the interval across it is
+    // the only one lost.
+    assert_eq!(stats.feedback_samples, 55);
+    assert_eq!(stats.epochs, 55);
+    assert_chains_well_formed(&actions);
+}
+
+#[test]
 fn reboot_restarts_and_forgets_the_clock() {
     // 20 s at boot time 100 s, then the vehicle reboots: its clock starts again at 3 s.
     let mut ev = Stream::new(T0_US, 20.0).events();
