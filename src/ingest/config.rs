@@ -8,7 +8,7 @@
 //! feedback_source = "GPS_RAW_INT"   # optional; otherwise chosen from the stream
 //! selection_window_s = 2.0          # look-ahead before choosing sources
 //! reorder_window_s = 0.5            # events are put in time order within this window
-//! feedback_gap_intervals = 3.0      # a feedback interval longer than this many of the stream's spacings is a gap
+//! feedback_gap_intervals = 3.0      # a feedback interval over this many of the stream's spacings (and 1 s) is a gap
 //! max_gap_s = 3.0                   # and any longer than this (s), whatever the stream's rate
 //! imu_gap_periods = 3.0             # an IMU gap longer than this many periods breaks an interval
 //! attitude_max_age_s = 0.2          # attitude further away than this is stale
@@ -55,7 +55,7 @@ pub struct IngestConfig {
     /// arrives is dropped as late.
     pub reorder_window_s: f64,
     /// A feedback interval longer than this many nominal spacings of its stream (the upper
-    /// quartile of the last 16) is a gap and restarts the measurement stack
+    /// quartile of the last 16), and than 1 s, is a gap and restarts the measurement stack
     /// ([`crate::ingest::assemble::gap`]).
     pub feedback_gap_intervals: f64,
     /// The ceiling on a usable feedback interval (s), whatever the stream's rate.

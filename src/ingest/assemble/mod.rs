@@ -66,8 +66,8 @@
 //!
 //! An interval is unusable, and the chain of epochs is broken, when:
 //! - `feedback_gap`: T > `feedback_gap_intervals` × the feedback stream's nominal spacing (the
-//!   upper quartile of its last 16 spacings), or T > `max_gap_s`, the ceiling that keeps the
-//!   pre-integration valid ([`gap`]);
+//!   upper quartile of its last 16 spacings) and T > 1 s, or T > `max_gap_s`, the ceiling that
+//!   keeps the pre-integration valid ([`gap`]);
 //! - `imu_gap`: two consecutive IMU samples are further apart than `imu_gap_periods` nominal
 //!   periods (median of the last 16 sample spacings; `max_gap_s` until 3 are known), or no sample
 //!   covers part of the interval (its start lies before the first sample);
