@@ -16,8 +16,6 @@
 //! VRW (m/s/√h) = 60 √S_v, and a datasheet's one-sided density (µg/√Hz) = √(2 S_v) / 9.80665e-6
 //! ([`crate::units`] holds the conversions).
 
-/// Standard gravity (m/s²), for µg.
-
 /// Errors of the Allan analysis.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum AllanError {
