@@ -26,11 +26,8 @@ impl std::io::Read for Chunks<'_> {
 /// panic anywhere.
 #[allow(dead_code)] // each includer uses one of the bodies
 pub fn tlog_fuzz_body(data: &[u8]) {
-    use std::io::Read;
-
     use vrwcal::ingest::decode::{DecodeOptions, decode};
     use vrwcal::tlog::{TlogItem, TlogReader};
-
 
     let options = [
         DecodeOptions::default(),

@@ -433,14 +433,23 @@ fn a_1_hz_gps_restarts_only_at_its_real_gaps() {
                     return None;
                 }
                 // Jitter of ±4 ms, alternating, on the IMU's 2.5 ms grid or off it.
-                f.time_us = if k % 2 == 0 { f.time_us + 4_000 } else { f.time_us - 4_000 };
+                f.time_us = if k.is_multiple_of(2) {
+                    f.time_us + 4_000
+                } else {
+                    f.time_us - 4_000
+                };
                 Some(Event::Feedback(f))
             }
             e => Some(e),
         })
         .collect();
     let (actions, stats) = run(&IngestConfig::default(), ev);
-    assert_eq!(restarts(&actions), vec![RestartReason::FeedbackGap], "{:?}", stats.restarts);
+    assert_eq!(
+        restarts(&actions),
+        vec![RestartReason::FeedbackGap],
+        "{:?}",
+        stats.restarts
+    );
     // 60 fixes less 5 lost; the one after the 5 s gap starts a chain, the interval across it is
     // the only one lost.
     assert_eq!(stats.feedback_samples, 55);

@@ -23,7 +23,9 @@ const DEVICE_ID: u64 = 8_748_291;
 const MIN_EPOCH_SHARE: f64 = 0.95;
 
 fn flight(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/ulog_real").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/ulog_real")
+        .join(name)
 }
 
 /// pyulog's account of each file's GPS (sitl/parity/ulog_gps.py).
@@ -72,7 +74,11 @@ fn one_receiver_in_two_topics_is_one_feedback_stream_of_its_distinct_fixes() {
             feedback.iter().all(|f| f.source == FeedbackSource::UlogGps),
             "{name}: one source"
         );
-        assert_eq!(feedback.len() as u64, py["distinct"].as_u64().unwrap(), "{name}: every distinct fix once");
+        assert_eq!(
+            feedback.len() as u64,
+            py["distinct"].as_u64().unwrap(),
+            "{name}: every distinct fix once"
+        );
         // In time order: the assembler need not reorder them, and no two are one fix.
         assert!(feedback.windows(2).all(|w| w[0].time_us < w[1].time_us), "{name}");
         let [r] = stats.gps_receivers.as_slice() else {
@@ -80,7 +86,10 @@ fn one_receiver_in_two_topics_is_one_feedback_stream_of_its_distinct_fixes() {
         };
         assert!(r.used);
         assert_eq!(r.device_id.map(u64::from), Some(DEVICE_ID));
-        assert_eq!(r.vehicle_gps_position_fixes, py["vehicle_gps_position"].as_u64().unwrap());
+        assert_eq!(
+            r.vehicle_gps_position_fixes,
+            py["vehicle_gps_position"].as_u64().unwrap()
+        );
         assert_eq!(r.sensor_gps_fixes, py["sensor_gps"].as_u64().unwrap());
         assert_eq!(r.distinct_fixes, feedback.len() as u64);
     }
@@ -107,7 +116,10 @@ fn replay_of_each_real_flight_uses_its_in_air_fixes_and_ends_in_a_verdict() {
         let restarts = s["restarts"].as_object().unwrap();
         let skipped = s["skipped"].as_object().unwrap();
         for reason in ["source_switch", "feedback_gap"] {
-            assert!(restarts.get(reason).is_none(), "{name}: {reason} restarts: {restarts:?}");
+            assert!(
+                restarts.get(reason).is_none(),
+                "{name}: {reason} restarts: {restarts:?}"
+            );
             assert!(skipped.get(reason).is_none(), "{name}: {reason} skips: {skipped:?}");
         }
         // A recommendation, or the reasons there is none.

@@ -157,12 +157,7 @@ fn gps_header(d: &DataMessage<'_>) -> Option<GpsHeader> {
 }
 
 /// The item one data sample makes, if any.
-fn data_item(
-    d: &DataMessage<'_>,
-    options: &LogOptions,
-    stats: &mut LogStats,
-    gps: &mut GpsMerge,
-) -> Option<LogItem> {
+fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats, gps: &mut GpsMerge) -> Option<LogItem> {
     let reject = |r| Some(LogItem::Skipped(SkipReason::Rejected(r)));
     let timestamp = field_u64(d, "timestamp")?;
     let sample_time = || field_u64(d, "timestamp_sample").filter(|&t| t > 0).unwrap_or(timestamp);

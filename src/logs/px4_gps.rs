@@ -84,10 +84,7 @@ impl GpsHeader {
         }
         match (self.sample_time, other.sample_time) {
             (Some(a), Some(b)) => a == b,
-            _ => {
-                self.position == other.position
-                    && self.log_time_us.abs_diff(other.log_time_us) <= SAME_FIX_WINDOW_US
-            }
+            _ => self.position == other.position && self.log_time_us.abs_diff(other.log_time_us) <= SAME_FIX_WINDOW_US,
         }
     }
 }
@@ -243,7 +240,10 @@ mod tests {
         };
         assert!(!recent.is_duplicate(&a));
         assert!(recent.is_duplicate(&copy));
-        assert!(!recent.is_duplicate(&later_same_place), "a vehicle at rest gives equal fixes");
+        assert!(
+            !recent.is_duplicate(&later_same_place),
+            "a vehicle at rest gives equal fixes"
+        );
     }
 
     #[test]
