@@ -29,7 +29,6 @@ pub fn tlog_fuzz_body(data: &[u8]) {
     use vrwcal::ingest::decode::{DecodeOptions, decode};
     use vrwcal::tlog::{TlogItem, TlogReader};
 
-
     let options = [
         DecodeOptions::default(),
         DecodeOptions {
