@@ -656,17 +656,62 @@ impl Sim {
 /// ATTITUDE_QUATERNION at `imu_rate_hz` and GPS at the configured rate, without a link (for
 /// benches and recordings), each with the simulated boot time (µs) of the 5 ms step that sent it.
 pub fn generate(config: &FakeVehicleConfig, imu_rate_hz: f64, duration_s: f64) -> Vec<(u64, MavMessage)> {
+    generate_at(
+        config,
+        StreamRatesHz {
+            imu: imu_rate_hz,
+            attitude: imu_rate_hz,
+            gps: config.gps_rate_hz,
+            ext_state: 0.0,
+        },
+        duration_s,
+    )
+}
+
+/// The rates of the streams [`generate_at`] sends (Hz; 0 = off).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamRatesHz {
+    /// RAW_IMU.
+    pub imu: f64,
+    /// ATTITUDE_QUATERNION.
+    pub attitude: f64,
+    /// GPS_RAW_INT (capped at the receiver's rate).
+    pub gps: f64,
+    /// EXTENDED_SYS_STATE.
+    pub ext_state: f64,
+}
+
+impl StreamRatesHz {
+    /// What `vrwcal run` / `demo` ask this vehicle for with the default
+    /// [`crate::link::StreamRates`]: the IMU at max(100, 4 × INS_ACCEL_FILTER) capped at
+    /// 0.8 × SCHED_LOOP_RATE (100 Hz with the defaults), attitude 50 Hz, GPS 10 Hz,
+    /// EXTENDED_SYS_STATE 2 Hz.
+    pub fn as_run_asks(config: &FakeVehicleConfig) -> Self {
+        let rates = crate::link::StreamRates::default();
+        let params = config.params.iter().map(|(n, v, _)| (n.clone(), f64::from(*v))).collect();
+        let (imu, _) = crate::link::streams::imu_request_hz(crate::params::Autopilot::Ardupilot, rates.imu_hz, &params);
+        Self {
+            imu,
+            attitude: rates.attitude_hz,
+            gps: rates.gps_hz,
+            ext_state: rates.ext_sys_state_hz,
+        }
+    }
+}
+
+/// [`generate`] with each stream at its own rate.
+pub fn generate_at(config: &FakeVehicleConfig, rates: StreamRatesHz, duration_s: f64) -> Vec<(u64, MavMessage)> {
     let boot0_us = (config.boot_offset_s * 1e6) as u64;
     let mut sim = Sim {
         rng: StdRng::seed_from_u64(config.seed),
         armed: config.armed,
         param_types: BTreeMap::new(),
-        imu: Stream::at_rate(imu_rate_hz, boot0_us),
-        attitude: Stream::at_rate(imu_rate_hz, boot0_us),
-        gps: Stream::at_rate(config.gps_rate_hz, boot0_us),
+        imu: Stream::at_rate(rates.imu, boot0_us),
+        attitude: Stream::at_rate(rates.attitude, boot0_us),
+        gps: Stream::at_rate(rates.gps.min(config.gps_rate_hz), boot0_us),
         heartbeat: Stream::at_rate(1.0, boot0_us),
-        ext_state: Stream::at_rate(0.0, boot0_us),
-        max_imu_rate_hz: imu_rate_hz,
+        ext_state: Stream::at_rate(rates.ext_state, boot0_us),
+        max_imu_rate_hz: rates.imu,
         config: config.clone(),
     };
     let mut out = Vec::new();
