@@ -174,7 +174,17 @@ fn recommendations_stand_once_given() {
                         .map(|seed| {
                             let started = std::time::Instant::now();
                             let f = fly(seed, duration_s);
-                            eprintln!("flight {seed} done");
+                            eprintln!(
+                                "flight {seed} done: first {:?} s, withdrawals {}, end {}, {}",
+                                f.history.first_s,
+                                f.history.withdrawals,
+                                if f.recommended_at_end { "recommended" } else { "REFUSED" },
+                                f.withdrawals
+                                    .iter()
+                                    .map(|(t, r)| format!("{t:.1} s: {}", r.iter().map(|x| reason_kind(x)).collect::<Vec<_>>().join(" | ")))
+                                    .collect::<Vec<_>>()
+                                    .join(" ; ")
+                            );
                             (f, started.elapsed().as_secs_f64())
                         })
                         .collect::<Vec<_>>()
@@ -274,6 +284,7 @@ fn latency_profile_over_time() {
         let options = vrwcal::ingest::latency::LatencyOptions {
             fine_spacing_s: env_or("VRWCAL_PROFILE_FINE_SPACING", pc.latency().fine_spacing_s),
             chains: env_or("VRWCAL_PROFILE_CHAINS", pc.latency().chains),
+            range_s: (0.0, env_or("VRWCAL_PROFILE_RANGE_S", pc.latency().range_s.1)),
             ..*pc.latency()
         };
         let mut pipeline = Pipeline::new(pc.with_latency(options), "profile");

@@ -36,7 +36,7 @@ use mavlink::dialects::ardupilotmega::{
     MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use nalgebra::{Matrix3, Vector3};
-use rand::SeedableRng;
+use rand::{RngExt, SeedableRng};
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 
@@ -53,6 +53,28 @@ pub const VEHICLE_COMPONENT_ID: u8 = 1;
 pub const PARAM_SET_ECHO_INDEX: u16 = 65535;
 /// ArduPilot EKF3's target prediction interval, s (AP_NavEKF3.cpp EKF_TARGET_DT).
 pub const EKF3_TARGET_DT_S: f64 = 0.012;
+
+/// Default [`FakeVehicleConfig::gps_stamp_jitter_ms`]: one IMU period at the 100 Hz `run` asks
+/// for, so that the fixes fall at every phase of the IMU's sampling.
+///
+/// Why the fixes must not all fall at one phase of the IMU samples: the assembler holds each IMU
+/// sample over its own period (midpoint rule) and cuts the hold at an epoch, while its noise
+/// model is continuous white noise, whose variance over a piece is S_v × its length. A held
+/// sample's noise over a fraction α of its hold has variance α² × the hold's, not α: an epoch
+/// that splits a hold in half leaves ½ S_v Δt less velocity noise in the interval than the model
+/// says (Δt the IMU period), and an epoch on a hold boundary leaves none. With every fix on the
+/// IMU grid (as this vehicle sent them, 10 Hz GPS on the 100 Hz grid, both from boot), a chain
+/// whose latency puts the epochs mid-hold (d a whole number of IMU periods) gained that on every
+/// epoch over one whose latency puts them on boundaries (d ≡ 5 ms mod 10 ms): the profile
+/// zig-zagged with the IMU period, 10–15 in ℓ per 600 s between latencies 5 ms apart (8 of 8
+/// seeds), 20–40 over a flight, more than the fake vehicle's gentle manoeuvres tell latencies
+/// apart by (the profile at 1 % of the IMU noise is a clean parabola at 0). The coarse grid
+/// (0, 75, 150, 225, 300 ms) alternates the two phases, so its profile was not concave, its
+/// vertex wandered over the whole range (0.008–0.276 s on 8 seeds at 600 s) with a curvature σ
+/// of 3–11 ms, and the range-end check withdrew recommendations when it reached 0.3 s. A real
+/// autopilot does not phase-lock the two: ArduPilot stamps GPS_RAW_INT with the boot time in ms
+/// at which the driver took the fix (`last_fix_time_ms`), asynchronous to the IMU's sends.
+pub const GPS_STAMP_JITTER_MS: u32 = 10;
 
 /// MAVLink message ids the vehicle streams.
 const ID_RAW_IMU: u32 = 27;
@@ -109,6 +131,9 @@ pub struct FakeVehicleConfig {
     pub initial_imu_rate_hz: f64,
     /// GPS_RAW_INT rate before anyone asks, Hz; also the receiver's maximum.
     pub gps_rate_hz: f64,
+    /// Each GPS fix is stamped (and describes the vehicle) this much after its nominal time at
+    /// most, ms: uniform, in whole ms (see [`GpsStamp`]; 0 = every fix on the nominal grid).
+    pub gps_stamp_jitter_ms: u32,
     /// Armed from the start.
     pub armed: bool,
     /// Arm at this simulated time since start, s.
@@ -144,6 +169,7 @@ impl Default for FakeVehicleConfig {
             vel_std_mps: 0.05,
             initial_imu_rate_hz: 50.0,
             gps_rate_hz: 10.0,
+            gps_stamp_jitter_ms: GPS_STAMP_JITTER_MS,
             armed: false,
             arm_at_s: None,
             ignore_param_set: false,
@@ -369,6 +395,36 @@ struct Sim {
     heartbeat: Stream,
     ext_state: Stream,
     max_imu_rate_hz: f64,
+    gps_stamp: GpsStamp,
+}
+
+/// When the next GPS fix is taken: its nominal time (the stream's) plus a delay drawn uniformly in
+/// whole ms below the configured jitter, from its own generator so that the noise sequence does
+/// not depend on it. The fix describes the vehicle at the time it is stamped with (no latency).
+struct GpsStamp {
+    rng: StdRng,
+    jitter_ms: u32,
+    delay_us: u64,
+}
+
+impl GpsStamp {
+    fn new(config: &FakeVehicleConfig) -> Self {
+        let mut s = Self {
+            rng: StdRng::seed_from_u64(config.seed ^ 0x6750_5f73_7461_6d70),
+            jitter_ms: config.gps_stamp_jitter_ms,
+            delay_us: 0,
+        };
+        s.draw();
+        s
+    }
+
+    fn draw(&mut self) {
+        self.delay_us = if self.jitter_ms > 0 {
+            u64::from(self.rng.random_range(0..self.jitter_ms)) * 1000
+        } else {
+            0
+        };
+    }
 }
 
 impl Sim {
@@ -712,6 +768,7 @@ pub fn generate_at(config: &FakeVehicleConfig, rates: StreamRatesHz, duration_s:
         heartbeat: Stream::at_rate(1.0, boot0_us),
         ext_state: Stream::at_rate(rates.ext_state, boot0_us),
         max_imu_rate_hz: rates.imu,
+        gps_stamp: GpsStamp::new(config),
         config: config.clone(),
     };
     let mut out = Vec::new();
@@ -751,6 +808,7 @@ async fn run_vehicle(
         heartbeat: Stream::at_rate(1.0, boot0_us),
         ext_state: Stream::at_rate(0.0, boot0_us),
         max_imu_rate_hz,
+        gps_stamp: GpsStamp::new(&config),
         config,
     };
     if let Pace::Lockstep { window_s } = sim.config.pace {
@@ -916,7 +974,7 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
         let next = [
             (sim.imu.interval_us > 0).then_some((sim.imu.next_us, 0)),
             (sim.attitude.interval_us > 0).then_some((sim.attitude.next_us, 1)),
-            (sim.gps.interval_us > 0).then_some((sim.gps.next_us, 2)),
+            (sim.gps.interval_us > 0).then_some((sim.gps.next_us + sim.gps_stamp.delay_us, 2)),
         ]
         .into_iter()
         .flatten()
@@ -935,6 +993,7 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
             _ => {
                 out.push(sim.gps_raw_int(t));
                 sim.gps.next_us += sim.gps.interval_us;
+                sim.gps_stamp.draw();
             }
         }
     }
@@ -992,6 +1051,7 @@ mod tests {
             heartbeat: Stream::at_rate(0.0, 0),
             ext_state: Stream::at_rate(0.0, 0),
             max_imu_rate_hz: 400.0,
+            gps_stamp: GpsStamp::new(&config),
             config,
         };
         let n = 20_000;
