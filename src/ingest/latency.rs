@@ -724,37 +724,87 @@ impl Group {
     }
 
     /// The vertex of the parabola through the best chain and its neighbours (at an edge: the
-    /// edge and the next two), clamped into `range`, with its σ: the larger of the curvature's
-    /// and the batch-means one (`None` when the three points are not concave).
+    /// edge and the next two), clamped into `range`, with its σ: the largest of the curvature's,
+    /// the batch-means one and the batch jackknife of the vertex itself (`None` when the three
+    /// points are not concave).
+    ///
+    /// The jackknife ([`Self::jackknife_std`]) is there because the profile is not always a
+    /// parabola at the scale of its chains. The IMU noise that a shift of d moves from one
+    /// interval into the next makes ℓ(d) a rough random function of d (its steps grow as √N,
+    /// the latency's curvature as N): on the fake vehicle (no latency, 1–2 mm/s² of jerk, IMU
+    /// noise 0.45 m/s² per sample) 25 ms apart chains differed by 12–17 in ℓ after 600 s at
+    /// random, the vertex of 8 seeds spread over 0–0.28 s, and the three-point curvature
+    /// (and the batch-means σ, which takes the curvature as known) read 3–11 ms. A vertex read
+    /// off such a curvature moved the fine chains on noise and put the latency at the range end
+    /// with a σ small enough for the range-end check to refuse. The jackknife's σ is the scatter
+    /// of the vertex over the data's own batches, curvature included: equal to the others where
+    /// the profile is a parabola (asymptotically, for a smooth function of batch sums), as large
+    /// as the vertex's wandering where it is not.
     fn vertex(&self, range: (f64, f64)) -> (f64, Option<f64>) {
-        let (mid, d_best) = self.best_run_index();
-        let Some(mid) = mid else {
-            return (d_best, None);
+        let ll: Vec<f64> = self.chains.iter().map(|c| c.ll).collect();
+        let Some((vertex, mid, h, d2)) = self.parabola(&ll, range) else {
+            return (self.best_delay(), None);
         };
-        let ll = |i: usize| self.chains[i].ll;
-        let h = self.chains[mid + 1].delay_s - self.chains[mid].delay_s;
-        let d2 = ll(mid + 1) - 2.0 * ll(mid) + ll(mid - 1);
-        if d2 >= 0.0 || h <= 0.0 {
-            return (d_best, None);
-        }
-        let vertex = self.chains[mid].delay_s - h * (ll(mid + 1) - ll(mid - 1)) / (2.0 * d2);
         let curvature_std = h / (-d2).sqrt();
-        let std = curvature_std.max(self.batch_std(mid, h, d2).unwrap_or(0.0));
-        (vertex.clamp(range.0, range.1), Some(std))
+        let std = curvature_std
+            .max(self.batch_std(mid, h, d2).unwrap_or(0.0))
+            .max(self.jackknife_std(&ll, range).unwrap_or(0.0));
+        (vertex, Some(std))
     }
 
-    /// The centre of the three chains the vertex is read from (the best one, or its neighbour
-    /// at an edge; `None` for fewer than three), and the best chain's delay.
-    fn best_run_index(&self) -> (Option<usize>, f64) {
+    /// The vertex (clamped into `range`) of the parabola through the best of `ll` (one per
+    /// chain) and its neighbours, with the centre index, spacing and second difference; `None`
+    /// for fewer than three chains or three points that are not concave.
+    fn parabola(&self, ll: &[f64], range: (f64, f64)) -> Option<(f64, usize, f64, f64)> {
         let k = self.chains.len();
-        let best = (0..k)
-            .max_by(|a, b| self.chains[*a].ll.total_cmp(&self.chains[*b].ll))
-            .expect("chains exist");
-        let d_best = self.chains[best].delay_s;
         if k < 3 {
-            return (None, d_best);
+            return None;
         }
-        (Some(best.clamp(1, k - 2)), d_best)
+        let best = (0..k).max_by(|a, b| ll[*a].total_cmp(&ll[*b])).expect("chains exist");
+        let mid = best.clamp(1, k - 2);
+        let h = self.chains[mid + 1].delay_s - self.chains[mid].delay_s;
+        let d2 = ll[mid + 1] - 2.0 * ll[mid] + ll[mid - 1];
+        if d2 >= 0.0 || h <= 0.0 {
+            return None;
+        }
+        let vertex = self.chains[mid].delay_s - h * (ll[mid + 1] - ll[mid - 1]) / (2.0 * d2);
+        Some((vertex.clamp(range.0, range.1), mid, h, d2))
+    }
+
+    /// The delete-one-batch jackknife σ of the vertex ([`MIN_SCORE_BATCHES`] batches or more):
+    /// with v₍b₎ the vertex of the profile without batch b (the best chain's delay where that
+    /// profile is not concave), `σ² = (B−1)/B Σ_b (v₍b₎ − v̄)²`.
+    fn jackknife_std(&self, ll: &[f64], range: (f64, f64)) -> Option<f64> {
+        let b = self.batches.len();
+        if b < MIN_SCORE_BATCHES {
+            return None;
+        }
+        let mut without = vec![0.0; ll.len()];
+        let vertices: Vec<f64> = self
+            .batches
+            .iter()
+            .map(|batch| {
+                for ((w, l), x) in without.iter_mut().zip(ll).zip(batch) {
+                    *w = l - x;
+                }
+                match self.parabola(&without, range) {
+                    Some((v, ..)) => v,
+                    None => {
+                        let best = (0..ll.len()).max_by(|i, j| without[*i].total_cmp(&without[*j]));
+                        self.chains[best.expect("chains exist")].delay_s
+                    }
+                }
+            })
+            .collect();
+        let mean = vertices.iter().sum::<f64>() / b as f64;
+        let ss = vertices.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>();
+        Some((ss * (b - 1) as f64 / b as f64).sqrt())
+    }
+
+    /// The best chain's delay.
+    fn best_delay(&self) -> f64 {
+        let best = self.chains.iter().max_by(|a, b| a.ll.total_cmp(&b.ll)).expect("chains exist");
+        best.delay_s
     }
 
     /// The chain whose delay is nearest `delay_s`.
