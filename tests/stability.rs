@@ -9,7 +9,12 @@
 //! Claims: withdrawals after the first recommendation in ≤ 5 % of flights, no recommendation at
 //! the end in ≤ 1 %; asserted within the binomial allowance for the flights run
 //! (`VRWCAL_STABILITY_FLIGHTS`, default 6; 80 for the full study; `VRWCAL_STABILITY_SECONDS`,
-//! default 1500 s simulated per flight).
+//! default 1500 s simulated per flight; `VRWCAL_STABILITY_THREADS` flights at a time, default 1).
+//! A flight costs ≈ 50 s in release, nearly all of it the 15 000 summaries of the ticks.
+//!
+//! `latency_profile_over_time` (ignored) prints the latency profile of a few seeds over a flight,
+//! with knobs for the grid, the method and the simulated vehicle; it is how the IMU-period
+//! zig-zag of the profile was found (see [`vrwcal::link::fake_vehicle::GPS_STAMP_JITTER_MS`]).
 
 use std::collections::BTreeMap;
 

@@ -7,7 +7,10 @@
 //! - accelerometer f_b + b + n, n white per body axis with per-sample std √(S_v·rate) at the
 //!   RAW_IMU rate in force (discrete white noise of two-sided PSD S_v, m²/s³), b constant;
 //! - GPS_RAW_INT: position + white N(0, pos_std²) per axis through an exact WGS-84 tangent plane,
-//!   horizontal velocity + white N(0, vel_std²), h_acc/v_acc/vel_acc = the stds.
+//!   horizontal velocity + white N(0, vel_std²), h_acc/v_acc/vel_acc = the stds; each fix at
+//!   its nominal 10 Hz time plus 0–9 whole ms (uniform), describing the vehicle at its stamp (no
+//!   latency), so that fixes fall at every phase of the IMU's sampling (see
+//!   [`GPS_STAMP_JITTER_MS`]).
 //!
 //! ArduPilot behaviour imitated where the calibrator depends on it (see domain notes): HEARTBEAT
 //! as ArduCopter with the armed flag in base_mode; RAW_IMU in milli-g; PARAM_REQUEST_READ by name
