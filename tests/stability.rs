@@ -12,6 +12,16 @@
 //! default 1500 s simulated per flight; `VRWCAL_STABILITY_THREADS` flights at a time, default 1).
 //! A flight costs ≈ 50 s in release, nearly all of it the 15 000 summaries of the ticks.
 //!
+//! Measured (2026-12-21, seeds 1–50 of the 80-flight study, after the GPS-stamp and jackknife
+//! changes; the study was stopped there for time): withdrawals in 30 of 50 flights, no
+//! recommendation at the end in 2 (seeds 6 and 11, latency vertex at the range end). Reasons of
+//! the withdrawals, by flights: the latency range-end check 21 (its Λ against zero is read as
+//! χ²₁, but the profile's roughness makes Λ of 10–40 without any latency), the parameter's σ gate
+//! 18 (±12.5–12.7 % against a 12.5 % limit for up to 30 s after it first passes), held-out NIS in
+//! 4 + 3 + 2 (north, east, down), whiteness of position down 2. Both leading causes flicker at a threshold; their fixes need
+//! state across ticks or a field the pipeline reads, see the report of issue 17 item 5. Before the
+//! changes, seeds 1–4: withdrawals in 3 (9, 35, 62 times), latency range end and σ gate.
+//!
 //! `latency_profile_over_time` (ignored) prints the latency profile of a few seeds over a flight,
 //! with knobs for the grid, the method and the simulated vehicle; it is how the IMU-period
 //! zig-zag of the profile was found (see [`vrwcal::link::fake_vehicle::GPS_STAMP_JITTER_MS`]).
