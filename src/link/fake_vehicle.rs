@@ -7,7 +7,10 @@
 //! - accelerometer f_b + b + n, n white per body axis with per-sample std √(S_v·rate) at the
 //!   RAW_IMU rate in force (discrete white noise of two-sided PSD S_v, m²/s³), b constant;
 //! - GPS_RAW_INT: position + white N(0, pos_std²) per axis through an exact WGS-84 tangent plane,
-//!   horizontal velocity + white N(0, vel_std²), h_acc/v_acc/vel_acc = the stds.
+//!   horizontal velocity + white N(0, vel_std²), h_acc/v_acc/vel_acc = the stds; each fix at
+//!   its nominal 10 Hz time plus 0–9 whole ms (uniform), describing the vehicle at its stamp (no
+//!   latency), so that fixes fall at every phase of the IMU's sampling (see
+//!   [`GPS_STAMP_JITTER_MS`]).
 //!
 //! ArduPilot behaviour imitated where the calibrator depends on it (see domain notes): HEARTBEAT
 //! as ArduCopter with the armed flag in base_mode; RAW_IMU in milli-g; PARAM_REQUEST_READ by name
@@ -36,7 +39,7 @@ use mavlink::dialects::ardupilotmega::{
     MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use nalgebra::{Matrix3, Vector3};
-use rand::SeedableRng;
+use rand::{RngExt, SeedableRng};
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 
@@ -53,6 +56,28 @@ pub const VEHICLE_COMPONENT_ID: u8 = 1;
 pub const PARAM_SET_ECHO_INDEX: u16 = 65535;
 /// ArduPilot EKF3's target prediction interval, s (AP_NavEKF3.cpp EKF_TARGET_DT).
 pub const EKF3_TARGET_DT_S: f64 = 0.012;
+
+/// Default [`FakeVehicleConfig::gps_stamp_jitter_ms`]: one IMU period at the 100 Hz `run` asks
+/// for, so that the fixes fall at every phase of the IMU's sampling.
+///
+/// Why the fixes must not all fall at one phase of the IMU samples: the assembler holds each IMU
+/// sample over its own period (midpoint rule) and cuts the hold at an epoch, while its noise
+/// model is continuous white noise, whose variance over a piece is S_v × its length. A held
+/// sample's noise over a fraction α of its hold has variance α² × the hold's, not α: an epoch
+/// that splits a hold in half leaves ½ S_v Δt less velocity noise in the interval than the model
+/// says (Δt the IMU period), and an epoch on a hold boundary leaves none. With every fix on the
+/// IMU grid (as this vehicle sent them, 10 Hz GPS on the 100 Hz grid, both from boot), a chain
+/// whose latency puts the epochs mid-hold (d a whole number of IMU periods) gained that on every
+/// epoch over one whose latency puts them on boundaries (d ≡ 5 ms mod 10 ms): the profile
+/// zig-zagged with the IMU period, 10–15 in ℓ per 600 s between latencies 5 ms apart (8 of 8
+/// seeds), 20–40 over a flight, more than the fake vehicle's gentle manoeuvres tell latencies
+/// apart by (the profile at 1 % of the IMU noise is a clean parabola at 0). The coarse grid
+/// (0, 75, 150, 225, 300 ms) alternates the two phases, so its profile was not concave, its
+/// vertex wandered over the whole range (0.008–0.276 s on 8 seeds at 600 s) with a curvature σ
+/// of 3–11 ms, and the range-end check withdrew recommendations when it reached 0.3 s. A real
+/// autopilot does not phase-lock the two: ArduPilot stamps GPS_RAW_INT with the boot time in ms
+/// at which the driver took the fix (`last_fix_time_ms`), asynchronous to the IMU's sends.
+pub const GPS_STAMP_JITTER_MS: u32 = 10;
 
 /// MAVLink message ids the vehicle streams.
 const ID_RAW_IMU: u32 = 27;
@@ -109,6 +134,9 @@ pub struct FakeVehicleConfig {
     pub initial_imu_rate_hz: f64,
     /// GPS_RAW_INT rate before anyone asks, Hz; also the receiver's maximum.
     pub gps_rate_hz: f64,
+    /// Each GPS fix is stamped (and describes the vehicle) this much after its nominal time at
+    /// most, ms: uniform, in whole ms (see [`GpsStamp`]; 0 = every fix on the nominal grid).
+    pub gps_stamp_jitter_ms: u32,
     /// Armed from the start.
     pub armed: bool,
     /// Arm at this simulated time since start, s.
@@ -144,6 +172,7 @@ impl Default for FakeVehicleConfig {
             vel_std_mps: 0.05,
             initial_imu_rate_hz: 50.0,
             gps_rate_hz: 10.0,
+            gps_stamp_jitter_ms: GPS_STAMP_JITTER_MS,
             armed: false,
             arm_at_s: None,
             ignore_param_set: false,
@@ -369,6 +398,36 @@ struct Sim {
     heartbeat: Stream,
     ext_state: Stream,
     max_imu_rate_hz: f64,
+    gps_stamp: GpsStamp,
+}
+
+/// When the next GPS fix is taken: its nominal time (the stream's) plus a delay drawn uniformly in
+/// whole ms below the configured jitter, from its own generator so that the noise sequence does
+/// not depend on it. The fix describes the vehicle at the time it is stamped with (no latency).
+struct GpsStamp {
+    rng: StdRng,
+    jitter_ms: u32,
+    delay_us: u64,
+}
+
+impl GpsStamp {
+    fn new(config: &FakeVehicleConfig) -> Self {
+        let mut s = Self {
+            rng: StdRng::seed_from_u64(config.seed ^ 0x6750_5f73_7461_6d70),
+            jitter_ms: config.gps_stamp_jitter_ms,
+            delay_us: 0,
+        };
+        s.draw();
+        s
+    }
+
+    fn draw(&mut self) {
+        self.delay_us = if self.jitter_ms > 0 {
+            u64::from(self.rng.random_range(0..self.jitter_ms)) * 1000
+        } else {
+            0
+        };
+    }
 }
 
 impl Sim {
@@ -656,17 +715,63 @@ impl Sim {
 /// ATTITUDE_QUATERNION at `imu_rate_hz` and GPS at the configured rate, without a link (for
 /// benches and recordings), each with the simulated boot time (µs) of the 5 ms step that sent it.
 pub fn generate(config: &FakeVehicleConfig, imu_rate_hz: f64, duration_s: f64) -> Vec<(u64, MavMessage)> {
+    generate_at(
+        config,
+        StreamRatesHz {
+            imu: imu_rate_hz,
+            attitude: imu_rate_hz,
+            gps: config.gps_rate_hz,
+            ext_state: 0.0,
+        },
+        duration_s,
+    )
+}
+
+/// The rates of the streams [`generate_at`] sends (Hz; 0 = off).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamRatesHz {
+    /// RAW_IMU.
+    pub imu: f64,
+    /// ATTITUDE_QUATERNION.
+    pub attitude: f64,
+    /// GPS_RAW_INT (capped at the receiver's rate).
+    pub gps: f64,
+    /// EXTENDED_SYS_STATE.
+    pub ext_state: f64,
+}
+
+impl StreamRatesHz {
+    /// What `vrwcal run` / `demo` ask this vehicle for with the default
+    /// [`crate::link::StreamRates`]: the IMU at max(100, 4 × INS_ACCEL_FILTER) capped at
+    /// 0.8 × SCHED_LOOP_RATE (100 Hz with the defaults), attitude 50 Hz, GPS 10 Hz,
+    /// EXTENDED_SYS_STATE 2 Hz.
+    pub fn as_run_asks(config: &FakeVehicleConfig) -> Self {
+        let rates = crate::link::StreamRates::default();
+        let params = config.params.iter().map(|(n, v, _)| (n.clone(), f64::from(*v))).collect();
+        let (imu, _) = crate::link::streams::imu_request_hz(crate::params::Autopilot::Ardupilot, rates.imu_hz, &params);
+        Self {
+            imu,
+            attitude: rates.attitude_hz,
+            gps: rates.gps_hz,
+            ext_state: rates.ext_sys_state_hz,
+        }
+    }
+}
+
+/// [`generate`] with each stream at its own rate.
+pub fn generate_at(config: &FakeVehicleConfig, rates: StreamRatesHz, duration_s: f64) -> Vec<(u64, MavMessage)> {
     let boot0_us = (config.boot_offset_s * 1e6) as u64;
     let mut sim = Sim {
         rng: StdRng::seed_from_u64(config.seed),
         armed: config.armed,
         param_types: BTreeMap::new(),
-        imu: Stream::at_rate(imu_rate_hz, boot0_us),
-        attitude: Stream::at_rate(imu_rate_hz, boot0_us),
-        gps: Stream::at_rate(config.gps_rate_hz, boot0_us),
+        imu: Stream::at_rate(rates.imu, boot0_us),
+        attitude: Stream::at_rate(rates.attitude, boot0_us),
+        gps: Stream::at_rate(rates.gps.min(config.gps_rate_hz), boot0_us),
         heartbeat: Stream::at_rate(1.0, boot0_us),
-        ext_state: Stream::at_rate(0.0, boot0_us),
-        max_imu_rate_hz: imu_rate_hz,
+        ext_state: Stream::at_rate(rates.ext_state, boot0_us),
+        max_imu_rate_hz: rates.imu,
+        gps_stamp: GpsStamp::new(config),
         config: config.clone(),
     };
     let mut out = Vec::new();
@@ -706,6 +811,7 @@ async fn run_vehicle(
         heartbeat: Stream::at_rate(1.0, boot0_us),
         ext_state: Stream::at_rate(0.0, boot0_us),
         max_imu_rate_hz,
+        gps_stamp: GpsStamp::new(&config),
         config,
     };
     if let Pace::Lockstep { window_s } = sim.config.pace {
@@ -871,7 +977,7 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
         let next = [
             (sim.imu.interval_us > 0).then_some((sim.imu.next_us, 0)),
             (sim.attitude.interval_us > 0).then_some((sim.attitude.next_us, 1)),
-            (sim.gps.interval_us > 0).then_some((sim.gps.next_us, 2)),
+            (sim.gps.interval_us > 0).then_some((sim.gps.next_us + sim.gps_stamp.delay_us, 2)),
         ]
         .into_iter()
         .flatten()
@@ -890,6 +996,7 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
             _ => {
                 out.push(sim.gps_raw_int(t));
                 sim.gps.next_us += sim.gps.interval_us;
+                sim.gps_stamp.draw();
             }
         }
     }
@@ -947,6 +1054,7 @@ mod tests {
             heartbeat: Stream::at_rate(0.0, 0),
             ext_state: Stream::at_rate(0.0, 0),
             max_imu_rate_hz: 400.0,
+            gps_stamp: GpsStamp::new(&config),
             config,
         };
         let n = 20_000;
