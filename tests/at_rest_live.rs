@@ -10,15 +10,14 @@
 //! τ = 1 s alone has a relative σ of √(2/edf) ≈ 9 % for 190 s at 100 Hz, edf ≈ 1.5·N/m; the
 //! fitted line over τ = 0.01-20 s is far tighter), and no PARAM_SET ever sent.
 
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use vrwcal::at_rest::StopRule;
-use vrwcal::link::connection::{Link, LinkOptions};
 use vrwcal::link::driver::{self, PipelineChoice, RunEnd, RunOptions};
-use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Pace, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Pace, loopback_ground_station};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 
 /// Simulated seconds per wall second while the vehicle sends nothing (it runs in lockstep with
@@ -53,19 +52,7 @@ fn standing_vehicle(seed: u64) -> FakeVehicleConfig {
 }
 
 async fn vehicle(config: FakeVehicleConfig) -> (FakeVehicle, SocketAddr) {
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let addr = socket.local_addr().unwrap();
-    let link = Link::udp_in_from_socket(
-        socket,
-        LinkOptions {
-            system_id: VEHICLE_SYSTEM_ID,
-            component_id: VEHICLE_COMPONENT_ID,
-            signing: None,
-        },
-    )
-    .await
-    .unwrap();
-    (FakeVehicle::spawn(link, config), addr)
+    FakeVehicle::on_loopback(config, None).await.unwrap()
 }
 
 /// The checks of one axis.
@@ -88,9 +75,7 @@ fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_written() {
     let (v, addr) = vehicle(standing_vehicle(11)).await;
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    socket.connect(addr).unwrap();
-    let link = Arc::new(Link::udp_out_from_socket(socket, LinkOptions::default()).await.unwrap());
+    let link = Arc::new(loopback_ground_station(addr, None).await.unwrap());
     let options = RunOptions {
         input: "loopback".to_string(),
         session: SessionConfig {

@@ -14,9 +14,11 @@ use std::time::Duration;
 
 use vrwcal::estimators::Method;
 use vrwcal::ingest::assemble::NoiseOverride;
-use vrwcal::link::connection::{Link, LinkOptions, Signing, SigningKey};
+use vrwcal::link::connection::{Link, Signing, SigningKey};
 use vrwcal::link::driver::{self, PipelineChoice, RevertOptions, RunError, RunOptions, RunReport};
-use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Pace, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use vrwcal::link::fake_vehicle::{
+    FakeVehicle, FakeVehicleConfig, Pace, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, loopback_ground_station,
+};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 use vrwcal::link::state_file::{self, RevertConfig};
 
@@ -29,35 +31,11 @@ const FAST: f64 = 40.0;
 const RUN_LIMIT: Duration = Duration::from_secs(150);
 
 async fn vehicle(config: FakeVehicleConfig, signing: Option<Signing>) -> (FakeVehicle, SocketAddr) {
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let addr = socket.local_addr().unwrap();
-    let link = Link::udp_in_from_socket(
-        socket,
-        LinkOptions {
-            system_id: VEHICLE_SYSTEM_ID,
-            component_id: VEHICLE_COMPONENT_ID,
-            signing,
-        },
-    )
-    .await
-    .unwrap();
-    (FakeVehicle::spawn(link, config), addr)
+    FakeVehicle::on_loopback(config, signing).await.unwrap()
 }
 
 async fn calibrator(vehicle: SocketAddr, signing: Option<Signing>) -> Arc<Link> {
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    socket.connect(vehicle).unwrap();
-    Arc::new(
-        Link::udp_out_from_socket(
-            socket,
-            LinkOptions {
-                signing,
-                ..LinkOptions::default()
-            },
-        )
-        .await
-        .unwrap(),
-    )
+    Arc::new(loopback_ground_station(vehicle, signing).await.unwrap())
 }
 
 fn options(write_mode: WriteMode, duration_s: f64, state: &Path) -> RunOptions {

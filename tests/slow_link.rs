@@ -8,16 +8,15 @@
 //! carries per vehicle second does not depend on how busy the machine is. Loopback only; the relay
 //! stops by itself at its deadline and every wait has a timeout.
 
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use vrwcal::estimators::Method;
 use vrwcal::ingest::assemble::NoiseOverride;
 use vrwcal::link::capacity::MARGIN;
-use vrwcal::link::connection::{Link, LinkOptions};
 use vrwcal::link::driver::{self, PipelineChoice, RunOptions};
-use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, VehicleLog};
+use vrwcal::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, VehicleLog, loopback_ground_station};
 use vrwcal::link::session::{SessionConfig, WriteMode};
 
 /// Simulated seconds per wall second.
@@ -90,32 +89,20 @@ async fn relay(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_link_is_measured_and_the_streams_are_fitted_to_it() {
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let vehicle_addr = socket.local_addr().unwrap();
-    let link = Link::udp_in_from_socket(
-        socket,
-        LinkOptions {
-            system_id: VEHICLE_SYSTEM_ID,
-            component_id: VEHICLE_COMPONENT_ID,
-            signing: None,
-        },
-    )
-    .await
-    .unwrap();
-    let v = FakeVehicle::spawn(
-        link,
+    let (v, vehicle_addr) = FakeVehicle::on_loopback(
         FakeVehicleConfig {
             speed: SPEED,
             seed: 3,
             ..FakeVehicleConfig::default()
         },
-    );
+        None,
+    )
+    .await
+    .unwrap();
     let log = v.log_handle();
     let (relay_addr, relay_task) = relay(vehicle_addr, log.clone(), CAP_BYTES_PER_S, RUN_LIMIT).await;
 
-    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
-    socket.connect(relay_addr).unwrap();
-    let calibrator = Arc::new(Link::udp_out_from_socket(socket, LinkOptions::default()).await.unwrap());
+    let calibrator = Arc::new(loopback_ground_station(relay_addr, None).await.unwrap());
     // 60 s of the vehicle's time: the first window after the requests shows the shortfall, the
     // next ones run at the fitted rates.
     let stop_log = log.clone();

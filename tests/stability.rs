@@ -31,12 +31,12 @@ use std::collections::BTreeMap;
 use mavlink::MavHeader;
 use mavlink::dialects::ardupilotmega::{MavMessage, PARAM_VALUE_DATA};
 use vrwcal::estimators::Method;
-use vrwcal::pipeline::{Pipeline, PipelineConfig};
-use vrwcal::link::recommendation_history::{RecommendationHistory, reason_kind};
 use vrwcal::link::fake_vehicle::{
-    FakeVehicleConfig, StreamRatesHz, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, generate_at, ekf3_dt_s,
+    FakeVehicleConfig, StreamRatesHz, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID, ekf3_dt_s, generate_at,
 };
+use vrwcal::link::recommendation_history::{RecommendationHistory, reason_kind};
 use vrwcal::params::Autopilot;
+use vrwcal::pipeline::{Pipeline, PipelineConfig};
 
 /// Simulated seconds between two judgements (the driver's tick).
 const TICK_S: f64 = 0.1;
@@ -83,7 +83,13 @@ struct Flight {
 }
 
 fn reasons(summary: &vrwcal::report::Summary) -> Vec<String> {
-    summary.verdict.reasons.iter().chain(&summary.warnings).cloned().collect()
+    summary
+        .verdict
+        .reasons
+        .iter()
+        .chain(&summary.warnings)
+        .cloned()
+        .collect()
 }
 
 fn fly(seed: u64, duration_s: f64) -> Flight {
@@ -185,7 +191,12 @@ fn recommendations_stand_once_given() {
     let mut flown: Vec<(Flight, f64)> = std::thread::scope(|scope| {
         let workers: Vec<_> = (0..threads)
             .map(|w| {
-                let mine: Vec<u64> = seeds.iter().copied().skip(w as usize).step_by(threads as usize).collect();
+                let mine: Vec<u64> = seeds
+                    .iter()
+                    .copied()
+                    .skip(w as usize)
+                    .step_by(threads as usize)
+                    .collect();
                 scope.spawn(move || {
                     mine.into_iter()
                         .map(|seed| {
@@ -198,7 +209,10 @@ fn recommendations_stand_once_given() {
                                 if f.recommended_at_end { "recommended" } else { "REFUSED" },
                                 f.withdrawals
                                     .iter()
-                                    .map(|(t, r)| format!("{t:.1} s: {}", r.iter().map(|x| reason_kind(x)).collect::<Vec<_>>().join(" | ")))
+                                    .map(|(t, r)| format!(
+                                        "{t:.1} s: {}",
+                                        r.iter().map(|x| reason_kind(x)).collect::<Vec<_>>().join(" | ")
+                                    ))
                                     .collect::<Vec<_>>()
                                     .join(" ; ")
                             );
@@ -208,7 +222,10 @@ fn recommendations_stand_once_given() {
                 })
             })
             .collect();
-        workers.into_iter().flat_map(|w| w.join().expect("flight thread")).collect()
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().expect("flight thread"))
+            .collect()
     });
     flown.sort_by_key(|(f, _)| f.seed);
     let mut flights = Vec::new();
@@ -233,7 +250,10 @@ fn recommendations_stand_once_given() {
         );
         for (name, p) in ["coarse", "fine"].iter().zip(&f.profiles) {
             let top = p.iter().map(|q| q.1).fold(f64::NEG_INFINITY, f64::max);
-            let pts: Vec<String> = p.iter().map(|(d, l)| format!("{:.0} ms {:+.1}", d * 1e3, l - top)).collect();
+            let pts: Vec<String> = p
+                .iter()
+                .map(|(d, l)| format!("{:.0} ms {:+.1}", d * 1e3, l - top))
+                .collect();
             println!("    {name} profile: {}", pts.join(", "));
         }
         for (t, r) in &f.withdrawals {

@@ -2,7 +2,6 @@
 //! (`vrwcal run --write auto`) in one process over loopback UDP, at a speed-up. It shows the
 //! estimate converging (status line), the confirmed write, and draws out/demo/demo.png.
 
-use std::net::UdpSocket;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -14,9 +13,8 @@ use crate::cli::Exit;
 use crate::cli::run::{RunSummary, bad_args, link_runtime, summary_of};
 use crate::estimators::Method;
 use crate::ingest::assemble::NoiseOverride;
-use crate::link::connection::{Link, LinkOptions};
 use crate::link::driver::{self, PipelineChoice, RunOptions};
-use crate::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Truth, VEHICLE_COMPONENT_ID, VEHICLE_SYSTEM_ID};
+use crate::link::fake_vehicle::{FakeVehicle, FakeVehicleConfig, Truth, loopback_ground_station};
 use crate::link::run_figure::draw_run_figure;
 use crate::link::session::{SessionConfig, WriteMode};
 
@@ -91,23 +89,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..FakeVehicleConfig::default()
     };
     let (report, truth, vehicle_log) = runtime.block_on(async {
-        // The calibrator listens (udpin) on a free loopback port; the vehicle sends to it, as
-        // ArduPilot SITL sends to a ground station's 14550.
-        let socket = UdpSocket::bind("127.0.0.1:0").context("cannot bind a loopback UDP port")?;
-        let port = socket.local_addr()?.port();
-        let calibrator = Link::udp_in_from_socket(socket, LinkOptions::default()).await?;
-        let vehicle_socket = UdpSocket::bind("127.0.0.1:0")?;
-        vehicle_socket.connect(("127.0.0.1", port))?;
-        let vehicle_link = Link::udp_out_from_socket(
-            vehicle_socket,
-            LinkOptions {
-                system_id: VEHICLE_SYSTEM_ID,
-                component_id: VEHICLE_COMPONENT_ID,
-                signing: None,
-            },
-        )
-        .await?;
-        let vehicle = FakeVehicle::spawn(vehicle_link, vehicle_config);
+        // The vehicle listens on a free loopback port, as SITL listens for its ground station;
+        // the calibrator sends to it.
+        let (vehicle, vehicle_addr) = FakeVehicle::on_loopback(vehicle_config, None).await?;
+        let calibrator = loopback_ground_station(vehicle_addr, None).await?;
         let truth = vehicle.truth().clone();
         let options = RunOptions {
             input: "loopback".to_string(),

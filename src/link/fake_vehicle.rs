@@ -39,8 +39,8 @@ use mavlink::dialects::ardupilotmega::{
     MavState, MavType, MavVtolState, PARAM_VALUE_DATA, RAW_IMU_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use nalgebra::{Matrix3, Vector3};
-use rand::{RngExt, SeedableRng};
 use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::ingest::geodetic::{WGS84_A_M, WGS84_E2, ecef_to_ned_rotation, geodetic_to_ecef_m};
@@ -251,6 +251,31 @@ pub struct FakeVehicle {
 }
 
 impl FakeVehicle {
+    /// A fake vehicle listening on a free loopback UDP port (as SITL listens for its ground
+    /// station), with the vehicle's ids and `signing`; returns it and the address a ground
+    /// station sends to ([`loopback_ground_station`]). What the tests, the benches and `demo` use.
+    pub async fn on_loopback(
+        config: FakeVehicleConfig,
+        signing: Option<crate::link::connection::Signing>,
+    ) -> Result<(Self, std::net::SocketAddr), LinkError> {
+        let open_failed = |source| LinkError::Open {
+            address: "udpin:127.0.0.1:0".into(),
+            source,
+        };
+        let socket = std::net::UdpSocket::bind("127.0.0.1:0").map_err(open_failed)?;
+        let addr = socket.local_addr().map_err(open_failed)?;
+        let link = Link::udp_in_from_socket(
+            socket,
+            crate::link::connection::LinkOptions {
+                system_id: VEHICLE_SYSTEM_ID,
+                component_id: VEHICLE_COMPONENT_ID,
+                signing,
+            },
+        )
+        .await?;
+        Ok((Self::spawn(link, config), addr))
+    }
+
     /// Starts the vehicle on `link` (a tokio task).
     pub fn spawn(link: Link, config: FakeVehicleConfig) -> Self {
         let truth = truth_of(&config);
@@ -747,7 +772,11 @@ impl StreamRatesHz {
     /// EXTENDED_SYS_STATE 2 Hz.
     pub fn as_run_asks(config: &FakeVehicleConfig) -> Self {
         let rates = crate::link::StreamRates::default();
-        let params = config.params.iter().map(|(n, v, _)| (n.clone(), f64::from(*v))).collect();
+        let params = config
+            .params
+            .iter()
+            .map(|(n, v, _)| (n.clone(), f64::from(*v)))
+            .collect();
         let (imu, _) = crate::link::streams::imu_request_hz(crate::params::Autopilot::Ardupilot, rates.imu_hz, &params);
         Self {
             imu,
@@ -1003,6 +1032,28 @@ fn emit_due(sim: &mut Sim, now_us: u64, silent: bool, out: &mut Vec<MavMessage>)
     if silent {
         out.truncate(start);
     }
+}
+
+/// A ground station's link (our default ids, `signing`) to a vehicle listening at `vehicle` on
+/// loopback ([`FakeVehicle::on_loopback`]).
+pub async fn loopback_ground_station(
+    vehicle: std::net::SocketAddr,
+    signing: Option<crate::link::connection::Signing>,
+) -> Result<Link, LinkError> {
+    let open_failed = |source| LinkError::Open {
+        address: format!("udpout:{vehicle}"),
+        source,
+    };
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").map_err(open_failed)?;
+    socket.connect(vehicle).map_err(open_failed)?;
+    Link::udp_out_from_socket(
+        socket,
+        crate::link::connection::LinkOptions {
+            signing,
+            ..crate::link::connection::LinkOptions::default()
+        },
+    )
+    .await
 }
 
 #[cfg(test)]

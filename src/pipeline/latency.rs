@@ -712,7 +712,11 @@ impl Group {
 
     /// The best chain's delay.
     fn best_delay(&self) -> f64 {
-        let best = self.chains.iter().max_by(|a, b| a.ll.total_cmp(&b.ll)).expect("chains exist");
+        let best = self
+            .chains
+            .iter()
+            .max_by(|a, b| a.ll.total_cmp(&b.ll))
+            .expect("chains exist");
         best.delay_s
     }
 
