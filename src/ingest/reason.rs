@@ -27,8 +27,6 @@ pub enum RestartReason {
     SourceSwitch,
     /// The estimator refused an epoch.
     EstimatorError,
-    /// The link went quiet ([`crate::pipeline::Pipeline::flush`]).
-    LinkQuiet,
 }
 
 impl RestartReason {
@@ -42,7 +40,6 @@ impl RestartReason {
             RestartReason::StaleAttitude => "stale_attitude",
             RestartReason::SourceSwitch => "source_switch",
             RestartReason::EstimatorError => "estimator_error",
-            RestartReason::LinkQuiet => "link_quiet",
         }
     }
 }
@@ -128,7 +125,7 @@ mod tests {
                 format!("rejected_{}", serde_name.as_str().unwrap())
             );
         }
-        for r in [RestartReason::FeedbackGap, RestartReason::LinkQuiet] {
+        for r in [RestartReason::FeedbackGap, RestartReason::Reboot] {
             assert_eq!(serde_json::to_value(r).unwrap(), r.as_str());
         }
         let m: std::collections::BTreeMap<SkipReason, u64> = [(SkipReason::Broken(RestartReason::ImuGap), 3)].into();

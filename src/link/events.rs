@@ -33,7 +33,8 @@ pub enum SessionAction {
         /// The vehicle's value before vrwcal's first write.
         value: f64,
     },
-    /// The link went quiet: the driver calls `pipeline.flush()`.
+    /// The link went quiet (no HEARTBEAT for the link timeout): the driver logs it; the pipeline
+    /// waits for the next messages (it never looks at the wall clock).
     LinkQuiet,
     /// The vehicle's autopilot, learned from its HEARTBEAT: the driver picks the embedded config.
     Autopilot(Autopilot),

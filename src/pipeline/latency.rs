@@ -576,13 +576,6 @@ impl Group {
         }
     }
 
-    fn flush(&mut self, records: &mut Vec<Arc<GainRecord>>) {
-        for c in self.chains.iter_mut().filter(|c| c.listens) {
-            c.asm.flush(&mut c.actions);
-            c.apply(records);
-        }
-    }
-
     /// Runs the shadows on the full chain's records (their IMU windows from `log`), then sums
     /// the common epochs.
     fn drain(&mut self, records: &[Arc<GainRecord>], log: Option<&AccelerationLog>) {
@@ -942,16 +935,6 @@ impl LatencyTracker {
         self.coarse.finish(&mut self.records);
         if let Some(f) = self.fine.as_mut() {
             f.finish(&mut self.records);
-        }
-        self.drain();
-    }
-
-    /// The link went quiet (as [`Assembler::flush`]): every chain releases its queue and breaks
-    /// its chain of epochs.
-    pub fn flush(&mut self) {
-        self.coarse.flush(&mut self.records);
-        if let Some(f) = self.fine.as_mut() {
-            f.flush(&mut self.records);
         }
         self.drain();
     }

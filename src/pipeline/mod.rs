@@ -18,8 +18,9 @@
 //! [`Pipeline`] is sans-IO: it takes one message at a time in the order received, holds bounded
 //! state (the assembler's queues, a fixed estimator, counters keyed by message type and reason,
 //! and the parameters seen), and can be read at any moment ([`Pipeline::estimate`],
-//! [`Pipeline::summary`]). A live link calls [`Pipeline::flush`] when it goes quiet, so events
-//! stuck in the reorder queue are released; a file calls [`Pipeline::finish`] at its end.
+//! [`Pipeline::summary`]). It never looks at the wall clock: a live link that goes quiet leaves
+//! its events in the reorder queue until the next messages release them, exactly as a replay of
+//! the recorded messages does; a file calls [`Pipeline::finish`] at its end.
 //!
 //! # Which vehicle
 //!
@@ -460,13 +461,6 @@ impl Pipeline {
     /// Counts `n` frames or messages not used for `reason` (a log reader's corrupt frames).
     pub fn count_skipped(&mut self, reason: SkipReason, n: u64) {
         self.tracker.count_skipped(reason, n);
-    }
-
-    /// The link went quiet: releases everything waiting in the reorder queue and breaks the
-    /// chain; what was learned of S_v is kept and the next feedback starts a new chain.
-    pub fn flush(&mut self) {
-        self.tracker.flush();
-        self.take_restarts();
     }
 
     /// End of input: processes everything queued.

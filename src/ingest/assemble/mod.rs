@@ -542,22 +542,4 @@ impl Assembler {
             self.process(e, out);
         }
     }
-
-    /// The input went quiet (a live link lost): processes everything queued and breaks the chain
-    /// with [`RestartReason::LinkQuiet`], since the next data cannot continue this interval. The
-    /// stream clocks are kept, so a reboot during the silence is still recognised.
-    pub fn flush(&mut self, out: &mut Vec<Action>) {
-        if self.selecting {
-            self.select_sources();
-        }
-        while let Some(e) = self.queue.pop_front() {
-            self.process(e, out);
-        }
-        let t = self.released_until_us.unwrap_or(self.newest_us);
-        self.count_skipped(SkipReason::Broken(RestartReason::LinkQuiet), self.waiting.len() as u64);
-        self.waiting.clear();
-        self.break_chain(RestartReason::LinkQuiet, t, out);
-        self.prev_imu = None;
-        self.imu_time_us = None;
-    }
 }
