@@ -416,7 +416,12 @@ pub fn judge(input: JudgeInput<'_>, config: &DiagnosticsConfig) -> Verdict {
         checks.push(check);
     }
     let mut reasons: Vec<String> = Vec::new();
-    for r in checks.iter().filter(|c| c.refuses).filter_map(|c| c.reason.clone()) {
+    // Out of range is a finding about the vehicle, not a lack of data: it is said first.
+    let range_first = checks
+        .iter()
+        .filter(|c| c.name == CheckName::ParameterRange)
+        .chain(checks.iter().filter(|c| c.name != CheckName::ParameterRange));
+    for r in range_first.filter(|c| c.refuses).filter_map(|c| c.reason.clone()) {
         if !reasons.contains(&r) {
             reasons.push(r);
         }
@@ -498,9 +503,19 @@ fn parameter_uncertainty(combined: Option<&CombinedSv>, param: Option<&EkfParam>
         sets.join(", ")
     );
     let pass = rel.is_finite() && rel <= config.max_param_rel_std;
+    // σ falls as 1/√(information), and information grows with flight time at the manoeuvring
+    // seen: the flight needed is (σ / limit)² times what was flown.
+    let more = if rel.is_finite() {
+        format!(
+            "about {:.1}× this flight's data in all, with the manoeuvring seen (σ falls as 1/√time)",
+            (rel / config.max_param_rel_std).powi(2).max(1.0)
+        )
+    } else {
+        "longer, with more manoeuvring".to_string()
+    };
     let reason = format!(
         "the EKF parameter is too uncertain: ±{:.1} % at 1σ (limit ±{:.1} %), {interval}, set by {}; fly \
-         longer or with more manoeuvring",
+         {more}",
         100.0 * rel,
         100.0 * config.max_param_rel_std,
         sets.join(", ")
@@ -511,12 +526,27 @@ fn parameter_uncertainty(combined: Option<&CombinedSv>, param: Option<&EkfParam>
 fn parameter_range(param: Option<&EkfParam>, estimated: bool) -> Check {
     let name = CheckName::ParameterRange;
     match param {
-        Some(p) if p.clamped => Check::failed(
+        Some(p) if p.clamped && p.unclamped > p.value => Check::failed(
             name,
             format!("{} = {:.3} m/s², clamped to {:.3}", p.name, p.unclamped, p.value),
             format!(
-                "{} would be {:.3} m/s², outside its range, and needed clamping to {:.3}: the estimate is \
-                 not one the EKF can use; check the other reasons",
+                "effective in-flight accelerometer noise {:.1}× what {} can express: the data need {:.3} m/s², \
+                 its maximum is {:.3}, so the vehicle's vibration (or error the model does not know) exceeds what \
+                 the EKF can be told, and nothing is written clamped; isolate the flight controller, balance the \
+                 propellers, look for loose parts (the EKF integrates unfiltered delta velocities: notch filters \
+                 and INS_ACCEL_FILTER do not lower it)",
+                p.unclamped / p.value,
+                p.name,
+                p.unclamped,
+                p.value
+            ),
+        ),
+        Some(p) if p.clamped => Check::failed(
+            name,
+            format!("{} = {:.4} m/s², clamped to {:.3}", p.name, p.unclamped, p.value),
+            format!(
+                "{} would be {:.4} m/s², below its minimum {:.3}: the accelerometer is quieter than the EKF can be \
+                 told; nothing is written clamped (check that the feedback is not the autopilot's own output)",
                 p.name, p.unclamped, p.value
             ),
         ),
@@ -974,6 +1004,17 @@ mod tests {
     }
 
     #[test]
+    fn too_uncertain_says_how_much_more_flight_reaches_the_bound() {
+        let cfg = DiagnosticsConfig::default();
+        let c = crate::params::uncertainty::combined_s_v(&[1e-3; 3], &[6e-4, 1e-5, 1e-5], AxisRule::Max).unwrap();
+        let check = parameter_uncertainty(Some(&c), None, &cfg);
+        assert_eq!(check.state, CheckState::Failed);
+        let want = (c.param_rel_std() / cfg.max_param_rel_std).powi(2);
+        let reason = check.reason.unwrap();
+        assert!(reason.contains(&format!("about {want:.1}× this flight's data")), "{reason}");
+    }
+
+    #[test]
     fn large_relative_sigma_gets_a_log_interval() {
         let cfg = DiagnosticsConfig::default();
         let e = [est(1e-3, 5e-4), est(1e-3, 1e-4), est(1e-3, 1e-4)];
@@ -999,7 +1040,13 @@ mod tests {
             &cfg,
         );
         assert!(!v.ok && v.reasons.len() == 2, "{:?}", v.reasons);
-        assert!(v.reasons[0].contains("EK3_ACC_P_NSE") && v.reasons[1].contains("too little data"));
+        // Out of range is said first, as what it is, with the factor.
+        assert!(
+            v.reasons[0].starts_with("effective in-flight accelerometer noise 2.3× what EK3_ACC_P_NSE can express"),
+            "{}",
+            v.reasons[0]
+        );
+        assert!(v.reasons[1].contains("too little data"));
         let json = serde_json::to_value(&v).unwrap();
         assert_eq!(json["ok"], false);
         assert!(json["axes"][0]["s_v_interval"].is_null());
