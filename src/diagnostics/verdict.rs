@@ -1011,7 +1011,10 @@ mod tests {
         assert_eq!(check.state, CheckState::Failed);
         let want = (c.param_rel_std() / cfg.max_param_rel_std).powi(2);
         let reason = check.reason.unwrap();
-        assert!(reason.contains(&format!("about {want:.1}× this flight's data")), "{reason}");
+        assert!(
+            reason.contains(&format!("about {want:.1}× this flight's data")),
+            "{reason}"
+        );
     }
 
     #[test]

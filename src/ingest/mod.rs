@@ -8,9 +8,10 @@
 //! - [`reason`]: typed reasons for skipped data and broken chains.
 //! - [`sequence`]: MAVLink sequence gaps per sender, attributed to the streams that lost samples.
 //! - [`messages`]: a vehicle's MAVLink messages to events (the pipeline's front half), for at-rest calibration.
-//! - [`pipeline`]: the one path from MAVLink messages to an estimate and its summary.
 //! - [`assemble`]: the state machine from time-ordered events to estimator epochs and restarts.
-//! - [`latency`]: the feedback latency estimated from a likelihood profile over parallel chains.
+//! - [`latency_options`]: the feedback latency as data (how it is chosen, what was found); the
+//!   search is `crate::pipeline::latency`.
+//! - [`config`]: the `[ingest]` keys; [`imu_filter`]: the IMU low-pass as a model.
 
 pub mod accel_log;
 pub mod assemble;

@@ -16,7 +16,7 @@ pub enum SessionAction {
     /// Report this event (one JSONL line each with `--log`).
     Event(SessionEvent),
     /// Ask the user whether to write `name` = `new` (now `old`); answer with
-    /// [`Session::on_user_answer`].
+    /// [`crate::link::session::Session::on_user_answer`].
     Ask {
         /// Parameter.
         name: String,
@@ -26,7 +26,7 @@ pub enum SessionAction {
         new: f64,
     },
     /// Save `name` = `value` as the vehicle's original in the state file, atomically, then call
-    /// [`Session::on_save_result`]; nothing is written before that.
+    /// [`crate::link::session::Session::on_save_result`]; nothing is written before that.
     SaveOriginal {
         /// Parameter.
         name: String,

@@ -135,7 +135,7 @@ pub struct FakeVehicleConfig {
     /// GPS_RAW_INT rate before anyone asks, Hz; also the receiver's maximum.
     pub gps_rate_hz: f64,
     /// Each GPS fix is stamped (and describes the vehicle) this much after its nominal time at
-    /// most, ms: uniform, in whole ms (see [`GpsStamp`]; 0 = every fix on the nominal grid).
+    /// most, ms: uniform, in whole ms (0 = every fix on the nominal grid).
     pub gps_stamp_jitter_ms: u32,
     /// Armed from the start.
     pub armed: bool,

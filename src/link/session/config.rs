@@ -17,7 +17,7 @@ pub enum WriteMode {
     /// Only report (default).
     #[default]
     Off,
-    /// Ask before each write ([`SessionAction::Ask`], answered by [`Session::on_user_answer`]).
+    /// Ask before each write ([`crate::link::events::SessionAction::Ask`], answered by [`crate::link::session::Session::on_user_answer`]).
     Ask,
     /// Write by itself.
     Auto,
@@ -27,7 +27,7 @@ pub enum WriteMode {
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionConfig {
     /// Our system id (default 255). ≤ 255 by type: the crate sets a non-standard flag above.
-    /// The driver sends with [`Session::own_header`].
+    /// The driver sends with [`crate::link::session::Session::own_header`].
     pub own_system_id: u8,
     /// Our component id (default 191, MAV_COMP_ID_ONBOARD_COMPUTER).
     pub own_component_id: u8,

@@ -16,7 +16,7 @@
 //!   for the link instead of timing out;
 //! - a reboot (the vehicle's boot time going back by more than [`REBOOT_BACKSTEP_MS`] in
 //!   SYSTEM_TIME / ATTITUDE / ATTITUDE_QUATERNION) is reported and the streams asked for again;
-//! - write-back: [`write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
+//! - write-back: [`crate::link::write_guard::decide`] on every tick; in `Auto` mode a proposal becomes
 //!   [`SessionAction::SaveOriginal`] (before the first write of a parameter for this vehicle; the
 //!   driver answers with [`Session::on_save_result`]) and then a confirmed PARAM_SET
 //!   ([`param_write`](super::param_write)); in `Ask` mode a [`SessionAction::Ask`] first;
