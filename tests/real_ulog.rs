@@ -129,6 +129,28 @@ fn replay_of_each_real_flight_uses_its_in_air_fixes_and_ends_in_a_verdict() {
         } else {
             assert!(!verdict["reasons"].as_array().unwrap().is_empty(), "{name}: {verdict}");
             assert!(s["recommendation"].is_null(), "{name}");
+            // Logged at 3 Hz (2 + 1 Hz of one 5 Hz receiver): the refusal says which logger
+            // setting logs the GPS at full rate.
+            let advice = s["next_flight"].as_array().unwrap();
+            assert!(
+                advice.iter().any(|a| a.as_str().unwrap().contains("SDLOG_PROFILE")),
+                "{name}: {advice:?}"
+            );
+        }
+        // Both flights need more than EKF2_ACC_NOISE's maximum: said first, as a finding.
+        let first = verdict["reasons"][0].as_str().unwrap_or("");
+        if s["params"]["clamped"] == true {
+            assert!(
+                first.starts_with("effective in-flight accelerometer noise") && first.contains("EKF2_ACC_NOISE"),
+                "{name}: {first}"
+            );
+        }
+        // The latency found beside the vehicle's EKF2_GPS_DELAY, once it has a finite σ (a
+        // profile not yet concave has none, and nothing is compared).
+        if s["latency"]["std_s"].as_f64().is_some_and(f64::is_finite) {
+            assert_eq!(s["gps_delay"]["param"], "EKF2_GPS_DELAY", "{name}: {}", s["gps_delay"]);
+        } else {
+            assert!(s["gps_delay"].is_null(), "{name}: {}", s["gps_delay"]);
         }
     }
 }

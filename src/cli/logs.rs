@@ -126,6 +126,9 @@ fn draw_figures(s: &crate::logs::replay::FileSummary, png: &Path) -> anyhow::Res
 
 /// The lines an onboard log adds to the summary table.
 fn print_log_extras(s: &crate::logs::replay::FileSummary) {
+    for a in &s.next_flight {
+        println!("next flight: {a}");
+    }
     if let Some(v) = &s.vehicle {
         println!("vehicle: {v}");
     }

@@ -534,11 +534,16 @@ fn parameter_range(param: Option<&EkfParam>, estimated: bool) -> Check {
                  its maximum is {:.3}, so the vehicle's vibration (or error the model does not know) exceeds what \
                  the EKF can be told, and nothing is written clamped; isolate the flight controller, balance the \
                  propellers, look for loose parts (the EKF integrates unfiltered delta velocities: notch filters \
-                 and INS_ACCEL_FILTER do not lower it)",
+                 and {} do not lower it)",
                 p.unclamped / p.value,
                 p.name,
                 p.unclamped,
-                p.value
+                p.value,
+                if p.name == "EKF2_ACC_NOISE" {
+                    "IMU_ACCEL_CUTOFF"
+                } else {
+                    "INS_ACCEL_FILTER"
+                }
             ),
         ),
         Some(p) if p.clamped => Check::failed(

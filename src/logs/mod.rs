@@ -14,6 +14,7 @@
 //! feedback, flight state), a vehicle parameter, or a counted skip. Memory does not grow with
 //! the log: the readers hold a fixed buffer, the formats, and per-instance counters.
 
+pub mod advice;
 pub mod ardupilot;
 pub mod dataflash;
 pub mod detect;

@@ -75,6 +75,8 @@ pub struct FileSummary {
     /// The in-flight summary, as for a .tlog.
     #[serde(flatten)]
     pub summary: Summary,
+    /// What to log or fly next time, when there is no recommendation for want of data.
+    pub next_flight: Vec<String>,
     /// What the file is.
     pub log_kind: LogKind,
     /// The vehicle's firmware description, when the log has one.
@@ -454,6 +456,7 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
         }
     };
     Ok(FileSummary {
+        next_flight: crate::logs::advice::next_flight(kind, &summary),
         summary,
         log_kind: kind,
         vehicle: stats.vehicle.clone(),
