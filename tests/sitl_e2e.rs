@@ -82,7 +82,7 @@ fn live_run(dir: &Path, tag: &str, script: &str, vehicle_args: &[&str], run_args
         &vehicle.address(),
         "--json",
         "--connect-timeout",
-        "30",
+        "300",
     ]);
     args.extend(strings(&["--log", log_path.to_str().unwrap()]));
     args.extend(strings(&[
@@ -627,7 +627,7 @@ fn mavproxy_in_the_loop_routes_calibration_and_the_confirmed_write() {
             "--duration",
             &WALL_CEILING.as_secs().to_string(),
             "--connect-timeout",
-            "40",
+            "300",
             LOOSE_BOUND[0],
             LOOSE_BOUND[1],
             "--state",

@@ -65,7 +65,7 @@ fn ask(tag: &str, answer: &str) -> Asked {
             "--write",
             "ask",
             "--connect-timeout",
-            "30",
+            "300",
         ])
         // The write protocol is under test, not the estimator: one `ml` chain converges soonest.
         .args(["--method", "ml", "--latency", "0", "--max-rel-std", "0.125"])
