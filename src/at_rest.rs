@@ -648,9 +648,20 @@ impl AtRestCalibrator {
             .map_or(0.0, |f| self.last_imu_us.saturating_sub(f) as f64 * 1e-6)
     }
 
-    /// The figures, or why there are none.
+    /// The figures, or why there are none: everything pushed is taken in (the pipeline's
+    /// reorder window flushed).
     pub fn finish(mut self) -> Result<AtRest, AtRestError> {
         self.pipeline.finish();
+        self.figures()
+    }
+
+    /// The figures of the estimate as it stands ([`Self::estimate`]), the reorder window left
+    /// unread: what a stop rule met on that estimate stopped at.
+    pub fn finish_as_estimated(self) -> Result<AtRest, AtRestError> {
+        self.figures()
+    }
+
+    fn figures(self) -> Result<AtRest, AtRestError> {
         let est = self
             .pipeline
             .estimate()
@@ -767,6 +778,9 @@ pub struct LiveAtRest {
     calibrator: AtRestCalibrator,
     detector: RestDetector,
     stop: StopRule,
+    /// The stop rule was met: later messages are not taken in, so the figure is the one that
+    /// met it, whenever the driver gets round to ending the run.
+    stopped: bool,
 }
 
 impl LiveAtRest {
@@ -781,6 +795,7 @@ impl LiveAtRest {
             calibrator: AtRestCalibrator::new(at_rest_config(autopilot), whole, true, input),
             detector: RestDetector::new(RestCriteria::default()),
             stop,
+            stopped: false,
         }
     }
 
@@ -791,10 +806,19 @@ impl LiveAtRest {
         header: &mavlink::MavHeader,
         msg: &mavlink::dialects::ardupilotmega::MavMessage,
     ) {
+        if self.stopped {
+            return;
+        }
         match self.events.push(rx_unix_us, header, msg) {
             MessageItem::Event(e) => {
                 self.detector.push(&e);
                 self.calibrator.push(&e);
+                // Checked at every IMU sample, so where the run stops is a function of the
+                // messages alone (a check on the driver's wall-clock tick let a few more seconds
+                // in, by chance, and the figure moved after the rule was met).
+                if matches!(e, Event::Imu(_)) && self.progress().done {
+                    self.stopped = true;
+                }
             }
             MessageItem::Param { name, value } => self.calibrator.push_param(&name, value),
             _ => {}
@@ -806,7 +830,7 @@ impl LiveAtRest {
         self.calibrator.estimate()
     }
 
-    /// The estimate so far and whether the stop rule is met.
+    /// The estimate so far and whether the stop rule is met (it stays met: see `stopped`).
     pub fn progress(&self) -> AtRestProgress {
         let est = self.calibrator.estimate();
         let duration_s = self.calibrator.duration_s();
@@ -815,10 +839,11 @@ impl LiveAtRest {
                 .map(|a| a.std_m2s3 / a.s_v_m2s3)
                 .fold(0.0, |m, r| if r.is_nan() { f64::INFINITY } else { m.max(r) })
         });
-        let done = match (self.stop.max_rel_std, rel_std_max) {
-            (Some(target), Some(rel)) => rel <= target && duration_s >= self.stop.min_duration_s,
-            _ => false,
-        };
+        let done = self.stopped
+            || match (self.stop.max_rel_std, rel_std_max) {
+                (Some(target), Some(rel)) => rel <= target && duration_s >= self.stop.min_duration_s,
+                _ => false,
+            };
         AtRestProgress {
             duration_s,
             s_v: est.map(|e| e.map(|a| a.s_v_m2s3)),
@@ -847,7 +872,12 @@ impl LiveAtRest {
                  vibration, or not reported on the ground): the at-rest figure includes that time"
             ));
         }
-        (self.calibrator.finish(), warnings)
+        let figures = if self.stopped {
+            self.calibrator.finish_as_estimated()
+        } else {
+            self.calibrator.finish()
+        };
+        (figures, warnings)
     }
 }
 

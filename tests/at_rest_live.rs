@@ -72,10 +72,9 @@ fn assert_recovers(axis: usize, s_v: f64, std: f64, allan_vrw: Option<f64>) {
     );
 }
 
-#[ignore = "flaky since 2026-12-21 (about 1 run in 10: axis z at -3.1 or +3.3 sigma, the same two values each time): the live at-rest result depends on the timing of the stop or of the IMU-rate switch, not on the messages alone; run with --ignored"]
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_written() {
-    let (v, addr) = vehicle(standing_vehicle(11)).await;
+/// One live at-rest run of the driver against the standing vehicle of `seed`.
+async fn run_at_rest(seed: u64) -> (driver::RunReport, vrwcal::link::fake_vehicle::VehicleLog) {
+    let (v, addr) = vehicle(standing_vehicle(seed)).await;
     let link = Arc::new(loopback_ground_station(addr, None).await.unwrap());
     let options = RunOptions {
         input: "loopback".to_string(),
@@ -100,7 +99,12 @@ async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_wri
         .await
         .expect("run ended within its limit")
         .unwrap();
-    let log = v.stop().await.unwrap();
+    (report, v.stop().await.unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_standing_vehicle_is_calibrated_live_until_the_stop_rule_and_never_written() {
+    let (report, log) = run_at_rest(11).await;
     assert_eq!(report.ended, RunEnd::AtRestDone, "{:?}", report.at_rest_reason);
     let a = report.at_rest.as_ref().expect("an at-rest figure");
     eprintln!("{a}");
@@ -150,7 +154,6 @@ fn vrwcal(args: &[&std::ffi::OsStr], limit: Duration) -> (Option<i32>, String, S
     }
 }
 
-#[ignore = "flaky since 2026-12-21 (about 1 run in 10: axis z at -3.1 or +3.3 sigma, the same two values each time): the live at-rest result depends on the timing of the stop or of the IMU-rate switch, not on the messages alone; run with --ignored"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn run_at_rest_prints_the_at_rest_figure_draws_allan_png_and_never_writes() {
     let (v, addr) = vehicle(standing_vehicle(12)).await;
@@ -207,4 +210,38 @@ fn at_rest_with_a_write_mode_is_a_bad_argument_before_any_io() {
     let (code, _, stderr) = vrwcal(&args, Duration::from_secs(20));
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains("never writes"), "{stderr}");
+}
+
+/// Regression (2026-12-21): the same seed gave a different figure about one run in ten, and
+/// failed at 3 σ, because where the vehicle switched its IMU rate and where the run stopped
+/// followed the wall clock (the driver's 100 ms tick), not the messages. Now the rate requests
+/// go out on the messages that answer the last one, the lockstep vehicle acts on them at the
+/// end of the interval they answered, and the stop rule is checked at every sample: two runs of
+/// one seed are the same calibration, bit for bit, however busy the machine is.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_same_standing_vehicle_twice_gives_the_identical_figure() {
+    let (first, first_log) = run_at_rest(13).await;
+    let (second, second_log) = run_at_rest(13).await;
+    assert_eq!(
+        first_log.requests, second_log.requests,
+        "the vehicle was asked different things at different times"
+    );
+    let (a, b) = (first.at_rest.expect("a figure"), second.at_rest.expect("a figure"));
+    assert_eq!(
+        a.duration_s.to_bits(),
+        b.duration_s.to_bits(),
+        "{} vs {} s",
+        a.duration_s,
+        b.duration_s
+    );
+    for j in 0..3 {
+        assert_eq!(
+            a.s_v[j].to_bits(),
+            b.s_v[j].to_bits(),
+            "axis {j}: {:e} vs {:e}",
+            a.s_v[j],
+            b.s_v[j]
+        );
+        assert_eq!(a.s_v_std[j].to_bits(), b.s_v_std[j].to_bits(), "axis {j}");
+    }
 }

@@ -102,9 +102,20 @@ pub enum Pace {
 }
 
 impl Pace {
-    /// Lockstep with a one-second window (what the tests use).
-    pub const LOCKSTEP: Pace = Pace::Lockstep { window_s: 1.0 };
+    /// Strict lockstep (what the tests use): one request interval of data, then wait for its
+    /// answer. Everything the ground station sent while taking that interval in (a rate
+    /// request, a parameter read) reaches the vehicle before the answer does, so the vehicle acts
+    /// on it at the end of that interval in every run: the data are a function of the messages,
+    /// never of how fast the machine runs. (A one-second window let a rate request land anywhere
+    /// in ten intervals; the live at-rest tests then saw a different noise draw in one run of
+    /// ten and failed at 3 σ.)
+    pub const LOCKSTEP: Pace = Pace::Lockstep {
+        window_s: LOCKSTEP_SYNC_S,
+    };
 }
+
+/// At most this many requests are kept in [`VehicleLog::requests`] (a bound on a long run).
+const MAX_REQUESTS_LOGGED: usize = 10_000;
 
 /// Simulated seconds between a lockstep vehicle's TIMESYNC requests.
 pub const LOCKSTEP_SYNC_S: f64 = 0.1;
@@ -239,6 +250,10 @@ pub struct VehicleLog {
     pub frames_sent: u64,
     /// RAW_IMU rate in force, Hz.
     pub imu_rate_hz: f64,
+    /// Every request received (all but HEARTBEAT and TIMESYNC), in order, with the simulated
+    /// time (s) it took effect: what a lockstep test compares to show the vehicle's side did
+    /// not depend on the wall clock.
+    pub requests: Vec<(f64, &'static str)>,
 }
 
 /// A running fake vehicle.
@@ -601,6 +616,11 @@ impl Sim {
         sim_s: f64,
         now_us: u64,
     ) -> Vec<MavMessage> {
+        if !matches!(msg, MavMessage::HEARTBEAT(_) | MavMessage::TIMESYNC(_))
+            && log.requests.len() < MAX_REQUESTS_LOGGED
+        {
+            log.requests.push((sim_s, mavlink::Message::message_name(msg)));
+        }
         let for_us = |target_system: u8| target_system == VEHICLE_SYSTEM_ID || target_system == 0;
         let index_of = |log: &VehicleLog, name: &str| log.params.keys().position(|k| k == name).map(|i| i as u16);
         match msg {
@@ -900,49 +920,77 @@ async fn run_lockstep(
     mut stop: tokio::sync::oneshot::Receiver<()>,
 ) -> Result<(), LinkError> {
     let cut = |sim_s: f64, c: &FakeVehicleConfig| c.link_cut_s.is_some_and(|(a, b)| sim_s >= a && sim_s < b);
+    // Simulated time in whole steps: with a float clock, 0.005 added twenty times fell short of
+    // 0.1, the interval ended one step early without its request, and the vehicle waited for
+    // the wall-clock resend while commands piled in (they then took effect at a time that
+    // depended on the scheduler).
     let step_s = STEP.as_secs_f64();
-    let mut sim_s = 0.0f64;
-    let mut answered_s = 0.0f64;
-    let mut next_sync_s = 0.0f64;
-    let mut last_request: Option<(f64, tokio::time::Instant)> = None;
-    // Where a silent stretch began (simulated s, wall instant): it runs at `speed` from there.
-    let mut silent_from: Option<(f64, tokio::time::Instant)> = None;
+    let step_ns = STEP.as_nanos() as i64;
+    let sync_steps = (LOCKSTEP_SYNC_S / step_s).round().max(1.0) as u64;
+    let window_steps = ((window_s / step_s).round() as u64).max(sync_steps);
+    let seconds = |steps: u64| steps as f64 * step_s;
+    let mut steps = 0u64;
+    let mut answered_steps = 0u64;
+    let mut next_sync_steps = 0u64;
+    let mut last_request: Option<(u64, tokio::time::Instant)> = None;
+    // Where a silent stretch began (steps, wall instant): it runs at `speed` from there.
+    let mut silent_from: Option<(u64, tokio::time::Instant)> = None;
     let mut outbox: Vec<MavMessage> = Vec::new();
+    // The clock starts with the ground station's first datagram: before it, the vehicle has no
+    // peer to send to, and whether its first interval (with the first HEARTBEAT) were lost would
+    // depend on which task the scheduler ran first.
+    let (header, msg) = tokio::select! {
+        biased;
+        _ = &mut stop => return Ok(()),
+        received = link.recv() => received?,
+    };
+    let answers = {
+        let mut log = log.lock().expect("vehicle log lock");
+        sim.answer(
+            &msg,
+            (header.system_id as u8, header.component_id),
+            &mut log,
+            0.0,
+            boot0_us,
+        )
+    };
+    outbox.extend(answers);
     loop {
-        let silent = cut(sim_s, &sim.config);
-        let target_s = if silent {
-            let (t0, w0) = *silent_from.get_or_insert((sim_s, tokio::time::Instant::now()));
-            t0 + w0.elapsed().as_secs_f64() * sim.config.speed
+        let silent = cut(seconds(steps), &sim.config);
+        let target_steps = if silent {
+            let (t0, w0) = *silent_from.get_or_insert((steps, tokio::time::Instant::now()));
+            t0 + (w0.elapsed().as_secs_f64() * sim.config.speed / step_s) as u64
         } else {
             silent_from = None;
-            answered_s + window_s
+            answered_steps + window_steps
         };
-        let blocked = sim_s + step_s > target_s;
+        let blocked = steps + 1 > target_steps;
         if !blocked {
             // Up to one request interval of simulated time, in the clock loop's 5 ms steps.
-            let until_s = target_s.min(sim_s + LOCKSTEP_SYNC_S);
-            while sim_s + step_s <= until_s {
-                sim_s += step_s;
+            let until = target_steps.min(steps + sync_steps);
+            while steps < until {
+                steps += 1;
+                let sim_s = seconds(steps);
                 if let Some(t) = sim.config.arm_at_s
                     && sim_s >= t
                 {
                     sim.armed = true;
                 }
-                let now_us = boot0_us + (sim_s * 1e6) as u64;
+                let now_us = boot0_us + steps * STEP.as_micros() as u64;
                 let silent = cut(sim_s, &sim.config);
                 emit_due(&mut sim, now_us, silent, &mut outbox);
             }
-            log.lock().expect("vehicle log lock").sim_time_s = sim_s;
+            log.lock().expect("vehicle log lock").sim_time_s = seconds(steps);
         }
-        let resend_due = last_request.is_none_or(|(t, at)| t != sim_s || at.elapsed() >= LOCKSTEP_RESEND);
-        if !cut(sim_s, &sim.config) && (sim_s >= next_sync_s || (blocked && resend_due)) {
+        let resend_due = last_request.is_none_or(|(t, at)| t != steps || at.elapsed() >= LOCKSTEP_RESEND);
+        if !cut(seconds(steps), &sim.config) && (steps >= next_sync_steps || (blocked && resend_due)) {
             outbox.push(MavMessage::TIMESYNC(TIMESYNC_DATA {
                 tc1: 0,
-                ts1: (sim_s * 1e9).round() as i64,
+                ts1: steps as i64 * step_ns,
                 ..TIMESYNC_DATA::DEFAULT
             }));
-            last_request = Some((sim_s, tokio::time::Instant::now()));
-            next_sync_s = sim_s + LOCKSTEP_SYNC_S;
+            last_request = Some((steps, tokio::time::Instant::now()));
+            next_sync_steps = steps + sync_steps;
         }
         let n = outbox.len() as u64;
         for msg in outbox.drain(..) {
@@ -951,7 +999,7 @@ async fn run_lockstep(
         }
         log.lock().expect("vehicle log lock").frames_sent += n;
         // Serve the link: whatever has arrived, without waiting while there is work; while
-        // blocked, until something arrives or the resend is due.
+        // blocked, until the answer arrives or the resend is due.
         let mut wait = if blocked { STEP * 4 } else { Duration::ZERO };
         loop {
             let received = tokio::select! {
@@ -961,21 +1009,29 @@ async fn run_lockstep(
                 () = tokio::time::sleep(wait) => None,
             };
             let Some((header, msg)) = received else { break };
-            // Drain what else has arrived without waiting, then look at the window again.
-            wait = Duration::ZERO;
+            let sim_s = seconds(steps);
             if cut(sim_s, &sim.config) {
                 continue;
             }
             if let MavMessage::TIMESYNC(t) = &msg
                 && t.tc1 != 0
             {
-                let ts1_s = t.ts1 as f64 * 1e-9;
-                if last_request.is_some_and(|(sent, _)| ts1_s <= sent + 1e-9) {
-                    answered_s = answered_s.max(ts1_s);
+                let answered = u64::try_from(t.ts1 / step_ns).unwrap_or(0);
+                if last_request.is_some_and(|(sent, _)| answered <= sent) && answered > answered_steps {
+                    answered_steps = answered;
+                    // What arrives after the answer was sent on the next interval's data: it is
+                    // taken at the end of that interval, not now (draining it here would make
+                    // the time a command takes effect depend on the scheduler).
+                    break;
                 }
                 continue;
             }
-            let now_us = boot0_us + (sim_s * 1e6) as u64;
+            // Take in what else has arrived without waiting long once something came; while
+            // blocked keep waiting for the answer.
+            if !blocked {
+                wait = Duration::ZERO;
+            }
+            let now_us = boot0_us + steps * STEP.as_micros() as u64;
             let sender = (header.system_id as u8, header.component_id);
             let answers = {
                 let mut log = log.lock().expect("vehicle log lock");

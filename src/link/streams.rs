@@ -517,6 +517,9 @@ impl Streams {
                 && let Some(i) = self.in_flight
             {
                 self.on_ack(i, ack.result, now_us, out, events);
+                // The next request goes out on the answer, not at the next tick, so the
+                // vehicle's rates change at points fixed by the messages alone.
+                self.send_queued(now_us, out, events);
             }
             return;
         }
@@ -607,6 +610,13 @@ impl Streams {
                 self.in_flight = None;
             }
         }
+        self.send_queued(now_us, out, events);
+        self.check_rates(now_us, link_ok, events);
+    }
+
+    /// Sends the next queued request while none is in flight (all of them in fallback mode,
+    /// where nothing is acknowledged).
+    fn send_queued(&mut self, now_us: u64, out: &mut Vec<MavMessage>, events: &mut Vec<SessionEvent>) {
         while self.in_flight.is_none() {
             let Some(i) = self.queue.pop_front() else { break };
             if self.fallback {
@@ -616,7 +626,6 @@ impl Streams {
             self.send_command(i, now_us, Send::First, out);
             self.in_flight = Some(i);
         }
-        self.check_rates(now_us, link_ok, events);
     }
 
     /// Sends stream `i`'s SET_MESSAGE_INTERVAL: a new request (confirmation 0, one send), or the

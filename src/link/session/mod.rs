@@ -278,6 +278,12 @@ impl Session {
             {
                 self.params.insert(name.clone(), value);
                 self.emit(out, SessionEvent::ParamRead { name, value });
+                // The last answer starts the streams now, not at the next tick: what the vehicle
+                // sends next must follow from the messages, not from the wall clock (a lockstep
+                // vehicle then switches its rates at the same simulated time in every run).
+                if self.reader.as_ref().is_some_and(ParamReader::is_done) {
+                    self.finish_reading(now_us, out);
+                }
                 return;
             }
             let name = param_name(&v.param_id);
@@ -492,7 +498,15 @@ impl Session {
             self.missing.push(name.clone());
             self.emit(out, SessionEvent::ParamMissing { name, required });
         }
-        if !done {
+        if done {
+            self.finish_reading(now_us, out);
+        }
+    }
+
+    /// Every parameter answered or given up: writing checked against them, streams asked for.
+    fn finish_reading(&mut self, now_us: u64, out: &mut Vec<SessionAction>) {
+        let Some(vehicle) = self.vehicle else { return };
+        if self.params_done {
             return;
         }
         self.params_done = true;
