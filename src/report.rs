@@ -88,6 +88,9 @@ pub struct Summary {
     pub imu_samples: u64,
     /// Feedback samples of the chosen source that reached the interval logic.
     pub feedback_samples: u64,
+    /// Their mean rate over their own time span (Hz): the rate the log or link carried the
+    /// feedback at, gaps included; `None` below two samples.
+    pub feedback_rate_hz: Option<f64>,
     /// Attitude samples stored.
     pub attitude_samples: u64,
     /// Epochs the estimator received.
@@ -109,6 +112,8 @@ pub struct Summary {
     pub latency: LatencyEstimate,
     /// The latency beside the GPS delay the vehicle's EKF is configured with, when both are known.
     pub gps_delay: Option<crate::diagnostics::gps_delay::GpsDelayComparison>,
+    /// Why the latency was not compared with the vehicle's GPS delay, when it was not.
+    pub gps_delay_not_compared: Option<String>,
     /// What `mlx` estimated of the feedback besides S_v (noise factors, Gauss–Markov errors,
     /// attitude-error leak); null for other methods.
     pub feedback_model: Option<FeedbackModelEstimate>,
@@ -168,8 +173,10 @@ impl fmt::Display for Summary {
             writeln!(f, "{}", self.sequence_gaps)?;
         }
         writeln!(f, "{}", self.latency)?;
-        if let Some(d) = &self.gps_delay {
-            writeln!(f, "{d}")?;
+        match (&self.gps_delay, &self.gps_delay_not_compared) {
+            (Some(d), _) => writeln!(f, "{d}")?,
+            (None, Some(why)) => writeln!(f, "GPS delay: not compared: {why}")?,
+            (None, None) => {}
         }
         for e in self.effects.iter().filter(|e| e.significant) {
             match (e.statistic, e.p_value) {

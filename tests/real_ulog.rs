@@ -150,7 +150,10 @@ fn replay_of_each_real_flight_uses_its_in_air_fixes_and_ends_in_a_verdict() {
         if s["latency"]["std_s"].as_f64().is_some_and(f64::is_finite) {
             assert_eq!(s["gps_delay"]["param"], "EKF2_GPS_DELAY", "{name}: {}", s["gps_delay"]);
         } else {
+            // Not compared, and the summary says why instead of leaving the line out.
             assert!(s["gps_delay"].is_null(), "{name}: {}", s["gps_delay"]);
+            let why = s["gps_delay_not_compared"].as_str().unwrap_or("");
+            assert!(why.contains("standard error"), "{name}: {why:?}");
         }
     }
 }

@@ -54,22 +54,32 @@ impl std::fmt::Display for GpsDelayComparison {
     }
 }
 
-/// The comparison, when the latency was estimated with a finite σ and the vehicle reported a
-/// GPS delay parameter (ArduPilot's 0 means "the receiver driver's default", which the log
-/// does not hold: not compared).
-pub fn compare(vehicle_params: &BTreeMap<String, f64>, latency: &LatencyEstimate) -> Option<GpsDelayComparison> {
-    if !latency.estimated || !latency.std_s.is_finite() {
-        return None;
+/// The comparison, or why there is none (said in the summary, so a missing line is never read
+/// as a comparison that passed): the latency fixed rather than estimated, its σ not finite, no
+/// GPS delay parameter seen, or ArduPilot's 0 ("the receiver driver's default", which the log
+/// does not hold).
+pub fn compare(
+    vehicle_params: &BTreeMap<String, f64>,
+    latency: &LatencyEstimate,
+) -> Result<GpsDelayComparison, String> {
+    if !latency.estimated {
+        return Err("the latency was fixed, not estimated".into());
+    }
+    if !latency.std_s.is_finite() {
+        return Err("the latency's standard error could not be computed".into());
     }
     let (param, ms) = DELAY_PARAMS
         .iter()
-        .find_map(|&p| vehicle_params.get(p).map(|&v| (p, v)))?;
+        .find_map(|&p| vehicle_params.get(p).map(|&v| (p, v)))
+        .ok_or_else(|| format!("the vehicle's parameters hold none of {}", DELAY_PARAMS.join(", ")))?;
     if !(ms.is_finite() && ms > 0.0) {
-        return None;
+        return Err(format!(
+            "{param} is {ms} (the receiver driver's default delay, which the log does not hold)"
+        ));
     }
     let configured_s = ms * 1e-3;
     let diff = (latency.delay_s - configured_s).abs();
-    Some(GpsDelayComparison {
+    Ok(GpsDelayComparison {
         param,
         configured_s,
         estimated_s: latency.delay_s,
@@ -109,13 +119,25 @@ mod tests {
     #[test]
     fn nothing_to_compare_without_a_parameter_an_estimate_or_with_ardupilots_zero() {
         let none = BTreeMap::new();
-        assert_eq!(compare(&none, &latency(0.1, 0.01)), None);
+        assert!(
+            compare(&none, &latency(0.1, 0.01))
+                .unwrap_err()
+                .contains("none of EKF2_GPS_DELAY")
+        );
         let zero = BTreeMap::from([("GPS_DELAY_MS".to_string(), 0.0)]);
-        assert_eq!(compare(&zero, &latency(0.1, 0.01)), None);
+        assert!(
+            compare(&zero, &latency(0.1, 0.01))
+                .unwrap_err()
+                .contains("default delay")
+        );
         let p = BTreeMap::from([("GPS1_DELAY_MS".to_string(), 200.0)]);
-        assert_eq!(compare(&p, &latency(0.1, f64::INFINITY)), None);
+        assert!(
+            compare(&p, &latency(0.1, f64::INFINITY))
+                .unwrap_err()
+                .contains("standard error")
+        );
         let mut fixed = latency(0.1, 0.0);
         fixed.estimated = false;
-        assert_eq!(compare(&p, &fixed), None);
+        assert!(compare(&p, &fixed).unwrap_err().contains("fixed"));
     }
 }

@@ -112,6 +112,28 @@ impl CheckName {
         CheckName::NoiseFactors,
     ];
 
+    /// True for the checks whose failure means the estimate is wrong (the model does not fit
+    /// the data, or the data are not what they claim), not merely uncertain, out of range or not
+    /// yet settled. Pooling flights drops a flight that fails one of these.
+    pub fn is_model_test(self) -> bool {
+        match self {
+            CheckName::Nis
+            | CheckName::Whiteness
+            | CheckName::HeldOut
+            | CheckName::NoiseFloor
+            | CheckName::ImuSampling
+            | CheckName::Clock
+            | CheckName::IndependentFeedback
+            | CheckName::NoiseFactors => true,
+            CheckName::AxisEstimates
+            | CheckName::ParameterUncertainty
+            | CheckName::ParameterRange
+            | CheckName::Convergence
+            | CheckName::LatencyRange
+            | CheckName::LatencySettled => false,
+        }
+    }
+
     /// The JSON name ("axis_estimates", ...).
     pub fn as_str(self) -> &'static str {
         match self {

@@ -25,7 +25,9 @@ pub fn next_flight(kind: LogKind, summary: &Summary) -> Vec<String> {
         return Vec::new();
     }
     let mut advice = Vec::new();
-    let feedback_hz = (summary.duration_s > 0.0).then(|| summary.epochs as f64 / summary.duration_s);
+    // The rate the feedback was logged at, from its own samples (epochs per second of the
+    // epochs' span read slow wherever the log had gaps).
+    let feedback_hz = summary.feedback_rate_hz;
     if let Some(hz) = feedback_hz.filter(|hz| *hz < SLOW_FEEDBACK_HZ) {
         advice.push(match kind {
             LogKind::Ulog => format!(

@@ -20,8 +20,11 @@
 //! then nothing is pooled and every flight's figure is reported instead. `tests/pool.rs` checks
 //! the combination on simulated flights through the whole pipeline, and the calibration of Q.
 //!
-//! The pooled parameter then follows the single-flight rule: the axis rule through
+//! The pooled parameter then meets the single-flight parameter gates: the axis rule through
 //! [`combined_s_v`], the same σ bound [`MAX_TRUSTED_PARAM_REL_STD`], inside the range unclamped.
+//! It has no model test of its own (no NIS, whiteness or held-out check runs on the pooled
+//! data): each flight's own model tests ([`CheckName::is_model_test`]) stand in for them, which
+//! is why a flight that failed one is left out.
 
 use serde::Serialize;
 
@@ -38,18 +41,6 @@ pub const MAX_FLIGHT_REL_STD: f64 = 0.5;
 /// Flights whose Cochran's Q has a p-value below this on any axis disagree (the level of the
 /// project's other tests of the fit).
 pub const HETEROGENEITY_P: f64 = 0.001;
-
-/// The checks whose failure means a flight's estimate is wrong rather than uncertain.
-const MODEL_CHECKS: [CheckName; 8] = [
-    CheckName::Nis,
-    CheckName::Whiteness,
-    CheckName::HeldOut,
-    CheckName::NoiseFloor,
-    CheckName::ImuSampling,
-    CheckName::Clock,
-    CheckName::IndependentFeedback,
-    CheckName::NoiseFactors,
-];
 
 /// What pooling needs of one flight.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -77,9 +68,10 @@ impl FlightEstimate {
     pub fn from_summary(name: impl Into<String>, summary: &Summary) -> Self {
         let axis_rule = summary.verdict.combined.as_ref().map_or(AxisRule::Max, |c| c.rule);
         let axes: Vec<String> = summary.s_v.keys().cloned().collect();
-        let failed_model_checks = MODEL_CHECKS
-            .iter()
-            .map(|&n| summary.verdict.check(n))
+        let failed_model_checks = CheckName::ALL
+            .into_iter()
+            .filter(|n| n.is_model_test())
+            .map(|n| summary.verdict.check(n))
             .filter(|c| c.state == CheckState::Failed)
             .map(|c| format!("{}: {}", c.name.as_str(), c.detail))
             .collect();
@@ -254,7 +246,7 @@ fn pool_axes(used: &[&FlightEstimate]) -> Vec<PooledAxis> {
         .collect()
 }
 
-/// The pooled parameter and the recommendation, by the single-flight rules.
+/// The pooled parameter and the recommendation, by the single-flight parameter gates.
 fn decide(used: &[&FlightEstimate], out: &mut Pooled, reasons: &mut Vec<String>) {
     let Some((name, dt_s)) = used[0].param else {
         reasons.push("no EKF parameter: the flights' configuration names no EKF".into());

@@ -704,6 +704,7 @@ impl Pipeline {
             verdict,
             recommendation,
         } = self.judged();
+        let gps_delay = crate::diagnostics::gps_delay::compare(&self.vehicle_params, &latency);
         let axes = &self.config.checked.axes;
         let per_axis = |f: &dyn Fn(&SvEstimate) -> f64| -> BTreeMap<String, f64> {
             match &estimate {
@@ -724,6 +725,10 @@ impl Pipeline {
             message_counts: self.message_counts.clone(),
             imu_samples: stats.imu_samples,
             feedback_samples: stats.feedback_samples,
+            feedback_rate_hz: stats
+                .feedback_time_range_us
+                .filter(|(a, b)| b > a && stats.feedback_samples >= 2)
+                .map(|(a, b)| (stats.feedback_samples - 1) as f64 / ((b - a) as f64 * 1e-6)),
             attitude_samples: stats.attitude_samples,
             epochs: stats.epochs,
             duration_s: stats.epoch_time_range_us.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-6),
@@ -741,7 +746,8 @@ impl Pipeline {
             },
             effects: crate::diagnostics::effects::effects(&latency, feedback_model.as_ref()),
             feedback_model,
-            gps_delay: crate::diagnostics::gps_delay::compare(&self.vehicle_params, &latency),
+            gps_delay: gps_delay.as_ref().ok().cloned(),
+            gps_delay_not_compared: gps_delay.err(),
             latency,
             s_v: per_axis(&|e| e.s_v_m2s3),
             s_v_std: per_axis(&|e| e.std_m2s3),

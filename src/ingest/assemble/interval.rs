@@ -183,6 +183,8 @@ impl Assembler {
 
     pub(super) fn on_feedback(&mut self, f: FeedbackSample, out: &mut Vec<Action>) {
         self.stats.feedback_samples += 1;
+        let range = self.stats.feedback_time_range_us.get_or_insert((f.time_us, f.time_us));
+        range.1 = range.1.max(f.time_us);
         self.feedback_gap.note(f.time_us);
         let Some(obs) = self.observation(&f) else {
             return;

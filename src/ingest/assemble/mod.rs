@@ -229,6 +229,8 @@ pub struct IngestStats {
     pub used_autopilot_output: bool,
     /// Effective time of the first and last epoch emitted (µs since boot).
     pub epoch_time_range_us: Option<(u64, u64)>,
+    /// Time of the first and last feedback sample of the chosen source (µs since boot).
+    pub feedback_time_range_us: Option<(u64, u64)>,
     /// IMU samples missing on the stream's own grid (spacings of a whole number of nominal
     /// periods, under the gap limit) and bridged by holds with their noise weight.
     pub imu_missing_samples: u64,
