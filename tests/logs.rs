@@ -909,3 +909,72 @@ fn ekf2_test_ratios_logged_as_centi_fields_give_the_same_nis() {
         assert!((ours / theirs - 1.0).abs() < 1e-9, "NIS {k}: {ours} vs {theirs}");
     }
 }
+
+/// Issue 19, item 5: an in-flight noise beyond EK3_ACC_P_NSE's maximum is said first, as a
+/// finding, with the log's vibration evidence (VIBE levels and clipping, exactly as make_bin.py
+/// wrote them) and what people do about it; the value is never recommended.
+#[test]
+fn an_out_of_range_flight_gets_the_vibration_evidence_of_its_vibe_records() {
+    require_python("numpy, pymavlink");
+    let dir = tempfile::tempdir().unwrap();
+    let (bin, truth) = make_bin(
+        dir.path(),
+        "shaky",
+        &[
+            "--duration-s",
+            "200",
+            "--still-s",
+            "20",
+            "--imu-rate-hz",
+            "200",
+            "--imus",
+            "2",
+            "--seed",
+            "8",
+            // √(S_v / dt) ≈ 2.2 m/s² at dt = 0.0125 s: beyond EK3_ACC_P_NSE's maximum of 1.
+            "--s-v",
+            "0.06",
+            "0.06",
+            "0.06",
+            "--vibe",
+            "45",
+            "38",
+            "72",
+            "--vibe-clips",
+            "12",
+        ],
+    );
+    let (ok, stdout, stderr) = vrwcal(&["replay".as_ref(), bin.as_os_str(), "--json".as_ref()]);
+    assert!(ok, "{stderr}");
+    let s: Value = serde_json::from_str(&stdout).unwrap();
+    let v = &s["vibration"];
+    assert_eq!(v["source"], "ardupilot_vibe", "{v}");
+    // One record per IMU at 10 Hz; the levels of the IMU in use (0) only.
+    assert_eq!(v["samples"], truth["vibe"]["records_per_imu"], "{v}");
+    for (j, level) in [45.0, 38.0, 72.0].iter().enumerate() {
+        for stat in ["median_mps2", "p95_mps2", "max_mps2"] {
+            assert_eq!(v[stat][j].as_f64(), Some(*level), "{stat}[{j}]: {v}");
+        }
+    }
+    assert_eq!(v["clipping_per_imu"]["0"], truth["vibe"]["clips_imu0"], "{v}");
+    assert_eq!(v["clipping_per_imu"]["1"], 0, "{v}");
+    assert!(s["recommendation"].is_null());
+    assert_eq!(s["params"]["clamped"], true, "{}", s["params"]);
+    let first = s["verdict"]["reasons"][0].as_str().unwrap_or("");
+    assert!(first.starts_with("effective in-flight accelerometer noise"), "{first}");
+    let evidence: Vec<&str> = s["out_of_range_evidence"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.as_str().unwrap())
+        .collect();
+    assert!(
+        evidence[0].contains("severe (above 60 m/s²)") && evidence[0].contains("consistent with the noise found"),
+        "{evidence:?}"
+    );
+    assert!(evidence[0].contains("accelerometer clipping"), "{evidence:?}");
+    assert!(
+        evidence[1].contains("EK3_ACC_P_NSE would need") && evidence[1].contains("notch filters"),
+        "{evidence:?}"
+    );
+}

@@ -130,6 +130,11 @@ def parse_args(argv):
                    help="sigma of the simulated velocity (m/s) and position (m) innovations")
     p.add_argument("--ekf-innov-var", type=float, nargs=2, default=[0.02, 0.18],
                    help="innovation variance the simulated EKF claims, velocity (m^2/s^2) and position (m^2)")
+    p.add_argument("--vibe", type=float, nargs=3, default=None,
+                   help="write VIBE records (current style, 10 Hz, every IMU) with these constant levels "
+                        "x y z (m/s^2)")
+    p.add_argument("--vibe-clips", type=int, default=0,
+                   help="IMU 0's cumulative clipping count in VIBE, rising evenly to this at the end")
     return p.parse_args(argv)
 
 
@@ -263,6 +268,8 @@ def main(argv=None):
             # As libraries/AP_InertialSensor/LogStructure.h defines them.
             w.define("ISBH", "QHBBHHQf", "TimeUS,N,type,instance,mul,smp_cnt,SampleUS,smp_rate")
             w.define("ISBD", "QHHaaa", "TimeUS,N,seqno,x,y,z")
+            # libraries/AP_InertialSensor/AP_InertialSensor_Logging.cpp (4.x): one record per IMU.
+            w.define("VIBE", "QBfffI", "TimeUS,IMU,VibeX,VibeY,VibeZ,Clip")
             w.define("XKF3", "QBcccccchhhccff", "TimeUS,C,IVN,IVE,IVD,IPN,IPE,IPD,IMX,IMY,IMZ,IYAW,IVT,RErr,ErSc")
             w.define("XKF4", "QBHHHHHfffHBIHb", "TimeUS,C,SV,SP,SH,SM,SVT,errRP,OFN,OFE,FS,TS,SS,GPS,PI")
             # libraries/AP_NavEKF2/LogStructure.h: the same innovations; SV..SVT are 'c' there.
@@ -304,6 +311,8 @@ def main(argv=None):
         batch_n = batch_samples = 0
         batch_sum = np.zeros(3)
         ekf_every = int(round(a.imu_rate_hz / a.ekf_rate_hz)) if current and a.ekf_rate_hz > 0 else 0
+        vibe_every = int(round(a.imu_rate_hz / 10.0))
+        n_vibe = 0
         # What the written (quantised) values give in the air, for the truth file.
         ekf_sq = np.zeros(6)
         ekf_ratio_sq = np.zeros(3)
@@ -354,6 +363,11 @@ def main(argv=None):
                 batch_n += 1
                 batch_samples += a.batch_samples
                 batch_sum += raw.sum(axis=0) / batch_mul
+            if a.vibe is not None and current and i % vibe_every == 0:
+                for k in range(a.imus):
+                    clips = int(a.vibe_clips * i // max(n_imu - 1, 1)) if k == 0 else 0
+                    w.write("VIBE", t_us, k, a.vibe[0], a.vibe[1], a.vibe[2], clips)
+                    n_vibe += 1 if k == 0 else 0
             if ekf_every and i % ekf_every == 0:
                 sv, sp = a.ekf_innov_std
                 nu = rng.standard_normal(6) * np.array([sv, sv, sv, sp, sp, sp])
@@ -399,6 +413,9 @@ def main(argv=None):
             "still_s": still_s, "duration_s": a.duration_s, "pos_std": a.pos_std, "vel_std": a.vel_std,
             "gps_delay_s": a.gps_delay_s, "seed": a.seed, "params": params,
         }
+        if n_vibe:
+            last_clips = int(a.vibe_clips * ((n_imu - 1) // vibe_every * vibe_every) // max(n_imu - 1, 1))
+            truth["vibe"] = {"records_per_imu": n_vibe, "levels": a.vibe, "clips_imu0": last_clips}
         if batch_n:
             truth["accel_batches"] = {"batches": batch_n, "samples": batch_samples, "rate_hz": a.batch_rate_hz,
                                       "multiplier": batch_mul, "sum": batch_sum.tolist()}

@@ -126,6 +126,12 @@ fn draw_figures(s: &crate::logs::replay::FileSummary, png: &Path) -> anyhow::Res
 
 /// The lines an onboard log adds to the summary table.
 fn print_log_extras(s: &crate::logs::replay::FileSummary) {
+    for e in &s.out_of_range_evidence {
+        println!("out of range: {e}");
+    }
+    if let Some(v) = s.vibration.as_ref().filter(|_| s.out_of_range_evidence.is_empty()) {
+        println!("{v}");
+    }
     for a in &s.next_flight {
         println!("next flight: {a}");
     }

@@ -10,6 +10,7 @@
 //! | MSG | the vehicle's firmware string | the first `Ardu…`/`APM…` message |
 //! | ISBH + ISBD (batch sampler, `type` 0 = accelerometer) | [`LogItem::BatchAccel`] | `x/y/z[32]` ÷ `mul` (m/s²), sample i at `SampleUS` + i / `smp_rate`; counted per instance; gyro batches counted |
 //! | XKF3 / NKF3 / EKF3, XKF4 / NKF4 | [`LogItem::Ekf`] | the onboard EKF's innovations and test ratios ([`crate::logs::onboard_ekf`]) |
+//! | VIBE (`VibeX/Y/Z`, m/s²; `Clip` or `Clip0..2`, cumulative) | [`LogStats::vibration`](crate::logs::LogStats::vibration) | levels of the IMU in use (every record in 3.x logs, which have no `IMU` field); clipping of every IMU ([`crate::logs::vibration`]) |
 //!
 //! Times are boot time: `TimeUS`, or `TimeMS` × 1000 in 2014-era logs.
 //!
@@ -54,6 +55,13 @@ pub const MAX_IMU_INSTANCES: u8 = 3;
 /// What a record type means, with its field indexes looked up once.
 #[derive(Debug, Clone, Copy)]
 enum Kind {
+    /// VIBE: `IMU` instance (4.x; absent in 3.x, where `Clip0..2` count the three IMUs),
+    /// `VibeX/Y/Z` (m/s²), the cumulative clipping counts.
+    Vibe {
+        instance: Option<usize>,
+        levels: [usize; 3],
+        clips: [Option<usize>; 3],
+    },
     Imu {
         instance: Option<usize>,
         fixed: u8,
@@ -195,6 +203,17 @@ fn kind_of(rec: &Record<'_>) -> Kind {
             _ => Kind::Other,
         },
         "EV" => ix("Id").map_or(Kind::Other, |id| Kind::Ev { id }),
+        "VIBE" => match ["VibeX", "VibeY", "VibeZ"].map(ix) {
+            [Some(x), Some(y), Some(z)] => Kind::Vibe {
+                instance: ix("IMU"),
+                levels: [x, y, z],
+                clips: match ix("Clip") {
+                    Some(c) => [Some(c), None, None],
+                    None => [ix("Clip0"), ix("Clip1"), ix("Clip2")],
+                },
+            },
+            _ => Kind::Other,
+        },
         "ARM" => ix("ArmState").map_or(Kind::Other, |state| Kind::Arm { state }),
         "MSG" => ix("Message").map_or(Kind::Other, |message| Kind::Msg { message }),
         "XKF3" | "NKF3" | "EKF3" => {
@@ -600,6 +619,26 @@ impl<R: Read> DataflashEvents<R> {
                     core,
                     sqrt_ratio: ratios.map(|i| rec.f64(i).filter(|v| v.is_finite()).map(|v| v * scale)),
                 }));
+            }
+            Kind::Vibe {
+                instance,
+                levels,
+                clips,
+            } => {
+                use crate::logs::vibration::VibrationSource::ArdupilotVibe;
+                let inst = instance.and_then(|i| rec.f64(i)).map(|v| v as u8);
+                if inst.is_none_or(|i| i == self.options.imu_instance)
+                    && let [Some(x), Some(y), Some(z)] = levels.map(|i| rec.f64(i))
+                {
+                    self.stats.vibration.push_levels(ArdupilotVibe, [x, y, z]);
+                }
+                for (k, c) in clips.iter().enumerate() {
+                    if let Some(count) = c.and_then(|i| rec.f64(i)).filter(|v| v.is_finite() && *v >= 0.0) {
+                        // 4.x: one count for the record's IMU; 3.x: Clip0..2 for IMUs 0..2.
+                        let imu = inst.unwrap_or(k as u8);
+                        self.stats.vibration.push_clips(ArdupilotVibe, imu, 0, count as u64);
+                    }
+                }
             }
             Kind::Other => {}
         }

@@ -24,6 +24,7 @@ pub mod px4;
 pub mod px4_gps;
 pub mod replay;
 pub mod ulog;
+pub mod vibration;
 
 use std::collections::BTreeMap;
 use std::io::BufReader;
@@ -134,6 +135,10 @@ pub struct LogStats {
     pub vehicle: Option<String>,
     /// How the log ended when not cleanly.
     pub end_note: Option<String>,
+    /// The vibration levels and clipping counts the log recorded ([`vibration`]); in the
+    /// summary as its report.
+    #[serde(skip)]
+    pub vibration: vibration::VibrationStats,
 }
 
 /// Why a log could not be read at all.

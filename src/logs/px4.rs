@@ -9,6 +9,7 @@
 //! | vehicle_status (`arming_state` 2 = armed) | [`Event::Flight`] | |
 //! | parameters | [`LogItem::Param`] | initial values and changes |
 //! | estimator_innovations, estimator_innovation_variances (`gps_hvel[2]`, `gps_vvel`, `gps_hpos[2]`, `gps_vpos`) | [`LogItem::Ekf`] | the onboard EKF's GPS innovations; 0 (not fused) is left out |
+//! | vehicle_imu_status (`accel_vibration_metric`, m/s²; `accel_clipping[3]`, cumulative) | [`LogStats::vibration`](crate::logs::LogStats::vibration) | the IMU in use; clipping of every IMU ([`crate::logs::vibration`]) |
 //! | info `sys_name`, `ver_sw` | the vehicle's description | |
 //!
 //! PX4's `sensor_combined` accelerometer is the integrated delta velocity over
@@ -297,6 +298,22 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats, gp
                     LandedState::InAir
                 }),
             })))
+        }
+        "vehicle_imu_status" => {
+            use crate::logs::vibration::VibrationSource::Px4ImuStatus;
+            let instance = d.multi_id.value();
+            if instance == options.imu_instance
+                && let Some(v) = field_f64(d, "accel_vibration_metric")
+            {
+                stats.vibration.push_levels(Px4ImuStatus, [v; 3]);
+            }
+            for axis in 0..3u8 {
+                if let Some(c) = field_f64(d, &format!("accel_clipping[{axis}]")).filter(|c| c.is_finite() && *c >= 0.0)
+                {
+                    stats.vibration.push_clips(Px4ImuStatus, instance, axis, c as u64);
+                }
+            }
+            None
         }
         "vehicle_status" => {
             let arming = field_f64(d, "arming_state")?;

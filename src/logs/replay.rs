@@ -101,6 +101,11 @@ pub struct FileSummary {
     pub gyro_batches: u64,
     /// Every GPS receiver of a ULog with its fixes, the one used as feedback marked.
     pub gps_receivers: Vec<crate::logs::px4_gps::GpsReceiverReport>,
+    /// The vibration levels and clipping the log recorded, when it has vibration records.
+    pub vibration: Option<crate::logs::vibration::VibrationReport>,
+    /// Beside an in-flight noise beyond the parameter's maximum: the vibration evidence and
+    /// what people do about it ([`crate::logs::vibration::out_of_range_evidence`]).
+    pub out_of_range_evidence: Vec<String>,
 }
 
 impl FileSummary {
@@ -455,8 +460,11 @@ pub fn replay_file(path: &Path, options: &FileOptions, progress: &dyn Fn(u64, u6
             Err(r) => (None, Some(r)),
         }
     };
+    let vibration = stats.vibration.report();
     Ok(FileSummary {
         next_flight: crate::logs::advice::next_flight(kind, &summary),
+        out_of_range_evidence: crate::logs::vibration::out_of_range_evidence(&summary, vibration.as_ref()),
+        vibration,
         summary,
         log_kind: kind,
         vehicle: stats.vehicle.clone(),
