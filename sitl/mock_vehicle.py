@@ -781,15 +781,18 @@ class LockstepPacer:
 
 
 def run(a):
-    links = [open_link(s, True) for s in a.listen] + [open_link(s, False) for s in a.connect]
-    v = MockVehicle(a, links)
     stop = {"reason": None}
 
     def on_signal(signum, _frame):
         stop["reason"] = signal.Signals(signum).name
 
+    # Before the LISTENING line: a test that reads it may stop the vehicle at once (its ground
+    # station failed), and a SIGTERM before the handler killed the vehicle with no truth record
+    # and no output, which hid the ground station's own error (tests/write_ask.rs).
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    links = [open_link(s, True) for s in a.listen] + [open_link(s, False) for s in a.connect]
+    v = MockVehicle(a, links)
     tick_wall_s = 0.005
     wall0 = time.monotonic()
     t_done = 0.0

@@ -16,8 +16,10 @@ use sitl_support::{LOCKSTEP, Proc, Vehicle, num, param_sets, repo, strings};
 
 /// The pseudo-terminal's width.
 const COLUMNS: usize = 100;
-/// Hang guard (wall clock) for one scenario.
-const LIMIT: Duration = Duration::from_secs(300);
+/// Hang guard (wall clock) for one scenario, not a deadline: the flight is in lockstep and
+/// takes what the machine gives it (both scenarios ran 700 s simulated in about 250 s of wall
+/// time beside three compilers on the 2 cores, where 300 s had been the limit).
+const LIMIT: Duration = Duration::from_secs(900);
 
 /// The question `run --write ask` prints (src/cli/run.rs, `ask_on_terminal`).
 const QUESTION: &str = r"write EK3_ACC_P_NSE = [0-9.]+ \(now [0-9.]+\)\? \[y/N\]";
@@ -77,10 +79,16 @@ fn ask(tag: &str, answer: &str) -> Asked {
     let status = driver
         .wait_for(LIMIT + Duration::from_secs(30))
         .unwrap_or_else(|| panic!("{tag}: the terminal driver did not end; {}", driver.stderr()));
-    let truth = vehicle.finish();
+    let transcript = String::from_utf8_lossy(&std::fs::read(&transcript).unwrap_or_default()).into_owned();
+    // vrwcal's failure first: stopping the vehicle after it would report only the vehicle.
+    assert!(
+        status.success(),
+        "{tag}: run --write ask ended with {status}; transcript:\n{transcript}\nterminal driver:\n{}",
+        driver.stderr()
+    );
     Asked {
-        truth,
-        transcript: String::from_utf8_lossy(&std::fs::read(&transcript).unwrap()).into_owned(),
+        truth: vehicle.finish(),
+        transcript,
         code: status.code(),
     }
 }
@@ -129,7 +137,6 @@ fn assert_status_fits(tag: &str, transcript: &str) {
 }
 
 #[test]
-#[ignore = "flaky on 2026-12-21 (2 of 6 runs: the mock vehicle exited by SIGTERM with no output, the Proc stopped it before or while it started); run with --ignored"]
 fn yes_writes_the_value_asked_about_and_no_writes_nothing() {
     let (yes, no) = std::thread::scope(|s| {
         let yes = s.spawn(|| ask("yes", "y"));
