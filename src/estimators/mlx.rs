@@ -72,13 +72,31 @@
 //! **Cost.** F is sparse (≈ 30–60 of 289 entries): `F M Fᵀ` is computed as two sparse products
 //! (`2 · nnz · M` multiply-adds instead of `2 M³`) in buffers the estimator keeps, measurement
 //! rows touch one or two states, and each P' takes its symmetric rank-two update
-//! `P' − K yᵀ − y Kᵀ` on its upper triangle only (the lower one is copied once per epoch). The
-//! filter with its 15 sensitivities (≈ 37 kB) is double-buffered: an epoch is computed into the
-//! spare buffer, which becomes the filter when the epoch is accepted, so a refused epoch still
-//! leaves the estimator as it was without a copy per epoch. Parameters not estimated carry no
+//! `P' − K yᵀ − y Kᵀ` on its upper triangle only (mirrored once per epoch). The filter with its
+//! 15 sensitivities (≈ 37 kB) is double-buffered: an epoch is computed into the spare buffer,
+//! which becomes the filter when the epoch is accepted, so a refused epoch still leaves the
+//! estimator as it was without a copy per epoch. An epoch runs the filter's rows first and
+//! then the sensitivities one parameter at a time (prediction and every row), which is the same
+//! arithmetic in another order ([`ExtendedMl::update_rows`]). Parameters not estimated carry no
 //! sensitivity work (the frozen held-out copies run the 17-state filter alone). `benches/ml.rs`
-//! measures the epoch (`mlx_step_3_axes`, ≈ 5× `ml_step_3_axes`; it was 44 µs before these
-//! changes, which left the results equal to ≈ 1e-14 relative).
+//! measures the epoch (`mlx_step_3_axes`; it was 44 µs before the sparse products, 23.8 µs
+//! with them, which left the results equal to ≈ 1e-14 relative).
+//!
+//! **Slow parameters' P' refreshed every k-th epoch.** The prediction and row updates of the
+//! P' are ≈ 95 % of an epoch (`perf`, issue 21), and the eight Gauss–Markov σ² and τ move
+//! slowly. Once [`MlxOptions::slow_sensitivity_after`] epochs have run in full (θ no longer
+//! moves fast), their P'_a is propagated only every
+//! [`MlxOptions::slow_sensitivity_every`]-th epoch (the parameters take turns, so every epoch
+//! costs about the same; default 8), from the value of its last refresh: the recursion is a
+//! contraction toward the same fixed point, taken in fewer steps. In between, each row's
+//! `P'_a h` and `hᵀ P'_a h` are those of the last refresh, while x'_a, the gain derivative,
+//! the score and the information use this epoch's gain and innovation. An epoch whose rows
+//! differ from the last refresh's (a missing row, another source) refreshes. S_v, the R scales
+//! and every parameter before the warm-up keep the full recursion. Against the full recursion
+//! on seeded 20-minute flights with every effect (`mlx/tests.rs`, seeds 16–19): Ŝ_v moved by at
+//! most 0.03 of its σ and σ by at most 0.3 % with k from 4 to 16 after 1000 epochs; without
+//! the warm-up the same k moved Ŝ_v by up to 5 σ (a stale P' while θ still moves sends the
+//! tilt leak and S_v, nearly confounded, to another optimum).
 //!
 //! **Identifiability.** With ideal data every σ shrinks toward zero, where its information
 //! vanishes; the weak prior information R₀ keeps the Gauss–Newton system positive definite, so
@@ -112,11 +130,19 @@ const GP: usize = 12;
 const TILT: usize = 15;
 /// Horizontal axes, which the tilt error reaches.
 const TILT_AXES: usize = 2;
+/// The first of the slow parameters (the Gauss–Markov σ² and τ, [`Param::VelGmVar`] on), whose
+/// P' is refreshed every [`MlxOptions::slow_sensitivity_every`]-th epoch.
+const FIRST_SLOW: usize = Param::VelGmVar.index();
 
 type V = SVector<f64, STATES>;
 type Mat = SMatrix<f64, STATES, STATES>;
 type PVec = SVector<f64, PARAMS>;
 type PMat = SMatrix<f64, PARAMS, PARAMS>;
+
+/// The default [`MlxOptions::slow_sensitivity_every`].
+pub const SLOW_SENSITIVITY_EVERY: u32 = 8;
+/// The default [`MlxOptions::slow_sensitivity_after`].
+pub const SLOW_SENSITIVITY_AFTER: u64 = 1000;
 
 /// The parameters, by index into θ.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -205,6 +231,13 @@ pub struct MlxOptions {
     pub forgetting_decay: f64,
     /// Keep θ fixed: the filter, likelihood, score and information still run.
     pub frozen: bool,
+    /// The covariance sensitivities P' of the slow parameters (the Gauss–Markov σ² and τ) are
+    /// propagated every this many epochs (1: every epoch, the full recursion); in between, each
+    /// row's P' h is that of the last refresh and x' runs in full. See the module doc.
+    pub slow_sensitivity_every: u32,
+    /// Epochs of full recursion before the slow parameters' refreshes begin: while θ still
+    /// moves fast, a stale P' sends it elsewhere (see the module doc).
+    pub slow_sensitivity_after: u64,
 }
 
 impl Default for MlxOptions {
@@ -232,6 +265,8 @@ impl Default for MlxOptions {
             forgetting_initial: 0.1,
             forgetting_decay: 0.99,
             frozen: false,
+            slow_sensitivity_every: SLOW_SENSITIVITY_EVERY,
+            slow_sensitivity_after: SLOW_SENSITIVITY_AFTER,
         }
     }
 }
@@ -394,6 +429,9 @@ enum RowKind {
     Other,
 }
 
+/// A sparse row's nonzero states, their number and their values' bits ([`Row::key`]).
+type RowKey = ([usize; 2], usize, [u64; 2]);
+
 /// One augmented measurement row: the nonzero entries of h, the reported r, and its class.
 #[derive(Debug, Clone, Copy)]
 struct Row {
@@ -458,6 +496,14 @@ impl Row {
             }
         }
         row
+    }
+
+    /// What identifies the row between epochs (its nonzero states and their values); `None`
+    /// for a dense row.
+    fn key(&self) -> Option<RowKey> {
+        self.dense
+            .is_none()
+            .then_some((self.idx, self.len, self.val.map(f64::to_bits)))
     }
 
     /// M h.
@@ -570,6 +616,32 @@ impl Terms {
     }
 }
 
+/// What one row's filter update leaves for the sensitivities ([`ExtendedMl::update_rows`]).
+#[derive(Debug, Clone, Copy)]
+struct RowPass {
+    row: Row,
+    /// The prior gain P h / s.
+    K: V,
+    /// Innovation e and its variance s.
+    e: f64,
+    s: f64,
+    /// The r used (κ · r_reported).
+    r: f64,
+    /// Index of the parameter scaling this row's r.
+    scale: Option<usize>,
+}
+
+/// What the sensitivities' prediction needs of the filter's ([`ExtendedMl::predict`]): the
+/// Gauss–Markov classes, ∂φ/∂ln τ, ∂Q/∂ln σ², ∂Q/∂ln τ per state and the previous x.
+#[derive(Debug, Clone, Copy)]
+struct Derivatives {
+    classes: [(usize, usize, Param, Param, bool); 4],
+    dphi: [f64; STATES],
+    dq_var: [f64; STATES],
+    dq_tau: [f64; STATES],
+    x_prev: V,
+}
+
 /// The extended recursive maximum-likelihood estimator; see the module documentation.
 #[derive(Debug, Clone)]
 pub struct ExtendedMl<const N: usize, const A: usize> {
@@ -605,6 +677,14 @@ pub struct ExtendedMl<const N: usize, const A: usize> {
     /// ([`Self::record_gains`]): `Some(None)` while recording, before an epoch or after a
     /// refused one.
     gains: Option<Option<EpochGains>>,
+    /// The current epoch's rows as the filter took them (a buffer reused every epoch).
+    passes: Vec<RowPass>,
+    /// The current epoch's (s'_a, e'_a) per row (a buffer reused every epoch).
+    row_terms: Vec<(PVec, PVec)>,
+    /// Epochs the sensitivities were run for (which slow parameters refresh when).
+    sensitivity_epochs: u64,
+    /// Per slow parameter, its last refresh's rows: (row key, P'_a h, hᵀ P'_a h).
+    kept_rows: [Vec<(RowKey, V, f64)>; PARAMS],
 }
 
 /// Smallest and largest S_v (m²/s³), as in `ml`.
@@ -708,6 +788,10 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
                 scratch: Mat::zeros(),
             }),
             gains: None,
+            passes: Vec::new(),
+            row_terms: Vec::new(),
+            sensitivity_epochs: 0,
+            kept_rows: std::array::from_fn(|_| Vec::new()),
         }
     }
 
@@ -887,22 +971,22 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             }
         }
         let mut gains = self.gains.as_ref().map(|_| EpochGains::start(f.x));
-        for (i, row) in Self::rows(obs).enumerate() {
-            let (innovation, _, k) = self.update_row(&mut f, &row, i, &res, &mut Terms::zero())?;
-            if let Some(g) = gains.as_mut() {
-                g.push_row(&row, k, innovation.s);
+        self.update_rows(&mut f, None, obs, &res, &mut Terms::zero())?;
+        if let Some(g) = gains.as_mut() {
+            for p in &self.passes {
+                g.push_row(&p.row, p.K, p.s);
             }
         }
-        self.mirror_sensitivities(&mut f);
         if let (Some(slot), Some(g)) = (self.gains.as_mut(), gains) {
             *slot = Some(g);
         }
         Ok(f)
     }
 
-    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q: `f`
-    /// predicted over `iv` into `next` (every active part of it overwritten).
-    fn predict(&mut self, f: &Filter, next: &mut Filter, iv: &Interval<N, A>, res: &Resolved) {
+    /// The augmented F (sparse, into `self.sparse`), u, Q and the derivatives of F and Q: the
+    /// filter part of `f` (x, P) predicted over `iv` into `next`; what the sensitivities'
+    /// prediction needs besides is returned ([`Self::predict_sensitivity`]).
+    fn predict(&mut self, f: &Filter, next: &mut Filter, iv: &Interval<N, A>, res: &Resolved) -> Derivatives {
         let T = iv.dt_s;
         let classes = self.gm_classes();
         let entries = &mut self.sparse.entries;
@@ -923,9 +1007,13 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             view += iv.q_a_shape[a] * res.s_v[a];
         }
         // Derivatives: F' is diagonal on each Gauss–Markov class (∂φ/∂ln τ); Q' diagonal too.
-        let mut dphi = [0.0; STATES];
-        let mut dq_var = [0.0; STATES];
-        let mut dq_tau = [0.0; STATES];
+        let mut d = Derivatives {
+            classes,
+            dphi: [0.0; STATES],
+            dq_var: [0.0; STATES],
+            dq_tau: [0.0; STATES],
+            x_prev: f.x,
+        };
         for (c, &(start, n, _, _, on)) in classes.iter().enumerate() {
             if !on {
                 continue;
@@ -936,9 +1024,9 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             for i in start..start + n {
                 entries.push((i, i, phi));
                 q[(i, i)] = qv;
-                dphi[i] = phi * T / tau;
-                dq_var[i] = qv;
-                dq_tau[i] = -2.0 * phi * phi * (T / tau) * var;
+                d.dphi[i] = phi * T / tau;
+                d.dq_var[i] = qv;
+                d.dq_tau[i] = -2.0 * phi * phi * (T / tau) * var;
             }
             if start == TILT {
                 // v_j ← v_j − T ζ_j, r_j ← r_j − (T²/2) ζ_j.
@@ -950,49 +1038,70 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
             }
         }
         let sp = &self.sparse;
-        let x_prev = f.x;
         let mut u = V::zeros();
         u.fixed_rows_mut::<N>(0).copy_from(&iv.u);
         next.x = sp.times(&f.x) + u;
         // P Fᵀ is needed for the F' terms; F P Fᵀ = (F (P Fᵀ)) reuses it. The products overwrite
         // the buffers whole.
-        let Work { pft, tt, scratch } = &mut *self.work;
+        let Work { pft, tt, .. } = &mut *self.work;
         sp.sandwich_into(&f.p, pft, tt, &mut next.p);
         next.p += q;
-        for a in 0..PARAMS {
-            if !self.active[a] {
-                continue;
-            }
-            let dp = &mut next.dp[a];
-            // Upper triangle only: the rows read no more, and the epoch mirrors it at its end.
+        d
+    }
+
+    /// The prediction of parameter `a`'s sensitivities x'_a, P'_a (of P'_a the upper triangle:
+    /// the rows read no more, and [`Self::sensitivity_rows`] mirrors it at the epoch's end) from
+    /// `f` into `next`, with the F and P Fᵀ that [`Self::predict`] left behind. Without
+    /// `covariance`, P'_a is carried over as it was (a slow parameter between two refreshes,
+    /// [`MlxOptions::slow_sensitivity_every`]) and only x'_a is predicted.
+    #[allow(clippy::too_many_arguments)]
+    fn predict_sensitivity(
+        sp: &SparseF,
+        work: &mut Work,
+        a: usize,
+        f: &Filter,
+        next: &mut Filter,
+        iv: &Interval<N, A>,
+        res: &Resolved,
+        d: &Derivatives,
+        covariance: bool,
+    ) {
+        let Work { pft, tt, scratch } = work;
+        let (dp, dx) = (&mut next.dp[a], &mut next.dx[a]);
+        if covariance {
             sp.sandwich_upper_into(&f.dp[a], scratch, tt, dp);
-            let dx = &mut next.dx[a];
-            *dx = sp.times(&f.dx[a]);
-            match a {
-                _ if a < A => {
+        } else {
+            dp.copy_from(&f.dp[a]);
+        }
+        *dx = sp.times(&f.dx[a]);
+        match a {
+            _ if a < A => {
+                if covariance {
                     let mut view = dp.fixed_view_mut::<N, N>(0, 0);
                     view += iv.q_a_shape[a] * res.s_v[a];
                 }
-                _ => {
-                    for &(start, n, var_p, tau_p, on) in &classes {
-                        if !on {
-                            continue;
+            }
+            _ => {
+                for &(start, n, var_p, tau_p, on) in &d.classes {
+                    if !on {
+                        continue;
+                    }
+                    if a == var_p.index() && covariance {
+                        for i in start..start + n {
+                            dp[(i, i)] += d.dq_var[i];
                         }
-                        if a == var_p.index() {
-                            for i in start..start + n {
-                                dp[(i, i)] += dq_var[i];
-                            }
-                        } else if a == tau_p.index() {
-                            for i in start..start + n {
+                    } else if a == tau_p.index() {
+                        for i in start..start + n {
+                            if covariance {
                                 // F' P Fᵀ + F P F'ᵀ: row and column i of P Fᵀ scaled by ∂φ.
                                 for k in 0..STATES {
-                                    let d = dphi[i] * pft[(i, k)];
-                                    dp[(i, k)] += d;
-                                    dp[(k, i)] += d;
+                                    let v = d.dphi[i] * pft[(i, k)];
+                                    dp[(i, k)] += v;
+                                    dp[(k, i)] += v;
                                 }
-                                dp[(i, i)] += dq_tau[i];
-                                dx[i] += dphi[i] * x_prev[i];
+                                dp[(i, i)] += d.dq_tau[i];
                             }
+                            dx[i] += d.dphi[i] * d.x_prev[i];
                         }
                     }
                 }
@@ -1000,24 +1109,54 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         }
     }
 
-    /// Makes every active P' whole again after an epoch's rows updated their upper triangles.
-    fn mirror_sensitivities(&self, f: &mut Filter) {
-        for a in (0..PARAMS).filter(|a| self.active[*a]) {
-            mirror_upper(&mut f.dp[a]);
+    /// An epoch's rows: first the filter's update by each row in turn (its likelihood added to
+    /// `sum`, what the sensitivities need of it kept in `self.passes`), then, one parameter at a
+    /// time, that parameter's prediction (when `prev` gives the epoch's start and its interval)
+    /// and its updates by every row, and last each row's score and information terms.
+    ///
+    /// The sensitivities of a row read only the filter's prior gain and innovation of that row,
+    /// never another parameter's sensitivities, so taking the parameters in the outer loop does
+    /// the same arithmetic as taking the rows there (the results are identical to the bit) while
+    /// one P'_a (2.3 kB) stays in the cache for its whole epoch instead of all fifteen (35 kB,
+    /// more than a 32 kB L1) being swept once per row. Errors come in the order the rows would
+    /// give them: a sensitivity that is not finite at a row before the filter's first refused row
+    /// is reported first.
+    fn update_rows(
+        &mut self,
+        f: &mut Filter,
+        prev: Option<(&Filter, &Interval<N, A>, &Derivatives)>,
+        obs: &Observation<N>,
+        res: &Resolved,
+        sum: &mut Terms,
+    ) -> Result<(), FilterError> {
+        let mut passes = std::mem::take(&mut self.passes);
+        passes.clear();
+        let mut refused = None;
+        for (i, row) in Self::rows(obs).enumerate() {
+            match self.filter_row(f, row, i, res, sum) {
+                Ok(p) => passes.push(p),
+                Err(e) => {
+                    refused = Some(e);
+                    break;
+                }
+            }
         }
+        self.passes = passes;
+        if self.active.iter().any(|a| *a) {
+            self.sensitivity_rows(f, prev, res, sum)?;
+        }
+        refused.map_or(Ok(()), Err)
     }
 
-    /// One scalar row: its likelihood terms (added to `sum`), then the filter and sensitivity
-    /// updates (of P' the upper triangle; [`Self::mirror_sensitivities`] completes them after
-    /// the epoch).
-    fn update_row(
+    /// One scalar row's filter update: its log-likelihood (added to `sum`), x and P updated.
+    fn filter_row(
         &self,
         f: &mut Filter,
-        row: &Row,
+        row: Row,
         index: usize,
         res: &Resolved,
         sum: &mut Terms,
-    ) -> Result<(Innovation, f64, V), FilterError> {
+    ) -> Result<RowPass, FilterError> {
         let scale = row.scale_param(A.min(TILT_AXES));
         let kappa = scale.map_or(1.0, |p| res.kappa[p.index() - Param::PosScaleH.index()]);
         let r = row.r_reported * kappa;
@@ -1038,56 +1177,97 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         f.x += K * e;
         f.p.ger(-1.0 / s, &ph, &ph, 1.0);
         sum.log_likelihood += log_likelihood;
-        if self.active.iter().any(|a| *a) {
-            self.update_row_sensitivities(f, row, scale.map(Param::index), r, (e, s), &K, sum)?;
-        }
-        Ok((Innovation { e, s }, r, K))
+        Ok(RowPass {
+            row,
+            K,
+            e,
+            s,
+            r,
+            scale: scale.map(Param::index),
+        })
     }
 
-    /// The sensitivity part of one row (after its filter update, which does not change what is
-    /// read here: x', P', the row and the prior K): the row's score and information terms, added
-    /// to `sum`, and the updates of x' and of the upper triangle of P'. `scale` is the index of
-    /// the parameter scaling this row's r.
-    #[allow(clippy::too_many_arguments)]
-    fn update_row_sensitivities(
-        &self,
+    /// The sensitivity part of an epoch's rows (see [`Self::update_rows`]): per active
+    /// parameter, its prediction from `prev`, then per row of `self.passes` the row's s'_a and
+    /// e'_a and the updates of x'_a and of the upper triangle of P'_a, which is mirrored at the
+    /// end; then each row's score and information terms, added to `sum`.
+    fn sensitivity_rows(
+        &mut self,
         f: &mut Filter,
-        row: &Row,
-        scale: Option<usize>,
-        r: f64,
-        (e, s): (f64, f64),
-        K: &V,
+        prev: Option<(&Filter, &Interval<N, A>, &Derivatives)>,
+        res: &Resolved,
         sum: &mut Terms,
     ) -> Result<(), FilterError> {
-        let mut ds = PVec::zeros();
-        let mut de = PVec::zeros();
-        let mut w = [V::zeros(); PARAMS];
+        let passes = &self.passes;
+        let terms = &mut self.row_terms;
+        terms.clear();
+        terms.resize(passes.len(), (PVec::zeros(), PVec::zeros()));
+        let every = u64::from(self.options.slow_sensitivity_every.max(1));
+        let epoch = self.sensitivity_epochs;
+        self.sensitivity_epochs += 1;
         for a in (0..PARAMS).filter(|a| self.active[*a]) {
-            if row.dense.is_some() {
-                mirror_upper(&mut f.dp[a]);
+            let slow = every > 1 && a >= FIRST_SLOW && epoch >= self.options.slow_sensitivity_after;
+            let kept = &mut self.kept_rows[a];
+            // A slow parameter's P'_a is refreshed every `every`-th epoch (the parameters take
+            // turns, so every epoch costs about the same), at the start of a stack, and whenever
+            // the rows differ from those of its last refresh.
+            let refresh = !slow
+                || prev.is_none()
+                || (epoch + a as u64).is_multiple_of(every)
+                || kept.len() != passes.len()
+                || kept.iter().zip(passes).any(|(k, p)| Some(k.0) != p.row.key());
+            if let Some((old, iv, d)) = prev {
+                Self::predict_sensitivity(&self.sparse, &mut self.work, a, old, f, iv, res, d, refresh);
             }
-            row.apply_upper_into(&f.dp[a], &mut w[a]);
-            ds[a] = row.dot(&w[a]) + if scale == Some(a) { r } else { 0.0 };
-            de[a] = -row.dot(&f.dx[a]);
+            let (dp, dx) = (&mut f.dp[a], &mut f.dx[a]);
+            if !refresh {
+                // Between refreshes: each row's P'_a h (and hᵀ P'_a h) as at the last refresh,
+                // with this epoch's gain and innovation; x'_a in full.
+                for ((p, (ds, de)), (_, w, hw)) in passes.iter().zip(terms.iter_mut()).zip(kept.iter()) {
+                    ds[a] = hw + if p.scale == Some(a) { p.r } else { 0.0 };
+                    de[a] = -p.row.dot(dx);
+                    let dK = (w - p.K * ds[a]) / p.s;
+                    *dx += p.K * de[a] + dK * p.e;
+                }
+                continue;
+            }
+            if slow {
+                kept.clear();
+            }
+            for (p, (ds, de)) in passes.iter().zip(terms.iter_mut()) {
+                if p.row.dense.is_some() {
+                    mirror_upper(dp);
+                }
+                let mut w = V::zeros();
+                p.row.apply_upper_into(dp, &mut w);
+                let hw = p.row.dot(&w);
+                ds[a] = hw + if p.scale == Some(a) { p.r } else { 0.0 };
+                de[a] = -p.row.dot(dx);
+                if slow && let Some(key) = p.row.key() {
+                    kept.push((key, w, hw));
+                }
+                let dK = (w - p.K * ds[a]) / p.s;
+                *dx += p.K * de[a] + dK * p.e;
+                let y = w - p.K * (0.5 * ds[a]);
+                // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
+                rank_two_downdate_upper(dp, &p.K, &y);
+            }
+            mirror_upper(dp);
         }
-        let score = -0.5 * (ds / s + de * (2.0 * e / s) - ds * (e * e / (s * s)));
-        // ds dsᵀ / (2 s²) + de deᵀ / s, finite when its largest entries are.
-        let (ws, we) = (0.5 / (s * s), 1.0 / s);
-        let largest = ds.amax().powi(2) * ws + de.amax().powi(2) * we;
-        if !(largest.is_finite() && score.iter().all(|v| v.is_finite())) {
-            return Err(FilterError::NonFinite {
-                what: "likelihood sensitivity",
-            });
-        }
-        sum.score += score;
-        sum.information.ger(ws, &ds, &ds, 1.0);
-        sum.information.ger(we, &de, &de, 1.0);
-        for a in (0..PARAMS).filter(|a| self.active[*a]) {
-            let dK = (w[a] - K * ds[a]) / s;
-            f.dx[a] += K * de[a] + dK * e;
-            let y = w[a] - K * (0.5 * ds[a]);
-            // P' ← P' − K yᵀ − y Kᵀ, in place (two rank-one updates, no temporaries).
-            rank_two_downdate_upper(&mut f.dp[a], K, &y);
+        for (p, (ds, de)) in passes.iter().zip(terms.iter()) {
+            let (e, s) = (p.e, p.s);
+            let score = -0.5 * (ds / s + de * (2.0 * e / s) - ds * (e * e / (s * s)));
+            // ds dsᵀ / (2 s²) + de deᵀ / s, finite when its largest entries are.
+            let (ws, we) = (0.5 / (s * s), 1.0 / s);
+            let largest = ds.amax().powi(2) * ws + de.amax().powi(2) * we;
+            if !(largest.is_finite() && score.iter().all(|v| v.is_finite())) {
+                return Err(FilterError::NonFinite {
+                    what: "likelihood sensitivity",
+                });
+            }
+            sum.score += score;
+            sum.information.ger(ws, ds, ds, 1.0);
+            sum.information.ger(we, de, de, 1.0);
         }
         Ok(())
     }
@@ -1149,7 +1329,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         // as it was.
         let mut next = self.spare.take().unwrap_or_else(Filter::zeros);
         let res = self.resolved();
-        self.predict(&filter, &mut next, iv, &res);
+        let derivatives = self.predict(&filter, &mut next, iv, &res);
         let mut gains = self.gains.as_ref().map(|_| {
             let mut g = EpochGains::start(next.x);
             g.first = false;
@@ -1158,29 +1338,22 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
             g
         });
         let mut terms = Terms::zero();
+        if let Err(e) = self.update_rows(&mut next, Some((&filter, iv, &derivatives)), obs, &res, &mut terms) {
+            self.filter = Some(filter);
+            self.spare = Some(next);
+            return Err(e.into());
+        }
         let mut innovations = std::mem::take(&mut self.innovations_spare);
         innovations.clear();
-        for (i, row) in Self::rows(obs).enumerate() {
-            let (innovation, r) = match self.update_row(&mut next, &row, i, &res, &mut terms) {
-                Ok((innovation, r, k)) => {
-                    if let Some(g) = gains.as_mut() {
-                        g.push_row(&row, k, innovation.s);
-                    }
-                    (innovation, r)
-                }
-                Err(e) => {
-                    self.filter = Some(filter);
-                    self.spare = Some(next);
-                    self.innovations_spare = innovations;
-                    return Err(e.into());
-                }
-            };
+        for (p, o) in self.passes.iter().zip(&obs.rows) {
+            if let Some(g) = gains.as_mut() {
+                g.push_row(&p.row, p.K, p.s);
+            }
             innovations.push(RowInnovation {
-                r,
-                ..RowInnovation::of(&obs.rows[i], innovation)
+                r: p.r,
+                ..RowInnovation::of(o, Innovation { e: p.e, s: p.s })
             });
         }
-        self.mirror_sensitivities(&mut next);
         self.filter = Some(next);
         self.spare = Some(filter);
         if let (Some(slot), Some(g)) = (self.gains.as_mut(), gains) {
@@ -1247,3 +1420,6 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
         Some(self.total_log_likelihood)
     }
 }
+
+#[cfg(test)]
+mod tests;
