@@ -11,7 +11,8 @@
 //! - `VRWCAL_BENCH_DURATION_S` (default 3600) and `VRWCAL_BENCH_IMU_HZ` (default 200) size the
 //!   generated log;
 //! - `VRWCAL_BENCH_METHOD` (`cm`, `ml`, `mlx`; default `mlx`) and `VRWCAL_BENCH_LATENCY_S` (a
-//!   fixed latency: one chain; default: estimated) pick the configuration.
+//!   fixed latency: one chain; default: estimated) pick the configuration;
+//!   `VRWCAL_BENCH_CHAINS` the number of coarse latency chains (default 5, the config's).
 //!
 //! `pipeline/default_per_feedback_epoch` is issue 10's budget (≤ 50 µs per feedback epoch for 3
 //! axes): the default pipeline on a generated 100 Hz IMU / 10 Hz GPS flight, timed per feedback
@@ -20,6 +21,10 @@
 //! reported chain stays the fine centre) and the held-out filters run. Everything a message goes
 //! through is in it: tlog framing, decoding, selection, every chain's assembler and estimator,
 //! the diagnostics.
+//!
+//! `pipeline/judge` is what judging the decision costs on that pipeline (every check of the
+//! verdict: what `Pipeline::decision` does at most every `DECISION_EVERY_EPOCHS` epochs and
+//! `summary()` at every call).
 //!
 //! Besides criterion's estimates, the bench prints the median of its own timed runs, the
 //! largest reorder-queue and attitude-track sizes seen (memory does not grow with log length) and
@@ -256,6 +261,16 @@ fn bench(c: &mut Criterion) {
         }
         None => config,
     };
+    let config = match std::env::var("VRWCAL_BENCH_CHAINS").ok().and_then(|v| v.parse().ok()) {
+        Some(chains) => {
+            let options = LatencyOptions {
+                chains,
+                ..*config.latency()
+            };
+            config.with_latency(options)
+        }
+        None => config,
+    };
     let chains = if config.latency().mode == LatencyMode::Estimate {
         "latency estimated"
     } else {
@@ -353,6 +368,12 @@ fn per_epoch(c: &mut Criterion) {
             latency.fine.len(),
             latency.placements
         );
+        // What `Pipeline::decision` costs when it judges (the whole verdict on every
+        // diagnostic, as `summary()` does), on this pipeline after two minutes of flight.
+        let mut group = c.benchmark_group("pipeline");
+        group.sample_size(10);
+        group.bench_function("judge", |b| b.iter(|| black_box(pipeline.summary())));
+        group.finish();
     }
     let mut group = c.benchmark_group("pipeline");
     group.sample_size(10);

@@ -74,6 +74,9 @@ use crate::report::{Recommendation, Sources, Summary};
 pub const MAX_NOTES: usize = 256;
 /// Largest number of distinct vehicle parameters kept.
 pub const MAX_VEHICLE_PARAMS: usize = 4096;
+/// Largest number of epochs [`Pipeline::decision`] lets pass before it judges again (1 s of a
+/// 10 Hz GPS).
+pub const DECISION_EVERY_EPOCHS: u64 = 10;
 
 /// Where the scenario came from.
 #[derive(Debug, Clone, PartialEq)]
@@ -341,6 +344,9 @@ pub struct Pipeline {
     /// The decision as last brought up to date, and the (epochs, params_version) it was made at.
     decision: Decision,
     decided_at: Option<(u64, u64)>,
+    /// Set by [`Pipeline::finish`] and [`Pipeline::refresh_decision`]: the next
+    /// [`Pipeline::decision`] is judged on everything, however few epochs came since the last.
+    decision_due: bool,
 }
 
 impl std::fmt::Debug for Pipeline {
@@ -390,6 +396,7 @@ impl Pipeline {
             params_version: 0,
             decision: Decision::default(),
             decided_at: None,
+            decision_due: false,
         }
     }
 
@@ -465,6 +472,7 @@ impl Pipeline {
 
     /// End of input: processes everything queued.
     pub fn finish(&mut self) {
+        self.decision_due = true;
         self.tracker.finish();
         self.take_restarts();
     }
@@ -670,12 +678,30 @@ impl Pipeline {
         }
     }
 
-    /// The recommendation in force and, when there is none, why: brought up to date when an
-    /// epoch or a vehicle parameter arrived since it was last read, else as it stood (what the
-    /// live driver reads at every tick; the whole [`Summary`] is built only when asked for).
+    /// The recommendation in force and, when there is none, why (what the live driver reads at
+    /// every tick; the whole [`Summary`] is built only when asked for).
+    ///
+    /// Judging costs ≈ 3 ms (every check of the verdict, on every diagnostic; `benches/replay.rs`,
+    /// `pipeline/judge`), against ≈ 40 µs for the epoch itself: judged at every new epoch it was
+    /// most of a live run's CPU (10 Hz GPS, a 100 ms tick). It is brought up to date when a
+    /// vehicle parameter changed (the EKF's dt and range), at the first epoch, once
+    /// [`DECISION_EVERY_EPOCHS`] epochs came since it was last judged, after
+    /// [`Pipeline::finish`] and when asked for ([`Pipeline::refresh_decision`]); else it stands
+    /// as it was. One epoch moves the estimate by a small part of its σ, so a decision at most
+    /// that many epochs old is the one a fresh judgement would give but for a verdict on the
+    /// edge, which the write guard's interval and step limits hold anyway.
     pub fn decision(&mut self) -> &Decision {
-        let key = (self.tracker.stats().epochs, self.params_version);
-        if self.decided_at != Some(key) {
+        let epochs = self.tracker.stats().epochs;
+        let due = match self.decided_at {
+            None => true,
+            Some((at, version)) => {
+                version != self.params_version
+                    || (at == 0 && epochs > 0)
+                    || epochs >= at + DECISION_EVERY_EPOCHS
+                    || (self.decision_due && at != epochs)
+            }
+        };
+        if due {
             let j = self.judged();
             self.decision = Decision {
                 has_estimate: j.estimate.is_some(),
@@ -686,9 +712,16 @@ impl Pipeline {
                 },
                 recommendation: j.recommendation,
             };
-            self.decided_at = Some(key);
+            self.decided_at = Some((epochs, self.params_version));
+            self.decision_due = false;
         }
         &self.decision
+    }
+
+    /// Makes the next [`Pipeline::decision`] judge everything seen so far, however few epochs
+    /// came since it was last judged.
+    pub fn refresh_decision(&mut self) {
+        self.decision_due = true;
     }
 
     /// Everything known now, judged (see the module doc): what `replay` prints and `run` reports.
