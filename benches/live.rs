@@ -9,7 +9,8 @@
 //!    the request as ArduPilot does; the rates measured are printed) and GPS at 10 Hz. The
 //!    calibrator runs alone on a current-thread runtime in its own OS thread, whose CPU time
 //!    (utime + stime from /proc/thread-self/stat) is printed as a fraction of one core. Target
-//!    < 2 %.
+//!    < 2 %. One chain (`ml`, `--latency 0`) unless `VRWCAL_BENCH_CPU_DEFAULT` is set, which
+//!    runs the default (`mlx`, the latency estimated).
 
 use std::hint::black_box;
 use std::net::UdpSocket;
@@ -98,7 +99,7 @@ fn thread_cpu_s() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
-fn cpu_of_a_live_run(seconds: f64) {
+fn cpu_of_a_live_run(seconds: f64, default_config: bool) {
     let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
     let addr = socket.local_addr().unwrap();
     let vehicle_thread = std::thread::spawn(move || {
@@ -147,10 +148,19 @@ fn cpu_of_a_live_run(seconds: f64) {
             let options = RunOptions {
                 input: "loopback".to_string(),
                 session,
-                pipeline: PipelineChoice::Embedded {
-                    method: Method::Ml,
-                    noise: NoiseOverride::default(),
-                    latency: Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)), // one chain: what the docs/performance.md row measures
+                pipeline: if default_config {
+                    // What a user runs: mlx with the latency estimated.
+                    PipelineChoice::Embedded {
+                        method: Method::Mlx,
+                        noise: NoiseOverride::default(),
+                        latency: None,
+                    }
+                } else {
+                    PipelineChoice::Embedded {
+                        method: Method::Ml,
+                        noise: NoiseOverride::default(),
+                        latency: Some(vrwcal::ingest::latency_options::LatencyMode::Fixed(0.0)), // one chain: what the docs/performance.md row measures
+                    }
                 },
                 duration: Some(Duration::from_secs_f64(seconds)),
                 connect_timeout: Duration::from_secs(10),
@@ -175,7 +185,12 @@ fn cpu_of_a_live_run(seconds: f64) {
         .map(|r| format!("{} {:.0} Hz", r.measured_message, r.measured_hz.unwrap_or(0.0)))
         .collect();
     println!(
-        "live run at real speed: {:.1} s wall, calibrator CPU {:.2} s = {:.2} % of one core; {} frames in ({}), vehicle IMU at {:.0} Hz",
+        "live run at real speed ({}): {:.1} s wall, calibrator CPU {:.2} s = {:.2} % of one core; {} frames in ({}), vehicle IMU at {:.0} Hz",
+        if default_config {
+            "default: mlx, latency estimated"
+        } else {
+            "ml, --latency 0"
+        },
         wall_s,
         cpu_s,
         100.0 * cpu_s / wall_s,
@@ -193,7 +208,7 @@ fn main() {
         .ok()
         .and_then(|s| s.parse::<f64>().ok())
     {
-        cpu_of_a_live_run(s);
+        cpu_of_a_live_run(s, std::env::var_os("VRWCAL_BENCH_CPU_DEFAULT").is_some());
     }
     Criterion::default().configure_from_args().final_summary();
 }

@@ -77,7 +77,7 @@
 //! which becomes the filter when the epoch is accepted, so a refused epoch still leaves the
 //! estimator as it was without a copy per epoch. An epoch runs the filter's rows first and
 //! then the sensitivities one parameter at a time (prediction and every row), which is the same
-//! arithmetic in another order ([`ExtendedMl::update_rows`]). Parameters not estimated carry no
+//! arithmetic in another order (`ExtendedMl::update_rows`). Parameters not estimated carry no
 //! sensitivity work (the frozen held-out copies run the 17-state filter alone). `benches/ml.rs`
 //! measures the epoch (`mlx_step_3_axes`; it was 44 µs before the sparse products, 23.8 µs
 //! with them, which left the results equal to ≈ 1e-14 relative).
