@@ -887,6 +887,28 @@ impl<const N: usize, const A: usize> ExtendedMl<N, A> {
         }
     }
 
+    /// The first `A` entries of that diagonal (those of ln S_v), without the whole inverse:
+    /// ‖L⁻¹ e_a‖² by forward substitution in the Cholesky factor. [`VrwEstimator::s_v`] is read
+    /// at every epoch until the fit has burnt in, and the 15 × 15 inverse was ≈ 6 % of the
+    /// default pipeline's per-epoch profile (issue 21).
+    fn s_v_variance(&self) -> [f64; A] {
+        let chol = match (self.rows_used, self.info.cholesky()) {
+            (1.., Some(chol)) => chol,
+            _ => return [f64::INFINITY; A],
+        };
+        let l = chol.l_dirty();
+        std::array::from_fn(|a| {
+            // L y = e_a: y is zero above a.
+            let mut y = [0.0; PARAMS];
+            y[a] = 1.0 / l[(a, a)];
+            for i in a + 1..PARAMS {
+                let s: f64 = (a..i).map(|k| l[(i, k)] * y[k]).sum();
+                y[i] = -s / l[(i, i)];
+            }
+            y.iter().map(|v| v * v).sum::<f64>().max(0.0)
+        })
+    }
+
     fn resolved(&self) -> Resolved {
         let e = |p: Param| self.theta[p.index()].exp();
         Resolved {
@@ -1379,7 +1401,7 @@ impl<const N: usize, const A: usize> VrwEstimator<N, A> for ExtendedMl<N, A> {
     }
 
     fn s_v(&self) -> [SvEstimate; A] {
-        let var = self.theta_variance();
+        let var = self.s_v_variance();
         std::array::from_fn(|a| {
             let s = self.theta[a].exp();
             SvEstimate {

@@ -220,3 +220,13 @@ fn slow_refresh_study() {
         }
     }
 }
+
+#[test]
+fn s_v_variance_is_the_inverse_informations_diagonal() {
+    let record = flight(6e-4, 5, 600);
+    let est = run(1, &record, 1.8e-3);
+    let full = est.theta_variance();
+    for (a, v) in est.s_v_variance().iter().enumerate() {
+        assert!((v / full[a] - 1.0).abs() < 1e-10, "axis {a}: {v:e} vs {:e}", full[a]);
+    }
+}
