@@ -44,8 +44,9 @@
 //! (−2.4 to −3.3 σ); with the feedback half way between two samples, 1.00-1.02×, and over six
 //! seeds the errors were −1.9 to +2.4 reported σ (relative σ 3.2 %, 296 s).
 
-use crate::allan::{self, AllanPoint, WhiteNoiseFit};
+use crate::allan::{AllanPoint, WhiteNoiseFit};
 use crate::estimators::SvEstimate;
+use crate::imu_noise::{self, Bias, FilterCheck, FilterModel, GyroAtRest, ImpliedNoiseParam, KalibrImu};
 use crate::ingest::event::{Event, FeedbackSample, FeedbackSource, ImuSource, LandedState, Position};
 use crate::ingest::messages::{MessageEvents, MessageItem};
 use crate::params::{Autopilot, EkfConfig, EkfParam, ekf_param};
@@ -381,6 +382,11 @@ pub struct AtRest {
     /// It is in `s_v` and the Allan figure alike: a good accelerometer read over MAVLink at
     /// 100 Hz can be half quantisation.
     pub quantisation_s_v: Option<f64>,
+    /// Which estimator gave `s_v`.
+    pub estimator: AtRestEstimator,
+    /// With [`AtRestEstimator::IntervalSums`]: the covariance-matching figure of the same data,
+    /// as measured through the filter (uncorrected, m²/s³).
+    pub s_v_cm: Option<[f64; 3]>,
     /// S_v from the zero-velocity estimator (m²/s³).
     pub s_v: [f64; 3],
     /// Its standard error (m²/s³).
@@ -401,6 +407,18 @@ pub struct AtRest {
     /// value to give the EKF: in flight, vibration makes the effective S_v 10-100× larger;
     /// at-rest calibration never writes it.
     pub implied_ekf_param: Option<EkfParam>,
+    /// The accelerometer low-pass the stream was checked for and, when its samples show it,
+    /// corrected for (`s_v`, `allan_*` are the sensor's own; [`crate::imu_noise`]).
+    pub accel_filter: Option<FilterCheck>,
+    /// The gyro's white noise (same shape, rad), or `null` with `gyro_reason`.
+    pub gyro: Option<GyroAtRest>,
+    /// Why there is no `gyro`.
+    pub gyro_reason: Option<String>,
+    /// Bias instability and rate random walk of both sensors, each with a value or a reason.
+    pub bias: Bias,
+    /// For information only: the EKF's gyro noise and bias process noises these figures imply
+    /// (sensor floors: flight vibration raises them; never written).
+    pub implied_noise_params: Vec<ImpliedNoiseParam>,
     /// The Allan curves (for `allan.png`).
     #[serde(skip)]
     pub allan_curves: [Vec<AllanPoint>; 3],
@@ -449,6 +467,18 @@ impl AtRest {
     }
 }
 
+/// The zero-velocity estimator behind an at-rest S_v.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AtRestEstimator {
+    /// The pipeline's covariance matching with zero-velocity, position-hold feedback (an
+    /// unfiltered stream).
+    CovarianceMatching,
+    /// The variance of 0.1 s velocity increments about their 10 s block means, divided by the
+    /// low-pass's c(n) ([`crate::imu_noise`]): a stream whose samples show the filter.
+    IntervalSums,
+}
+
 /// What the at-rest EKF parameter means, said wherever it is printed.
 pub const IMPLIED_PARAM_NOTE: &str = "information only: the sensor's own noise at rest, not the in-flight value \
      (vibration makes that 10-100x larger); at-rest calibration never writes it";
@@ -481,6 +511,16 @@ impl std::fmt::Display for AtRest {
                 "  the IMU messages' 1 mg steps add {q:.1e} m²/s³ per axis (up to {share:.0} % of the figures above, included in them)"
             )?;
         }
+        if let Some(c) = &self.accel_filter {
+            writeln!(f, "  accelerometer filter: {}", c.note)?;
+        }
+        if let Some(cm) = &self.s_v_cm {
+            writeln!(
+                f,
+                "  (S_v from 0.1 s velocity increments corrected for the filter; covariance matching through the filter read {:.3e} / {:.3e} / {:.3e})",
+                cm[0], cm[1], cm[2]
+            )?;
+        }
         if let Some(p) = &self.implied_ekf_param {
             writeln!(
                 f,
@@ -488,7 +528,145 @@ impl std::fmt::Display for AtRest {
                 p.name, p.unclamped, p.dt_s
             )?;
         }
+        match (&self.gyro, &self.gyro_reason) {
+            (Some(g), _) => {
+                for (j, axis) in ["x", "y", "z"].iter().enumerate() {
+                    let allan = g.allan_arw_deg_per_rth[j].map_or("-".into(), |v| format!("{v:.4}"));
+                    let ratio =
+                        g.allan_to_estimate_ratio[j].map_or(String::new(), |r| format!(" (Allan/estimate {r:.2})"));
+                    writeln!(
+                        f,
+                        "  gyro {axis}: S_g {:.3e} ± {:.1e} rad²/s, ARW {:.3e} rad/√s = {:.4} °/√h, {:.2} mdps/√Hz; Allan ARW {allan} °/√h{ratio}",
+                        g.s_g[j], g.s_g_std[j], g.arw_rad_per_rts[j], g.arw_deg_per_rth[j], g.density_mdps_per_rthz[j]
+                    )?;
+                }
+                if let Some(c) = &g.filter {
+                    writeln!(f, "  gyro filter: {}", c.note)?;
+                }
+                if let (Some(q), Some(lsb)) = (g.quantisation_s_g, g.sample_std_lsb) {
+                    let lo = lsb.iter().copied().fold(f64::INFINITY, f64::min);
+                    writeln!(
+                        f,
+                        "  the gyro messages' 1 mrad/s steps add {q:.1e} rad²/s per axis (included){}",
+                        if lo < 1.0 {
+                            format!(
+                                "; the noise spans only {lo:.2} steps per sample, so the figures describe the \
+                                 rounding as much as the sensor (use HIGHRES_IMU or an onboard log)"
+                            )
+                        } else {
+                            String::new()
+                        }
+                    )?;
+                }
+            }
+            (None, Some(why)) => writeln!(f, "  gyro: none ({why})")?,
+            (None, None) => {}
+        }
+        let sensors = [
+            ("accelerometer", Some(&self.bias.accel), "m/s²", "m/s³/√Hz"),
+            ("gyro", self.bias.gyro.as_ref(), "rad/s", "rad/s²/√Hz"),
+        ];
+        for (name, terms, b_unit, k_unit) in sensors {
+            let Some(t) = terms else { continue };
+            for (what, list, unit) in [
+                ("bias instability", &t.instability, b_unit),
+                ("rate random walk", &t.random_walk, k_unit),
+            ] {
+                if list.iter().all(|x| x.value.is_none()) {
+                    let why = list.iter().find_map(|x| x.reason.clone()).unwrap_or_default();
+                    writeln!(f, "  {name} {what}: none ({why})")?;
+                    continue;
+                }
+                let cells: Vec<String> = list
+                    .iter()
+                    .map(|x| match (x.value, x.std, x.tau_s) {
+                        (Some(v), Some(s), Some(tau)) => format!("{v:.2e} ± {s:.1e} (τ {tau:.0} s)"),
+                        _ => "-".into(),
+                    })
+                    .collect();
+                writeln!(f, "  {name} {what} x / y / z: {} {unit}", cells.join(" / "))?;
+            }
+        }
+        for p in &self.implied_noise_params {
+            match p.value {
+                Some(v) => writeln!(
+                    f,
+                    "  implies {} = {v:.3e} {} (dt {:.4} s): a sensor floor, flight vibration raises it; never written",
+                    p.name, p.unit, p.dt_s
+                )?,
+                None => writeln!(f, "  {}: none ({})", p.name, p.reason.as_deref().unwrap_or("-"))?,
+            }
+        }
         Ok(())
+    }
+}
+
+impl AtRest {
+    /// Kalibr's `imu.yaml` of these figures ([`KalibrImu::to_yaml`] writes it): the worst axis
+    /// of each term, with how it was measured and over how many seconds.
+    pub fn kalibr(&self) -> KalibrImu {
+        let d = self.duration_s;
+        let worst = |v: &[f64; 3]| v.iter().copied().fold(0.0, f64::max);
+        let accel_n = worst(&self.s_v).sqrt();
+        let rw = |t: &imu_noise::BiasTerms, what: &str| {
+            imu_noise::worst_term(&t.random_walk).map(|(k, tau)| {
+                (
+                    k,
+                    format!("{what} Allan deviation's +1/2 line from τ {tau:.0} s, read at τ = 3 s, over {d:.0} s"),
+                )
+            })
+        };
+        let mut notes = vec![format!(
+            "{:.0} s at rest, {} IMU samples at {:.1} Hz{}{}",
+            d,
+            self.imu_samples,
+            self.imu_rate_hz,
+            self.imu_source.map_or(String::new(), |s| format!(" from {}", s.name())),
+            if self.forced {
+                " (whole recording taken as at rest)"
+            } else {
+                ""
+            }
+        )];
+        if let Some(c) = &self.accel_filter {
+            notes.push(format!("accelerometer filter: {}", c.note));
+        }
+        if let Some(c) = self.gyro.as_ref().and_then(|g| g.filter.as_ref()) {
+            notes.push(format!("gyro filter: {}", c.note));
+        }
+        notes.push("sensor floors: in flight, vibration makes the effective noise 10-100x larger".into());
+        KalibrImu {
+            accel_noise_density: (
+                accel_n,
+                format!(
+                    "√S_v, zero-velocity estimator ({}) over {d:.0} s; Allan line at τ = 1 s / estimate {}",
+                    match self.estimator {
+                        AtRestEstimator::CovarianceMatching => "covariance matching, 10 Hz feedback",
+                        AtRestEstimator::IntervalSums => "0.1 s velocity increments, corrected for the low-pass",
+                    },
+                    self.allan_to_estimate_ratio
+                        .iter()
+                        .flatten()
+                        .map(|r| format!("{r:.3}"))
+                        .collect::<Vec<_>>()
+                        .join(" / ")
+                ),
+            ),
+            accel_random_walk: rw(&self.bias.accel, "accelerometer"),
+            gyro_noise_density: match (&self.gyro, &self.gyro_reason) {
+                (Some(g), _) => Ok((
+                    worst(&g.s_g).sqrt(),
+                    format!("√S_g, zero-rate model (0.1 s angle increments, 10 s blocks) over {d:.0} s"),
+                )),
+                (None, why) => Err(why.clone().unwrap_or_else(|| "no gyro samples".into())),
+            },
+            gyro_random_walk: match &self.bias.gyro {
+                Some(t) => rw(t, "gyro"),
+                None => Err("no gyro samples".into()),
+            },
+            update_rate_hz: self.imu_rate_hz,
+            notes,
+        }
     }
 }
 
@@ -541,6 +719,10 @@ pub struct AtRestCalibrator {
     next_feedback_us: Option<u64>,
     loop_rate_hz: Option<f64>,
     ekf2_predict_us: Option<u32>,
+    /// Gyro samples per axis (rad/s), kept while every sample of the stream carries one.
+    gyro: [Vec<f64>; 3],
+    /// Low-pass cutoffs seen in the vehicle's parameters: (accelerometer, gyro), with the name.
+    filter_params: [Option<(f64, &'static str)>; 2],
 }
 
 impl AtRestCalibrator {
@@ -562,6 +744,8 @@ impl AtRestCalibrator {
             next_feedback_us: None,
             loop_rate_hz: None,
             ekf2_predict_us: None,
+            gyro: [Vec::new(), Vec::new(), Vec::new()],
+            filter_params: [None, None],
         }
     }
 
@@ -606,6 +790,16 @@ impl AtRestCalibrator {
                 }
                 self.pipeline.push_event(*event);
                 if self.samples[0].len() < MAX_ALLAN_SAMPLES {
+                    // The gyro series stays aligned with the accelerometer's: one sample
+                    // without a rate ends it.
+                    match s.angular_rate_body_radps {
+                        Some(w) if self.gyro[0].len() == self.samples[0].len() => {
+                            for (j, v) in w.iter().enumerate() {
+                                self.gyro[j].push(*v);
+                            }
+                        }
+                        _ => {}
+                    }
                     for (j, f) in s.specific_force_body_mps2.iter().enumerate() {
                         self.samples[j].push(*f);
                     }
@@ -625,6 +819,27 @@ impl AtRestCalibrator {
         match name {
             "SCHED_LOOP_RATE" if value.is_finite() && value > 0.0 => self.loop_rate_hz = Some(value),
             "EKF2_PREDICT_US" if value.is_finite() && value >= 1.0 => self.ekf2_predict_us = Some(value as u32),
+            // The IMU low-passes (0 = off, as the autopilots read them).
+            "INS_ACCEL_FILTER" | "IMU_ACCEL_CUTOFF" if value.is_finite() => {
+                self.filter_params[0] = Some((
+                    value,
+                    if name == "INS_ACCEL_FILTER" {
+                        "INS_ACCEL_FILTER"
+                    } else {
+                        "IMU_ACCEL_CUTOFF"
+                    },
+                ))
+            }
+            "INS_GYRO_FILTER" | "IMU_GYRO_CUTOFF" if value.is_finite() => {
+                self.filter_params[1] = Some((
+                    value,
+                    if name == "INS_GYRO_FILTER" {
+                        "INS_GYRO_FILTER"
+                    } else {
+                        "IMU_GYRO_CUTOFF"
+                    },
+                ))
+            }
             _ => {}
         }
     }
@@ -632,6 +847,7 @@ impl AtRestCalibrator {
     fn restart(&mut self) {
         self.pipeline = Pipeline::new(self.config.clone(), self.input.clone());
         self.samples = [Vec::new(), Vec::new(), Vec::new()];
+        self.gyro = [Vec::new(), Vec::new(), Vec::new()];
         self.imu_samples = 0;
         self.first_imu_us = None;
         self.next_feedback_us = None;
@@ -661,19 +877,85 @@ impl AtRestCalibrator {
         } else {
             0.0
         };
-        let s_v = est.map(|e| e.s_v_m2s3);
-        let fits: [(Vec<AllanPoint>, Option<WhiteNoiseFit>); 3] = std::array::from_fn(|j| {
-            let y = &self.samples[j];
-            match allan::overlapping_adev(y, imu_rate_hz, &allan::octave_factors(y.len())) {
-                Ok(points) => {
-                    let fit = allan::fit_white_noise(&points).ok();
-                    (points, fit)
-                }
-                Err(_) => (Vec::new(), None),
-            }
-        });
-        let allan_s_v = std::array::from_fn(|j| fits[j].1.map(|f| f.s_v_m2s3));
         let autopilot = self.config.scenario().ekf.as_ref().map(|e| e.autopilot);
+        let milli_g = matches!(
+            self.imu.source,
+            Some(ImuSource::RawImu | ImuSource::ScaledImu | ImuSource::ScaledImu2 | ImuSource::ScaledImu3)
+        ) && autopilot != Some(Autopilot::Px4);
+        let lsb_mps2 = crate::ingest::decode::MILLI_G_MPS2;
+        let quantisation_s_v = (milli_g && imu_rate_hz > 0.0).then(|| lsb_mps2 * lsb_mps2 / (12.0 * imu_rate_hz));
+        // The low-pass of each sensor: the vehicle's parameter, else ArduPilot's default for the
+        // streams it filters; checked against the samples themselves (crate::imu_noise).
+        let interval_samples = ((imu_rate_hz * ZERO_VELOCITY_PERIOD_US as f64 * 1e-6).round() as usize).max(1);
+        let filter_model = |k: usize| -> Option<FilterModel> {
+            let (cutoff_hz, origin) = match self.filter_params[k] {
+                Some((v, name)) => (v, name.to_string()),
+                None if self.imu.source.is_some_and(filtered_by_default) && autopilot != Some(Autopilot::Px4) => (
+                    20.0,
+                    format!(
+                        "{} not seen, ArduCopter's default",
+                        ["INS_ACCEL_FILTER", "INS_GYRO_FILTER"][k]
+                    ),
+                ),
+                None => return None,
+            };
+            Some(FilterModel {
+                cutoff_hz,
+                order: 2,
+                origin,
+            })
+        };
+        let accel_filter = filter_model(0)
+            .filter(|_| imu_rate_hz > 0.0)
+            .map(|m| imu_noise::check_filter(&m, &self.samples, imu_rate_hz, interval_samples));
+        let c = accel_filter.as_ref().map_or(1.0, |c| c.interval_factor);
+        let q_v = quantisation_s_v.unwrap_or(0.0);
+        // A filtered stream: the interval-sum estimator, whose response to the filter is c(n)
+        // exactly. Covariance matching is not corrected by c alone: its 𝒵_k mixes the noise of
+        // neighbouring intervals (p = 2 stacks), and the filter's positive correlation between
+        // neighbours lowers it further (measured on 20 Hz-filtered 100 Hz, 600 s, six axes: cm
+        // ÷ c gave 0.93-0.98× the truth, −3.2 to −0.9 σ; the sums ÷ c 0.98-1.03×).
+        let block = ((10.0 * imu_rate_hz) as usize / interval_samples).max(2);
+        let sums: Option<[SvEstimate; 3]> = accel_filter.as_ref().filter(|f| f.applied).and_then(|_| {
+            let per_axis: Vec<SvEstimate> = (0..3)
+                .filter_map(|j| {
+                    imu_noise::zero_rate_white_noise(&self.samples[j], imu_rate_hz, interval_samples, block).map(
+                        |(s, sd)| {
+                            let (s_v_m2s3, std_m2s3) = imu_noise::correct_white(s, sd, q_v, c);
+                            SvEstimate { s_v_m2s3, std_m2s3 }
+                        },
+                    )
+                })
+                .collect();
+            per_axis.try_into().ok()
+        });
+        let (estimator, s_v_cm) = match sums {
+            Some(_) => (AtRestEstimator::IntervalSums, Some(est.map(|e| e.s_v_m2s3))),
+            None => (AtRestEstimator::CovarianceMatching, None),
+        };
+        let est = sums.unwrap_or(est);
+        let s_v = est.map(|e| e.s_v_m2s3);
+        let fits = imu_noise::allan_3(&self.samples, imu_rate_hz, accel_filter.as_ref(), q_v);
+        let allan_s_v = std::array::from_fn(|j| fits[j].1.map(|f| f.s_v_m2s3));
+        let gyro_lsb = crate::ingest::decode::MILLI_RAD_PER_S;
+        let gyro = if self.gyro[0].len() == self.samples[0].len() && !self.gyro[0].is_empty() {
+            imu_noise::gyro_at_rest(&imu_noise::GyroInput {
+                samples: &self.gyro,
+                rate_hz: imu_rate_hz,
+                lsb_radps: milli_g.then_some(gyro_lsb),
+                filter: filter_model(1),
+                interval_samples,
+            })
+        } else {
+            Err("the IMU stream carries no gyro".to_string())
+        };
+        let bias = Bias {
+            accel: imu_noise::bias_terms_3(&fits.each_ref().map(|f| f.0.clone()), &fits.each_ref().map(|f| f.1)),
+            gyro: gyro
+                .as_ref()
+                .ok()
+                .map(|g| imu_noise::bias_terms_3(&g.allan_curves, &g.allan_fits)),
+        };
         let implied_ekf_param = autopilot.and_then(|autopilot| {
             let ekf = EkfConfig {
                 sched_loop_rate_hz: self.loop_rate_hz.filter(|_| autopilot == Autopilot::Ardupilot),
@@ -682,11 +964,20 @@ impl AtRestCalibrator {
             };
             ekf_param(&ekf, &s_v).ok()
         });
-        let milli_g = matches!(
-            self.imu.source,
-            Some(ImuSource::RawImu | ImuSource::ScaledImu | ImuSource::ScaledImu2 | ImuSource::ScaledImu3)
-        ) && autopilot != Some(Autopilot::Px4);
-        let lsb_mps2 = crate::ingest::decode::MILLI_G_MPS2;
+        let implied_noise_params = implied_ekf_param.as_ref().map_or_else(Vec::new, |p| {
+            let worst = |t: &imu_noise::BiasTerms| imu_noise::worst_term(&t.random_walk).ok().map(|(k, _)| k);
+            imu_noise::implied_noise_params(
+                autopilot == Some(Autopilot::Px4),
+                p.dt_s,
+                gyro.as_ref().ok().map(|g| g.s_g.iter().copied().fold(0.0, f64::max)),
+                worst(&bias.accel),
+                bias.gyro.as_ref().and_then(worst),
+            )
+        });
+        let (gyro, gyro_reason) = match gyro {
+            Ok(g) => (Some(g), None),
+            Err(e) => (None, Some(e)),
+        };
         Ok(AtRest {
             duration_s: span_s,
             // A forced segment (a live run's is unbounded) is the data's own span.
@@ -702,7 +993,9 @@ impl AtRestCalibrator {
             imu_samples: self.imu_samples,
             imu_rate_hz,
             imu_source: self.imu.source,
-            quantisation_s_v: (milli_g && imu_rate_hz > 0.0).then(|| lsb_mps2 * lsb_mps2 / (12.0 * imu_rate_hz)),
+            quantisation_s_v,
+            estimator,
+            s_v_cm,
             s_v,
             s_v_std: est.map(|e| e.std_m2s3),
             vrw_mps_per_rth: s_v.map(crate::units::vrw_mps_per_rthour),
@@ -711,6 +1004,11 @@ impl AtRestCalibrator {
             allan_s_v,
             allan_to_estimate_ratio: std::array::from_fn(|j| allan_s_v[j].map(|a: f64| (a / s_v[j]).sqrt())),
             implied_ekf_param,
+            accel_filter,
+            gyro,
+            gyro_reason,
+            bias,
+            implied_noise_params,
             allan_fits: std::array::from_fn(|j| fits[j].1),
             allan_curves: fits.map(|(p, _)| p),
         })
@@ -851,6 +1149,12 @@ impl LiveAtRest {
     }
 }
 
+/// ArduPilot's IMU messages and records, which carry the low-passed sensor (INS_ACCEL_FILTER,
+/// INS_GYRO_FILTER); PX4's HIGHRES_IMU and `sensor_combined` are integral averages.
+fn filtered_by_default(source: ImuSource) -> bool {
+    !matches!(source, ImuSource::HighresImu | ImuSource::UlogSensorCombined)
+}
+
 /// A zero-velocity, position-hold feedback sample at `time_us`.
 fn zero_velocity(time_us: u64) -> FeedbackSample {
     FeedbackSample {
@@ -905,6 +1209,7 @@ mod tests {
                 time_us: t_us,
                 source: ImuSource::DataflashImu0,
                 specific_force_body_mps2: f,
+                angular_rate_body_radps: None,
             }));
             if k % 8 == 0 {
                 events.push(Event::Attitude(AttitudeSample {
@@ -1011,6 +1316,140 @@ mod tests {
                 assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {truth}", r.s_v[j], r.s_v_std[j]);
             }
         }
+    }
+
+    /// A vehicle standing still, tilted, for `duration_s`: accelerometer (PSD `s_v`) and gyro
+    /// (PSD `s_g`, plus Earth rate and a bias) white noise generated at 2 kHz, through
+    /// ArduPilot's 2nd-order 20 Hz low-pass (bilinear, as INS_ACCEL_FILTER / INS_GYRO_FILTER),
+    /// point-sampled at 100 Hz as RAW_IMU and DataFlash IMU records are; attitude at 50 Hz.
+    fn filtered_standing_vehicle(duration_s: f64, s_v: [f64; 3], s_g: [f64; 3], seed: u64) -> Vec<Event> {
+        let (fs, fc, rate) = (2000.0, 20.0, 100.0);
+        let decim = (fs / rate) as usize;
+        let (b, a) = crate::ingest::imu_filter::butterworth2_bilinear(fs, fc);
+        let q = UnitQuaternion::from_euler_angles(0.02, -0.035, 1.1);
+        let f_rest = q.inverse() * Vector3::new(0.0, 0.0, -crate::units::STANDARD_GRAVITY_MPS2);
+        let w_rest = [4.1e-5, -2.0e-3, 3.3e-3]; // Earth rate plus a bias (rad/s)
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let noise: Vec<Normal<f64>> = s_v
+            .iter()
+            .chain(&s_g)
+            .map(|s| Normal::new(0.0, (s * fs).sqrt()).unwrap())
+            .collect();
+        let mut state = [[0.0f64; 4]; 6]; // x1, x2, y1, y2 per channel
+        let mut events = Vec::new();
+        let n = (duration_s * fs) as u64 + 200;
+        for k in 0..n {
+            let mut y = [0.0; 6];
+            for c in 0..6 {
+                let x0 = noise[c].sample(&mut rng);
+                let [x1, x2, y1, y2] = state[c];
+                let y0 = b[0] * x0 + b[1] * x1 + b[2] * x2 - a[0] * y1 - a[1] * y2;
+                state[c] = [x0, x1, y0, y1];
+                y[c] = y0;
+            }
+            // 200 steps of warm-up, then every 20th step.
+            if k < 200 || (k - 200) % decim as u64 != 0 {
+                continue;
+            }
+            let i = (k - 200) / decim as u64;
+            let t_us = 5_000_000 + i * 10_000;
+            events.push(Event::Imu(ImuSample {
+                time_us: t_us,
+                source: ImuSource::DataflashImu0,
+                specific_force_body_mps2: std::array::from_fn(|j| f_rest[j] + y[j]),
+                angular_rate_body_radps: Some(std::array::from_fn(|j| w_rest[j] + y[3 + j])),
+            }));
+            if i.is_multiple_of(2) {
+                events.push(Event::Attitude(AttitudeSample {
+                    time_us: t_us,
+                    q_body_to_ned: [q.w, q.i, q.j, q.k],
+                }));
+            }
+        }
+        events
+    }
+
+    #[test]
+    #[allow(clippy::needless_range_loop)] // j indexes several per-axis arrays at once
+    fn a_20_hz_filtered_100_hz_stream_gives_both_sensors_white_noise_within_three_sigma_once_corrected() {
+        // Issue 20's measured defect: 20 Hz-filtered 100 Hz at rest read 0.89-0.93× the truth.
+        // 600 s; S_v of 144-228 µg/√Hz parts, S_g 4e-8 rad²/s (0.69 °/√h).
+        let s_v = [1e-6, 1.5e-6, 2.5e-6];
+        let s_g = [4e-8, 6e-8, 3e-8];
+        let mut z_raw = Vec::new();
+        for seed in [11u64, 12] {
+            let events = filtered_standing_vehicle(600.0, s_v, s_g, seed);
+            let whole = Segment {
+                start_us: 0,
+                end_us: u64::MAX,
+            };
+            let mut cal = AtRestCalibrator::new(at_rest_config(Autopilot::Ardupilot), whole, true, "filtered");
+            cal.push_param("INS_ACCEL_FILTER", 20.0);
+            cal.push_param("INS_GYRO_FILTER", 20.0);
+            for e in &events {
+                cal.push(e);
+            }
+            let r = cal.finish().unwrap();
+            let check = r.accel_filter.as_ref().unwrap();
+            assert!(check.applied, "{check:?}");
+            let c = check.interval_factor;
+            let g = r.gyro.as_ref().unwrap();
+            for j in 0..3 {
+                let z = (r.s_v[j] - s_v[j]) / r.s_v_std[j];
+                eprintln!(
+                    "seed {seed} axis {j}: S_v {:.4}× truth ({z:+.2} σ, rel σ {:.3}), Allan {:.4}×; gyro {:.4}× ({:+.2} σ), Allan {:.4}×",
+                    r.s_v[j] / s_v[j],
+                    r.s_v_std[j] / r.s_v[j],
+                    r.allan_s_v[j].unwrap() / s_v[j],
+                    g.s_g[j] / s_g[j],
+                    (g.s_g[j] - s_g[j]) / g.s_g_std[j],
+                    g.allan_s_g[j].unwrap() / s_g[j],
+                );
+                assert!(
+                    z.abs() < 3.0,
+                    "seed {seed} axis {j}: {} ± {} vs {} ({z:.1} σ)",
+                    r.s_v[j],
+                    r.s_v_std[j],
+                    s_v[j]
+                );
+                assert!(r.s_v_std[j] / r.s_v[j] <= 0.05);
+                let allan = r.allan_s_v[j].unwrap();
+                assert!(
+                    (allan / s_v[j] - 1.0).abs() < 0.10,
+                    "axis {j}: Allan {allan} vs {}",
+                    s_v[j]
+                );
+                let zg = (g.s_g[j] - s_g[j]) / g.s_g_std[j];
+                assert!(
+                    zg.abs() < 3.0,
+                    "seed {seed} gyro {j}: {} ± {} ({zg:.1} σ)",
+                    g.s_g[j],
+                    g.s_g_std[j]
+                );
+                assert!((g.allan_s_g[j].unwrap() / s_g[j] - 1.0).abs() < 0.10);
+                // The uncorrected estimate, for the check that the test can fail.
+                z_raw.push((r.s_v[j] * c - s_v[j]) / (r.s_v_std[j] * c));
+            }
+            // 600 s show no bias floor: reasons, not numbers.
+            assert!(
+                r.bias
+                    .accel
+                    .random_walk
+                    .iter()
+                    .all(|t| t.value.is_none() && t.reason.is_some())
+            );
+            let k = r.kalibr().to_yaml();
+            assert!(
+                k.contains("accelerometer_noise_density: ") && k.contains("gyroscope_noise_density: "),
+                "{k}"
+            );
+        }
+        let mean = z_raw.iter().sum::<f64>() / z_raw.len() as f64;
+        eprintln!("uncorrected: mean z {mean:.2}, {z_raw:?}");
+        assert!(
+            mean < -1.5,
+            "an estimator that ignored the filter would pass this test: mean z {mean}"
+        );
     }
 
     #[test]

@@ -15,6 +15,8 @@
 //! - [`at_rest`]: at-rest segments and the zero-velocity calibration of the accelerometer's own noise
 //!   (logs of every kind, and a live bench run).
 //! - [`allan`]: overlapping Allan deviation and the velocity random walk read at τ = 1 s.
+//! - [`imu_noise`]: the rest of the IMU noise model at rest: a filtered stream's correction, the
+//!   gyro's white noise, bias instability and rate random walk, implied EKF noises, Kalibr's imu.yaml.
 //! - [`ingest`]: real-vehicle data: MAVLink messages to estimator epochs.
 //! - [`logs`]: onboard logs (ArduPilot DataFlash .bin, PX4 ULog .ulg) read directly.
 //! - [`tlog`]: .tlog telemetry logs: a streaming, corruption-tolerant reader and a writer.
@@ -38,6 +40,7 @@ pub mod crlb;
 pub mod csvio;
 pub mod diagnostics;
 pub mod estimators;
+pub mod imu_noise;
 pub mod ingest;
 pub mod kalman;
 pub mod link;

@@ -23,6 +23,7 @@ const FLOORS: &[(&str, u32)] = &[
     ("sim", 4),
     ("report", 4),
     ("csvio", 5),
+    ("imu_noise", 5),
     ("pipeline", 5),
     ("monte_carlo", 5),
     ("at_rest", 6),

@@ -297,6 +297,7 @@ fn imu(t: u64) -> Event {
         time_us: t,
         source: ImuSource::HighresImu,
         specific_force_body_mps2: [0.0, 0.0, -G],
+        angular_rate_body_radps: None,
     })
 }
 

@@ -143,6 +143,7 @@ fn events(v: &Vehicle, seed: u64) -> Vec<Event> {
             time_us: us(t),
             source: ImuSource::HighresImu,
             specific_force_body_mps2: f_body.map(|f| f + imu_std * normal(&mut rng)),
+            angular_rate_body_radps: None,
         }));
     }
     let tilt_rad = (v.tilt_deg.0.to_radians(), v.tilt_deg.1);

@@ -6,9 +6,9 @@
 //!
 //! | message | time | content |
 //! | --- | --- | --- |
-//! | RAW_IMU (27) | `time_usec` µs | `xacc..zacc` raw; ArduPilot: milli-g = accel·1000/9.80665 |
-//! | SCALED_IMU/2/3 (26/116/129) | `time_boot_ms` | `xacc..zacc` mG |
-//! | HIGHRES_IMU (105) | `time_usec` µs | `xacc..zacc` m/s², `fields_updated` bits 0-2 = accel |
+//! | RAW_IMU (27) | `time_usec` µs | `xacc..zacc` raw; ArduPilot: milli-g = accel·1000/9.80665; `xgyro..zgyro` mrad/s (with the milli-g convention) |
+//! | SCALED_IMU/2/3 (26/116/129) | `time_boot_ms` | `xacc..zacc` mG, `xgyro..zgyro` mrad/s |
+//! | HIGHRES_IMU (105) | `time_usec` µs | `xacc..zacc` m/s², `xgyro..zgyro` rad/s, `fields_updated` bits 0-2 = accel, 3-5 = gyro |
 //! | ATTITUDE_QUATERNION (31) | `time_boot_ms` | `q1..q4` = w, x, y, z, body FRD → NED |
 //! | ATTITUDE (30) | `time_boot_ms` | roll, pitch, yaw rad, ZYX intrinsic |
 //! | GPS_RAW_INT (24) | `time_usec` µs | lat/lon degE7, alt mm MSL, vel cm/s, cog cdeg (UINT16_MAX = unknown), h_acc/v_acc mm, vel_acc mm/s (0 = unknown) |
@@ -33,6 +33,8 @@ use crate::ingest::quaternion::{quaternion_from_euler_zyx, rotate};
 pub const GRAVITY_MSS: f64 = crate::units::STANDARD_GRAVITY_MPS2;
 /// One milli-g in m/s².
 pub const MILLI_G_MPS2: f64 = GRAVITY_MSS / 1000.0;
+/// One mrad/s (the gyro LSB of RAW_IMU on ArduPilot and of SCALED_IMU*), rad/s.
+pub const MILLI_RAD_PER_S: f64 = 1e-3;
 /// `time_usec` values at or above this (µs, ≈ 31.7 years of uptime) are Unix time, not boot time;
 /// MAVLink lets senders use either and says to tell them apart by magnitude.
 pub const UNIX_TIME_THRESHOLD_US: u64 = 1_000_000_000_000_000;
@@ -153,11 +155,16 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             if !scale.is_finite() || scale <= 0.0 {
                 return Err(Reject::UnknownScale);
             }
+            // The gyro is mrad/s only under ArduPilot's convention; an explicit accelerometer
+            // scale says the fields are counts, whose gyro scale nobody gave.
+            let gyro = (opts.raw_imu_scale_mps2_per_lsb.is_none() && opts.raw_imu_is_milli_g)
+                .then(|| mrad_per_s([m.xgyro, m.ygyro, m.zgyro]));
             imu_from_counts(
                 boot_us(m.time_usec, opts)?,
                 ImuSource::RawImu,
                 [m.xacc, m.yacc, m.zacc],
                 scale,
+                gyro,
                 opts,
             )
         }
@@ -166,6 +173,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             ImuSource::ScaledImu,
             [m.xacc, m.yacc, m.zacc],
             MILLI_G_MPS2,
+            Some(mrad_per_s([m.xgyro, m.ygyro, m.zgyro])),
             opts,
         ),
         MavMessage::SCALED_IMU2(m) => imu_from_counts(
@@ -173,6 +181,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             ImuSource::ScaledImu2,
             [m.xacc, m.yacc, m.zacc],
             MILLI_G_MPS2,
+            Some(mrad_per_s([m.xgyro, m.ygyro, m.zgyro])),
             opts,
         ),
         MavMessage::SCALED_IMU3(m) => imu_from_counts(
@@ -180,6 +189,7 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
             ImuSource::ScaledImu3,
             [m.xacc, m.yacc, m.zacc],
             MILLI_G_MPS2,
+            Some(mrad_per_s([m.xgyro, m.ygyro, m.zgyro])),
             opts,
         ),
         MavMessage::HIGHRES_IMU(m) => {
@@ -195,7 +205,14 @@ fn into_event(msg: &MavMessage, opts: &DecodeOptions) -> Outcome {
                 return Ok(None);
             }
             let f = [f64::from(m.xacc), f64::from(m.yacc), f64::from(m.zacc)];
-            imu_event(boot_us(m.time_usec, opts)?, ImuSource::HighresImu, f, opts)
+            let gyro_bits = HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_XGYRO
+                | HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_YGYRO
+                | HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_ZGYRO;
+            let w = [f64::from(m.xgyro), f64::from(m.ygyro), f64::from(m.zgyro)];
+            let gyro = (m.fields_updated.bits() == 0 || m.fields_updated.contains(gyro_bits))
+                .then_some(w)
+                .filter(|w| w.iter().all(|v| v.is_finite()));
+            imu_event(boot_us(m.time_usec, opts)?, ImuSource::HighresImu, f, gyro, opts)
         }
         MavMessage::ATTITUDE_QUATERNION(m) => {
             let q = unit_quaternion([f64::from(m.q1), f64::from(m.q2), f64::from(m.q3), f64::from(m.q4)])?;
@@ -382,16 +399,36 @@ fn ms_to_us(time_boot_ms: u32) -> u64 {
     u64::from(time_boot_ms) * 1000
 }
 
+/// Gyro fields in whole mrad/s as rad/s; a clipped one (the integer range's ends) is dropped
+/// with the whole gyro sample, never the accelerometer's.
+fn mrad_per_s(counts: [i16; 3]) -> Option<[f64; 3]> {
+    (!counts.iter().any(|&c| c == i16::MAX || c == i16::MIN || c == -i16::MAX))
+        .then(|| counts.map(|c| f64::from(c) * MILLI_RAD_PER_S))
+}
+
 /// An IMU event from integer accelerometer fields times `scale` (m/s² per LSB).
-fn imu_from_counts(time_us: u64, source: ImuSource, counts: [i16; 3], scale: f64, opts: &DecodeOptions) -> Outcome {
+fn imu_from_counts(
+    time_us: u64,
+    source: ImuSource,
+    counts: [i16; 3],
+    scale: f64,
+    gyro: Option<Option<[f64; 3]>>,
+    opts: &DecodeOptions,
+) -> Outcome {
     // The ends of the integer range mean the sender clipped the value.
     if counts.iter().any(|&c| c == i16::MAX || c == i16::MIN || c == -i16::MAX) {
         return Err(Reject::Saturated);
     }
-    imu_event(time_us, source, counts.map(|c| f64::from(c) * scale), opts)
+    imu_event(
+        time_us,
+        source,
+        counts.map(|c| f64::from(c) * scale),
+        gyro.flatten(),
+        opts,
+    )
 }
 
-fn imu_event(time_us: u64, source: ImuSource, f: [f64; 3], opts: &DecodeOptions) -> Outcome {
+fn imu_event(time_us: u64, source: ImuSource, f: [f64; 3], gyro: Option<[f64; 3]>, opts: &DecodeOptions) -> Outcome {
     if !f.iter().all(|c| c.is_finite()) {
         return Err(Reject::NonFinite);
     }
@@ -402,6 +439,7 @@ fn imu_event(time_us: u64, source: ImuSource, f: [f64; 3], opts: &DecodeOptions)
         time_us,
         source,
         specific_force_body_mps2: f,
+        angular_rate_body_radps: gyro,
     })))
 }
 

@@ -169,7 +169,7 @@ impl FeedbackSource {
     }
 }
 
-/// One accelerometer sample.
+/// One accelerometer sample, with the gyro's when the message carries it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuSample {
     /// Sample time (µs since boot).
@@ -178,6 +178,9 @@ pub struct ImuSample {
     pub source: ImuSource,
     /// Specific force in the body frame (FRD), m/s².
     pub specific_force_body_mps2: [f64; 3],
+    /// Angular rate in the body frame (FRD), rad/s; `None` when the message has none or its
+    /// scale is unknown (PX4's RAW_IMU counts). Only the at-rest calibration reads it.
+    pub angular_rate_body_radps: Option<[f64; 3]>,
 }
 
 /// One attitude sample.

@@ -109,14 +109,7 @@ pub fn allan_variance_factor(m: usize, rate_hz: f64, cutoff_hz: f64, order: u32)
         let l = l as f64;
         if l <= mf { 2.0 * mf - 3.0 * l } else { l - 2.0 * mf }
     };
-    let sum = kernel(0) * rho[0]
-        + 2.0
-            * rho
-                .iter()
-                .enumerate()
-                .skip(1)
-                .map(|(l, r)| kernel(l) * r)
-                .sum::<f64>();
+    let sum = kernel(0) * rho[0] + 2.0 * rho.iter().enumerate().skip(1).map(|(l, r)| kernel(l) * r).sum::<f64>();
     Some(sum / (2.0 * mf))
 }
 
@@ -183,7 +176,10 @@ mod tests {
         // The sums built on it, against the same sums of the digital ρ.
         let n = 10;
         let digital_c = (rho[0] * n as f64
-            + 2.0 * (1..n).map(|l| (n - l) as f64 * digital_rho(fs, fc, rate, n)[l]).sum::<f64>())
+            + 2.0
+                * (1..n)
+                    .map(|l| (n - l) as f64 * digital_rho(fs, fc, rate, n)[l])
+                    .sum::<f64>())
             / n as f64;
         let c = interval_sum_factor(n, rate, fc, 2).unwrap();
         assert!((c - digital_c).abs() < 1e-3, "{c} vs {digital_c}");

@@ -14,8 +14,8 @@
 //! Times are boot time: `TimeUS`, or `TimeMS` × 1000 in 2014-era logs.
 //!
 //! **Attitude between ATT records** is the attitude store's interpolation, not the gyro
-//! propagated: IMU records carry `GyrX/Y/Z`, but an ingestion IMU event has no gyro field
-//! (`src/ingest/event.rs`), and on real ArduCopter flights propagating with the gyro between
+//! propagated: IMU records' `GyrX/Y/Z` (rad/s) ride along in the IMU event for the at-rest
+//! gyro figures only, and on real ArduCopter flights propagating with the gyro between
 //! attitude samples changed S_v by < 2 % (shared notes, domain.md). Worth adding only with ATT
 //! below ~10 Hz under fast rotation.
 //!
@@ -58,6 +58,8 @@ enum Kind {
         instance: Option<usize>,
         fixed: u8,
         acc: [usize; 3],
+        /// GyrX/Y/Z (rad/s), when the format has them.
+        gyr: Option<[usize; 3]>,
     },
     Att {
         rpy: [usize; 3],
@@ -149,6 +151,10 @@ fn kind_of(rec: &Record<'_>) -> Kind {
             instance: ix("I"),
             fixed,
             acc: [x, y, z],
+            gyr: match (ix("GyrX"), ix("GyrY"), ix("GyrZ")) {
+                (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+                _ => None,
+            },
         };
     }
     if let Some(fixed) = numbered("GPS")
@@ -392,7 +398,12 @@ impl<R: Read> DataflashEvents<R> {
         }
         let mut out: Option<LogItem> = None;
         match kind {
-            Kind::Imu { instance, fixed, acc } => {
+            Kind::Imu {
+                instance,
+                fixed,
+                acc,
+                gyr,
+            } => {
                 let inst = instance.and_then(|i| rec.f64(i)).map_or(fixed, |v| v as u8);
                 let time_us = rec.time_us().unwrap_or(self.last_time_us);
                 self.stats.imu_seen(inst, time_us);
@@ -403,8 +414,14 @@ impl<R: Read> DataflashEvents<R> {
                 }
                 if inst == self.options.imu_instance {
                     let f = [rec.f64(acc[0]), rec.f64(acc[1]), rec.f64(acc[2])];
+                    let w = gyr.and_then(|g| match [rec.f64(g[0]), rec.f64(g[1]), rec.f64(g[2])] {
+                        [Some(x), Some(y), Some(z)] if x.is_finite() && y.is_finite() && z.is_finite() => {
+                            Some([x, y, z])
+                        }
+                        _ => None,
+                    });
                     out = Some(match f {
-                        [Some(x), Some(y), Some(z)] => imu_event(time_us, inst, [x, y, z]),
+                        [Some(x), Some(y), Some(z)] => imu_event(time_us, inst, [x, y, z], w),
                         _ => LogItem::Skipped(SkipReason::Rejected(Reject::NonFinite)),
                     });
                 }
@@ -667,7 +684,7 @@ fn gps_sample(
 }
 
 /// An IMU sample, refused when saturated or not finite.
-fn imu_event(time_us: u64, instance: u8, f: [f64; 3]) -> LogItem {
+fn imu_event(time_us: u64, instance: u8, f: [f64; 3], gyro: Option<[f64; 3]>) -> LogItem {
     if f.iter().any(|v| !v.is_finite()) {
         return LogItem::Skipped(SkipReason::Rejected(Reject::NonFinite));
     }
@@ -681,6 +698,7 @@ fn imu_event(time_us: u64, instance: u8, f: [f64; 3]) -> LogItem {
         time_us,
         source,
         specific_force_body_mps2: f,
+        angular_rate_body_radps: gyro,
     }))
 }
 

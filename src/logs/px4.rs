@@ -184,10 +184,20 @@ fn data_item(d: &DataMessage<'_>, options: &LogOptions, stats: &mut LogStats, gp
             if f.iter().any(|v| v.abs() >= ACCEL_LIMIT_MPS2) {
                 return reject(Reject::Saturated);
             }
+            // gyro_rad: the mean rate over the gyro's own integration interval (rad/s).
+            let w = match [
+                field_f64(d, "gyro_rad[0]"),
+                field_f64(d, "gyro_rad[1]"),
+                field_f64(d, "gyro_rad[2]"),
+            ] {
+                [Some(x), Some(y), Some(z)] if x.is_finite() && y.is_finite() && z.is_finite() => Some([x, y, z]),
+                _ => None,
+            };
             Some(LogItem::Event(Event::Imu(ImuSample {
                 time_us,
                 source: ImuSource::UlogSensorCombined,
                 specific_force_body_mps2: f,
+                angular_rate_body_radps: w,
             })))
         }
         "vehicle_attitude" => {
