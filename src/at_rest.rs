@@ -949,12 +949,18 @@ impl AtRestCalibrator {
         } else {
             Err("the IMU stream carries no gyro".to_string())
         };
+        // The Allan curves see at most MAX_ALLAN_SAMPLES.
+        let allan_record_s = self.samples[0].len() as f64 / imu_rate_hz.max(f64::MIN_POSITIVE);
         let bias = Bias {
-            accel: imu_noise::bias_terms_3(&fits.each_ref().map(|f| f.0.clone()), &fits.each_ref().map(|f| f.1)),
+            accel: imu_noise::bias_terms_3(
+                &fits.each_ref().map(|f| f.0.clone()),
+                &fits.each_ref().map(|f| f.1),
+                allan_record_s,
+            ),
             gyro: gyro
                 .as_ref()
                 .ok()
-                .map(|g| imu_noise::bias_terms_3(&g.allan_curves, &g.allan_fits)),
+                .map(|g| imu_noise::bias_terms_3(&g.allan_curves, &g.allan_fits, allan_record_s)),
         };
         let implied_ekf_param = autopilot.and_then(|autopilot| {
             let ekf = EkfConfig {

@@ -23,9 +23,8 @@
 //! bias instability B = σ_min / 0.664 at the τ of the Allan minimum, only when the minimum is
 //! inside the curve and significantly above the white-noise line; rate random walk K = σ(τ)·√(3/τ)
 //! on the +1/2 slope (σ at τ = 3 s on that line), only when the longest τ show it. Otherwise a
-//! reason says how long a record would be needed. Uncertainties from each point's equivalent
-//! degrees of freedom (the white-noise formula of [`crate::allan`]; for flicker and random-walk
-//! dominated points it overstates them, so the σ here are lower bounds).
+//! reason says how long a record would be needed. Uncertainties from the number of independent
+//! clusters T/τ at the τ read ([`bias_terms`]).
 
 use crate::allan::{self, AllanPoint, WhiteNoiseFit};
 use crate::ingest::imu_filter;
@@ -241,25 +240,30 @@ pub struct Bias {
     pub gyro: Option<BiasTerms>,
 }
 
-/// Bias instability and rate random walk from one (corrected) Allan curve, with the
-/// white-noise line `white` that the minimum must stand clear of.
-pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>) -> (BiasTerm, BiasTerm) {
+/// Bias instability and rate random walk from one (corrected) Allan curve of a `record_s` long
+/// record, with the white-noise line `white` that the curve must leave. Their standard errors
+/// count independent clusters, 1/√(T/τ) relative at the τ read (the white-noise edf of the
+/// points would understate them: measured on white noise plus a bias random walk, 5.6 h, four
+/// seeds, K scattered by 26 % against 1/√(T/τ) = 20 %).
+pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>, record_s: f64) -> (BiasTerm, BiasTerm) {
     let Some(last) = points.last() else {
         let why = "no Allan curve".to_string();
         return (BiasTerm::missing(why.clone()), BiasTerm::missing(why));
     };
     let tau_last = last.tau_s;
     let rel = |p: &AllanPoint| 1.0 / (2.0 * p.edf).sqrt();
+    let clusters_rel = |tau: f64| 1.0 / (record_s / tau).max(1.0).sqrt();
     let (i_min, p_min) = points
         .iter()
         .enumerate()
         .min_by(|a, b| a.1.adev.total_cmp(&b.1.adev))
         .expect("points is not empty");
-    // The white line at τ_min; a minimum no higher than it (within its scatter) is the white
-    // curve still falling.
+    // Something other than white noise must show: a point after the minimum significantly above
+    // the white line (a minimum at the long end of a white curve is its scatter).
     let above_white = white.is_none_or(|w| {
-        let line = w.n_mps_per_rts / p_min.tau_s.sqrt();
-        p_min.adev > line * (1.0 + FLOOR_SIGMAS * rel(p_min))
+        points[i_min..]
+            .iter()
+            .any(|p| p.adev > w.n_mps_per_rts / p.tau_s.sqrt() * (1.0 + FLOOR_SIGMAS * rel(p)))
     });
     // The floor lies beyond τ_last: to show it inside a curve (octave τ up to a quarter of the
     // record, a later point after it) the record must be 16 × τ_last at least.
@@ -272,51 +276,63 @@ pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>) -> (Bias
         ))
     } else if !above_white {
         BiasTerm::missing(format!(
-            "the Allan minimum (τ {:.0} s) is within {FLOOR_SIGMAS} σ of the white-noise line: white noise still \
-             dominates at τ ≤ {tau_last:.0} s; a record of at least {need_floor_s:.0} s ({:.1} h) is needed",
-            p_min.tau_s,
+            "the Allan curve stays within {FLOOR_SIGMAS} σ of the white-noise line up to its longest τ \
+             ({tau_last:.0} s): no bias-instability floor in this record; a record of at least {need_floor_s:.0} s \
+             ({:.1} h) is needed",
             need_floor_s / 3600.0
         ))
     } else {
         let b = p_min.adev / FLICKER_FLOOR_FACTOR;
         BiasTerm {
             value: Some(b),
-            std: Some(b * rel(p_min)),
+            std: Some(b * clusters_rel(p_min.tau_s)),
             tau_s: Some(p_min.tau_s),
             reason: None,
         }
     };
-    // The +1/2 line: the tail run of local slopes in RANDOM_WALK_SLOPE, after the minimum, and
-    // rising significantly above it.
+    // The +1/2 line: the longest run of consecutive local slopes in RANDOM_WALK_SLOPE after
+    // the minimum (ties: the later run), whose last point rises significantly above it. The
+    // longest τ have few clusters, so a run need not reach the last point.
     let slopes: Vec<f64> = points
         .windows(2)
         .map(|w| (w[1].adev / w[0].adev).ln() / (w[1].tau_s / w[0].tau_s).ln())
         .collect();
-    let mut first = points.len() - 1;
-    while first > i_min && {
-        let s = slopes[first - 1];
-        s >= RANDOM_WALK_SLOPE.0 && s <= RANDOM_WALK_SLOPE.1
-    } {
-        first -= 1;
+    let in_range = |s: f64| (RANDOM_WALK_SLOPE.0..=RANDOM_WALK_SLOPE.1).contains(&s);
+    let mut run: Option<(usize, usize)> = None; // points a..=b
+    let mut a = i_min;
+    while a < slopes.len() {
+        if !in_range(slopes[a]) {
+            a += 1;
+            continue;
+        }
+        let mut b = a;
+        while b < slopes.len() && in_range(slopes[b]) {
+            b += 1;
+        }
+        if run.is_none_or(|(ra, rb)| b - a >= rb - ra) {
+            run = Some((a, b));
+        }
+        a = b;
     }
-    let rises = last.adev > p_min.adev * (1.0 + FLOOR_SIGMAS * rel(last));
+    let run = run.filter(|&(_, b)| points[b].adev > p_min.adev * (1.0 + FLOOR_SIGMAS * rel(&points[b])));
+    // Beyond the floor and then two octaves of +1/2 slope, with τ up to a quarter of the record:
+    // at least 32 τ_min, and never less than four times this record when it showed none.
     let need_rw_s = if instability.value.is_some() {
-        32.0 * p_min.tau_s
+        (32.0 * p_min.tau_s).max(16.0 * tau_last)
     } else {
         64.0 * tau_last
     };
-    let random_walk = if first + 1 < points.len() && rises && instability.value.is_some() {
-        let used = &points[first..];
+    let random_walk = if let (Some((first, last_used)), Some(_)) = (run, instability.value) {
+        let used = &points[first..=last_used];
         let (mut wsum, mut lsum) = (0.0, 0.0);
         for p in used {
             wsum += p.edf;
             lsum += p.edf * (p.adev * (3.0 / p.tau_s).sqrt()).ln();
         }
         let k = (lsum / wsum).exp();
-        let best = used.iter().map(|p| p.edf).fold(0.0, f64::max);
         BiasTerm {
             value: Some(k),
-            std: Some(k / (2.0 * best).sqrt()),
+            std: Some(k * clusters_rel(used[0].tau_s)),
             tau_s: Some(used[0].tau_s),
             reason: None,
         }
@@ -330,9 +346,10 @@ pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>) -> (Bias
     (instability, random_walk)
 }
 
-/// Bias terms per axis from three (corrected) curves and their white-noise lines.
-pub fn bias_terms_3(curves: &[Vec<AllanPoint>; 3], fits: &[Option<WhiteNoiseFit>; 3]) -> BiasTerms {
-    let terms: [(BiasTerm, BiasTerm); 3] = std::array::from_fn(|j| bias_terms(&curves[j], fits[j].as_ref()));
+/// Bias terms per axis from three (corrected) curves of a `record_s` long record and their
+/// white-noise lines.
+pub fn bias_terms_3(curves: &[Vec<AllanPoint>; 3], fits: &[Option<WhiteNoiseFit>; 3], record_s: f64) -> BiasTerms {
+    let terms: [(BiasTerm, BiasTerm); 3] = std::array::from_fn(|j| bias_terms(&curves[j], fits[j].as_ref(), record_s));
     let [a, b, c] = terms;
     BiasTerms {
         instability: [a.0, b.0, c.0],
@@ -703,7 +720,7 @@ mod tests {
         let y = white(30_000, 4e-6, 100.0, 3);
         let pts = allan::overlapping_adev(&y, 100.0, &allan::octave_factors(y.len())).unwrap();
         let fit = allan::fit_white_noise(&pts).unwrap();
-        let (b, k) = bias_terms(&pts, Some(&fit));
+        let (b, k) = bias_terms(&pts, Some(&fit), 300.0);
         assert!(b.value.is_none() && k.value.is_none(), "{b:?} {k:?}");
         assert!(b.reason.unwrap().contains("is needed"));
         assert!(k.reason.unwrap().contains("needed"));

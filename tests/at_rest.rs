@@ -124,6 +124,80 @@ fn a_standing_tlog_gives_the_at_rest_s_v_and_allan_figure_of_its_truth() {
     assert!(table.contains("information only"), "{table}");
 }
 
+/// Issue 20's measured defect: ArduPilot's RAW_IMU is behind INS_ACCEL_FILTER (20 Hz), and at
+/// rest its 100 Hz samples read 0.89-0.93× the truth. With the filter's autocovariance the
+/// figure is the sensor's (plus the white 1 mg rounding, which comes after the filter); the
+/// Kalibr file says the same numbers and parses as YAML.
+#[test]
+fn a_filtered_standing_tlog_gives_the_sensors_s_v_and_a_kalibr_file_with_it() {
+    common::require_python_modules("pymavlink, numpy, yaml");
+    let dir = tempfile::tempdir().unwrap();
+    let s_v = [3e-6, 4e-6, 6e-6];
+    let (tlog, truth) = make_tlog(
+        dir.path(),
+        "filtered",
+        &[
+            "--stationary",
+            "--duration-s",
+            "600",
+            "--imu-rate-hz",
+            "100",
+            "--imu-filter-hz",
+            "20",
+            "--s-v",
+            "3e-6",
+            "4e-6",
+            "6e-6",
+            "--seed",
+            "5",
+        ],
+    );
+    let q = truth["accel_quantisation_psd_m2ps3"].as_f64().unwrap();
+    let want: Vec<f64> = s_v.iter().map(|s| s + q).collect();
+    let yaml = dir.path().join("imu.yaml");
+    let s = replay(&tlog, &["--at-rest".as_ref(), "--imu-yaml".as_ref(), yaml.as_os_str()]);
+    let r = &s["at_rest"];
+    assert_eq!(r["accel_filter"]["applied"], true, "{}", r["accel_filter"]);
+    assert_eq!(r["estimator"], "interval_sums");
+    for (j, t) in want.iter().enumerate() {
+        let (est, std) = (r["s_v"][j].as_f64().unwrap(), r["s_v_std"][j].as_f64().unwrap());
+        let cm = r["s_v_cm"][j].as_f64().unwrap();
+        eprintln!(
+            "axis {j}: S_v {:.4}× truth ({:+.2} σ, rel σ {:.3}); Allan {:.4}×; covariance matching through the filter {:.4}×",
+            est / t,
+            (est - t) / std,
+            std / est,
+            r["allan_s_v"][j].as_f64().unwrap() / t,
+            cm / t
+        );
+    }
+    assert_at_rest_recovers(&s, &want);
+    // make_tlog's gyro is the noise-free truth: 0 mrad/s at rest, nothing to measure.
+    assert!(r["gyro"].is_null() && r["gyro_reason"].is_string(), "{}", r["gyro"]);
+    // The file: Kalibr's keys, the worst axis's √S_v, the terms 600 s cannot show as null.
+    let out = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import json, sys, yaml; print(json.dumps(yaml.safe_load(open(sys.argv[1]))))",
+        ])
+        .arg(&yaml)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let k: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let worst = (0..3).map(|j| r["s_v"][j].as_f64().unwrap()).fold(0.0, f64::max).sqrt();
+    let density = k["accelerometer_noise_density"].as_f64().unwrap();
+    assert!((density / worst - 1.0).abs() < 1e-5, "{density} vs {worst}");
+    assert!(k["accelerometer_random_walk"].is_null(), "{k}");
+    assert!(
+        k["gyroscope_noise_density"].is_null() && k["gyroscope_random_walk"].is_null(),
+        "{k}"
+    );
+    assert!((k["update_rate"].as_f64().unwrap() - 100.0).abs() < 0.5, "{k}");
+    let text = std::fs::read_to_string(&yaml).unwrap();
+    assert!(text.contains("600 s") && text.contains("INS_ACCEL_FILTER"), "{text}");
+}
+
 #[test]
 fn a_flying_tlog_has_no_at_rest_figure_and_says_why() {
     let dir = tempfile::tempdir().unwrap();

@@ -10,14 +10,55 @@ use crate::logs::replay::{
     FileOptions, FleetRow, collect_logs, file_json, fleet_csv, fleet_table, replay_file, replay_files,
 };
 
+/// What `replay` prints and writes besides the summary.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Outputs<'a> {
+    /// JSON instead of the table.
+    pub json: bool,
+    /// CSV rows (several files).
+    pub csv: bool,
+    /// Figure folder.
+    pub out: Option<&'a Path>,
+    /// Kalibr imu.yaml of the at-rest figures (one file only).
+    pub imu_yaml: Option<&'a Path>,
+}
+
+/// Writes Kalibr's imu.yaml of `at_rest` to `path`, or fails with why there is none.
+pub fn write_imu_yaml(
+    path: &Path,
+    at_rest: Option<&crate::at_rest::AtRest>,
+    reason: Option<&str>,
+) -> anyhow::Result<()> {
+    let a = at_rest.ok_or_else(|| {
+        anyhow::anyhow!(
+            "--imu-yaml: no at-rest figures to write ({})",
+            reason.unwrap_or("no at-rest calibration")
+        )
+    })?;
+    std::fs::write(path, a.kalibr().to_yaml()).with_context(|| format!("cannot write {}", path.display()))?;
+    eprintln!("wrote {}", path.display());
+    Ok(())
+}
+
 /// Replays `paths` and prints one summary (one onboard file) or the fleet table / JSON / CSV;
 /// with `out`, draws the figures there. Fails (after printing) when any file failed, naming how
 /// many.
-pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool, out: Option<&Path>) -> anyhow::Result<()> {
+pub fn run(paths: &[PathBuf], options: &FileOptions, outputs: &Outputs<'_>) -> anyhow::Result<()> {
+    let Outputs {
+        json,
+        csv,
+        out,
+        imu_yaml,
+    } = *outputs;
     let files = collect_logs(paths).context("listing the logs")?;
     anyhow::ensure!(
         !files.is_empty(),
         "no logs found under {paths:?} (files are recognised by content)"
+    );
+    anyhow::ensure!(
+        imu_yaml.is_none() || (files.len() == 1 && !csv),
+        "--imu-yaml takes one log ({} found under {paths:?})",
+        files.len()
     );
     if let Some(dir) = out {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create --out {}", dir.display()))?;
@@ -32,6 +73,9 @@ pub fn run(paths: &[PathBuf], options: &FileOptions, json: bool, csv: bool, out:
         let s = r?;
         if let Some(dir) = out {
             draw_figures(&s, &dir.join("allan.png"))?;
+        }
+        if let Some(path) = imu_yaml {
+            write_imu_yaml(path, s.at_rest.as_ref(), s.at_rest_reason.as_deref())?;
         }
         if json {
             println!("{}", serde_json::to_string_pretty(&s)?);

@@ -63,6 +63,11 @@ pub struct Args {
     /// only in-air data within --max-tilt-deg count. --from/--to still apply.
     #[arg(long)]
     pub all_data: bool,
+    /// Write Kalibr's imu.yaml of the at-rest figures (one file; with --at-rest or an at-rest
+    /// segment found): noise densities, random walks, update rate, and a comment block saying
+    /// how each was measured.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["pool", "csv"])]
+    pub imu_yaml: Option<PathBuf>,
 }
 
 /// Runs `vrwcal replay`.
@@ -103,5 +108,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.pool {
         return super::logs::run_pooled(&args.files, &options, args.json);
     }
-    super::logs::run(&args.files, &options, args.json, args.csv, args.out.as_deref())
+    super::logs::run(
+        &args.files,
+        &options,
+        &super::logs::Outputs {
+            json: args.json,
+            csv: args.csv,
+            out: args.out.as_deref(),
+            imu_yaml: args.imu_yaml.as_deref(),
+        },
+    )
 }

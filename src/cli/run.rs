@@ -246,6 +246,10 @@ pub struct Args {
     /// at least 120 s of IMU data are in (0: only --duration or Ctrl-C stop it).
     #[arg(long, value_name = "FRACTION", default_value_t = crate::at_rest::DEFAULT_LIVE_REL_STD, requires = "at_rest")]
     pub at_rest_rel_std: f64,
+    /// With --at-rest: write Kalibr's imu.yaml (noise densities, random walks, update rate, and
+    /// a comment block saying how each was measured) to this file at the end.
+    #[arg(long, value_name = "FILE", requires = "at_rest")]
+    pub imu_yaml: Option<PathBuf>,
 }
 
 /// Everything `run` needs, validated.
@@ -259,6 +263,8 @@ pub struct Checked {
     pub out: Option<PathBuf>,
     /// JSON output.
     pub json: bool,
+    /// Kalibr imu.yaml to write (--at-rest).
+    pub imu_yaml: Option<PathBuf>,
 }
 
 /// A stream rate flag: 0 (not asked for) to [`MAX_STREAM_RATE_HZ`].
@@ -403,6 +409,7 @@ impl Args {
             options,
             out: self.out.clone(),
             json: self.json,
+            imu_yaml: self.imu_yaml.clone(),
         })
     }
 }
@@ -500,6 +507,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 eprintln!("wrote {}", png.display());
             }
         }
+    }
+    if let Some(path) = &checked.imu_yaml {
+        super::logs::write_imu_yaml(path, report.at_rest.as_ref(), report.at_rest_reason.as_deref())?;
     }
     print_summary(&report, checked.json)
 }
