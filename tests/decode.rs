@@ -767,3 +767,60 @@ fn reject_reasons_serialise_in_snake_case() {
     );
     assert_eq!(serde_json::to_string(&Reject::NoFix).unwrap(), "\"no_fix\"");
 }
+
+/// The gyro rides along in the IMU event: RAW_IMU and SCALED_IMU* in mrad/s (ArduPilot), HIGHRES_IMU
+/// in rad/s when its gyro bits are set; PX4's RAW_IMU counts (an explicit accelerometer scale)
+/// have no known gyro scale, and a clipped gyro field drops the gyro, never the sample.
+#[test]
+fn imu_events_carry_the_angular_rate_in_rad_per_s() {
+    let raw = RAW_IMU_DATA {
+        xgyro: 12,
+        ygyro: -3,
+        zgyro: 1000,
+        ..raw_imu(0, 0, -1000)
+    };
+    let w = imu(MavMessage::RAW_IMU(raw.clone())).angular_rate_body_radps.unwrap();
+    assert_vec(w, [0.012, -0.003, 1.0]);
+    let counts = DecodeOptions {
+        raw_imu_scale_mps2_per_lsb: Some(0.01),
+        ..ardupilot()
+    };
+    match decode(&MavMessage::RAW_IMU(raw.clone()), &counts) {
+        Decoded::Event(Event::Imu(s)) => assert_eq!(s.angular_rate_body_radps, None),
+        other => panic!("{other:?}"),
+    }
+    let clipped = RAW_IMU_DATA { xgyro: i16::MAX, ..raw };
+    let s = imu(MavMessage::RAW_IMU(clipped));
+    assert_eq!(s.angular_rate_body_radps, None);
+    assert!((s.specific_force_body_mps2[2] + 9.80665).abs() < 1e-9);
+    let s2 = imu(MavMessage::SCALED_IMU2(SCALED_IMU2_DATA {
+        time_boot_ms: 5,
+        zacc: -1000,
+        xgyro: -7,
+        ..SCALED_IMU2_DATA::DEFAULT
+    }));
+    assert_vec(s2.angular_rate_body_radps.unwrap(), [-0.007, 0.0, 0.0]);
+    let hi = HIGHRES_IMU_DATA {
+        time_usec: 1_000_000,
+        zacc: -9.8,
+        xgyro: 0.25,
+        ygyro: -0.5,
+        zgyro: 0.125,
+        // Not filled in (0): every field taken as fresh. (The bitflags' DEFAULT is XACC alone.)
+        fields_updated: HighresImuUpdatedFlags::from_bits_retain(0),
+        ..HIGHRES_IMU_DATA::DEFAULT
+    };
+    assert_vec(
+        imu(MavMessage::HIGHRES_IMU(hi.clone()))
+            .angular_rate_body_radps
+            .unwrap(),
+        [0.25, -0.5, 0.125],
+    );
+    let accel_only = HIGHRES_IMU_DATA {
+        fields_updated: HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_XACC
+            | HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_YACC
+            | HighresImuUpdatedFlags::HIGHRES_IMU_UPDATED_ZACC,
+        ..hi
+    };
+    assert_eq!(imu(MavMessage::HIGHRES_IMU(accel_only)).angular_rate_body_radps, None);
+}

@@ -6,6 +6,8 @@
 //! - specific force f_b = R_nbᵀ (a_n − g_n), g_n = [0, 0, 9.80665] m/s² (gravity is in it);
 //! - accelerometer f_b + b + n, n white per body axis with per-sample std √(S_v·rate) at the
 //!   RAW_IMU rate in force (discrete white noise of two-sided PSD S_v, m²/s³), b constant;
+//! - gyro (RAW_IMU, mrad/s) while standing still: white per body axis, per-sample std
+//!   √(S_g·rate) (two-sided PSD S_g, rad²/s); in flight 0 (the trajectory's rates are not sent);
 //! - GPS_RAW_INT: position + white N(0, pos_std²) per axis through an exact WGS-84 tangent plane,
 //!   horizontal velocity + white N(0, vel_std²), h_acc/v_acc/vel_acc = the stds; each fix at
 //!   its nominal 10 Hz time plus 0–9 whole ms (uniform), describing the vehicle at its stamp (no
@@ -126,6 +128,9 @@ pub struct FakeVehicleConfig {
     pub s_v_m2s3: [f64; 3],
     /// Constant accelerometer bias per body axis, m/s².
     pub bias_mps2: [f64; 3],
+    /// Gyro white-noise PSD per body axis (two-sided), rad²/s, sent in RAW_IMU (mrad/s) while
+    /// `stationary` (in flight the gyro fields stay 0: the trajectory's rates are not modelled).
+    pub gyro_s_g_rad2ps: [f64; 3],
     /// GPS position noise std per axis, m (also sent as h_acc/v_acc).
     pub pos_std_m: f64,
     /// GPS velocity noise std per axis, m/s (also sent as vel_acc).
@@ -168,6 +173,8 @@ impl Default for FakeVehicleConfig {
             pace: Pace::Clock,
             s_v_m2s3: [2.0e-3, 2.0e-3, 4.0e-3],
             bias_mps2: [0.02, -0.015, 0.03],
+            // Per-sample 3-4.5 mrad/s at 100 Hz: several of RAW_IMU's 1 mrad/s steps.
+            gyro_s_g_rad2ps: [1.0e-7, 1.0e-7, 2.0e-7],
             pos_std_m: 0.3,
             vel_std_mps: 0.05,
             initial_imu_rate_hz: 50.0,
@@ -527,11 +534,26 @@ impl Sim {
             let f = f_b[axis] + self.config.bias_mps2[axis] + sample_std * self.noise();
             *out = (f * 1000.0 / GRAVITY_MSS).round().clamp(-32768.0, 32767.0) as i16;
         }
+        // Gyro noise from its own generator, keyed by the sample time, so that the
+        // accelerometer's sequence (and every test built on it) is what it was without a gyro.
+        let mut mrad = [0i16; 3];
+        if self.config.stationary {
+            let mut g =
+                StdRng::seed_from_u64(self.config.seed ^ 0x6779_726f ^ boot_us.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+            for (axis, out) in mrad.iter_mut().enumerate() {
+                let w: f64 = StandardNormal.sample(&mut g);
+                let std = (self.config.gyro_s_g_rad2ps[axis] * rate_hz).sqrt();
+                *out = (w * std * 1000.0).round().clamp(-32767.0, 32766.0) as i16;
+            }
+        }
         MavMessage::RAW_IMU(RAW_IMU_DATA {
             time_usec: boot_us,
             xacc: mg[0],
             yacc: mg[1],
             zacc: mg[2],
+            xgyro: mrad[0],
+            ygyro: mrad[1],
+            zgyro: mrad[2],
             ..RAW_IMU_DATA::DEFAULT
         })
     }
@@ -1127,6 +1149,45 @@ mod tests {
         for (axis, sum) in sum_sq.iter().enumerate() {
             // Quantisation to 1 mg adds (9.80665e-3)²/12 of variance.
             let expected = sim.config.s_v_m2s3[axis] * 400.0 + (GRAVITY_MSS / 1000.0).powi(2) / 12.0;
+            let got = sum / n as f64;
+            let tol = 5.0 * (2.0 / n as f64).sqrt() * expected;
+            assert!((got - expected).abs() < tol, "axis {axis}: {got} vs {expected} ± {tol}");
+        }
+    }
+
+    #[test]
+    fn a_standing_vehicles_gyro_has_the_per_sample_std_of_its_psd() {
+        // As the accelerometer's test: sample variance against √(S_g·rate)² plus the 1 mrad/s
+        // rounding's 1e-6/12, 5σ of the χ² spread.
+        let config = FakeVehicleConfig {
+            stationary: true,
+            ..FakeVehicleConfig::default()
+        };
+        let mut sim = Sim {
+            rng: StdRng::seed_from_u64(3),
+            armed: false,
+            param_types: BTreeMap::new(),
+            imu: Stream::at_rate(100.0, 0),
+            attitude: Stream::at_rate(0.0, 0),
+            gps: Stream::at_rate(0.0, 0),
+            heartbeat: Stream::at_rate(0.0, 0),
+            ext_state: Stream::at_rate(0.0, 0),
+            max_imu_rate_hz: 400.0,
+            gps_stamp: GpsStamp::new(&config),
+            config,
+        };
+        let n = 20_000;
+        let mut sum_sq = [0.0f64; 3];
+        for k in 0..n {
+            let MavMessage::RAW_IMU(m) = sim.raw_imu(10_000_000 + k * 10_000) else {
+                unreachable!()
+            };
+            for (axis, raw) in [m.xgyro, m.ygyro, m.zgyro].into_iter().enumerate() {
+                sum_sq[axis] += (f64::from(raw) * 1e-3).powi(2);
+            }
+        }
+        for (axis, sum) in sum_sq.iter().enumerate() {
+            let expected = sim.config.gyro_s_g_rad2ps[axis] * 100.0 + 1e-6 / 12.0;
             let got = sum / n as f64;
             let tol = 5.0 * (2.0 / n as f64).sqrt() * expected;
             assert!((got - expected).abs() < tol, "axis {axis}: {got} vs {expected} ± {tol}");
