@@ -429,7 +429,8 @@ pub struct AtRest {
 
 impl AtRest {
     /// The data of `allan.png`: the Allan curves per body axis with their fitted white-noise
-    /// lines, the at-rest S_v and, when given, the in-flight S_v per axis; `None` when there
+    /// lines, the at-rest S_v and, when given, the in-flight S_v per axis, then the gyro's
+    /// panels when the stream carries a gyro; `None` when there
     /// were too few samples for any curve.
     pub fn allan_figure(&self, in_flight_s_v: [Option<f64>; 3]) -> Option<(Vec<AllanAxis>, String)> {
         if self.allan_curves.iter().all(Vec::is_empty) {
@@ -440,6 +441,7 @@ impl AtRest {
             .enumerate()
             .map(|(j, name)| AllanAxis {
                 name: (*name).into(),
+                gyro: false,
                 points: self.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
                 fit: self.allan_fits[j].map(|f| AllanLine {
                     n_mps_per_rts: f.n_mps_per_rts,
@@ -448,7 +450,22 @@ impl AtRest {
                 at_rest_s_v_m2s3: Some(self.s_v[j]),
                 in_flight_s_v_m2s3: in_flight_s_v[j],
             })
-            .collect();
+            .collect::<Vec<_>>();
+        // The gyro's panels below the accelerometer's.
+        let mut axes = axes;
+        if let Some(g) = &self.gyro {
+            axes.extend(["x", "y", "z"].iter().enumerate().map(|(j, name)| AllanAxis {
+                name: (*name).into(),
+                gyro: true,
+                points: g.allan_curves[j].iter().map(|p| (p.tau_s, p.adev)).collect(),
+                fit: g.allan_fits[j].map(|f| AllanLine {
+                    n_mps_per_rts: f.n_mps_per_rts,
+                    tau_range_s: f.tau_range_s,
+                }),
+                at_rest_s_v_m2s3: Some(g.s_g[j]),
+                in_flight_s_v_m2s3: None,
+            }));
+        }
         let note = format!(
             " ({:.0} s at rest{}, {:.0} Hz)",
             self.duration_s,
@@ -1444,6 +1461,8 @@ mod tests {
                     .iter()
                     .all(|t| t.value.is_none() && t.reason.is_some())
             );
+            let (axes, _) = r.allan_figure([None; 3]).unwrap();
+            assert_eq!(axes.iter().filter(|a| a.gyro).count(), 3);
             let k = r.kalibr().to_yaml();
             assert!(
                 k.contains("accelerometer_noise_density: ") && k.contains("gyroscope_noise_density: "),

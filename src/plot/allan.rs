@@ -1,5 +1,6 @@
-//! The Allan-deviation figure (`allan.png`): one log–log panel per body axis with the
-//! overlapping Allan deviation of the at-rest accelerometer samples, the fitted white-noise line
+//! The Allan-deviation figure (`allan.png`): one log–log panel per body axis and sensor
+//! (accelerometer, then the gyro when the stream carries one) with the overlapping Allan
+//! deviation of the at-rest samples, the fitted white-noise line
 //! (slope −1/2) and its read-off at τ = 1 s, and the lines σ(τ) = √(S_v/τ) that the
 //! zero-velocity (at-rest) and the in-flight S_v estimates stand for.
 //!
@@ -37,6 +38,9 @@ pub struct AllanLine {
 pub struct AllanAxis {
     /// Axis name (`x`, `y`, `z`).
     pub name: String,
+    /// A gyro panel: rad/s, S_g in rad²/s, the read-off as ARW in °/√h (the fields named for
+    /// the accelerometer hold the gyro's quantities).
+    pub gyro: bool,
     /// The curve: `(τ (s), overlapping Allan deviation (m/s²))`.
     pub points: Vec<(f64, f64)>,
     /// The fitted −1/2 line, when a white-noise region was found.
@@ -60,6 +64,12 @@ pub fn allan_panel(axis: &AllanAxis, title_note: &str) -> Panel {
     // The lines span the curve's τ range and at least τ = 1 s, where they are read.
     let span = (lo.min(1.0), hi.max(1.0));
     // Drawn in this order, later on top: the estimates' lines, the fit, the curve, the read-off.
+    // Units and names of the sensor.
+    let (s, s_unit, n_unit, y_unit, sensor) = if axis.gyro {
+        ("S_g", "rad²/s", "rad/√s", "rad/s", "gyro")
+    } else {
+        ("S_v", "m²/s³", "m/s/√s", "m/s²", "accelerometer")
+    };
     let mut series = Vec::new();
     if let Some(s_v) = axis.in_flight_s_v_m2s3.filter(|s| s.is_finite() && *s > 0.0) {
         series.push(Series {
@@ -70,7 +80,10 @@ pub fn allan_panel(axis: &AllanAxis, title_note: &str) -> Panel {
     }
     if let Some(s_v) = axis.at_rest_s_v_m2s3.filter(|s| s.is_finite() && *s > 0.0) {
         series.push(Series {
-            label: format!("at rest, zero-velocity estimate: S_v = {s_v:.2e} m²/s³"),
+            label: format!(
+                "at rest, {} estimate: {s} = {s_v:.2e} {s_unit}",
+                if axis.gyro { "zero-rate" } else { "zero-velocity" }
+            ),
             points: white_line(s_v, span),
             style: LineStyle::Dashed(2),
         });
@@ -85,7 +98,7 @@ pub fn allan_panel(axis: &AllanAxis, title_note: &str) -> Panel {
         let n = fit.n_mps_per_rts;
         series.push(Series {
             label: format!(
-                "−1/2 fit on τ {}–{} s: N = {n:.2e} m/s/√s (S_v = {:.2e} m²/s³)",
+                "−1/2 fit on τ {}–{} s: N = {n:.2e} {n_unit} ({s} = {:.2e} {s_unit})",
                 short(fit.tau_range_s.0),
                 short(fit.tau_range_s.1),
                 n * n
@@ -106,7 +119,11 @@ pub fn allan_panel(axis: &AllanAxis, title_note: &str) -> Panel {
             style: LineStyle::Solid(3),
         });
         markers.push(VerticalMarker {
-            label: format!("read at τ = 1 s: VRW {:.3} m/s/√h", 60.0 * n),
+            label: if axis.gyro {
+                format!("read at τ = 1 s: ARW {:.3} °/√h", 60.0 * n.to_degrees())
+            } else {
+                format!("read at τ = 1 s: VRW {:.3} m/s/√h", 60.0 * n)
+            },
             x: 1.0,
             style: LineStyle::Dashed(7),
         });
@@ -114,9 +131,9 @@ pub fn allan_panel(axis: &AllanAxis, title_note: &str) -> Panel {
         series.push(curve);
     }
     Panel {
-        title: format!("{} axis: Allan deviation of the accelerometer{title_note}", axis.name),
+        title: format!("{} axis: Allan deviation of the {sensor}{title_note}", axis.name),
         x_label: "averaging time τ (s)".into(),
-        y_label: "σ(τ) (m/s²)".into(),
+        y_label: format!("σ(τ) ({y_unit})"),
         log_x: true,
         log_y: true,
         series,
@@ -155,6 +172,7 @@ mod tests {
         let s_v = 1e-3;
         AllanAxis {
             name: "x".into(),
+            gyro: false,
             points: (0..12)
                 .map(|k| {
                     let tau = 0.0025 * f64::from(1u32 << k);
@@ -199,5 +217,23 @@ mod tests {
         let p = allan_panel(&a, "");
         assert_eq!(p.series.len(), 1);
         assert!(p.markers.is_empty());
+    }
+
+    #[test]
+    fn a_gyro_panel_speaks_in_radians_and_reads_arw_in_degrees_per_root_hour() {
+        let g = AllanAxis {
+            gyro: true,
+            in_flight_s_v_m2s3: None,
+            ..axis()
+        };
+        let p = allan_panel(&g, "");
+        assert!(p.title.contains("gyro") && p.y_label.contains("rad/s"), "{}", p.title);
+        assert!(
+            p.series
+                .iter()
+                .any(|s| s.label.contains("S_g") && s.label.contains("rad²/s"))
+        );
+        // N = √1e-3 rad/√s = 108.7 °/√h.
+        assert!(p.markers[0].label.contains("ARW 108.7"), "{}", p.markers[0].label);
     }
 }
