@@ -165,6 +165,14 @@ const AGREEMENT_SIGMAS: f64 = 2.0;
 /// with the line so far (a low-pass filter's bend stops them); each point is weighted by its
 /// degrees of freedom.
 pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanError> {
+    fit_white_noise_from(points, MIN_FIT_TAU_S)
+}
+
+/// [`fit_white_noise`] with the τ from which the line is always fitted given: 0 fits the whole
+/// run of −1/2 slopes, right for a curve whose low-pass bend was taken out or whose samples were
+/// checked to be white ([`crate::imu_noise`]); the long-τ rule alone leaves the line ±10 % at
+/// 5 minutes (measured on the standing fake vehicle's gyro, 24 axes: 0.91-1.16× from τ ≥ 0.5 s).
+pub fn fit_white_noise_from(points: &[AllanPoint], min_fit_tau_s: f64) -> Result<WhiteNoiseFit, AllanError> {
     let slopes: Vec<f64> = points
         .windows(2)
         .map(|w| (w[1].adev / w[0].adev).ln() / (w[1].tau_s / w[0].tau_s).ln())
@@ -206,7 +214,7 @@ pub fn fit_white_noise(points: &[AllanPoint]) -> Result<WhiteNoiseFit, AllanErro
     // ln N = ln σ(τ) + ½ ln τ on the line; weighted mean with weights edf (1/variance of ln σ,
     // up to the factor 2).
     let ln_n = |p: &AllanPoint| p.adev.ln() + 0.5 * p.tau_s.ln();
-    let long_from = run.iter().position(|p| p.tau_s >= MIN_FIT_TAU_S * (1.0 - 1e-9));
+    let long_from = run.iter().position(|p| p.tau_s >= min_fit_tau_s * (1.0 - 1e-9));
     let first = match long_from {
         Some(i) if run.len() - i >= MIN_FIT_POINTS => {
             let (mut wsum, mut lsum) = (0.0, 0.0);

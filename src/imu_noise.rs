@@ -358,7 +358,9 @@ pub fn bias_terms_3(curves: &[Vec<AllanPoint>; 3], fits: &[Option<WhiteNoiseFit>
 }
 
 /// Allan curves and white-noise fits of three axes of samples at `rate_hz`, corrected for the
-/// filter and with the rounding term `quantisation` (unit²·s) kept as white.
+/// filter and with the rounding term `quantisation` (unit²·s) kept as white. Once a filter
+/// model was checked (corrected, or the samples shown white), the line is fitted on the whole
+/// −1/2 run, short τ included; otherwise on τ ≥ [`allan::MIN_FIT_TAU_S`] and what agrees.
 pub fn allan_3(
     samples: &[Vec<f64>; 3],
     rate_hz: f64,
@@ -370,7 +372,8 @@ pub fn allan_3(
         match allan::overlapping_adev(y, rate_hz, &allan::octave_factors(y.len())) {
             Ok(points) if points.iter().all(|p| p.adev > 0.0) => {
                 let points = correct_allan(&points, rate_hz, check, quantisation);
-                let fit = allan::fit_white_noise(&points).ok();
+                let min_tau = if check.is_some() { 0.0 } else { allan::MIN_FIT_TAU_S };
+                let fit = allan::fit_white_noise_from(&points, min_tau).ok();
                 (points, fit)
             }
             _ => (Vec::new(), None),

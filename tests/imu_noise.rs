@@ -143,3 +143,61 @@ fn a_record_too_short_for_the_bias_terms_says_how_long_one_must_be() {
         );
     }
 }
+
+/// The live bench path gets the gyro for free: the standing fake vehicle's RAW_IMU (unfiltered
+/// white noise, although it advertises INS_ACCEL_FILTER 20 Hz: its samples say so, and nothing is
+/// corrected) through [`vrwcal::at_rest::LiveAtRest`], as `vrwcal run --at-rest` feeds it. The
+/// truth of the gyro is S_g plus the 1 mrad/s rounding's LSB²/(12·rate). Measured over seeds 1-8
+/// (24 axes): zero-rate S_g 0.96-1.06× (relative σ 2.6 %), Allan 0.988-1.016×.
+#[test]
+fn the_standing_fake_vehicles_gyro_white_noise_comes_out_of_the_live_calibration() {
+    use vrwcal::at_rest::{AtRestEstimator, LiveAtRest, StopRule};
+    use vrwcal::link::fake_vehicle::{FakeVehicleConfig, generate};
+    use vrwcal::params::Autopilot;
+    let config = FakeVehicleConfig {
+        stationary: true,
+        seed: 4,
+        ..FakeVehicleConfig::default()
+    };
+    let rate = 100.0;
+    let header = mavlink::MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+    let calibrate = |config: &FakeVehicleConfig| {
+        let mut live = LiveAtRest::new(Autopilot::Ardupilot, "fake", StopRule::default());
+        for (boot_us, msg) in generate(config, rate, 300.0) {
+            live.push_message(1_700_000_000_000_000 + boot_us, &header, &msg);
+        }
+        live
+    };
+    let live = calibrate(&config);
+    let (r, _warnings) = live.finish();
+    let r = r.unwrap();
+    assert_eq!(r.estimator, AtRestEstimator::CovarianceMatching);
+    let check = r.accel_filter.as_ref().expect("ArduPilot's default model is checked");
+    assert!(!check.applied, "{check:?}");
+    let g = r.gyro.as_ref().unwrap_or_else(|| panic!("{:?}", r.gyro_reason));
+    for j in 0..3 {
+        let truth = config.gyro_s_g_rad2ps[j] + 1e-6 / (12.0 * rate);
+        let z = (g.s_g[j] - truth) / g.s_g_std[j];
+        eprintln!(
+            "gyro {j}: {:.4}× truth ({z:+.2} σ, rel σ {:.3})",
+            g.s_g[j] / truth,
+            g.s_g_std[j] / g.s_g[j]
+        );
+        assert!(z.abs() < 3.0, "axis {j}: {} ± {} vs {truth}", g.s_g[j], g.s_g_std[j]);
+        assert!(g.s_g_std[j] / g.s_g[j] <= 0.05);
+        let allan = g.allan_s_g[j].unwrap();
+        assert!((allan / truth - 1.0).abs() < 0.10, "axis {j}: Allan {allan} vs {truth}");
+    }
+    assert!(!g.filter.as_ref().unwrap().applied);
+    // The table names the gyro and the EKF parameters it implies, as floors.
+    let table = r.to_string();
+    assert!(
+        table.contains("gyro x: S_g") && table.contains("EK3_GYRO_P_NSE"),
+        "{table}"
+    );
+    assert!(table.contains("never written"), "{table}");
+}
