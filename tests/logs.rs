@@ -515,11 +515,28 @@ fn replay_of_a_simulated_bin_finds_its_s_v_in_flight_and_at_rest() {
     ]);
     assert!(ok, "{stderr}");
     let s: Value = serde_json::from_str(&stdout).unwrap();
-    // allan.png: a PNG with one 1000 x 400 panel per body axis (the IHDR chunk's size).
+    // allan.png: a PNG with one 1000 x 400 panel per body axis (the IHDR chunk's size), and
+    // three more for the gyro when the IMU records' GyrX/Y/Z gave an at-rest gyro figure.
     let png = std::fs::read(figures.join("allan.png")).expect("allan.png is written");
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let size = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
-    assert_eq!((size(16), size(20)), (1000, 3 * 400));
+    let panels = if s["at_rest"]["gyro"].is_null() { 3 } else { 6 };
+    // make_bin.py's gyro is white, 2e-3 rad/s per sample: S_g = (2e-3)²/rate, which the
+    // zero-rate model finds within 3 of its σ (its samples are white: no filter correction).
+    let g = &s["at_rest"]["gyro"];
+    if !g.is_null() {
+        let rate = s["at_rest"]["imu_rate_hz"].as_f64().unwrap();
+        let truth = 4e-6 / rate;
+        assert_eq!(g["filter"]["applied"], false, "{}", g["filter"]);
+        for j in 0..3 {
+            let (est, std) = (g["s_g"][j].as_f64().unwrap(), g["s_g_std"][j].as_f64().unwrap());
+            assert!(
+                (est - truth).abs() < 3.0 * std,
+                "gyro {j}: {est:.3e} ± {std:.1e} vs {truth:.3e}"
+            );
+        }
+    }
+    assert_eq!((size(16), size(20)), (1000, panels * 400));
     assert!(
         png.len() > 20_000,
         "a drawn figure, not an empty image: {} bytes",
