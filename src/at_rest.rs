@@ -679,7 +679,7 @@ impl AtRest {
             },
             gyro_random_walk: match &self.bias.gyro {
                 Some(t) => rw(t, "gyro"),
-                None => Err("no gyro samples".into()),
+                None => Err(self.gyro_reason.clone().unwrap_or_else(|| "no gyro samples".into())),
             },
             update_rate_hz: self.imu_rate_hz,
             notes,

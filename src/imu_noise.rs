@@ -271,15 +271,15 @@ pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>, record_s
     let instability = if i_min + 1 == points.len() {
         BiasTerm::missing(format!(
             "the Allan deviation still falls at its longest τ ({tau_last:.0} s): no bias-instability floor in \
-             this record; a record of at least {need_floor_s:.0} s ({:.1} h) is needed to show it",
-            need_floor_s / 3600.0
+             this record; a record of at least {} is needed to show it",
+            length(need_floor_s)
         ))
     } else if !above_white {
         BiasTerm::missing(format!(
             "the Allan curve stays within {FLOOR_SIGMAS} σ of the white-noise line up to its longest τ \
-             ({tau_last:.0} s): no bias-instability floor in this record; a record of at least {need_floor_s:.0} s \
-             ({:.1} h) is needed",
-            need_floor_s / 3600.0
+             ({tau_last:.0} s): no bias-instability floor in this record; a record of at least {} \
+             is needed",
+            length(need_floor_s)
         ))
     } else {
         let b = p_min.adev / FLICKER_FLOOR_FACTOR;
@@ -339,11 +339,20 @@ pub fn bias_terms(points: &[AllanPoint], white: Option<&WhiteNoiseFit>, record_s
     } else {
         BiasTerm::missing(format!(
             "no +1/2 slope by the longest τ ({tau_last:.0} s): the rate random walk shows beyond the bias \
-             floor; a record of at least {need_rw_s:.0} s ({:.1} h) is needed",
-            need_rw_s / 3600.0
+             floor; a record of at least {} is needed",
+            length(need_rw_s)
         ))
     };
     (instability, random_walk)
+}
+
+/// A record length for a reason: seconds, and hours from a tenth of one.
+fn length(s: f64) -> String {
+    if s >= 360.0 {
+        format!("{s:.0} s ({:.1} h)", s / 3600.0)
+    } else {
+        format!("{s:.0} s")
+    }
 }
 
 /// Bias terms per axis from three (corrected) curves of a `record_s` long record and their
