@@ -142,6 +142,12 @@ struct ImuLock {
     fixed: bool,
 }
 
+/// ArduPilot's IMU messages and records, which carry the low-passed sensor (INS_ACCEL_FILTER,
+/// INS_GYRO_FILTER); PX4's HIGHRES_IMU and `sensor_combined` are integral averages.
+fn filtered_by_default(source: ImuSource) -> bool {
+    !matches!(source, ImuSource::HighresImu | ImuSource::UlogSensorCombined)
+}
+
 /// What [`ImuLock::admit`] says about a sample.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Admit {
@@ -1170,12 +1176,6 @@ impl LiveAtRest {
         }
         (self.calibrator.finish(), warnings)
     }
-}
-
-/// ArduPilot's IMU messages and records, which carry the low-passed sensor (INS_ACCEL_FILTER,
-/// INS_GYRO_FILTER); PX4's HIGHRES_IMU and `sensor_combined` are integral averages.
-fn filtered_by_default(source: ImuSource) -> bool {
-    !matches!(source, ImuSource::HighresImu | ImuSource::UlogSensorCombined)
 }
 
 /// A zero-velocity, position-hold feedback sample at `time_us`.
