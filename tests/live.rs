@@ -275,9 +275,19 @@ async fn write_off_and_armed_never_write_even_with_a_recommendation() {
         )
         .await;
         let link = calibrator(addr, None).await;
-        let report = run_until(link, after_sim_time(&v, 1600.0), options(mode, 140.0, &state))
-            .await
-            .unwrap();
+        // The write guard's chances are its wall-clock ticks, so after the simulated flight has
+        // passed the write bound the run goes on for as many ticks as the check needs (the
+        // vehicle keeps flying in lockstep). Regression: ending at 1600 s simulated left only 28
+        // ready ticks once the lockstep vehicle and the pipeline got faster (fresh-clone run,
+        // 2026-12-21): a faster machine must not make the test weaker.
+        let stop = {
+            let flown = after_sim_time(&v, 1600.0);
+            async move {
+                flown.await;
+                tokio::time::sleep(Duration::from_millis(100 * (MIN_READY_TICKS + 20))).await;
+            }
+        };
+        let report = run_until(link, stop, options(mode, 140.0, &state)).await.unwrap();
         (report, v.stop().await.unwrap(), state)
     };
     let (off, armed) = tokio::join!(
